@@ -1,0 +1,75 @@
+"""The ``drma-hw`` command line: one thin layer over the library.
+
+Each module in this package that defines ``register(subparsers)`` adds its subcommands;
+they are discovered here, so adding a command never edits this file. Conventions every
+command keeps:
+
+- ``--robot FILE`` selects the description (default ``calibration/nursing_robot.toml``);
+- ``--json`` prints machine-readable output on stdout;
+- errors go to stderr as one message with a non-zero exit code; ``--debug`` shows the traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import pkgutil
+import sys
+from collections.abc import Sequence
+
+from ..errors import DrmaError
+
+log = logging.getLogger("drma_hw.cli")
+
+EXIT_ERROR = 2  # a DrmaError: the user can act on the message
+EXIT_INTERRUPTED = 130
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="drma-hw",
+        description="DRMA dual-arm nursing robot controller: agents, motion, twin and CANopen drives.",
+        allow_abbrev=False,
+    )
+    parser.add_argument("--robot", metavar="FILE", default=None, help="robot description TOML (default: calibration/nursing_robot.toml)")
+    parser.add_argument("--json", action="store_true", help="machine-readable JSON on stdout")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks and debug logging")
+    parser.add_argument("-v", "--verbose", action="store_true", help="info logging on stderr")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for info in sorted(pkgutil.iter_modules(__path__), key=lambda m: m.name):
+        if info.name.startswith("_"):
+            continue
+        module = importlib.import_module(f"{__name__}.{info.name}")
+        register = getattr(module, "register", None)
+        if register is not None:
+            register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``drma-hw`` console script. Returns the exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    level = logging.DEBUG if args.debug else logging.INFO if args.verbose else logging.WARNING
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    try:
+        return int(args.func(args) or 0)
+    except DrmaError as exc:
+        if args.debug:
+            raise
+        print(f"drma-hw: error: {exc}", file=sys.stderr)
+        return EXIT_ERROR
+    except KeyboardInterrupt:
+        print("drma-hw: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except (OSError, ValueError) as exc:
+        # Files that cannot be written, bad values from the command line, ...
+        if args.debug:
+            raise
+        print(f"drma-hw: error: {exc}", file=sys.stderr)
+        return EXIT_ERROR
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

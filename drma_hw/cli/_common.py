@@ -1,0 +1,45 @@
+"""Helpers shared by the CLI commands (not a command module itself)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..description import RobotDescription, load_description
+
+
+def robot_description(args: argparse.Namespace) -> RobotDescription:
+    """The description selected by ``--robot`` (validated)."""
+    return load_description(args.robot)
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, (np.floating, np.integer)):
+        return value.item()
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
+
+
+def to_json(data: Any) -> str:
+    return json.dumps(data, default=_jsonable, indent=2, sort_keys=False)
+
+
+def emit(args: argparse.Namespace, data: Any, text: str) -> None:
+    """Print ``data`` as JSON with ``--json``, else the human-readable ``text``."""
+    sys.stdout.write((to_json(data) if args.json else text).rstrip("\n") + "\n")
+
+
+def table(rows: list[list[str]], header: list[str]) -> str:
+    """A plain fixed-width text table."""
+    cols = [header] + rows
+    widths = [max(len(str(r[i])) for r in cols) for i in range(len(header))]
+    line = lambda r: "  ".join(str(c).ljust(w) for c, w in zip(r, widths)).rstrip()  # noqa: E731
+    return "\n".join([line(header), line(["-" * w for w in widths])] + [line(r) for r in rows])

@@ -1,0 +1,572 @@
+"""Robot description: the calibration TOML loaded into typed, validated dataclasses.
+
+`load_description(path)` is the only way robot numbers enter the program. Everything the
+pinocchio model, the URDF/MJCF exports, the twin and the CAN unit conversions need is here;
+none of them reads the TOML themselves.
+
+Joint order everywhere (the 15-vector ``q``): ``torso, left_1..left_7, right_1..right_7``.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .errors import DescriptionError
+
+DEFAULT_DESCRIPTION = Path(__file__).resolve().parent.parent / "calibration" / "nursing_robot.toml"
+SIDES = ("left", "right")
+
+
+# --------------------------------------------------------------------------- math helpers
+def rpy_matrix(rpy: tuple[float, float, float] | np.ndarray) -> np.ndarray:
+    """Rotation matrix of roll-pitch-yaw angles, R = Rz(yaw)·Ry(pitch)·Rx(roll) (URDF convention)."""
+    r, p, y = rpy
+    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
+    return np.array(
+        [
+            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+            [-sp, cp * sr, cp * cr],
+        ]
+    )
+
+
+def homogeneous(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
+    """4×4 homogeneous transform from a rotation matrix and a translation."""
+    T = np.eye(4)
+    T[:3, :3] = rotation
+    T[:3, 3] = translation
+    return T
+
+
+def mdh_transform(alpha: float, a: float, theta: float, d: float) -> np.ndarray:
+    """Modified (Craig) D-H link transform RotX(alpha)·TransX(a)·RotZ(theta)·TransZ(d)."""
+    ca, sa, ct, st = math.cos(alpha), math.sin(alpha), math.cos(theta), math.sin(theta)
+    return np.array(
+        [
+            [ct, -st, 0.0, a],
+            [st * ca, ct * ca, -sa, -sa * d],
+            [st * sa, ct * sa, ca, ca * d],
+            [0.0, 0.0, 0.0, 1.0],
+        ]
+    )
+
+
+# --------------------------------------------------------------------------- dataclasses
+@dataclass(frozen=True)
+class Pose:
+    """A fixed rigid transform: translation (m) and roll-pitch-yaw (rad)."""
+
+    xyz: tuple[float, float, float]
+    rpy: tuple[float, float, float]
+
+    def matrix(self) -> np.ndarray:
+        return homogeneous(rpy_matrix(self.rpy), np.asarray(self.xyz, dtype=float))
+
+
+@dataclass(frozen=True)
+class Box:
+    """An axis-aligned box: centre and full size (m) in its parent frame."""
+
+    center: tuple[float, float, float]
+    size: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class Capsule:
+    """A capsule: segment end points (m) in its link frame and radius (m)."""
+
+    start: tuple[float, float, float]
+    end: tuple[float, float, float]
+    radius: float
+
+
+@dataclass(frozen=True)
+class CanMapping:
+    """Where a joint's drive sits on the bus and how its encoder counts map to radians."""
+
+    channel: str
+    node_id: int  # CANopen node id 1..127
+    counts_per_rev: int  # motor encoder counts per motor revolution
+    gear_ratio: float  # motor revolutions per joint revolution
+    sign: int  # +1 if counts increase with q, −1 otherwise (mirrored mounting)
+    zero_offset: int  # counts read when q = 0
+
+    @property
+    def counts_per_rad(self) -> float:
+        """Encoder counts per radian of joint motion (always positive)."""
+        return self.gear_ratio * self.counts_per_rev / (2.0 * math.pi)
+
+    def rad_to_counts(self, q: float) -> int:
+        """Joint angle (rad) → drive position (counts), rounded to the nearest count."""
+        return int(round(self.zero_offset + self.sign * q * self.counts_per_rad))
+
+    def counts_to_rad(self, counts: int) -> float:
+        """Drive position (counts) → joint angle (rad)."""
+        return self.sign * (counts - self.zero_offset) / self.counts_per_rad
+
+    def rad_s_to_counts_s(self, qd: float) -> int:
+        """Joint velocity (rad/s) → drive velocity (counts/s)."""
+        return int(round(self.sign * qd * self.counts_per_rad))
+
+    def counts_s_to_rad_s(self, counts_s: int) -> float:
+        """Drive velocity (counts/s) → joint velocity (rad/s)."""
+        return self.sign * counts_s / self.counts_per_rad
+
+
+@dataclass(frozen=True)
+class JointSpec:
+    """Limits and bus mapping of one actuated joint (all SI)."""
+
+    name: str
+    lower: float  # rad
+    upper: float  # rad
+    velocity: float  # rad/s
+    acceleration: float  # rad/s²
+    jerk: float  # rad/s³
+    can: CanMapping
+
+
+@dataclass(frozen=True)
+class DHRow:
+    """One modified D-H row: alpha_{i-1}, a_{i-1}, d_i, theta offset, plus link geometry."""
+
+    joint: str
+    alpha: float  # rad
+    a: float  # m
+    d: float  # m
+    theta_offset: float  # rad, theta_i = q_i + theta_offset
+    radius: float  # m, collision capsule radius of the link after this joint
+    mass: float  # kg
+
+    def placement(self) -> np.ndarray:
+        """Transform from the previous joint frame to this joint's frame at q = 0."""
+        return mdh_transform(self.alpha, self.a, self.theta_offset, self.d)
+
+
+@dataclass(frozen=True)
+class ArmSpec:
+    """One arm: shoulder mount on the torso link, the D-H rows, the suction tool frame."""
+
+    side: str
+    mount: Pose
+    tool: Pose
+    dh: tuple[DHRow, ...]
+
+    @property
+    def joints(self) -> tuple[str, ...]:
+        return tuple(row.joint for row in self.dh)
+
+    @property
+    def link_names(self) -> tuple[str, ...]:
+        return tuple(f"{self.side}_link_{i + 1}" for i in range(len(self.dh)))
+
+    @property
+    def tool_frame(self) -> str:
+        return f"{self.side}_tool"
+
+
+@dataclass(frozen=True)
+class SuctionCup:
+    """Bits of one suction cup on the I/O node."""
+
+    output_bit: int  # vacuum valve
+    vacuum_ok_bit: int  # pressure switch
+
+
+@dataclass(frozen=True)
+class SuctionSpec:
+    """The CiA 401 digital I/O node that switches both suction cups."""
+
+    channel: str
+    node_id: int
+    cups: dict[str, SuctionCup]
+
+
+@dataclass(frozen=True)
+class TwinSpec:
+    """Servo and integration numbers of the MuJoCo twin."""
+
+    position_kp: float  # N·m/rad
+    joint_damping: float  # N·m·s/rad
+    armature: float  # kg·m²
+    timestep: float  # s
+
+
+@dataclass(frozen=True)
+class RobotDescription:
+    """The whole robot, validated. Build models from it; never edit it in place."""
+
+    path: Path
+    name: str
+    base: Pose
+    chassis: Box
+    torso_joint: str
+    torso_capsule: Capsule
+    torso_mass: float
+    table: Box
+    arms: dict[str, ArmSpec]
+    joints: tuple[JointSpec, ...]
+    home: np.ndarray = field(repr=False)
+    suction: SuctionSpec
+    buses: dict[str, int]  # channel -> bitrate (bit/s)
+    twin: TwinSpec
+
+    # -- joint bookkeeping -------------------------------------------------------------
+    @property
+    def joint_names(self) -> tuple[str, ...]:
+        return tuple(j.name for j in self.joints)
+
+    @property
+    def n_joints(self) -> int:
+        return len(self.joints)
+
+    def joint(self, name: str) -> JointSpec:
+        for j in self.joints:
+            if j.name == name:
+                return j
+        raise KeyError(f"no joint named {name!r}; joints are {', '.join(self.joint_names)}")
+
+    def index(self, name: str) -> int:
+        """Index of a joint in the 15-vector q."""
+        try:
+            return self.joint_names.index(name)
+        except ValueError:
+            raise KeyError(f"no joint named {name!r}; joints are {', '.join(self.joint_names)}") from None
+
+    def chain_indices(self, side: str) -> np.ndarray:
+        """Indices into q of the 8-DoF chain of one arm: torso first, then the arm joints."""
+        arm = self.arms[side]
+        return np.array([self.index(self.torso_joint)] + [self.index(j) for j in arm.joints])
+
+    def arm_indices(self, side: str) -> np.ndarray:
+        """Indices into q of one arm's own joints (no torso)."""
+        return np.array([self.index(j) for j in self.arms[side].joints])
+
+    @property
+    def lower(self) -> np.ndarray:
+        return np.array([j.lower for j in self.joints])
+
+    @property
+    def upper(self) -> np.ndarray:
+        return np.array([j.upper for j in self.joints])
+
+    @property
+    def velocity_limit(self) -> np.ndarray:
+        return np.array([j.velocity for j in self.joints])
+
+    @property
+    def acceleration_limit(self) -> np.ndarray:
+        return np.array([j.acceleration for j in self.joints])
+
+    @property
+    def jerk_limit(self) -> np.ndarray:
+        return np.array([j.jerk for j in self.joints])
+
+    def within_limits(self, q: np.ndarray, tol: float = 0.0) -> bool:
+        q = np.asarray(q, dtype=float)
+        return bool(np.all(q >= self.lower - tol) and np.all(q <= self.upper + tol))
+
+
+# --------------------------------------------------------------------------- loading
+class _Table:
+    """A TOML table with its dotted key path, so every error names file and key."""
+
+    def __init__(self, path: Path, key: str, data: Any) -> None:
+        self.path, self.key = path, key
+        if not isinstance(data, dict):
+            raise DescriptionError(path, key or "<top>", f"expected a table, got {_describe(data)}")
+        self.data: dict[str, Any] = data
+        self.used: set[str] = set()
+
+    def _k(self, name: str) -> str:
+        return f"{self.key}.{name}" if self.key else name
+
+    def error(self, name: str, problem: str) -> DescriptionError:
+        return DescriptionError(self.path, self._k(name), problem)
+
+    def raw(self, name: str) -> Any:
+        self.used.add(name)
+        if name not in self.data:
+            raise self.error(name, "missing key")
+        return self.data[name]
+
+    def has(self, name: str) -> bool:
+        return name in self.data
+
+    def table(self, name: str) -> "_Table":
+        return _Table(self.path, self._k(name), self.raw(name))
+
+    def number(self, name: str, *, positive: bool = False, nonnegative: bool = False) -> float:
+        value = self.raw(name)
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise self.error(name, f"expected a number, got {_describe(value)}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise self.error(name, f"expected a finite number, got {value}")
+        if positive and value <= 0.0:
+            raise self.error(name, f"must be > 0, got {value}")
+        if nonnegative and value < 0.0:
+            raise self.error(name, f"must be >= 0, got {value}")
+        return value
+
+    def integer(self, name: str, lo: int | None = None, hi: int | None = None) -> int:
+        value = self.raw(name)
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise self.error(name, f"expected an integer, got {_describe(value)}")
+        if (lo is not None and value < lo) or (hi is not None and value > hi):
+            raise self.error(name, f"must be in [{lo}, {hi}], got {value}")
+        return value
+
+    def string(self, name: str) -> str:
+        value = self.raw(name)
+        if not isinstance(value, str) or not value:
+            raise self.error(name, f"expected a non-empty string, got {_describe(value)}")
+        return value
+
+    def vector(self, name: str, n: int | None = None, *, positive: bool = False) -> tuple[float, ...]:
+        value = self.raw(name)
+        if not isinstance(value, list):
+            raise self.error(name, f"expected a list of numbers, got {_describe(value)}")
+        if n is not None and len(value) != n:
+            raise self.error(name, f"expected {n} numbers, got {len(value)}")
+        out = []
+        for i, v in enumerate(value):
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise self.error(f"{name}[{i}]", f"expected a number, got {_describe(v)}")
+            if not math.isfinite(float(v)):
+                raise self.error(f"{name}[{i}]", f"expected a finite number, got {v}")
+            if positive and v <= 0:
+                raise self.error(f"{name}[{i}]", f"must be > 0, got {v}")
+            out.append(float(v))
+        return tuple(out)
+
+    def tables(self, name: str) -> list["_Table"]:
+        value = self.raw(name)
+        if not isinstance(value, list) or not value:
+            raise self.error(name, f"expected a non-empty list of tables, got {_describe(value)}")
+        return [_Table(self.path, f"{self._k(name)}[{i}]", v) for i, v in enumerate(value)]
+
+    def done(self) -> None:
+        """Reject keys nobody read: a misspelt key must not be silently ignored."""
+        unknown = sorted(set(self.data) - self.used)
+        if unknown:
+            raise self.error(unknown[0], f"unknown key (known here: {', '.join(sorted(self.used))})")
+
+
+def _describe(value: Any) -> str:
+    text = repr(value)
+    if len(text) > 40:
+        text = text[:37] + "..."
+    return f"{type(value).__name__} {text}"
+
+
+def _pose(t: _Table) -> Pose:
+    pose = Pose(xyz=t.vector("xyz", 3), rpy=t.vector("rpy", 3))  # type: ignore[arg-type]
+    t.done()
+    return pose
+
+
+def _box(t: _Table) -> Box:
+    box = Box(center=t.vector("center", 3), size=t.vector("size", 3, positive=True))  # type: ignore[arg-type]
+    t.done()
+    return box
+
+
+def load_description(path: str | Path | None = None) -> RobotDescription:
+    """Load and validate a robot description TOML.
+
+    Raises:
+        DescriptionError: naming the file, the key and the problem, for anything missing,
+            mistyped, non-finite or inconsistent.
+    """
+    path = Path(path) if path is not None else DEFAULT_DESCRIPTION
+    try:
+        raw = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise DescriptionError(path, "", "file not found") from None
+    except OSError as exc:
+        raise DescriptionError(path, "", f"cannot read file: {exc.strerror}") from None
+    except UnicodeDecodeError:
+        raise DescriptionError(path, "", "not a UTF-8 text file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise DescriptionError(path, "", f"not valid TOML: {exc}") from None
+    return parse_description(raw, path)
+
+
+def parse_description(raw: dict[str, Any], path: str | Path = "<memory>") -> RobotDescription:
+    """Validate an already-parsed TOML document (see :func:`load_description`)."""
+    path = Path(path)
+    top = _Table(path, "", raw)
+    schema = top.integer("schema")
+    if schema != 1:
+        raise top.error("schema", f"unsupported schema version {schema} (this program reads 1)")
+    name = top.string("name")
+    base = _pose(top.table("base"))
+    chassis = _box(top.table("chassis"))
+
+    torso_t = top.table("torso")
+    torso_joint = torso_t.string("joint")
+    cap_t = torso_t.table("capsule")
+    torso_capsule = Capsule(cap_t.vector("from", 3), cap_t.vector("to", 3), cap_t.number("radius", positive=True))  # type: ignore[arg-type]
+    cap_t.done()
+    torso_mass = torso_t.number("mass", positive=True)
+    torso_t.done()
+
+    workcell = top.table("workcell")
+    table = _box(workcell.table("table"))
+    workcell.done()
+
+    arms_t = top.table("arms")
+    arms: dict[str, ArmSpec] = {}
+    for side in SIDES:
+        at = arms_t.table(side)
+        rows = []
+        for rt in at.tables("dh"):
+            rows.append(
+                DHRow(
+                    joint=rt.string("joint"),
+                    alpha=rt.number("alpha"),
+                    a=rt.number("a"),
+                    d=rt.number("d"),
+                    theta_offset=rt.number("theta_offset"),
+                    radius=rt.number("radius", positive=True),
+                    mass=rt.number("mass", positive=True),
+                )
+            )
+            rt.done()
+        arms[side] = ArmSpec(side=side, mount=_pose(at.table("mount")), tool=_pose(at.table("tool")), dh=tuple(rows))
+        at.done()
+    arms_t.done()
+    if len(arms["left"].dh) != len(arms["right"].dh):
+        raise arms_t.error("right.dh", f"has {len(arms['right'].dh)} rows but left.dh has {len(arms['left'].dh)}")
+
+    # Joint order: torso, then left chain, then right chain.
+    order = [torso_joint] + [row.joint for side in SIDES for row in arms[side].dh]
+    seen: set[str] = set()
+    for jn in order:
+        if jn in seen:
+            raise DescriptionError(path, "arms", f"joint {jn!r} appears twice in the chains")
+        seen.add(jn)
+
+    joints_t = top.table("joints")
+    for jn in order:
+        if not joints_t.has(jn):
+            key = "torso.joint" if jn == torso_joint else "arms"
+            raise DescriptionError(path, key, f"chain uses joint {jn!r} but [joints.{jn}] is missing")
+    joints: list[JointSpec] = []
+    for jn in order:
+        jt = joints_t.table(jn)
+        lower, upper = jt.number("lower"), jt.number("upper")
+        if lower >= upper:
+            raise jt.error("lower", f"lower limit {lower} must be below upper limit {upper}")
+        ct = jt.table("can")
+        sign = ct.integer("sign")
+        if sign not in (1, -1):
+            raise ct.error("sign", f"must be 1 or -1, got {sign}")
+        can = CanMapping(
+            channel=ct.string("channel"),
+            node_id=ct.integer("node_id", 1, 127),
+            counts_per_rev=ct.integer("counts_per_rev", 1, 2**31 - 1),
+            gear_ratio=ct.number("gear_ratio", positive=True),
+            sign=sign,
+            zero_offset=ct.integer("zero_offset", -(2**31), 2**31 - 1),
+        )
+        ct.done()
+        joints.append(
+            JointSpec(
+                name=jn,
+                lower=lower,
+                upper=upper,
+                velocity=jt.number("velocity", positive=True),
+                acceleration=jt.number("acceleration", positive=True),
+                jerk=jt.number("jerk", positive=True),
+                can=can,
+            )
+        )
+        jt.done()
+        # Position range must fit the drive's signed 32-bit position objects.
+        for limit in (lower, upper):
+            counts = can.zero_offset + can.sign * limit * can.counts_per_rad
+            if abs(counts) >= 2**31:
+                raise jt.error("can", f"limit {limit} rad is {counts:.0f} counts, outside the drive's int32 range")
+    extra = sorted(set(joints_t.data) - set(order))
+    if extra:
+        raise joints_t.error(extra[0], "joint is not used by the torso or any arm chain")
+    joints_t.used.update(order)
+    joints_t.done()
+
+    suction_t = top.table("suction")
+    cups: dict[str, SuctionCup] = {}
+    for side in SIDES:
+        st = suction_t.table(side)
+        cups[side] = SuctionCup(output_bit=st.integer("output_bit", 0, 63), vacuum_ok_bit=st.integer("vacuum_ok_bit", 0, 63))
+        st.done()
+    suction = SuctionSpec(channel=suction_t.string("channel"), node_id=suction_t.integer("node_id", 1, 127), cups=cups)
+    if cups["left"].output_bit == cups["right"].output_bit:
+        raise suction_t.error("right.output_bit", "both cups use the same output bit")
+    suction_t.done()
+
+    # Node ids must be unique per channel, suction I/O node included.
+    owners: dict[tuple[str, int], str] = {}
+    for j in joints:
+        key = (j.can.channel, j.can.node_id)
+        if key in owners:
+            raise DescriptionError(path, f"joints.{j.name}.can.node_id", f"node id {j.can.node_id} on {j.can.channel} is already used by {owners[key]}")
+        owners[key] = f"joints.{j.name}"
+    skey = (suction.channel, suction.node_id)
+    if skey in owners:
+        raise DescriptionError(path, "suction.node_id", f"node id {suction.node_id} on {suction.channel} is already used by {owners[skey]}")
+
+    buses_t = top.table("buses")
+    buses: dict[str, int] = {}
+    for ch in sorted(set(buses_t.data)):
+        bt = buses_t.table(ch)
+        buses[ch] = bt.integer("bitrate", 10_000, 8_000_000)
+        bt.done()
+    buses_t.used.update(buses)
+    buses_t.done()
+    for ch in sorted({j.can.channel for j in joints} | {suction.channel}):
+        if ch not in buses:
+            raise DescriptionError(path, "buses", f"channel {ch!r} is used by a node but has no [buses.{ch}] table")
+
+    twin_t = top.table("twin")
+    twin = TwinSpec(
+        position_kp=twin_t.number("position_kp", positive=True),
+        joint_damping=twin_t.number("joint_damping", nonnegative=True),
+        armature=twin_t.number("armature", nonnegative=True),
+        timestep=twin_t.number("timestep", positive=True),
+    )
+    twin_t.done()
+
+    home_t = top.table("home")
+    n_arm = len(arms["left"].dh)
+    home = np.concatenate([[home_t.number("torso")], home_t.vector("left", n_arm), home_t.vector("right", n_arm)])
+    home_t.done()
+    for jspec, value in zip(joints, home):
+        if not jspec.lower <= value <= jspec.upper:
+            raise DescriptionError(path, "home", f"home angle {value:.4f} of {jspec.name} is outside its limits [{jspec.lower}, {jspec.upper}]")
+
+    top.done()
+    return RobotDescription(
+        path=path,
+        name=name,
+        base=base,
+        chassis=chassis,
+        torso_joint=torso_joint,
+        torso_capsule=torso_capsule,
+        torso_mass=torso_mass,
+        table=table,
+        arms=arms,
+        joints=tuple(joints),
+        home=home,
+        suction=suction,
+        buses=buses,
+        twin=twin,
+    )
