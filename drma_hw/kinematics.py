@@ -250,18 +250,21 @@ def solve_ik(
     rng = rng if rng is not None else np.random.default_rng(0)
     rows = slice(0, 6) if orientation != "none" else slice(0, 3)
 
-    best: IKResult | None = None
-    for s in range(max(1, seeds)):
-        q = np.clip(q_start, lower, upper) if s == 0 else q_start.copy()
-        if s > 0:
-            q[cols] = rng.uniform(lower[cols], upper[cols])
-        for it in range(1, max_iterations + 1):
+    def descend(q: np.ndarray, iterations: int) -> tuple[bool, np.ndarray, float, float, int]:
+        history: list[float] = []
+        pos_err = rot_err = np.inf
+        for it in range(1, iterations + 1):
             pin.forwardKinematics(robot.model, data, q)
             T = pin.updateFramePlacement(robot.model, data, fid).homogeneous
             e, rot_err = _ik_error(T, T_goal, orientation)
             pos_err = float(np.linalg.norm(e[:3]))
             if pos_err <= position_tolerance and rot_err <= rotation_tolerance:
-                return IKResult(True, q, pos_err, rot_err, it, s)
+                return True, q, pos_err, rot_err, it
+            # A seed that has stopped improving (stuck against a limit or in a local
+            # minimum) is abandoned early so the time goes to the next seed.
+            history.append(pos_err + 0.1 * rot_err)
+            if len(history) > 30 and history[-1] > 0.98 * history[-30] and history[-1] > 1e-2:
+                break
             J = pin.computeFrameJacobian(robot.model, data, q, fid, WORLD)[:, cols]
             if orientation == "axis":
                 z = T[:3, 2]
@@ -275,7 +278,24 @@ def solve_ik(
             if step > 0.5:
                 dq *= 0.5 / step
             q[cols] = np.clip(q[cols] + dq, lower[cols], upper[cols])
+        return False, q, pos_err, rot_err, iterations
+
+    best: IKResult | None = None
+    for s in range(max(1, seeds)):
+        q = np.clip(q_start, lower, upper)
+        if s > 0:
+            q[cols] = rng.uniform(lower[cols], upper[cols])
+        ok, q, pos_err, rot_err, it = descend(q, max_iterations)
+        if ok:
+            return IKResult(True, q, pos_err, rot_err, it, s)
         if best is None or (pos_err + 0.1 * rot_err) < (best.position_error + 0.1 * best.rotation_error):
-            best = IKResult(False, q.copy(), pos_err, rot_err, max_iterations, -1)
+            best = IKResult(False, q.copy(), pos_err, rot_err, it, s)
+    assert best is not None
+    if best.position_error < 0.02:
+        # Close but slow (typically sliding along a limit): polish the best attempt.
+        ok, q, pos_err, rot_err, it = descend(best.q.copy(), 3 * max_iterations)
+        best = IKResult(ok, q, pos_err, rot_err, best.iterations + it, best.seed_index)
+    if not best.success:
+        best = IKResult(False, best.q, best.position_error, best.rotation_error, best.iterations, -1)
     assert best is not None
     return best
