@@ -1,0 +1,369 @@
+"""Dual-arm Cartesian planner on the improved attractor model (paper §2.5, Algorithm 2).
+
+The robot's tools move like virtual masses pulled by an attractor field towards their goal
+poses. Every step, for each tool (paper equation numbers in brackets of §2.5):
+
+    T_c^p = (T_p^O)⁻¹ T_c^O                       goal relative to the current tool pose
+    X = translation of T_c^p, W = ZYX angles of R_c^p:
+        α = atan2(R21, R11), β = −asin(R31), γ = atan2(R32, R33)
+    d^O = [R_p X; R_p W]                          pose deviation, world axes
+    f_a = σ[α_y(β_y d − ẏ) − μ·tanh(c·ẏ)]         attraction force (element-wise)
+    p̈ = M⁻¹ f_a                                   virtual-mass acceleration
+    q̈ = J⁺(p̈ − J̇q̇)                              both tools at once: J is the 12×15 stack of
+                                                  the two tool Jacobians, torso column shared
+    q̇ ← q̇ + q̈ dt,  q ← q + q̇ dt                  semi-implicit Euler
+    stop when every tool is within ε (position and orientation), or at the time limit
+
+with ẏ = J q̇ the measured tool twist (world axes, [v; ω]). A tool without a goal is
+attracted to the pose it starts in, so it holds still while the torso moves under it.
+
+Where the paper leaves choices open, this module makes them (and says so):
+
+- W is listed in the paper in Z, Y, X order; the angular rows of J are x, y, z, so W enters
+  as the vector (γ, β, α) — each angle paired with its own axis. For small errors this is the
+  rotation vector, and the paper's minus signs lost in typesetting are restored (β = −asin R31).
+- Units: positions in m, angles in rad. α_y, β_y in 1/s; σ in kg (N per m/s²); M in kg
+  (translation) and kg·m² (rotation); μ in m/s² (rad/s²); c in s/m (s/rad). With the paper's
+  σ = 10³ and M = 10³·I the scale cancels: p̈ = α(β d − ẏ) − μ tanh(c ẏ).
+- J⁺ is a damped, joint-limit-weighted pseudo-inverse: damping grows only when the smallest
+  singular value of the stacked Jacobian falls under a threshold (singularities), and joints
+  close to a limit and moving towards it get a small weight (Chan & Dubey), so redundancy
+  moves the others. The null space of the task damps self-motion and pushes joints out of
+  the limit margins. After integration the velocity is bounded by the joint velocity limit
+  and by what the acceleration limit can still stop before each position limit, and the
+  position is clamped: no planned sample is ever outside the limits.
+- The paper does not give dt; 10 ms is ample for its gains (fastest pole ≈ 3.7 s⁻¹).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field, replace
+from typing import Literal
+
+import numpy as np
+
+from ..description import SIDES, RobotDescription
+from ..errors import PlanningError
+from ..kinematics import RobotModel, kinematic_state
+from ..trajectory import JointTrajectory
+from .limits import DEFAULT_PERIOD, limit_trajectory
+
+log = logging.getLogger(__name__)
+
+Orientation = Literal["full", "axis", "none"]
+Constraint = Literal["tanh", "arctan", "none"]
+
+
+@dataclass(frozen=True)
+class AttractorParams:
+    """Parameters of Algorithm 2. Defaults are the paper's §3.4 values; units in brackets."""
+
+    inertia: tuple[float, float, float, float, float, float] = (1e3,) * 6  # diag M [kg, kg·m²]
+    sigma: float = 1e3  # force scale σ [kg]
+    alpha: float = 4.0  # α_y [1/s]
+    beta: float = 0.25  # β_y [1/s]
+    mu: float = 0.5  # constraint strength μ [m/s² | rad/s²]
+    c: float = 1.0  # constraint velocity scale c [s/m | s/rad]; saturates above ẏ ≈ 1/c
+    constraint: Constraint = "tanh"  # "none" is the plain attractor baseline
+    dt: float = 0.01  # integration step [s]
+    time_limit: float = 60.0  # give up after this much planned motion [s]
+    position_tolerance: float = 1e-3  # ε, position [m]
+    rotation_tolerance: float = 1e-2  # ε, orientation [rad]
+    damping: float = 0.05  # largest damping λ of the pseudo-inverse (reached at a singularity)
+    singular_threshold: float = 0.05  # σ_min of J under which damping starts
+    limit_margin: float = 0.15  # zone next to each position limit where limit handling acts [rad]
+    limit_push: float = 2.0  # null-space push out of the margin [rad/s² at the limit]
+    nullspace_damping: float = 2.0  # damping of self-motion [1/s]
+    stall_window: float = 5.0  # give up if the error has not shrunk by 1 % over this long [s]
+
+    @staticmethod
+    def plain(**overrides: float) -> "AttractorParams":
+        """The plain DMP attractor ÿ = α(β(g−y) − ẏ), the paper's baseline (no constraint term)."""
+        return replace(AttractorParams(constraint="none"), **overrides)
+
+    def validate(self) -> None:
+        m = np.asarray(self.inertia, dtype=float)
+        if m.shape != (6,) or not np.all(np.isfinite(m)) or np.any(m <= 0):
+            raise PlanningError(f"inertia must be six positive numbers (diagonal of M), got {self.inertia}")
+        for name in ("sigma", "alpha", "beta", "dt", "time_limit", "position_tolerance", "rotation_tolerance"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise PlanningError(f"attractor parameter {name} must be a positive number, got {value!r}")
+        for name in ("mu", "c", "damping", "singular_threshold", "limit_margin", "limit_push", "nullspace_damping"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise PlanningError(f"attractor parameter {name} must be a non-negative number, got {value!r}")
+        if self.constraint not in ("tanh", "arctan", "none"):
+            raise PlanningError(f"constraint must be 'tanh', 'arctan' or 'none', got {self.constraint!r}")
+
+
+@dataclass(frozen=True)
+class CartesianPlan:
+    """Outcome of :func:`plan_cartesian`. ``success`` is False (with ``reason``) when the
+    tools did not reach ε in time; the path is then still valid, finite and inside the limits,
+    but it does not end at the goals — do not execute it as if it did."""
+
+    success: bool
+    reason: str
+    q: np.ndarray  # N×nq joint positions [rad], one per dt
+    dq: np.ndarray  # N×nq joint velocities [rad/s]
+    dt: float  # s
+    position_error: dict[str, float]  # final, per tool [m]
+    rotation_error: dict[str, float]  # final, per tool [rad] (tool-axis angle for orientation="axis")
+    planning_time: float  # wall-clock seconds spent planning
+    goals: dict[str, np.ndarray] = field(repr=False)  # 4×4 world goal per tool (held tools: start pose)
+    tool_poses: dict[str, np.ndarray] = field(repr=False)  # N×4×4 per tool
+    errors: dict[str, np.ndarray] = field(repr=False)  # N×2 per tool: position, rotation error
+    params: AttractorParams = field(repr=False, default_factory=AttractorParams)
+    orientation: Orientation = "full"
+    description: RobotDescription | None = field(default=None, repr=False, compare=False)
+
+    def __bool__(self) -> bool:
+        return self.success
+
+    @property
+    def duration(self) -> float:
+        return (len(self.q) - 1) * self.dt
+
+    @property
+    def times(self) -> np.ndarray:
+        return np.arange(len(self.q)) * self.dt
+
+    @property
+    def q_final(self) -> np.ndarray:
+        return self.q[-1]
+
+    def trajectory(self, period: float = DEFAULT_PERIOD, label: str = "") -> JointTrajectory:
+        """The plan through the ruckig limit stage, sampled at the control period.
+
+        Raises :class:`PlanningError` if the plan did not converge (use
+        :func:`limit_trajectory` on ``q`` directly to stream a partial plan on purpose).
+        """
+        if not self.success:
+            raise PlanningError(f"refusing to time a plan that did not reach its goals: {self.reason}")
+        if self.description is None:
+            raise PlanningError("this plan carries no robot description to time it with")
+        return limit_trajectory(self.description, self.q, self.dt, period, dq_path=self.dq, label=label)
+
+
+# --------------------------------------------------------------------------- pieces
+def pose_deviation(T_current: np.ndarray, T_goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The paper's pose deviation of a goal relative to the current pose, in the current
+    tool frame: translation X (m) and ZYX angles as an (x, y, z) vector (γ, β, α) (rad)."""
+    R = T_current[:3, :3]
+    X = R.T @ (T_goal[:3, 3] - T_current[:3, 3])
+    Rc = R.T @ T_goal[:3, :3]
+    a = math.atan2(Rc[1, 0], Rc[0, 0])
+    b = -math.asin(max(-1.0, min(1.0, Rc[2, 0])))
+    g = math.atan2(Rc[2, 1], Rc[2, 2])
+    return X, np.array([g, b, a])
+
+
+def constraint_term(ydot: np.ndarray, mu: float, c: float, kind: Constraint) -> np.ndarray:
+    """f(ẏ): μ·tanh(c ẏ), the normalised arctan μ·(2/π)·arctan(c ẏ), or 0."""
+    if kind == "tanh":
+        return mu * np.tanh(c * ydot)
+    if kind == "arctan":
+        return mu * (2.0 / math.pi) * np.arctan(c * ydot)
+    return np.zeros_like(ydot)
+
+
+def _check_goals(goals: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    out = {}
+    for side, T in goals.items():
+        if side not in SIDES:
+            raise PlanningError(f"unknown arm {side!r} in goals; arms are {', '.join(SIDES)}")
+        T = np.asarray(T, dtype=float)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise PlanningError(f"goal of the {side} arm must be a finite 4×4 pose, got shape {T.shape}")
+        R = T[:3, :3]
+        if np.abs(R.T @ R - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0:
+            raise PlanningError(f"goal of the {side} arm has a rotation block that is not a rotation matrix")
+        out[side] = T
+    return out
+
+
+def _rotation_error(R: np.ndarray, Rg: np.ndarray, orientation: Orientation) -> float:
+    if orientation == "full":
+        cos = 0.5 * (float(np.sum(R * Rg)) - 1.0)  # trace(Rᵀ Rg) without the product
+        return math.acos(max(-1.0, min(1.0, cos)))
+    if orientation == "axis":
+        return math.acos(max(-1.0, min(1.0, float(R[:, 2] @ Rg[:, 2]))))
+    return 0.0
+
+
+# --------------------------------------------------------------------------- planner
+def plan_cartesian(
+    robot: RobotModel,
+    q0: np.ndarray,
+    goals: dict[str, np.ndarray],
+    params: AttractorParams | None = None,
+    *,
+    orientation: Orientation = "full",
+) -> CartesianPlan:
+    """Plan both arms to their tool goal poses with Algorithm 2 (improved attractor).
+
+    ``goals`` maps ``"left"``/``"right"`` to a 4×4 world pose of that suction-cup tip; an arm
+    without a goal holds its start pose. ``orientation``: ``"full"`` matches the whole
+    rotation, ``"axis"`` only the tool z axis (a suction cup does not care about yaw about
+    it), ``"none"`` position only. ``params`` default to the paper's; pass
+    :meth:`AttractorParams.plain` for the plain attractor baseline.
+
+    Starts at rest at ``q0``. Never raises for a goal it cannot reach: it returns a plan with
+    ``success=False`` and a ``reason``. Raises :class:`PlanningError` for malformed input.
+    """
+    t_start = time.perf_counter()
+    p = params or AttractorParams()
+    p.validate()
+    if orientation not in ("full", "axis", "none"):
+        raise PlanningError(f"orientation must be 'full', 'axis' or 'none', got {orientation!r}")
+    desc = robot.description
+    nq = robot.nq
+    q = np.array(q0, dtype=float).reshape(-1)
+    if q.shape != (nq,) or not np.all(np.isfinite(q)):
+        raise PlanningError(f"start configuration must be {nq} finite joint angles, got shape {np.shape(q0)}")
+    lower, upper = desc.lower, desc.upper
+    if not desc.within_limits(q, 1e-9):
+        j = int(np.argmax(np.maximum(lower - q, q - upper)))
+        raise PlanningError(f"start configuration outside the limits: {desc.joint_names[j]} = {q[j]:.4f} rad, limits [{lower[j]:.4f}, {upper[j]:.4f}]")
+    q = np.clip(q, lower, upper)
+    goals = _check_goals(goals)
+
+    data = robot.create_data()
+    v = np.zeros(nq)
+    ks = kinematic_state(robot, data, q, v)
+    goal = {s: goals.get(s, ks.poses[s].copy()) for s in SIDES}
+
+    # Task rows per tool: 6 (full), 5 (axis: tilt only), 3 (position only).
+    rows = {"full": 6, "axis": 5, "none": 3}[orientation]
+    k = rows * len(SIDES)
+    inertia = np.asarray(p.inertia, dtype=float)
+    m_inv = np.tile(1.0 / inertia[:rows], len(SIDES))
+    gain = p.sigma * m_inv  # σ M⁻¹ (diagonal)
+    dt = p.dt
+    vmax, amax = desc.velocity_limit, desc.acceleration_limit
+    margin = max(p.limit_margin, 1e-9)
+    eye_k = np.eye(k)
+    thr2 = p.singular_threshold**2
+    lam2_max = p.damping**2
+
+    n_max = int(math.ceil(p.time_limit / dt)) + 1
+    Q = np.empty((n_max, nq))
+    DQ = np.empty((n_max, nq))
+    poses = {s: np.empty((n_max, 4, 4)) for s in SIDES}
+    errs = {s: np.empty((n_max, 2)) for s in SIDES}
+    J = np.empty((k, nq))
+    jdq = np.empty(k)
+    e = np.empty(k)
+    goal_R = {s: goal[s][:3, :3] for s in SIDES}
+
+    stall_steps = max(1, int(round(p.stall_window / dt)))
+    window_error = math.inf
+    success, reason = False, ""
+    n = 0
+    while True:
+        # --- pose deviation of each tool, task Jacobian rows (world axes; axis mode: tool x, y)
+        score = 0.0  # worst error relative to its tolerance, for convergence and stall checks
+        for i, side in enumerate(SIDES):
+            T = ks.poses[side]
+            R = T[:3, :3]
+            X, W = pose_deviation(T, goal[side])
+            Js, jd = ks.jacobians[side], ks.jdot_qdot[side]
+            r0 = i * rows
+            e[r0 : r0 + 3] = R @ X
+            J[r0 : r0 + 3] = Js[:3]
+            jdq[r0 : r0 + 3] = jd[:3]
+            if orientation == "full":
+                e[r0 + 3 : r0 + 6] = R @ W
+                J[r0 + 3 : r0 + 6] = Js[3:]
+                jdq[r0 + 3 : r0 + 6] = jd[3:]
+            elif orientation == "axis":
+                Rt = R[:, :2].T  # rotation about the tool's own z axis is free
+                e[r0 + 3 : r0 + 5] = W[:2]
+                J[r0 + 3 : r0 + 5] = Rt @ Js[3:]
+                jdq[r0 + 3 : r0 + 5] = Rt @ jd[3:]
+            pos_err = float(np.linalg.norm(e[r0 : r0 + 3]))
+            rot_err = _rotation_error(R, goal_R[side], orientation)
+            poses[side][n] = T
+            errs[side][n] = (pos_err, rot_err)
+            score = max(score, pos_err / p.position_tolerance, rot_err / p.rotation_tolerance)
+        Q[n], DQ[n] = q, v
+        if score <= 1.0:
+            success, reason = True, f"converged in {n * dt:.2f} s"
+            break
+        if n + 1 >= n_max:
+            reason = f"did not converge within the time limit of {p.time_limit:g} s"
+            break
+        if n % stall_steps == 0:
+            if n > 0 and score > 0.99 * window_error:
+                reason = f"did not converge: no progress over {p.stall_window:g} s (goal out of reach or blocked by joint limits)"
+                break
+            window_error = score
+
+        # --- improved attractor: f_a, p̈ = M⁻¹ f_a
+        ydot = J @ v
+        f = p.alpha * (p.beta * e - ydot) - constraint_term(ydot, p.mu, p.c, p.constraint)
+        pdd = gain * f
+
+        # --- joint-limit weights and null-space task
+        d_lo, d_hi = q - lower, upper - q
+        w = np.ones(nq)
+        toward_hi, toward_lo = (v > 0) & (d_hi < margin), (v < 0) & (d_lo < margin)
+        w[toward_hi] = np.maximum((d_hi[toward_hi] / margin) ** 2, 1e-3)
+        w[toward_lo] = np.maximum((d_lo[toward_lo] / margin) ** 2, 1e-3)
+        push = p.limit_push * (np.clip(1.0 - d_lo / margin, 0.0, 1.0) - np.clip(1.0 - d_hi / margin, 0.0, 1.0))
+        qdd0 = push - p.nullspace_damping * v
+
+        # --- damped weighted pseudo-inverse: q̈ = q̈0 + J⁺(p̈ − J̇q̇ − J q̈0)
+        JW = J * w
+        A = JW @ J.T
+        s2 = float(np.linalg.eigvalsh(A)[0])
+        lam2 = 1e-10 if s2 >= thr2 else lam2_max * (1.0 - max(s2, 0.0) / thr2) + 1e-10
+        X = np.linalg.solve(A + lam2 * eye_k, JW)  # k×nq; J⁺ = Xᵀ
+        qdd = qdd0 + X.T @ (pdd - jdq - J @ qdd0)
+        if not np.all(np.isfinite(qdd)):
+            reason = f"numerical failure at t = {n * dt:.2f} s (non-finite joint acceleration); plan cut there"
+            break
+
+        # --- semi-implicit Euler, then the limits: speed, stopping distance, position
+        v = v + qdd * dt
+        ratio = float(np.max(np.abs(v) / vmax))
+        if ratio > 1.0:
+            v /= ratio  # keep the direction, so the tools stay on their way
+        v = np.clip(v, -np.sqrt(2.0 * amax * d_lo), np.sqrt(2.0 * amax * d_hi))
+        q_new = q + v * dt
+        hit = (q_new < lower) | (q_new > upper)
+        if hit.any():
+            q_new = np.clip(q_new, lower, upper)
+            v[hit] = 0.0
+        q = q_new
+        n += 1
+        ks = kinematic_state(robot, data, q, v)
+
+    N = n + 1
+    pos_final = {s: float(errs[s][n, 0]) for s in SIDES}
+    rot_final = {s: float(errs[s][n, 1]) for s in SIDES}
+    if not success:
+        worst = ", ".join(f"{s} {pos_final[s] * 1000:.1f} mm / {math.degrees(rot_final[s]):.2f}°" for s in SIDES)
+        reason = f"{reason}; remaining error {worst}"
+        log.info("attractor plan failed: %s", reason)
+    plan = CartesianPlan(
+        success=success,
+        reason=reason,
+        q=Q[:N].copy(),
+        dq=DQ[:N].copy(),
+        dt=dt,
+        position_error=pos_final,
+        rotation_error=rot_final,
+        planning_time=time.perf_counter() - t_start,
+        goals=goal,
+        tool_poses={s: poses[s][:N].copy() for s in SIDES},
+        errors={s: errs[s][:N].copy() for s in SIDES},
+        params=p,
+        orientation=orientation,
+        description=desc,
+    )
+    return plan
