@@ -1,0 +1,134 @@
+"""Headless rendering of the twin: PNG snapshots and MP4 videos.
+
+MuJoCo renders offscreen through EGL (``MUJOCO_GL=egl``, works on a CPU-only machine with
+Mesa) or OSMesa. The variable must be set before :mod:`mujoco` creates its first context;
+:func:`ensure_headless_gl` sets it to ``egl`` if the user has not chosen. Videos are written
+by imageio's ffmpeg plugin (``imageio-ffmpeg`` ships the ffmpeg binary), H.264 in MP4.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from pathlib import Path
+from types import TracebackType
+
+import numpy as np
+
+from .errors import TwinError
+from .scene_model import OVERVIEW_CAMERA
+
+log = logging.getLogger(__name__)
+
+DEFAULT_SIZE = (720, 1280)  # (height, width) of snapshots
+VIDEO_SIZE = (360, 640)  # (height, width) of videos: keeps recording faster than real time
+VIDEO_FPS = 30
+
+
+def ensure_headless_gl() -> None:
+    """Choose EGL for offscreen rendering unless ``MUJOCO_GL`` is already set."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+class Camera:
+    """An offscreen renderer bound to one model and camera. Close it (or use ``with``)."""
+
+    def __init__(self, model, camera: str = OVERVIEW_CAMERA, size: tuple[int, int] = DEFAULT_SIZE) -> None:
+        ensure_headless_gl()
+        import mujoco
+
+        height, width = size
+        if height > model.vis.global_.offheight or width > model.vis.global_.offwidth:
+            raise TwinError(f"image {width}×{height} is larger than the model's offscreen buffer "
+                            f"{model.vis.global_.offwidth}×{model.vis.global_.offheight}")
+        if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera) < 0:
+            raise TwinError(f"the scene has no camera named {camera!r}")
+        try:
+            self._renderer = mujoco.Renderer(model, height, width)
+        except Exception as exc:  # GL context creation failures come as several types
+            raise TwinError(f"cannot create an offscreen OpenGL context (MUJOCO_GL={os.environ.get('MUJOCO_GL')}): {exc}; "
+                            "on Debian install libegl1 and libgl1 (or libosmesa6 with MUJOCO_GL=osmesa)") from None
+        self.camera = camera
+
+    def frame(self, data) -> np.ndarray:
+        """An RGB image (H×W×3 uint8) of the current physics state (``mj_forward`` done)."""
+        self._renderer.update_scene(data, camera=self.camera)
+        return self._renderer.render()
+
+    def close(self) -> None:
+        r = getattr(self, "_renderer", None)
+        if r is not None:
+            r.close()
+            self._renderer = None
+
+    def __enter__(self) -> "Camera":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def save_png(image: np.ndarray, path: str | Path) -> Path:
+    """Write an RGB image as PNG."""
+    import imageio.v3 as iio
+
+    path = Path(path)
+    if not path.parent.exists():
+        raise TwinError(f"cannot write {path}: directory {path.parent} does not exist")
+    iio.imwrite(path, image)
+    return path
+
+
+def snapshot(model, data, path: str | Path, camera: str = OVERVIEW_CAMERA, size: tuple[int, int] = DEFAULT_SIZE) -> Path:
+    """Render the current state to a PNG file."""
+    with Camera(model, camera, size) as cam:
+        return save_png(cam.frame(data), path)
+
+
+class VideoRecorder:
+    """Records frames of a running simulation into an MP4 at a fixed frame rate.
+
+    Call :meth:`maybe_capture` after every physics advance with the simulation time; it
+    renders only when the next frame is due, so the video plays in real time whatever the
+    physics step.
+    """
+
+    def __init__(self, model, path: str | Path, fps: int = VIDEO_FPS, camera: str = OVERVIEW_CAMERA,
+                 size: tuple[int, int] = VIDEO_SIZE) -> None:
+        import imageio.v2 as imageio
+
+        self.path = Path(path)
+        if not self.path.parent.exists():
+            raise TwinError(f"cannot write {self.path}: directory {self.path.parent} does not exist")
+        self.fps = fps
+        self._camera = Camera(model, camera, size)
+        # macro_block_size 1: 640×360 is not a multiple of 16 and must not be resized.
+        self._writer = imageio.get_writer(self.path, fps=fps, codec="libx264", quality=7, macro_block_size=1,
+                                          pixelformat="yuv420p", ffmpeg_log_level="error")
+        self._next_t = 0.0
+        self.frames = 0
+
+    def capture(self, data) -> None:
+        """Append a frame of the current state."""
+        self._writer.append_data(self._camera.frame(data))
+        self.frames += 1
+
+    def maybe_capture(self, data) -> None:
+        """Append a frame if one is due at ``data.time``."""
+        while data.time + 1e-9 >= self._next_t:
+            self.capture(data)
+            self._next_t += 1.0 / self.fps
+
+    def close(self) -> None:
+        w = getattr(self, "_writer", None)
+        if w is not None:
+            self._writer = None
+            w.close()
+            log.info("wrote %s (%d frames at %d fps)", self.path, self.frames, self.fps)
+        self._camera.close()
+
+    def __enter__(self) -> "VideoRecorder":
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None) -> None:
+        self.close()
