@@ -1,0 +1,319 @@
+"""The safety supervisor: the last gate between any trajectory and the drives.
+
+It knows nothing about planners, agents or LLMs. Each control tick it gets the measured
+state and the setpoint someone wants, and returns the setpoint that may go out — or a
+named fault. Guarantees, whatever it is fed (NaN, inf, jumps, out-of-range values):
+
+- every setpoint it returns lies inside ``[lower, upper]`` of every joint;
+- consecutive setpoints differ by at most ``velocity_limit · period`` per joint;
+- the setpoint velocity changes by at most ``acceleration_limit · period`` per tick, except
+  when braking in front of a position limit needs more (only hostile input gets there);
+- it starts from the measured position (``seed``), so enabling never jumps;
+- a fault or e-stop latches: nothing but ``hold``/controlled-stop setpoints come out until
+  an explicit ``reset()``.
+
+Feedback checks: backend faults (drive fault, EMCY, heartbeat loss, bus-off), stale joint
+feedback, following error, measured position outside the limits. Everything it clamps or
+refuses is reported in the :class:`Verdict`, in SI units and by joint name.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .backend import Fault, RobotState
+from .description import RobotDescription
+from .errors import SafetyError
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class SafetyLimits:
+    """What the supervisor enforces (SI units, one value per joint in q order).
+
+    The joint limits come from the robot description; the supervision thresholds are
+    properties of the controller, with defaults that suit the drives of this robot.
+    """
+
+    names: tuple[str, ...]
+    lower: np.ndarray  # rad
+    upper: np.ndarray  # rad
+    velocity: np.ndarray  # rad/s
+    acceleration: np.ndarray  # rad/s²
+    # |measured − commanded| above this is a following-error fault (rad). The drive lags the
+    # setpoint by about v·τ plus one bus cycle; 0.1 rad leaves room for that at full speed.
+    following_error: np.ndarray
+    # Joint feedback older than this (s) is stale: the drive or its frames are gone.
+    stale_after: float
+    # A wanted setpoint further than this (rad) from what the limits allow is refused
+    # (fault + controlled stop) instead of being chased: the trajectory is not one the
+    # robot can follow, so nobody checked where clamping would take the arm.
+    max_deviation: float = 0.05
+    # Measured positions may sit this far outside the limits (encoder noise, settling).
+    position_tolerance: float = 0.01
+
+    @classmethod
+    def from_description(
+        cls,
+        desc: RobotDescription,
+        period: float,
+        *,
+        following_error: float = 0.1,
+        stale_ticks: int = 3,
+        max_deviation: float = 0.05,
+    ) -> "SafetyLimits":
+        """Limits of ``desc`` for a loop running every ``period`` seconds; feedback is stale
+        after ``stale_ticks`` missed periods (at least 5 ms, the jitter of a loaded host)."""
+        n = desc.n_joints
+        return cls(
+            names=desc.joint_names,
+            lower=desc.lower,
+            upper=desc.upper,
+            velocity=desc.velocity_limit,
+            acceleration=desc.acceleration_limit,
+            following_error=np.full(n, float(following_error)),
+            stale_after=max(stale_ticks * period, 0.005),
+            max_deviation=max_deviation,
+        )
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """What the supervisor decided for one tick."""
+
+    q: np.ndarray | None  # the setpoint that may be written (None: write nothing)
+    fault: Fault | None = None  # set when this tick raised (or the supervisor holds) a fault
+    clamped: tuple[str, ...] = ()  # human-readable notes of what was limited
+    stopping: bool = False  # the setpoint belongs to a controlled stop ramp
+    at_rest: bool = False  # (while stopping) the ramp has reached zero velocity
+
+
+@dataclass
+class SupervisorReport:
+    """Running totals over an execution, for the CLI and the run log."""
+
+    ticks: int = 0
+    clamped_ticks: int = 0
+    clamped_joints: dict[str, int] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)  # the first few clamp notes
+    faults: list[Fault] = field(default_factory=list)
+
+    MAX_NOTES = 20
+
+
+class SafetySupervisor:
+    """Checks feedback and limits setpoints, one tick at a time. Not thread-safe: owned by
+    the control loop's thread."""
+
+    def __init__(self, limits: SafetyLimits, period: float) -> None:
+        if not (period > 0 and math.isfinite(period)):
+            raise ValueError(f"supervisor period must be a positive number of seconds, got {period}")
+        self.limits = limits
+        self.period = float(period)
+        n = len(limits.names)
+        self._q = None  # last setpoint sent (rad); None until seeded
+        self._v = np.zeros(n)  # last setpoint velocity (rad/s)
+        self._fault: Fault | None = None  # latched
+        self._stopping = False
+        self.report = SupervisorReport()
+
+    @classmethod
+    def for_robot(cls, desc: RobotDescription, period: float, **kwargs: float) -> "SafetySupervisor":
+        """Supervisor with the description's limits (kwargs: see :meth:`SafetyLimits.from_description`)."""
+        return cls(SafetyLimits.from_description(desc, period, **kwargs), period)
+
+    # ------------------------------------------------------------------ state
+    @property
+    def fault(self) -> Fault | None:
+        """The latched fault, if any."""
+        return self._fault
+
+    @property
+    def seeded(self) -> bool:
+        return self._q is not None
+
+    @property
+    def setpoint(self) -> np.ndarray | None:
+        """The last setpoint let through (rad)."""
+        return None if self._q is None else self._q.copy()
+
+    @property
+    def setpoint_velocity(self) -> np.ndarray:
+        return self._v.copy()
+
+    def seed(self, q_measured: np.ndarray) -> None:
+        """Start from the measured positions at rest (call on enable): the first setpoint
+        can then only move away from where the joints are, within the step limits."""
+        q = np.asarray(q_measured, dtype=float).copy()
+        if q.shape != self.limits.lower.shape or not np.all(np.isfinite(q)):
+            raise ValueError(f"cannot seed the supervisor from measured positions {q!r}")
+        self._q = q
+        self._v = np.zeros_like(q)
+        self._stopping = False
+
+    def latch(self, fault: Fault) -> Fault:
+        """Latch ``fault`` (an e-stop, a drive fault, ...). Only :meth:`reset` clears it."""
+        if self._fault is None:
+            self._fault = fault
+            self.report.faults.append(fault)
+            log.error("safety: %s: %s (%s)", fault.source, fault.message, fault.code)
+        return self._fault
+
+    def estop(self, reason: str = "e-stop requested") -> Fault:
+        """Latch an e-stop."""
+        return self.latch(Fault("supervisor", "estop", reason, time.monotonic()))
+
+    def reset(self, state: RobotState | None = None) -> None:
+        """Clear a latched fault. Refused while ``state`` still reports faults; the next
+        motion must be seeded again from measured positions."""
+        if state is not None and state.faults:
+            f = state.faults[0]
+            raise SafetyFault(Fault(f.source, f.code, f"cannot reset: {f.message} is still active", f.timestamp))
+        self._fault = None
+        self._q = None
+        self._v[:] = 0.0
+        self._stopping = False
+
+    def request_stop(self) -> None:
+        """Begin a controlled stop: subsequent :meth:`filter` calls ramp to rest."""
+        self._stopping = True
+
+    @property
+    def stopping(self) -> bool:
+        return self._stopping
+
+    # ------------------------------------------------------------------ feedback
+    def check_feedback(self, state: RobotState, now: float | None = None) -> Fault | None:
+        """Check one reading; a problem is latched and returned."""
+        if self._fault is not None:
+            return self._fault
+        now = time.monotonic() if now is None else now
+        lim = self.limits
+        if state.faults:
+            return self.latch(state.faults[0])
+        q = np.asarray(state.q, dtype=float)
+        if not np.all(np.isfinite(q)):
+            j = int(np.flatnonzero(~np.isfinite(q))[0])
+            return self.latch(Fault(lim.names[j], "invalid_feedback", f"measured position of {lim.names[j]} is {q[j]}", now))
+        age = now - np.asarray(state.joint_stamps, dtype=float)
+        if np.any(age > lim.stale_after):
+            j = int(np.argmax(age))
+            return self.latch(Fault(lim.names[j], "stale_feedback",
+                                    f"no feedback from {lim.names[j]} for {age[j] * 1e3:.1f} ms (limit {lim.stale_after * 1e3:.1f} ms)", now))
+        out = (q < lim.lower - lim.position_tolerance) | (q > lim.upper + lim.position_tolerance)
+        if np.any(out):
+            j = int(np.flatnonzero(out)[0])
+            return self.latch(Fault(lim.names[j], "position_limit",
+                                    f"{lim.names[j]} measured at {q[j]:+.4f} rad, outside [{lim.lower[j]:+.4f}, {lim.upper[j]:+.4f}]", now))
+        if self._q is not None:
+            err = np.abs(q - self._q)
+            bad = err > lim.following_error
+            if np.any(bad):
+                j = int(np.argmax(np.where(bad, err, -1.0)))
+                return self.latch(Fault(lim.names[j], "following_error",
+                                        f"{lim.names[j]} is {err[j]:.4f} rad from its setpoint (limit {lim.following_error[j]:.4f} rad)", now))
+        return None
+
+    # ------------------------------------------------------------------ setpoints
+    def filter(self, q_wanted: np.ndarray | None) -> Verdict:
+        """The setpoint that may go out this tick for the wanted one (or the next step of
+        the controlled stop ramp). Always inside the limits; None only before seeding."""
+        if self._q is None:
+            return Verdict(None, self._fault or Fault("supervisor", "not_seeded", "supervisor not seeded from measured positions", time.monotonic()))
+        if self._fault is not None or self._stopping or q_wanted is None:
+            return self._ramp_down()
+        lim, dt = self.limits, self.period
+        wanted = np.asarray(q_wanted, dtype=float)
+        if wanted.shape != self._q.shape:
+            self.latch(Fault("supervisor", "invalid_setpoint", f"setpoint has shape {wanted.shape}, expected {self._q.shape}", time.monotonic()))
+            return self._ramp_down()
+        finite = np.isfinite(wanted)
+        if not np.all(finite):
+            j = int(np.flatnonzero(~finite)[0])
+            self.latch(Fault(lim.names[j], "invalid_setpoint", f"setpoint of {lim.names[j]} is {wanted[j]}", time.monotonic()))
+            return self._ramp_down()
+        q_next, v_next = self._limited_step(wanted)
+        self.report.ticks += 1
+        dev = np.abs(q_next - wanted)
+        notes: tuple[str, ...] = ()
+        clamped = dev > 1e-9
+        if np.any(clamped):
+            notes = tuple(self._note(j, wanted[j], q_next[j]) for j in np.flatnonzero(clamped))
+            self._count(np.flatnonzero(clamped), notes)
+        if np.any(dev > lim.max_deviation):
+            j = int(np.argmax(dev))
+            fault = self.latch(Fault(lim.names[j], "setpoint_rejected",
+                                     f"wanted {lim.names[j]} at {wanted[j]:+.4f} rad, the limits allow {q_next[j]:+.4f} rad "
+                                     f"this tick ({dev[j]:.4f} rad apart, tolerance {lim.max_deviation} rad): trajectory refused", time.monotonic()))
+            # The step just computed is limit-safe and continues the ramp; go on decelerating from here.
+            verdict = self._ramp_down()
+            return Verdict(verdict.q, fault, notes, True, verdict.at_rest)
+        self._q, self._v = q_next, v_next
+        return Verdict(q_next.copy(), None, notes)
+
+    def hold(self) -> np.ndarray | None:
+        """The last setpoint again (standing still)."""
+        if self._q is None:
+            return None
+        self._v[:] = 0.0
+        return self._q.copy()
+
+    # ------------------------------------------------------------------ internals
+    def _limited_step(self, wanted: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        lim, dt = self.limits, self.period
+        q, v = self._q, self._v
+        vmax, amax = lim.velocity, lim.acceleration
+        with np.errstate(over="ignore", invalid="ignore"):  # hostile 1e308 inputs: clipped right below
+            v_want = (wanted - q) / dt
+        v_new = np.clip(v_want, -vmax, vmax)
+        v_new = np.clip(v_new, v - amax * dt, v + amax * dt)
+        # Braking: never move faster toward a limit than lets us stop in front of it.
+        room_up = np.maximum(lim.upper - q, 0.0)
+        room_dn = np.maximum(q - lim.lower, 0.0)
+        v_new = np.minimum(v_new, np.sqrt(2.0 * amax * room_up))
+        v_new = np.maximum(v_new, -np.sqrt(2.0 * amax * room_dn))
+        # Hard guarantees, in this order: step size, then position range.
+        v_new = np.clip(v_new, -vmax, vmax)
+        q_new = np.clip(q + v_new * dt, lim.lower, lim.upper)
+        return q_new, (q_new - q) / dt
+
+    def _ramp_down(self) -> Verdict:
+        """One tick of the controlled stop: decelerate at the acceleration limit to rest."""
+        self._stopping = True
+        lim, dt = self.limits, self.period
+        v = self._v
+        dv = lim.acceleration * dt
+        v_new = np.sign(v) * np.maximum(np.abs(v) - dv, 0.0)
+        q_new = np.clip(self._q + v_new * dt, lim.lower, lim.upper)
+        self._v = (q_new - self._q) / dt
+        self._q = q_new
+        return Verdict(q_new.copy(), self._fault, (), True, bool(np.all(self._v == 0.0)))
+
+    def _note(self, j: int, wanted: float, got: float) -> str:
+        lim = self.limits
+        why = "position limit" if not (lim.lower[j] <= wanted <= lim.upper[j]) else "velocity/acceleration limit"
+        return f"{lim.names[j]}: {wanted:+.4f} → {got:+.4f} rad ({why})"
+
+    def _count(self, joints: np.ndarray, notes: tuple[str, ...]) -> None:
+        r = self.report
+        r.clamped_ticks += 1
+        for j in joints:
+            name = self.limits.names[int(j)]
+            r.clamped_joints[name] = r.clamped_joints.get(name, 0) + 1
+        room = r.MAX_NOTES - len(r.notes)
+        if room > 0:
+            r.notes.extend(notes[:room])
+
+
+class SafetyFault(SafetyError):
+    """A named fault raised where it has to interrupt a call (reset refused, motion refused)."""
+
+    def __init__(self, fault: Fault) -> None:
+        self.fault = fault
+        super().__init__(f"{fault.source}: {fault.message} ({fault.code})")

@@ -1,0 +1,128 @@
+"""Safety supervisor: no setpoint outside the limits, whatever it is fed; faults latch."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from drma_hw import load_description
+from drma_hw.backend import Fault, RobotState
+from drma_hw.safety import SafetyFault, SafetySupervisor
+
+PERIOD = 0.004
+DESC = load_description()
+N = DESC.n_joints
+LO, HI = DESC.lower, DESC.upper
+VMAX, AMAX = DESC.velocity_limit, DESC.acceleration_limit
+
+hostile = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True, width=64),
+    st.floats(-10.0, 10.0),
+    st.sampled_from([math.nan, math.inf, -math.inf, 1e308, -1e308, 0.0]),
+)
+
+
+def _state(q, *, faults=(), age=0.0):
+    now = time.monotonic()
+    return RobotState(now, np.asarray(q, float), np.zeros(N), np.full(N, now - age), {}, {}, tuple(faults))
+
+
+@settings(max_examples=150, deadline=None, derandomize=True)
+@given(st.lists(st.lists(hostile, min_size=N, max_size=N), min_size=1, max_size=40),
+       st.lists(st.floats(0.0, 1.0), min_size=N, max_size=N))
+def test_no_setpoint_ever_leaves_the_limits(samples, start):
+    sup = SafetySupervisor.for_robot(DESC, PERIOD)
+    q0 = LO + np.asarray(start) * (HI - LO)
+    sup.seed(q0)
+    prev = q0
+    for s in samples + [None] * 5:
+        v = sup.filter(None if s is None else np.asarray(s))
+        assert v.q is not None
+        assert np.all(np.isfinite(v.q))
+        assert np.all(v.q >= LO) and np.all(v.q <= HI)
+        assert np.all(np.abs(v.q - prev) <= VMAX * PERIOD * (1 + 1e-9))
+        prev = v.q
+
+
+@settings(max_examples=60, deadline=None, derandomize=True)
+@given(st.lists(st.floats(-0.5, 0.5), min_size=N, max_size=N), st.integers(5, 200))
+def test_smooth_trajectory_inside_the_limits_passes_unchanged(delta, steps):
+    """A trajectory that respects the limits goes through untouched (nothing clamped)."""
+    q0 = DESC.home
+    q1 = np.clip(q0 + np.asarray(delta), LO, HI)
+    T = max(steps * PERIOD, 1.0)
+    n = int(round(T / PERIOD)) + 1
+    s = np.linspace(0, 1, n)
+    b = 10 * s**3 - 15 * s**4 + 6 * s**5  # peak speed 1.875·Δ/T, peak accel 5.77·Δ/T²
+    ok = np.all(1.875 * np.abs(q1 - q0) / T <= VMAX) and np.all(5.78 * np.abs(q1 - q0) / T**2 <= AMAX)
+    if not ok:
+        return
+    sup = SafetySupervisor.for_robot(DESC, PERIOD)
+    sup.seed(q0)
+    for k in range(n):
+        want = q0 + b[k] * (q1 - q0)
+        v = sup.filter(want)
+        assert v.fault is None and v.clamped == ()
+        assert np.allclose(v.q, want, atol=1e-12)
+
+
+def test_nan_setpoint_latches_a_named_fault_and_ramps_down():
+    sup = SafetySupervisor.for_robot(DESC, PERIOD)
+    sup.seed(DESC.home)
+    want = DESC.home.copy()
+    want[4] = math.nan
+    v = sup.filter(want)
+    assert v.fault is not None and v.fault.code == "invalid_setpoint" and v.fault.source == DESC.joint_names[4]
+    assert v.stopping and np.allclose(v.q, DESC.home)
+    # latched: a good setpoint afterwards does not move anything
+    v2 = sup.filter(DESC.home + 0.01)
+    assert np.allclose(v2.q, DESC.home) and sup.fault is not None
+
+
+def test_clamping_is_reported_by_joint_and_limit():
+    sup = SafetySupervisor.for_robot(DESC, PERIOD, max_deviation=10.0)
+    q0 = DESC.upper - 1e-4
+    sup.seed(q0)
+    v = sup.filter(DESC.upper + 0.001)
+    assert np.all(v.q <= DESC.upper)
+    assert v.clamped and "position limit" in v.clamped[0]
+    assert sup.report.clamped_ticks == 1
+
+
+def test_feedback_faults_are_named_and_latch_until_reset():
+    sup = SafetySupervisor.for_robot(DESC, PERIOD)
+    sup.seed(DESC.home)
+    assert sup.check_feedback(_state(DESC.home)) is None
+    f = sup.check_feedback(_state(DESC.home, age=0.1))
+    assert f.code == "stale_feedback"
+    assert sup.check_feedback(_state(DESC.home)) is f  # latched
+    sup.reset(_state(DESC.home))
+    assert sup.fault is None and not sup.seeded
+
+
+def test_following_error_and_backend_faults():
+    sup = SafetySupervisor.for_robot(DESC, PERIOD)
+    sup.seed(DESC.home)
+    q = DESC.home.copy()
+    q[7] += 0.2
+    f = sup.check_feedback(_state(q))
+    assert f.code == "following_error" and f.source == DESC.joint_names[7]
+    sup2 = SafetySupervisor.for_robot(DESC, PERIOD)
+    sup2.seed(DESC.home)
+    drive = Fault("right_2", "emcy_overcurrent", "right_2: continuous over current", time.monotonic())
+    assert sup2.check_feedback(_state(DESC.home, faults=[drive])) == drive
+    with pytest.raises(SafetyFault, match="still active"):
+        sup2.reset(_state(DESC.home, faults=[drive]))
+
+
+def test_estop_latches():
+    sup = SafetySupervisor.for_robot(DESC, PERIOD)
+    sup.seed(DESC.home)
+    sup.estop("operator pressed e-stop")
+    assert sup.fault.code == "estop"
+    v = sup.filter(DESC.home + 0.01)
+    assert np.allclose(v.q, DESC.home)
