@@ -1,0 +1,150 @@
+"""The twin's physics: one scene's MuJoCo model and data, the robot's servos and suction.
+
+Both the ``mujoco`` backend and the drive emulator's plant drive the physics through this
+class, so there is one servo model:
+
+- each joint has a MuJoCo position actuator (``kp`` from the TOML) and joint damping (the
+  servo's velocity loop, ``joint_damping``); gravity is held as the drives' integral action
+  would (``gravcomp`` on the robot bodies, see :mod:`drma_sim.scene_model`);
+- a new setpoint is interpolated linearly over the control period, as a CSP drive
+  interpolates between SYNCs, and the setpoint velocity is fed forward through the damping
+  term, so a constant-speed move is tracked without a steady lag.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from drma_hw.description import SIDES
+
+from .errors import TwinError
+from .scenes import Scene
+from .suction import SuctionCups
+
+log = logging.getLogger(__name__)
+
+
+class Twin:
+    """A scene in MuJoCo with the robot's joints addressed in description order."""
+
+    def __init__(self, scene: Scene) -> None:
+        import mujoco
+
+        self._mj = mujoco
+        self.scene = scene
+        self.description = desc = scene.description
+        self.model = scene.compile()
+        self.data = mujoco.MjData(self.model)
+        m = self.model
+        jids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j) for j in desc.joint_names]
+        if min(jids) < 0:
+            raise TwinError(f"scene {scene.name} lacks robot joints {[j for j, i in zip(desc.joint_names, jids) if i < 0]}")
+        self.qadr = np.array([m.jnt_qposadr[j] for j in jids])
+        self.dadr = np.array([m.jnt_dofadr[j] for j in jids])
+        self.actuators = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, j) for j in desc.joint_names])
+        self.ctrl_lower, self.ctrl_upper = m.actuator_ctrlrange[self.actuators].T
+        self.damping = m.dof_damping[self.dadr].copy()
+        self.timestep = float(m.opt.timestep)
+        self.suction = SuctionCups(m, scene)
+        self._target = desc.home.copy()
+        self._carry = 0.0  # s of requested time not yet simulated (less than one timestep)
+        self.reset()
+
+    # -- state ----------------------------------------------------------------------
+    def reset(self, q: np.ndarray | None = None) -> None:
+        """Objects at their seeded placement, robot at ``q`` (default home) and at rest."""
+        mj = self._mj
+        mj.mj_resetData(self.model, self.data)
+        q = self.description.home if q is None else self._check(q, "initial q")
+        self.data.qpos[self.qadr] = q
+        self._target = q.copy()
+        self._carry = 0.0
+        self.data.ctrl[self.actuators] = q
+        self.suction.reset(self.data)
+        mj.mj_forward(self.model, self.data)
+
+    @property
+    def time(self) -> float:
+        """Simulated time (s)."""
+        return float(self.data.time)
+
+    @property
+    def q(self) -> np.ndarray:
+        return self.data.qpos[self.qadr].copy()
+
+    @property
+    def dq(self) -> np.ndarray:
+        return self.data.qvel[self.dadr].copy()
+
+    @property
+    def target(self) -> np.ndarray:
+        return self._target.copy()
+
+    def kinetic_energy(self) -> float:
+        """Kinetic energy (J) of everything in the scene."""
+        return float(self.data.energy[1])
+
+    def body_position(self, name: str) -> np.ndarray:
+        return self.data.body(name).xpos.copy()
+
+    def body_velocity(self, name: str) -> np.ndarray:
+        """Linear velocity (m/s, world) of a body's origin."""
+        v = np.zeros(6)
+        self._mj.mj_objectVelocity(self.model, self.data, self._mj.mjtObj.mjOBJ_BODY,
+                                   self._mj.mj_name2id(self.model, self._mj.mjtObj.mjOBJ_BODY, name), v, 0)
+        return v[3:].copy()
+
+    def stable(self) -> bool:
+        """False once the physics has gone numerically bad (NaN / divergence warnings)."""
+        w = self.data.warning
+        bad = w[self._mj.mjtWarning.mjWARN_BADQACC].number + w[self._mj.mjtWarning.mjWARN_BADQVEL].number + w[self._mj.mjtWarning.mjWARN_BADQPOS].number
+        return bad == 0 and bool(np.all(np.isfinite(self.data.qpos)))
+
+    # -- commands -------------------------------------------------------------------
+    def _check(self, q: np.ndarray, what: str) -> np.ndarray:
+        q = np.asarray(q, dtype=float)
+        n = self.description.n_joints
+        if q.shape != (n,):
+            raise TwinError(f"{what} must have shape ({n},), got {q.shape}")
+        if not np.all(np.isfinite(q)):
+            raise TwinError(f"{what} contains NaN or inf")
+        return q
+
+    def set_suction(self, commands: dict[str, bool]) -> None:
+        """Open/close the vacuum valves named in ``commands``."""
+        for side, on in commands.items():
+            if side not in SIDES:
+                raise TwinError(f"unknown suction cup {side!r}; cups are {', '.join(SIDES)}")
+            self.suction.command(self.data, side, on)
+
+    def advance(self, q_target: np.ndarray, duration: float, on_step=None) -> None:
+        """Move the servo setpoint to ``q_target`` over ``duration`` seconds of physics.
+
+        The setpoint ramps linearly from the previous one (CSP interpolation) and its
+        velocity is fed forward. ``on_step(data)`` is called after every physics step
+        (video capture).
+        """
+        q_target = np.clip(self._check(q_target, "joint setpoint"), self.ctrl_lower, self.ctrl_upper)
+        # Whole timesteps only; the remainder is carried to the next call, so a caller with a
+        # period that is not a multiple of the timestep still gets simulated time = wall time.
+        steps = (duration + self._carry) / self.timestep
+        n = int(np.floor(steps + 1e-9))
+        self._carry = max(0.0, (steps - n) * self.timestep)
+        start = self._target
+        if n == 0:
+            self._target = q_target
+            self.data.ctrl[self.actuators] = q_target
+            return
+        v_ff = (q_target - start) / (n * self.timestep)
+        mj, m, d = self._mj, self.model, self.data
+        d.qfrc_applied[self.dadr] = self.damping * v_ff
+        for k in range(1, n + 1):
+            d.ctrl[self.actuators] = start + (q_target - start) * (k / n)
+            mj.mj_step(m, d)
+            self.suction.update(d)
+            if on_step is not None:
+                on_step(d)
+        d.qfrc_applied[self.dadr] = 0.0
+        self._target = q_target
