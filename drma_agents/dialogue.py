@@ -1,0 +1,147 @@
+"""One dialogue round of the two arm agents (paper §2.2).
+
+Rules, as code:
+
+- the agents alternate (the opener alternates from round to round);
+- a message either continues the discussion or asks the other agent to summarise;
+- the agent asked to summarise, or the speaker of the last allowed turn, gives the plan;
+- the plan is taken only once each agent has spoken at least once (a plan in the very first
+  message is a proposal, the other agent still answers);
+- at most ``max_turns`` messages per round (at least 2).
+
+An unreadable message in the middle of the dialogue is passed on as "(unreadable message)"
+and the dialogue goes on; an unreadable or plan-less last message is a format failure.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from drma_hw.scene import SceneLayout
+
+from . import prompts
+from .llm import LLMClient, Message, Reply
+from .parse import FormatError, parse_turn, turn_schema
+from .skills import Failure, feasible_actions
+from .transcript import Transcript
+from .world import AGENT_OF, WorldState
+
+
+@dataclass
+class LLMSettings:
+    """Sampling settings recorded with every call."""
+
+    seed: int = 0
+    temperature: float = 0.0
+    max_tokens: int = 160
+    masked: bool = False  # feasibility-masked decoding (off: the paper's setting)
+
+
+@dataclass
+class Agent:
+    """An arm agent: its name, its arm and its own LLM client."""
+
+    side: str
+    client: LLMClient
+
+    @property
+    def name(self) -> str:
+        return AGENT_OF[self.side]
+
+
+@dataclass
+class CallStats:
+    calls: int = 0
+    prompt_tokens: int = 0
+    completion_tokens: int = 0
+    llm_s: float = 0.0
+
+    def add(self, r: Reply) -> None:
+        self.calls += 1
+        self.prompt_tokens += r.prompt_tokens
+        self.completion_tokens += r.completion_tokens
+        self.llm_s += r.latency_s
+
+
+@dataclass
+class Proposal:
+    """What a planner returns: the raw plan fields of the deciding message (or why there are none)."""
+
+    plan_fields: dict[str, Any] | None
+    format_failure: Failure | None = None
+    speaker: str = ""
+    turns: list[tuple[str, str]] = field(default_factory=list)
+
+
+def call_llm(
+    client: LLMClient, who: str, messages: list[Message], schema: dict[str, Any] | None, settings: LLMSettings, seed: int,
+    transcript: Transcript, stats: CallStats, **where: Any,
+) -> Reply:
+    """One recorded LLM call (prompt, reply, tokens, latency, seed, temperature)."""
+    reply = client.complete(messages, schema, seed=seed, temperature=settings.temperature, max_tokens=settings.max_tokens)
+    stats.add(reply)
+    transcript.write(
+        "llm_call", agent=who, provider=client.name, messages=messages, schema=schema, reply=reply.content,
+        prompt_tokens=reply.prompt_tokens, completion_tokens=reply.completion_tokens, latency_s=round(reply.latency_s, 4),
+        seed=seed, temperature=settings.temperature, max_tokens=settings.max_tokens, **where,
+    )
+    return reply
+
+
+def masks(layout: SceneLayout, state: WorldState, sides: tuple[str, ...]) -> dict[str, list[str] | None]:
+    """Admissible action strings per arm: feasible ones for ``sides``, free text otherwise."""
+    out: dict[str, list[str] | None] = {"left": None, "right": None}
+    for s in sides:
+        out[s] = [str(a) for a in feasible_actions(layout, state, s)]
+    return out
+
+
+def dialogue_round(
+    agents: tuple[Agent, Agent],
+    layout: SceneLayout,
+    state: WorldState,
+    round_no: int,
+    attempt: int,
+    feedback: list[str],
+    settings: LLMSettings,
+    transcript: Transcript,
+    stats: CallStats,
+    max_turns: int = 4,
+) -> Proposal:
+    """Run the dialogue of one planning attempt and return the deciding message's plan."""
+    max_turns = max(2, max_turns)
+    opener = (round_no - 1) % 2  # left opens odd rounds, right opens even ones
+    turns: list[tuple[str, str]] = []
+    spoken: set[str] = set()
+    asked_to_summarise = False
+    for k in range(max_turns):
+        agent = agents[(opener + k) % 2]
+        spoken_before = set(spoken)
+        final = k == max_turns - 1 or (asked_to_summarise and len(spoken_before | {agent.name}) == 2)
+        mask = masks(layout, state, (agent.side,)) if settings.masked else {"left": None, "right": None}
+        schema = turn_schema(round_no, final, mask["left"], mask["right"])
+        messages = [
+            {"role": "system", "content": prompts.agent_system(layout, agent.side)},
+            {"role": "user", "content": prompts.agent_turn(layout, state, agent.side, round_no, feedback, turns, final)},
+        ]
+        seed = settings.seed * 100_003 + round_no * 1009 + attempt * 31 + k
+        reply = call_llm(agent.client, agent.name, messages, schema, settings, seed, transcript, stats,
+                         round=round_no, attempt=attempt, turn=k, final=final)
+        spoken.add(agent.name)
+        try:
+            turn = parse_turn(reply.content)
+        except FormatError as exc:
+            if final:
+                return Proposal(None, Failure("format", f"{agent.name}'s plan message: {exc}"), agent.name, turns)
+            turns.append((agent.name, "(unreadable message)"))
+            continue
+        turns.append((agent.name, turn.message))
+        both_spoke = len(spoken) == 2
+        if turn.plan is not None and both_spoke:
+            return Proposal(turn.plan, None, agent.name, turns)
+        if final:
+            return Proposal(None, Failure("format", f"{agent.name} was the last speaker of round {round_no} but gave no plan; "
+                                                    f'the last speaker must give "plan": {{"round": {round_no}, "left_arm": ..., "right_arm": ...}}'), agent.name, turns)
+        asked_to_summarise = turn.next == "summarize"
+    raise AssertionError("unreachable: the last turn always returns")  # pragma: no cover

@@ -1,0 +1,71 @@
+"""Planners: DRMA (two arm agents in dialogue) and the single-agent baseline (paper §3.1).
+
+Both return a :class:`~drma_agents.dialogue.Proposal` (the raw plan fields) and go through
+the same validation; only how the plan is produced differs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol
+
+from drma_hw.scene import SceneLayout
+
+from . import prompts
+from .dialogue import Agent, CallStats, LLMSettings, Proposal, call_llm, dialogue_round, masks
+from .llm import LLMClient
+from .parse import FormatError, parse_turn, plan_schema
+from .skills import Failure
+from .transcript import Transcript
+from .world import WorldState
+
+
+class Planner(Protocol):
+    """Produces one plan proposal per call."""
+
+    mode: str  # "drma" or "single"
+    stats: CallStats
+
+    def propose(self, layout: SceneLayout, state: WorldState, round_no: int, attempt: int, feedback: list[str], transcript: Transcript) -> Proposal:
+        ...
+
+
+@dataclass
+class DRMAPlanner:
+    """``left_arm`` and ``right_arm``, each with its own client, plan by dialogue."""
+
+    left: LLMClient
+    right: LLMClient
+    settings: LLMSettings = field(default_factory=LLMSettings)
+    max_turns: int = 4
+    mode: str = "drma"
+    stats: CallStats = field(default_factory=CallStats)
+
+    def propose(self, layout: SceneLayout, state: WorldState, round_no: int, attempt: int, feedback: list[str], transcript: Transcript) -> Proposal:
+        agents = (Agent("left", self.left), Agent("right", self.right))
+        return dialogue_round(agents, layout, state, round_no, attempt, feedback, self.settings, transcript, self.stats, self.max_turns)
+
+
+@dataclass
+class SingleAgentPlanner:
+    """One central LLM plans both arms."""
+
+    client: LLMClient
+    settings: LLMSettings = field(default_factory=LLMSettings)
+    mode: str = "single"
+    stats: CallStats = field(default_factory=CallStats)
+
+    def propose(self, layout: SceneLayout, state: WorldState, round_no: int, attempt: int, feedback: list[str], transcript: Transcript) -> Proposal:
+        mask = masks(layout, state, ("left", "right")) if self.settings.masked else {"left": None, "right": None}
+        messages = [
+            {"role": "system", "content": prompts.single_system(layout)},
+            {"role": "user", "content": prompts.single_turn(layout, state, round_no, feedback)},
+        ]
+        seed = self.settings.seed * 100_003 + round_no * 1009 + attempt * 31
+        reply = call_llm(self.client, "central", messages, plan_schema(round_no, mask["left"], mask["right"]), self.settings, seed,
+                         transcript, self.stats, round=round_no, attempt=attempt, turn=0, final=True)
+        try:
+            turn = parse_turn(reply.content)
+        except FormatError as exc:
+            return Proposal(None, Failure("format", str(exc)), "central")
+        return Proposal(turn.plan, None, "central", [("central", turn.message)])

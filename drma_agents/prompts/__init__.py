@@ -1,0 +1,144 @@
+"""Prompts of the agents, rendered from the template files beside this module.
+
+The templates (``agent_system.md``, ``agent_turn.md``, ``single_system.md``,
+``single_turn.md``) hold the paper's five elements (§2.3):
+
+1. scene and final goal            (system prompt)
+2. own skills and constraints      (system prompt: workspace, what the arm may handle)
+3. current observation             (turn prompt)
+4. how to answer / response format (system prompt)
+5. why the previous plan failed    (turn prompt)
+
+They use :class:`string.Template` ``$name`` fields, so the JSON braces in them need no escaping.
+Text written by a model (dialogue messages) is clipped and flattened to one line before it
+goes into another agent's prompt.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from importlib import resources
+from string import Template
+
+from drma_hw.scene import SceneLayout
+
+from ..skills import clip
+from ..world import AGENT_OF, HOME, WorldState, workspace
+
+MESSAGE_ECHO = 300  # characters of another agent's message shown in a prompt
+
+
+@lru_cache(maxsize=None)
+def template(name: str) -> Template:
+    """A template file of this package, e.g. ``template("agent_system")``."""
+    return Template(resources.files(__package__).joinpath(f"{name}.md").read_text(encoding="utf-8"))
+
+
+def scene_text(layout: SceneLayout) -> str:
+    """Element 1: the locations and objects, in words."""
+    lines = ["Locations:"]
+    for loc in layout.locations:
+        who = " and ".join(AGENT_OF[s] for s in loc.reachable_by) or "no arm"
+        desc = f" ({loc.description})" if loc.description else ""
+        lines.append(f"- {loc.name}{desc}: reachable by {who}")
+    lines.append("Objects:")
+    for o in layout.objects:
+        desc = f" ({o.description})" if o.description else ""
+        lines.append(f"- {o.name}: {o.kind.replace('_', ' ')}{desc}")
+    return "\n".join(lines)
+
+
+def goal_text(layout: SceneLayout) -> str:
+    parts = [f"{obj} must end in {loc}" for obj, loc in layout.goal.items()]
+    return "Goal state: " + "; ".join(parts) + "."
+
+
+def handles_text(layout: SceneLayout, side: str | None = None) -> str:
+    """Task rules on who may handle what (only the restricted objects are listed)."""
+    lines = []
+    for o in layout.objects:
+        if set(o.handled_by) != {"left", "right"}:
+            who = " and ".join(AGENT_OF[s] for s in o.handled_by) or "no arm"
+            if side is None or side not in o.handled_by:
+                lines.append(f"Only {who} may handle {o.name}.")
+    return " ".join(lines)
+
+
+def constraints_text(layout: SceneLayout) -> str:
+    lines = [f"Rule: {c}." for c in layout.constraints]
+    for group in layout.coupled:
+        lines.append(f"Rule: {' and '.join(group)} are parts of one object; both arms must grasp them in the same round, then Move To and Place them together.")
+    return "\n".join(lines)
+
+
+def observation_text(layout: SceneLayout, state: WorldState) -> str:
+    """Element 3: where everything is now."""
+    lines = []
+    for o in state.objects:
+        if o.held_by:
+            lines.append(f"- {o.name} is held by {AGENT_OF[o.held_by]}")
+        else:
+            lines.append(f"- {o.name} is in {o.location}")
+    for a in state.arms:
+        where = "at its home posture" if a.at == HOME else f"above {a.at}"
+        hold = f"holds {a.holding}" if a.holding else "holds nothing"
+        lines.append(f"- {AGENT_OF[a.side]} is {where} and {hold}")
+    return "\n".join(lines)
+
+
+def feedback_text(feedback: list[str]) -> str:
+    """Element 5: the reasons of this round's refused plans (newest last)."""
+    if not feedback:
+        return "No plan has failed yet in this round."
+    return "\n".join(f"- Attempt {i}: {reason}" for i, reason in enumerate(feedback, 1)) + "\nMake a plan that avoids these problems."
+
+
+def dialogue_text(turns: list[tuple[str, str]]) -> str:
+    if not turns:
+        return "(nobody has spoken yet; you open the discussion)"
+    return "\n".join(f"{who}: {clip(msg, MESSAGE_ECHO) or '(no message)'}" for who, msg in turns)
+
+
+def _examples(layout: SceneLayout) -> dict[str, str]:
+    return {"example_object": layout.objects[0].name if layout.objects else "object_1",
+            "example_location": layout.locations[0].name if layout.locations else "location_1"}
+
+
+def agent_system(layout: SceneLayout, side: str) -> str:
+    """System prompt of ``left_arm`` or ``right_arm`` (elements 1, 2, 4)."""
+    other = "right" if side == "left" else "left"
+    return template("agent_system").substitute(
+        agent=AGENT_OF[side], side=side, other=AGENT_OF[other], other_side=other,
+        scene=scene_text(layout), task=layout.task, goal=goal_text(layout),
+        workspace=", ".join(workspace(layout, side)) or "none", handles=handles_text(layout, side),
+        constraints=constraints_text(layout), **_examples(layout),
+    )
+
+
+def agent_turn(layout: SceneLayout, state: WorldState, side: str, round_no: int, feedback: list[str], turns: list[tuple[str, str]], final: bool) -> str:
+    """Turn prompt of an agent (elements 3, 5, the dialogue so far and what to do now)."""
+    other = AGENT_OF["right" if side == "left" else "left"]
+    if final:
+        instruction = (f"You are the last speaker of round {round_no}: give the plan now, one action for each arm: "
+                       f'{{"plan": {{"round": {round_no}, "left_arm": "<action>", "right_arm": "<action>"}}, "message": "<one sentence>"}}')
+    else:
+        instruction = (f'Reply to {other} with {{"message": "...", "next": "continue"}}, or with "next": "summarize" '
+                       f"to ask {other} to give the plan of round {round_no}.")
+    return template("agent_turn").substitute(
+        round=round_no, max_rounds=layout.max_steps, observation=observation_text(layout, state),
+        feedback=feedback_text(feedback), dialogue=dialogue_text(turns), agent=AGENT_OF[side], instruction=instruction,
+    )
+
+
+def single_system(layout: SceneLayout) -> str:
+    """System prompt of the single central planner (elements 1, 2, 4)."""
+    return template("single_system").substitute(
+        scene=scene_text(layout), task=layout.task, goal=goal_text(layout),
+        left_workspace=", ".join(workspace(layout, "left")) or "none", right_workspace=", ".join(workspace(layout, "right")) or "none",
+        handles=handles_text(layout), constraints=constraints_text(layout), **_examples(layout),
+    )
+
+
+def single_turn(layout: SceneLayout, state: WorldState, round_no: int, feedback: list[str]) -> str:
+    """Turn prompt of the single planner (elements 3, 5)."""
+    return template("single_turn").substitute(round=round_no, max_rounds=layout.max_steps, observation=observation_text(layout, state), feedback=feedback_text(feedback))

@@ -1,0 +1,55 @@
+"""``ollama`` provider: any model an Ollama server has pulled, through the ``ollama`` client.
+
+Structured output: the JSON schema goes in ``format``; temperature, seed and the token
+bound go in ``options``. A server that is down or a model it lacks is a
+:class:`ProviderError` that says what to run.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from typing import Any
+
+import httpx
+import ollama
+
+from ..errors import ProviderError
+from ..llm import Message, Reply
+
+DEFAULT_HOST = "http://127.0.0.1:11434"
+
+
+class OllamaClient:
+    """Chat completions from an Ollama server."""
+
+    def __init__(self, model: str, *, host: str | None = None, timeout_s: float = 300.0) -> None:
+        self.model = model
+        self.host = host or os.environ.get("OLLAMA_HOST") or DEFAULT_HOST
+        self.name = f"ollama:{model}@{self.host}"
+        self._client = ollama.Client(host=self.host, timeout=timeout_s)
+
+    def complete(self, messages: list[Message], schema: dict[str, Any] | None = None, *, seed: int = 0, temperature: float = 0.0, max_tokens: int = 256) -> Reply:
+        t0 = time.perf_counter()
+        try:
+            resp = self._client.chat(
+                model=self.model,
+                messages=messages,
+                format=schema if schema is not None else None,
+                options={"temperature": temperature, "seed": seed, "num_predict": max_tokens},
+                stream=False,
+            )
+        except (ConnectionError, httpx.ConnectError):
+            raise ProviderError(f"cannot reach the Ollama server at {self.host}: start it with `ollama serve` (or set OLLAMA_HOST / --host)") from None
+        except httpx.TimeoutException:
+            raise ProviderError(f"the Ollama server at {self.host} did not answer in time (model {self.model})") from None
+        except ollama.ResponseError as exc:
+            if exc.status_code == 404 or "not found" in str(exc.error).lower():
+                raise ProviderError(f"the Ollama server at {self.host} has no model {self.model!r}: run `ollama pull {self.model}`") from None
+            raise ProviderError(f"the Ollama server at {self.host} refused the request: {exc.error}") from None
+        return Reply(
+            content=resp.message.content or "",
+            prompt_tokens=int(resp.prompt_eval_count or 0),
+            completion_tokens=int(resp.eval_count or 0),
+            latency_s=time.perf_counter() - t0,
+        )

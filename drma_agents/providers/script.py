@@ -1,0 +1,95 @@
+"""``script`` provider: replies read from a JSONL file, consumed in call order.
+
+One line per reply: ``{"content": "...", "agent": "left_arm"}`` (``agent`` optional). All
+agents of a run share one :class:`ScriptReplies`; each takes a :meth:`ScriptReplies.client`
+view. A line whose ``agent`` names someone else than the caller is an error (the script and
+the dialogue got out of step), and so is running out of lines — never a hang.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from ..errors import ProviderError, ScriptExhaustedError
+from ..llm import Message, Reply
+
+
+@dataclass
+class ScriptReplies:
+    """The shared queue of scripted replies."""
+
+    lines: list[dict[str, Any]]
+    source: str = "<memory>"
+    position: int = 0
+    strict_agent: bool = True
+    _clients: dict[str, "ScriptClient"] = field(default_factory=dict, repr=False)
+
+    @classmethod
+    def load(cls, path: str | Path) -> "ScriptReplies":
+        p = Path(path)
+        try:
+            text = p.read_text(encoding="utf-8")
+        except OSError as exc:
+            raise ProviderError(f"cannot read the script file {p}: {exc.strerror or exc}") from None
+        lines = []
+        for n, raw in enumerate(text.splitlines(), 1):
+            if not raw.strip():
+                continue
+            try:
+                obj = json.loads(raw)
+            except json.JSONDecodeError as exc:
+                raise ProviderError(f"{p}:{n}: not a JSON line ({exc.msg}); each line must be {{\"content\": \"...\"}}") from None
+            if not isinstance(obj, dict) or not isinstance(obj.get("content"), str):
+                raise ProviderError(f'{p}:{n}: each line must be an object with a string "content" (and optionally "agent")')
+            lines.append(obj)
+        return cls(lines, str(p))
+
+    @classmethod
+    def of(cls, replies: list[str | dict[str, Any]]) -> "ScriptReplies":
+        """From Python values: strings are contents, dicts are lines."""
+        return cls([r if isinstance(r, dict) else {"content": r} for r in replies])
+
+    @property
+    def remaining(self) -> int:
+        return len(self.lines) - self.position
+
+    def client(self, agent: str) -> "ScriptClient":
+        """The view of one agent (same object on repeated calls)."""
+        if agent not in self._clients:
+            self._clients[agent] = ScriptClient(self, agent)
+        return self._clients[agent]
+
+    def next_for(self, agent: str) -> str:
+        if self.position >= len(self.lines):
+            raise ScriptExhaustedError(
+                f"the script {self.source} ran out of replies after {len(self.lines)} lines ({agent} asked for one more); add lines or lower the rounds"
+            )
+        line = self.lines[self.position]
+        who = line.get("agent")
+        if self.strict_agent and who is not None and who != agent:
+            raise ProviderError(f"{self.source}: reply {self.position + 1} is for {who}, but {agent} is speaking; the script is out of step with the dialogue")
+        self.position += 1
+        return line["content"]
+
+
+@dataclass
+class ScriptClient:
+    """One agent's view of the shared script."""
+
+    replies: ScriptReplies
+    agent: str
+
+    @property
+    def name(self) -> str:
+        return f"script:{self.replies.source}"
+
+    def complete(self, messages: list[Message], schema: dict[str, Any] | None = None, *, seed: int = 0, temperature: float = 0.0, max_tokens: int = 256) -> Reply:
+        t0 = time.perf_counter()
+        content = self.replies.next_for(self.agent)
+        # Word counts stand in for tokens: a script has no tokenizer.
+        prompt_words = sum(len(m.get("content", "").split()) for m in messages)
+        return Reply(content, prompt_words, len(content.split()), time.perf_counter() - t0)

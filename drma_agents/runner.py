@@ -1,0 +1,167 @@
+"""Algorithm 1 of the paper: rounds of planning, validation feedback and execution.
+
+::
+
+    t = 0;  o = env.observe()
+    while t < T:                                   # T rounds (paper: 10-step limit)
+        Fh = []                                    # feedback of this round
+        while len(Fh) < K:                         # up to K planning attempts
+            plan = planner.propose(o, Fh)
+            valid, reason = validate(plan)         # format → task–capability → safety
+            if valid: break
+            Fh.append(reason)                      # prompt element 5 of the next attempt
+        if valid:
+            outcome = env.execute(plan, keyframes); o = env.observe()
+            if env.success(): break
+        t += 1
+
+Without feedback (the ablation) each round makes one plan and sends it to the environment
+unvalidated; the agents never see why a step failed, and a refused step is still a step.
+With feedback, a step the environment refused is reported in the next round's element 5.
+
+The LLM is never trusted: in feedback mode nothing reaches ``env.execute`` except a plan
+with the validator's keyframes; in the ablation the environment's own safety layer decides.
+Provider errors (server down, script exhausted) end the run with a clear error; bad
+replies never do.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from drma_hw.scene import SceneLayout
+
+from .environment import Environment
+from .parse import FormatError, parse_plan
+from .planners import Planner
+from .transcript import Transcript, layout_to_dict
+from .validation import Validator
+from .world import WorldState, state_from_observation
+
+
+@dataclass
+class RunConfig:
+    """Algorithm 1 parameters."""
+
+    max_replans: int = 5  # K: planning attempts per round
+    max_rounds: int | None = None  # T: rounds per task (default: the scene's max_steps, paper: 10)
+    feedback: bool = True  # False: the no-feedback ablation
+
+
+@dataclass
+class TrialResult:
+    """One task attempt."""
+
+    scene: str
+    mode: str
+    feedback: bool
+    masked: bool
+    success: bool
+    steps: int  # executed steps (refused ones included in the ablation)
+    plans: int  # planning iterations, replans included
+    rounds: int
+    elapsed_s: float  # wall clock: dialogue + validation + execution
+    llm_calls: int
+    prompt_tokens: int
+    completion_tokens: int
+    llm_s: float
+    failures: dict[str, int] = field(default_factory=dict)  # verdict stage -> count
+
+    def as_dict(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+
+def run_task(
+    layout: SceneLayout,
+    planner: Planner,
+    validator: Validator,
+    env: Environment,
+    config: RunConfig | None = None,
+    transcript: Transcript | None = None,
+    q_home: np.ndarray | None = None,
+    meta: dict[str, Any] | None = None,
+) -> TrialResult:
+    """Run one task to success or the round limit (Algorithm 1)."""
+    cfg = config or RunConfig()
+    tr = transcript or Transcript()
+    T = cfg.max_rounds if cfg.max_rounds is not None else layout.max_steps
+    K = max(1, cfg.max_replans) if cfg.feedback else 1
+    settings = getattr(planner, "settings", None)
+    masked = bool(getattr(settings, "masked", False))
+    tr.write("run_start", scene=layout.name, layout=layout_to_dict(layout), mode=planner.mode, feedback=cfg.feedback, masked=masked,
+             max_replans=K, max_rounds=T, settings=settings.__dict__ if settings else None, meta=meta or {})
+    t0 = time.perf_counter()
+    s0 = dataclasses.replace(planner.stats)  # a planner may serve several trials
+    steps = plans = 0
+    failures: dict[str, int] = {}
+    carry: list[str] = []  # feedback mode: why the last executed step was refused
+    state: WorldState | None = None
+    success = False
+    rounds = 0
+    for round_no in range(1, T + 1):
+        rounds = round_no
+        obs = env.observe()
+        state = state_from_observation(layout, obs, state)
+        q = obs.q if obs.q is not None else q_home
+        if q is None:
+            raise ValueError("the environment gives no joint configuration; pass q_home")
+        fh: list[str] = list(carry) if cfg.feedback else []
+        carry = []
+        executable = None
+        keyframes = None
+        for attempt in range(1, K + 1):
+            proposal = planner.propose(layout, state, round_no, attempt, fh if cfg.feedback else [], tr)
+            plans += 1
+            tr.write("proposal", round=round_no, attempt=attempt, speaker=proposal.speaker, plan_fields=proposal.plan_fields,
+                     format_failure=proposal.format_failure.reason if proposal.format_failure else None)
+            if not cfg.feedback:
+                try:
+                    executable = parse_plan(proposal.plan_fields, round_no) if proposal.format_failure is None else None
+                except FormatError:
+                    executable = None
+                break
+            if proposal.format_failure is not None:
+                verdict_ok, failure = False, proposal.format_failure
+                verdict_dict = {"ok": False, "stage": "format", "reason": failure.reason}
+            else:
+                verdict = validator.validate(proposal.plan_fields, round_no, state, q)
+                verdict_ok, failure = verdict.ok, verdict.failure
+                verdict_dict = verdict.as_dict()
+                if verdict.ok:
+                    executable, keyframes = verdict.plan, verdict.keyframes
+            tr.write("verdict", round=round_no, attempt=attempt, **verdict_dict)
+            if verdict_ok:
+                break
+            failures[failure.stage] = failures.get(failure.stage, 0) + 1
+            fh.append(failure.reason)
+        if not cfg.feedback:
+            steps += 1  # the robot spends the step whatever it was asked to do
+            if executable is None:
+                tr.write("step", round=round_no, plan=None, ok=False, reason="no executable plan (unreadable reply)")
+            else:
+                outcome = env.execute(executable, None)
+                tr.write("step", round=round_no, plan=executable.as_dict(), ok=outcome.ok, reason=outcome.reason, duration_s=outcome.duration_s)
+                if not outcome.ok:
+                    failures["execution"] = failures.get("execution", 0) + 1
+        elif executable is not None:
+            outcome = env.execute(executable, keyframes)
+            steps += 1
+            tr.write("step", round=round_no, plan=executable.as_dict(), ok=outcome.ok, reason=outcome.reason, duration_s=outcome.duration_s)
+            if not outcome.ok:
+                failures["execution"] = failures.get("execution", 0) + 1
+                carry = [f"the last executed step ({executable}) failed: {outcome.reason}"]
+        tr.write("round_end", round=round_no, steps=steps, plans=plans)
+        if env.success():
+            success = True
+            break
+    st = planner.stats
+    result = TrialResult(layout.name, planner.mode, cfg.feedback, masked, success, steps, plans, rounds, time.perf_counter() - t0,
+                         st.calls - s0.calls, st.prompt_tokens - s0.prompt_tokens, st.completion_tokens - s0.completion_tokens,
+                         st.llm_s - s0.llm_s, failures)
+    tr.write("run_end", result=result.as_dict())
+    return result
