@@ -33,7 +33,9 @@ def ensure_headless_gl() -> None:
 class Camera:
     """An offscreen renderer bound to one model and camera. Close it (or use ``with``)."""
 
-    def __init__(self, model, camera: str = OVERVIEW_CAMERA, size: tuple[int, int] = DEFAULT_SIZE) -> None:
+    def __init__(self, model, camera: str = OVERVIEW_CAMERA, size: tuple[int, int] = DEFAULT_SIZE, fast: bool = False) -> None:
+        """``fast``: no shadows and no multisampling, about 4× cheaper with software GL
+        (videos); the default renders snapshots at full quality."""
         ensure_headless_gl()
         import mujoco
 
@@ -43,11 +45,19 @@ class Camera:
                             f"{model.vis.global_.offwidth}×{model.vis.global_.offheight}")
         if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera) < 0:
             raise TwinError(f"the scene has no camera named {camera!r}")
+        samples = model.vis.quality.offsamples
         try:
+            if fast:
+                model.vis.quality.offsamples = 0  # read once, when the GL context is made
             self._renderer = mujoco.Renderer(model, height, width)
         except Exception as exc:  # GL context creation failures come as several types
             raise TwinError(f"cannot create an offscreen OpenGL context (MUJOCO_GL={os.environ.get('MUJOCO_GL')}): {exc}; "
                             "on Debian install libegl1 and libgl1 (or libosmesa6 with MUJOCO_GL=osmesa)") from None
+        finally:
+            model.vis.quality.offsamples = samples
+        if fast:
+            self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+            self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
         self.camera = camera
 
     def frame(self, data) -> np.ndarray:
@@ -94,14 +104,14 @@ class VideoRecorder:
     """
 
     def __init__(self, model, path: str | Path, fps: int = VIDEO_FPS, camera: str = OVERVIEW_CAMERA,
-                 size: tuple[int, int] = VIDEO_SIZE) -> None:
+                 size: tuple[int, int] = VIDEO_SIZE, fast: bool = True) -> None:
         import imageio.v2 as imageio
 
         self.path = Path(path)
         if not self.path.parent.exists():
             raise TwinError(f"cannot write {self.path}: directory {self.path.parent} does not exist")
         self.fps = fps
-        self._camera = Camera(model, camera, size)
+        self._camera = Camera(model, camera, size, fast)
         # macro_block_size 1: 640×360 is not a multiple of 16 and must not be resized.
         self._writer = imageio.get_writer(self.path, fps=fps, codec="libx264", quality=7, macro_block_size=1,
                                           pixelformat="yuv420p", ffmpeg_log_level="error")
