@@ -24,6 +24,7 @@ import logging
 import math
 
 import numpy as np
+from scipy.interpolate import CubicSpline
 from ruckig import InputParameter, OutputParameter, Result, Ruckig, Synchronization, Trajectory
 
 from ..description import RobotDescription
@@ -67,7 +68,9 @@ def _check_positions(desc: RobotDescription, q: np.ndarray, what: str) -> None:
 
 def time_scale(desc: RobotDescription, q_path: np.ndarray, dt_in: float, headroom: float = SCALE_HEADROOM) -> float:
     """Smallest factor s ≥ 1 such that the path played at ``s·dt_in`` per sample keeps its
-    finite-difference velocity, acceleration and jerk under ``headroom`` × the limits."""
+    finite-difference velocity and acceleration under ``headroom`` × the limits. (Jerk is
+    left to the moving-average stage: slowing a path down for one acceleration step, as at
+    the start of an attractor motion, would slow the whole motion.)"""
     q = np.asarray(q_path, dtype=float)
     s = 1.0
     if len(q) < 2:
@@ -77,10 +80,22 @@ def time_scale(desc: RobotDescription, q_path: np.ndarray, dt_in: float, headroo
     if len(q) >= 3:
         a = np.diff(v, axis=0) / dt_in
         s = max(s, math.sqrt(float(np.max(np.abs(a) / (headroom * desc.acceleration_limit)))))
-    if len(q) >= 4:
-        j = np.diff(a, axis=0) / dt_in
-        s = max(s, float(np.max(np.abs(j) / (headroom * desc.jerk_limit))) ** (1.0 / 3.0))
     return s
+
+
+def moving_average(x: np.ndarray, length: int) -> np.ndarray:
+    """Moving average of ``length`` samples along axis 0, the signal held at its end values
+    before and after (output is ``length − 1`` samples longer and starts and ends at rest).
+
+    Why: a moving average over w seconds bounds the output's next derivative by twice the
+    input's largest current derivative over w (Biagiotti & Melchiorri's FIR trajectory
+    filters), it keeps positions inside their range and velocities and accelerations under
+    the bounds they had. Here it removes the acceleration step an attractor starts with."""
+    if length <= 1:
+        return x
+    padded = np.concatenate([np.repeat(x[:1], length - 1, axis=0), x, np.repeat(x[-1:], length - 1, axis=0)])
+    c = np.concatenate([np.zeros((1, x.shape[1])), np.cumsum(padded, axis=0)])
+    return (c[length:] - c[:-length])[: len(x) + length - 1] / length
 
 
 def _limits(desc: RobotDescription, inp: InputParameter) -> None:
@@ -95,17 +110,17 @@ def limit_trajectory(
     dt_in: float,
     period: float = DEFAULT_PERIOD,
     *,
-    dq_path: np.ndarray | None = None,
     label: str = "",
 ) -> JointTrajectory:
     """Make a planned joint path safe to stream: sampled every ``period`` s, starting and
     ending at rest, never above the velocity, acceleration or jerk limit of any joint.
 
     ``q_path`` (N×nq, rad) is sampled every ``dt_in`` s and must lie inside the position
-    limits; ``dq_path`` (optional, rad/s) are the planner's velocities, used to interpolate
-    between samples (cubic Hermite) instead of linearly. The path is slowed down uniformly
-    (``meta["time_scale"]`` ≥ 1) if its own derivatives exceed the limits; the last sample
-    is exactly ``q_path[-1]`` at rest.
+    limits. Stages: a C² cubic spline through the samples resampled at ``period``, slowed
+    down uniformly (``meta["time_scale"]`` ≥ 1) if the path's velocity or acceleration
+    exceed the limits; a moving average (``meta["smoothing_samples"]``) if its jerk does;
+    then ruckig, which tracks that reference within the limits (exactly, when it is
+    feasible). The first sample is ``q_path[0]``, the last exactly ``q_path[-1]``, both at rest.
 
     Raises :class:`PlanningError` for a malformed path, one outside the position limits, or
     (never seen for feasible inputs) if the filter would leave the position limits.
@@ -116,33 +131,39 @@ def limit_trajectory(
         raise PlanningError(f"control period must be a positive number of seconds, got {period}")
     q = _check_path(desc, q_path, "joint path")
     n_in, n = q.shape
-    if dq_path is not None:
-        dq_in = np.asarray(dq_path, dtype=float)
-        if dq_in.shape != q.shape or not np.all(np.isfinite(dq_in)):
-            raise PlanningError(f"joint velocities must be a finite array of shape {q.shape}, got {dq_in.shape}")
-    else:
-        dq_in = np.gradient(q, dt_in, axis=0) if n_in > 1 else np.zeros_like(q)
     s = time_scale(desc, q, dt_in)
-    # Targets at the output ticks 1..M along the stretched input (tick 0 is the start state).
+    # The stretched path at the output ticks 0..M (cubic Hermite between the input samples).
     t_end = (n_in - 1) * dt_in * s
     m = int(math.ceil(t_end / period - 1e-9))
-    tau = np.minimum(np.arange(1, m + 1) * period / s, (n_in - 1) * dt_in)  # input time of each tick
-    k = np.minimum((tau / dt_in).astype(int), max(n_in - 2, 0))
+    tau = np.minimum(np.arange(m + 1) * period / s, (n_in - 1) * dt_in)  # input time of each tick
     if n_in > 1:
-        u = ((tau - k * dt_in) / dt_in)[:, None]
-        # Cubic Hermite between samples k and k+1 (positions and velocities in input time).
-        h00, h10, h01, h11 = 2 * u**3 - 3 * u**2 + 1, u**3 - 2 * u**2 + u, -2 * u**3 + 3 * u**2, u**3 - u**2
-        q0, q1, v0, v1 = q[k], q[k + 1], dq_in[k], dq_in[k + 1]
-        target_q = h00 * q0 + h10 * dt_in * v0 + h01 * q1 + h11 * dt_in * v1
-        d00, d10, d01, d11 = 6 * u**2 - 6 * u, 3 * u**2 - 4 * u + 1, -6 * u**2 + 6 * u, 3 * u**2 - 2 * u
-        target_v = (d00 * q0 + d10 * dt_in * v0 + d01 * q1 + d11 * dt_in * v1) / (dt_in * s)
-        # Hermite segments can bulge past a limit the samples touch; the samples themselves are in.
-        target_q = np.clip(target_q, desc.lower, desc.upper)
+        # C² cubic spline through the samples, at rest at both ends: continuous acceleration,
+        # so resampling adds no jerk of its own (linear or Hermite pieces would, at every knot).
+        spline = CubicSpline(np.arange(n_in) * dt_in, q, axis=0, bc_type="clamped")
+        x = np.clip(spline(tau), desc.lower, desc.upper)  # a piece can bulge past a limit its samples touch
     else:
-        target_q = np.repeat(q[:1], m, axis=0)
-        target_v = np.zeros_like(target_q)
-    vmax = desc.velocity_limit
-    target_v = np.clip(target_v, -0.999 * vmax, 0.999 * vmax)  # ruckig rejects targets above the limit
+        x = q[:1].copy()
+    # Jerk: a moving average just long enough to bound it (see moving_average).
+    jmax = desc.jerk_limit
+    length = 1
+    if len(x) >= 4:
+        acc = np.abs(np.diff(x, n=2, axis=0)) / period**2
+        jerk = np.abs(np.diff(x, n=3, axis=0)) / period**3
+        if np.any(jerk > SCALE_HEADROOM * jmax):
+            length = int(math.ceil(float(np.max(2.0 * acc.max(axis=0) / (SCALE_HEADROOM * jmax * period)))))
+    x = moving_average(x, length)
+    # Targets for ruckig: the smoothed path and its finite-difference velocity and acceleration.
+    if len(x) >= 2:
+        xv = np.gradient(x, period, axis=0)
+        xa = np.gradient(xv, period, axis=0)
+    else:
+        xv = xa = np.zeros_like(x)
+    target_q, target_v, target_a = x[1:], xv[1:], xa[1:]
+    m = len(target_q)
+    vmax, amax = desc.velocity_limit, desc.acceleration_limit
+    # Ruckig rejects targets above the limits.
+    target_v = np.clip(target_v, -0.999 * vmax, 0.999 * vmax)
+    target_a = np.clip(target_a, -0.999 * amax, 0.999 * amax)
 
     otg = Ruckig(n, period)
     inp, out = InputParameter(n), OutputParameter(n)
@@ -150,17 +171,31 @@ def limit_trajectory(
     inp.current_position = q[0].tolist()
     inp.current_velocity = [0.0] * n
     inp.current_acceleration = [0.0] * n
+    # Reach each tick's target in no less than one period: a feasible input is then followed
+    # exactly (no time-optimal bang-bang jerk between ticks), an infeasible one is chased at
+    # the limits.
+    inp.minimum_duration = period
     pos, vel = [q[0].copy()], [np.zeros(n)]
     for i in range(m):
         inp.target_position = target_q[i].tolist()
         inp.target_velocity = target_v[i].tolist()
-        result = otg.update(inp, out)
+        inp.target_acceleration = target_a[i].tolist()
+        try:
+            result = otg.update(inp, out)
+        except RuntimeError:
+            result = Result.ErrorInvalidInput
+        if result not in (Result.Working, Result.Finished):
+            # A target state ruckig cannot accept (acceleration too close to a velocity limit):
+            # aim at it with zero acceleration instead.
+            inp.target_acceleration = [0.0] * n
+            result = otg.update(inp, out)
         if result not in (Result.Working, Result.Finished):
             raise PlanningError(f"ruckig could not follow the path at tick {i + 1}: {result}")
         pos.append(np.array(out.new_position))
         vel.append(np.array(out.new_velocity))
         out.pass_to_input(inp)
     # Come to rest exactly on the last planned sample.
+    inp.minimum_duration = None
     inp.target_position = q[-1].tolist()
     inp.target_velocity = [0.0] * n
     inp.target_acceleration = [0.0] * n
@@ -178,7 +213,7 @@ def limit_trajectory(
     qs, dqs = np.array(pos), np.array(vel)
     qs[-1], dqs[-1] = q[-1], 0.0  # remove float noise from the final state
     _check_positions(desc, qs, "limited trajectory")
-    return JointTrajectory(period, qs, dqs, label=label, meta={"time_scale": s, "source_dt": dt_in})
+    return JointTrajectory(period, qs, dqs, label=label, meta={"time_scale": s, "source_dt": dt_in, "smoothing_samples": length})
 
 
 def plan_joint_move(

@@ -146,7 +146,7 @@ class CartesianPlan:
             raise PlanningError(f"refusing to time a plan that did not reach its goals: {self.reason}")
         if self.description is None:
             raise PlanningError("this plan carries no robot description to time it with")
-        return limit_trajectory(self.description, self.q, self.dt, period, dq_path=self.dq, label=label)
+        return limit_trajectory(self.description, self.q, self.dt, period, label=label)
 
 
 # --------------------------------------------------------------------------- pieces
