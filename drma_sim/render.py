@@ -1,8 +1,8 @@
 """Headless rendering of the twin: PNG snapshots and MP4 videos.
 
 MuJoCo renders offscreen through EGL (``MUJOCO_GL=egl``, works on a CPU-only machine with
-Mesa) or OSMesa. The variable must be set before :mod:`mujoco` creates its first context;
-:func:`ensure_headless_gl` sets it to ``egl`` if the user has not chosen. Videos are written
+Mesa) or OSMesa. MuJoCo reads the variable when it is first imported; importing
+:mod:`drma_sim` sets it to ``egl`` unless the user has chosen. Videos are written
 by imageio's ffmpeg plugin (``imageio-ffmpeg`` ships the ffmpeg binary), H.264 in MP4.
 """
 
@@ -25,18 +25,12 @@ VIDEO_SIZE = (360, 640)  # (height, width) of videos: keeps recording faster tha
 VIDEO_FPS = 30
 
 
-def ensure_headless_gl() -> None:
-    """Choose EGL for offscreen rendering unless ``MUJOCO_GL`` is already set."""
-    os.environ.setdefault("MUJOCO_GL", "egl")
-
-
 class Camera:
     """An offscreen renderer bound to one model and camera. Close it (or use ``with``)."""
 
     def __init__(self, model, camera: str = OVERVIEW_CAMERA, size: tuple[int, int] = DEFAULT_SIZE, fast: bool = False) -> None:
         """``fast``: no shadows and no multisampling, about 4× cheaper with software GL
         (videos); the default renders snapshots at full quality."""
-        ensure_headless_gl()
         import mujoco
 
         height, width = size

@@ -6,6 +6,7 @@ Composes ``drma_sim`` (imported inside the command functions; drma_hw itself nev
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 
 from ._common import emit, robot_description, table
@@ -53,7 +54,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     demo.set_defaults(func=cmd_demo)
 
 
+def _headless() -> None:
+    # MuJoCo picks its GL platform at first import; render offscreen unless the user chose.
+    os.environ.setdefault("MUJOCO_GL", "egl")
+
+
 def _scene(args: argparse.Namespace):
+    _headless()
     from drma_sim.scenes import build_scene
 
     return build_scene(args.scene, robot_description(args), args.seed)

@@ -1,0 +1,138 @@
+"""The mujoco backend behind the shared control loop, and the twin as the drive emulator's plant."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from drma_hw.backend import Lifecycle
+from drma_hw.can.plant import Plant
+from drma_hw.description import load_description
+from drma_hw.loop import COMPLETED, FAULTED, ControlLoop
+from drma_hw.motion import plan_joint_move
+from drma_hw.safety import SafetySupervisor
+from drma_sim.backend import MujocoBackend
+from drma_sim.demo import run_demo
+from drma_sim.errors import TwinError
+from drma_sim.plant import TwinPlant
+from drma_sim.scenes import build_scene
+
+PERIOD = 0.004
+
+
+@pytest.fixture(scope="module")
+def desc():
+    return load_description()
+
+
+@pytest.fixture(scope="module")
+def scene(desc):
+    return build_scene("bottles-1", desc, 0)
+
+
+def _loop(be, desc):
+    return ControlLoop(be, SafetySupervisor.for_robot(desc, PERIOD), PERIOD, realtime=False, handle_signals=False)
+
+
+def test_lifecycle_rejects_commands_until_enabled_and_enabling_never_moves(desc, scene):
+    be = MujocoBackend(desc, scene, period=PERIOD)
+    assert be.lifecycle == Lifecycle.UNCONFIGURED
+    with pytest.raises(TwinError, match="not connected"):
+        be.read()
+    with be:
+        assert be.lifecycle == Lifecycle.INACTIVE
+        with pytest.raises(TwinError, match="needs an active backend"):
+            be.write(desc.home)
+        q0 = be.read().q
+        be.enable()
+        for _ in range(50):
+            be.sync()
+        st = be.read()
+        assert st.lifecycle == Lifecycle.ACTIVE
+        assert np.max(np.abs(st.q - q0)) < 1e-4
+        assert st.extra["sim_time"] == pytest.approx(50 * PERIOD)
+        with pytest.raises(TwinError, match="15 finite numbers"):
+            be.write(np.full(15, np.nan))
+        with pytest.raises(TwinError, match="unknown suction cup"):
+            be.write(desc.home, {"middle": True})
+    be.close()  # second close is harmless
+    assert be.lifecycle == Lifecycle.UNCONFIGURED
+
+
+def test_period_must_be_whole_timesteps(desc, scene):
+    with pytest.raises(TwinError, match="whole multiple"):
+        MujocoBackend(desc, scene, period=0.003)
+
+
+def test_loop_plays_a_planned_move_on_the_twin(desc, scene):
+    q_goal = desc.home.copy()
+    q_goal[desc.index("left_2")] -= 0.3
+    q_goal[desc.index("torso")] += 0.2
+    with MujocoBackend(desc, scene, period=PERIOD) as be:
+        be.enable()
+        traj = plan_joint_move(desc, be.read().q, q_goal, PERIOD)
+        result = _loop(be, desc).execute(traj)
+        assert result.status == COMPLETED
+        assert result.final_error < 0.01
+        assert be.read().extra["sim_time"] == pytest.approx(result.stats.ticks * PERIOD)
+
+
+def test_estop_latches_and_brakes_where_it_stopped(desc, scene):
+    with MujocoBackend(desc, scene, period=PERIOD) as be:
+        be.enable()
+        q = desc.home.copy()
+        q[desc.index("right_1")] += 0.2
+        traj = plan_joint_move(desc, desc.home, q, PERIOD)
+        for i in range(len(traj) // 2):
+            be.write(traj.q[i])
+            be.sync()
+        be.estop()
+        stopped = be.read().q
+        with pytest.raises(TwinError):
+            be.write(q)
+        for _ in range(100):
+            be.sync()
+        st = be.read()
+        assert st.lifecycle == Lifecycle.ERROR
+        assert np.max(np.abs(st.q - stopped)) < 0.02  # brakes hold: the arm does not finish the move
+        be.reset()
+        assert be.lifecycle == Lifecycle.INACTIVE
+
+
+def test_injected_drive_fault_ends_the_loop_with_that_fault(desc, scene):
+    with MujocoBackend(desc, scene, period=PERIOD) as be:
+        be.enable()
+        q = desc.home.copy()
+        q[desc.index("left_4")] -= 0.4
+        traj = plan_joint_move(desc, desc.home, q, PERIOD)
+
+        def on_tick(tick, state, verdict):
+            if tick == 20:
+                be.inject_fault("left_4", "emcy_overcurrent", "left_4 drive overcurrent")
+
+        result = _loop(be, desc).execute(traj, on_tick=on_tick)
+        assert result.status == FAULTED and result.fault.code == "emcy_overcurrent"
+        assert be.lifecycle == Lifecycle.ERROR
+
+
+def test_scripted_pick_and_place_through_planner_and_loop_reaches_the_goal(scene):
+    r = run_demo(scene)
+    assert r.execution.status == COMPLETED
+    assert {p.object for p in r.picks} == {"bottle_1", "bottle_2"}
+    assert r.success.success, r.success.reasons()
+
+
+def test_twin_plant_follows_targets_and_reports_vacuum(desc, scene):
+    plant = TwinPlant(scene)
+    assert isinstance(plant, Plant)
+    plant.reset(desc.home)
+    q = desc.home.copy()
+    q[desc.index("left_7")] += 0.1
+    t0 = plant.twin.time
+    for _ in range(4):  # 1 ms SYNCs on a 2 ms twin timestep: time is carried, not doubled
+        plant.step(desc.home, {"left": False, "right": False}, 0.001)
+    assert plant.twin.time - t0 == pytest.approx(0.004)
+    for _ in range(250):
+        qm, dq, vac = plant.step(q, {"left": True}, 0.004)
+    assert abs(qm[desc.index("left_7")] - q[desc.index("left_7")]) < 5e-3
+    assert vac == {"left": False, "right": False}  # sucking air: no part, no vacuum
