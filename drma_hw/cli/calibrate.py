@@ -28,6 +28,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     _output_args(kin)
     kin.set_defaults(func=cmd_kinematics)
 
+    jnt = csub.add_parser("joints", help="fit encoder zero offsets and direction signs from readings at reference marks")
+    jnt.add_argument("--backend", required=True, metavar="vcan|CHANNEL",
+                     help="vcan: rehearse on emulated drives; otherwise the SocketCAN channel of the robot (e.g. can0)")
+    jnt.add_argument("--references", type=Path, metavar="FILE", help="reference marks (default calibration/joint_references.toml)")
+    jnt.add_argument("--joint", action="append", default=[], metavar="NAME", help="calibrate only this joint; repeatable")
+    jnt.add_argument("--emulate-errors", type=int, metavar="SEED",
+                     help="vcan only: emulated drives get random zero offsets (±0.05 rad) and three flipped signs")
+    _output_args(jnt)
+    jnt.set_defaults(func=cmd_joints)
+
     syn = csub.add_parser("synthesize", help="write rehearsal data: a perturbed robot measured with noise")
     syn.add_argument("output", type=Path, metavar="OUT.csv")
     syn.add_argument("--samples", type=int, default=60, help="samples per measured arm (default 60)")
@@ -158,4 +168,90 @@ def cmd_synthesize(args: argparse.Namespace) -> int:
         args.truth.write_text(json.dumps(errors.as_dict(), indent=2) + "\n", encoding="utf-8")
     emit(args, {"output": str(args.output), "samples": len(data), "truth": errors.as_dict()},
          f"wrote {len(data)} synthetic measurements to {args.output}" + (f", true errors to {args.truth}" if args.truth else ""))
+    return 0
+
+
+class _PromptOperator:
+    """A person at the robot, prompted on the terminal (the only place that reads stdin)."""
+
+    def place(self, target) -> None:  # type: ignore[no-untyped-def]
+        import sys
+
+        sys.stderr.write(target.describe() + " — press Enter when it is there, Ctrl-C to abort: ")
+        sys.stderr.flush()
+        if sys.stdin.readline() == "":
+            raise KeyboardInterrupt  # stdin closed: nobody is there to hold the joints
+
+
+def cmd_joints(args: argparse.Namespace) -> int:
+    import os
+    from datetime import datetime, timezone
+
+    import can
+    import numpy as np
+
+    from ..calibrate.encoders import SdoCountsReader
+    from ..calibrate.errors import CalibrationError
+    from ..calibrate.joints import calibrate_joints, load_references
+    from ..errors import BackendError
+
+    desc = robot_description(args)
+    refs = load_references(desc, args.references)
+    if args.emulate_errors is not None and args.backend != "vcan":
+        raise CalibrationError("--emulate-errors only applies to --backend vcan")
+    owned: list[can.BusABC] = []  # every bus opened here, shut down in the finally below
+    emulator = None
+    try:
+        if args.backend == "vcan":
+            from ..calibrate.rehearsal import EmulatedHands, perturbed_encoders
+            from ..can.emulator import emulate_drives
+
+            truth = desc if args.emulate_errors is None else perturbed_encoders(desc, np.random.default_rng(args.emulate_errors))
+            channel = f"drma-calibrate-{os.getpid()}"  # private virtual channel: no other process hears it
+            owned.append(can.Bus(interface="virtual", channel=channel))
+            emulator = emulate_drives(owned[-1], truth)
+            owned.append(can.Bus(interface="virtual", channel=channel))
+            buses = {"vcan": owned[-1]}
+            operator = EmulatedHands(emulator)
+        else:
+            channels = sorted(desc.buses)
+            if len(channels) > 1 and args.backend not in channels:
+                raise CalibrationError(f"--backend {args.backend}: the robot uses channels {', '.join(channels)}; name one of them")
+            buses = {}
+            for name in channels if len(channels) > 1 else [args.backend]:
+                try:
+                    owned.append(can.Bus(interface="socketcan", channel=name))
+                except (OSError, can.CanError) as exc:
+                    raise BackendError(f"cannot open CAN channel {name!r}: {exc} (is the interface up? `ip link show {name}`)") from None
+                buses[name] = owned[-1]
+            operator = _PromptOperator()
+        with SdoCountsReader(desc, buses) as reader:
+            reader.check_disabled()
+            result = calibrate_joints(desc, refs, reader, operator, tuple(args.joint) or None)
+    finally:
+        if emulator is not None:
+            emulator.stop()
+        for bus in owned:
+            bus.shutdown()
+
+    note = f"{datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC drma-hw calibrate joints --backend {args.backend}: {len(result.fits)} joints"
+    saved = _save(args, desc, result.update(note))
+    fits = []
+    rows = []
+    for fit in result.fits.values():
+        fits.append({"joint": fit.joint, "sign": fit.sign, "zero_offset": fit.zero_offset, "old_sign": fit.old_sign,
+                     "old_zero_offset": fit.old_zero_offset, "offset_change_rad": fit.offset_change,
+                     "measured_counts_per_rad": fit.measured_counts_per_rad, "counts_per_rad": fit.counts_per_rad,
+                     "max_mark_residual_rad": max(abs(r) for r in fit.mark_residuals), "stops": fit.stops})
+        stops = f"[{fit.stops[0]:+.3f}, {fit.stops[1]:+.3f}]" if fit.stops else ""
+        rows.append([fit.joint, f"{fit.old_sign:+d} -> {fit.sign:+d}" if fit.sign != fit.old_sign else f"{fit.sign:+d}",
+                     f"{fit.old_zero_offset} -> {fit.zero_offset}" if fit.zero_offset != fit.old_zero_offset else str(fit.zero_offset),
+                     f"{math.degrees(fit.offset_change):+.3f}°" if fit.sign == fit.old_sign else "",
+                     f"{max(abs(r) for r in fit.mark_residuals) * 1e3:.3f} mrad", stops])
+    text = [f"joint calibration of {desc.path} on --backend {args.backend} (marks from {refs.path})", "",
+            table(rows, ["joint", "sign", "zero offset (counts)", "zero moved", "worst mark", "hard stops (rad)"])]
+    if result.warnings:
+        text += ["", "warnings:"] + [f"  {w}" for w in result.warnings]
+    text += _save_text(saved)
+    emit(args, {"backend": args.backend, "joints": fits, "warnings": list(result.warnings), **saved}, "\n".join(text))
     return 0
