@@ -1,26 +1,26 @@
 """Fewest-steps plan over the skill model: the floor ANS is measured against.
 
-Breadth-first search over joint steps (one action per arm, both in parallel) using exactly
-the rules of :func:`drma_agents.skills.check_step`; the first goal state found is at the
-minimum depth. Written by hand because the state graph is tiny (a few objects, a few
+A* search over joint steps (one action per arm, both in parallel) using exactly the rules
+of :func:`drma_agents.skills.check_step`, with an admissible step-count heuristic, so the
+first goal state taken from the queue is at the minimum depth. Written by hand because the state graph is tiny (a few objects, a few
 locations) and must use our own rules verbatim; a general planner (PDDL) would restate them.
 
-Moves that can never shorten a plan are pruned: both arms waiting, ``Reset`` (the goal says
-nothing about the arms), an empty-handed ``Move To`` (``Grasp`` approaches on its own) and a
-``Move To`` the arm's current location. Pruning them keeps the optimum and cuts the
+Moves that can never shorten a plan are pruned: both arms waiting, ``Reset`` at home, an
+empty-handed ``Move To`` (``Grasp`` approaches on its own) and a ``Move To`` the arm's current
+location. Pruning them keeps the optimum and cuts the
 branching factor several-fold (blocks: seconds instead of tens of seconds).
 """
 
 from __future__ import annotations
 
-from collections import deque
+import heapq
 from dataclasses import dataclass
 from itertools import product
 
 from drma_hw.scene import SceneLayout
 
 from .skills import Action, Skill, StepPlan, apply_step, candidate_actions, check_arm, check_step
-from .world import WorldState, goal_reached, initial_state
+from .world import HOME, WorldState, goal_reached, initial_state
 
 
 @dataclass(frozen=True)
@@ -38,25 +38,51 @@ class SearchResult:
 def _useful(state: WorldState, side: str, action: Action) -> bool:
     arm = state.arm(side)
     if action.skill is Skill.RESET:
-        return False
+        return arm.at != HOME
     if action.skill is Skill.MOVE_TO:
         return arm.holding is not None and action.target != arm.at
     return True
 
 
-def fewest_steps(layout: SceneLayout, start: WorldState | None = None, max_steps: int | None = None) -> SearchResult:
-    """Breadth-first search for the shortest sequence of joint steps that reaches the goal."""
+def _remaining(layout: SceneLayout, state: WorldState, require_home: bool) -> int:
+    """Admissible lower bound on the steps left (A* heuristic).
+
+    An object not held needs Grasp, Move To, Place (3); a held one Move To and Place (2), or
+    just Place (1) above its goal. One step lowers the total by at most 2 (one action per
+    arm), and the arm that places last still needs a Reset afterwards.
+    """
+    total = 0
+    for name, goal in layout.goal.items():
+        o = state.obj(name)
+        if o.held_by is None:
+            total += 0 if (o.location == goal or layout.location(goal).contains(o.position[0], o.position[1])) else 3
+        else:
+            total += 1 if state.arm(o.held_by).at == goal else 2
+    if total == 0:
+        return int(require_home and any(a.at != HOME or a.holding is not None for a in state.arms))
+    return -(-total // 2) + int(require_home)
+
+
+def fewest_steps(layout: SceneLayout, start: WorldState | None = None, max_steps: int | None = None, require_home: bool = True) -> SearchResult:
+    """A* search for the shortest sequence of joint steps that reaches the goal
+    (``require_home``: with both arms back home at the end, as the twin's success check).
+    The heuristic is admissible and re-opened nodes are re-expanded, so the result is optimal."""
     start = start if start is not None else initial_state(layout)
     limit = layout.max_steps if max_steps is None else max_steps
-    if goal_reached(layout, start):
+    if goal_reached(layout, start, require_home):
         return SearchResult((), 0)
     actions = candidate_actions(layout)
-    seen = {start.key()}
-    frontier: deque[tuple[WorldState, tuple[StepPlan, ...]]] = deque([(start, ())])
+    best_g = {start.key(): 0}
+    counter = 0  # FIFO tie-break keeps the search deterministic
+    heap: list[tuple[int, int, int, WorldState, tuple[StepPlan, ...]]] = [(_remaining(layout, start, require_home), 0, counter, start, ())]
     expanded = 0
-    while frontier:
-        state, path = frontier.popleft()
-        if len(path) >= limit:
+    while heap:
+        f, g, _, state, path = heapq.heappop(heap)
+        if g > best_g.get(state.key(), g):
+            continue
+        if goal_reached(layout, state, require_home):
+            return SearchResult(path, expanded)
+        if g >= limit:
             continue
         expanded += 1
         own = {side: [a for a in actions if _useful(state, side, a) and not check_arm(layout, state, side, a)] for side in ("left", "right")}
@@ -68,10 +94,12 @@ def fewest_steps(layout: SceneLayout, start: WorldState | None = None, max_steps
                 continue
             nxt = apply_step(layout, state, step)
             k = nxt.key()
-            if k in seen:
+            if best_g.get(k, limit + 1) <= g + 1:
                 continue
-            seen.add(k)
-            if goal_reached(layout, nxt):
-                return SearchResult(path + (step,), expanded)
-            frontier.append((nxt, path + (step,)))
+            h = _remaining(layout, nxt, require_home)
+            if g + 1 + h > limit:
+                continue
+            best_g[k] = g + 1
+            counter += 1
+            heapq.heappush(heap, (g + 1 + h, g + 1, counter, nxt, path + (step,)))
     return SearchResult(None, expanded)

@@ -21,7 +21,7 @@ from drma_hw.scene import Location, SceneLayout, SceneObject
 HOME = "home"
 AGENT_OF = {"left": "left_arm", "right": "right_arm"}  # agent names the prompts and replies use
 SIDE_OF = {v: k for k, v in AGENT_OF.items()}
-SLOT_GAP = 0.03  # m, free space between two objects placed side by side in one location
+SLOT_GAP = 0.02  # m, free space between two objects placed side by side in one location
 
 
 @dataclass(frozen=True)
@@ -116,12 +116,18 @@ def state_from_observation(layout: SceneLayout, obs: Observation, previous: Worl
     return WorldState(tuple(objs), tuple(arms))
 
 
-def goal_reached(layout: SceneLayout, state: WorldState) -> bool:
-    """Every goal object rests (not held) in its goal location."""
+def goal_reached(layout: SceneLayout, state: WorldState, require_home: bool = True) -> bool:
+    """Every goal object rests (not held) inside its goal location and, if ``require_home``
+    (the twin's default: "the task ends with both arms back in their initial posture"),
+    both arms are back home with empty cups."""
     for name, loc in layout.goal.items():
         o = state.obj(name)
-        if o.held_by is not None or o.location != loc:
+        if o.held_by is not None:
             return False
+        if o.location != loc and not layout.location(loc).contains(o.position[0], o.position[1]):
+            return False
+    if require_home and any(a.at != HOME or a.holding is not None for a in state.arms):
+        return False
     return True
 
 
@@ -137,17 +143,26 @@ def footprint(obj: SceneObject) -> float:
     return 2.0 * float(obj.size[0])
 
 
-def slot_candidates(loc: Location, width: float) -> list[tuple[float, float]]:
-    """Places for an object of horizontal extent ``width`` inside ``loc``, spread along the
-    rectangle's long side (one at the centre when only one fits)."""
-    long_x = loc.size[0] > loc.size[1]
-    length = loc.size[0] if long_x else loc.size[1]
-    n = max(1, int((length + SLOT_GAP) // (width + SLOT_GAP)))
-    if n == 1:
-        return [(loc.center[0], loc.center[1])]
-    pitch = length / n
-    offs = [-length / 2 + pitch * (i + 0.5) for i in range(n)]
-    return [(loc.center[0] + d, loc.center[1]) if long_x else (loc.center[0], loc.center[1] + d) for d in offs]
+def slot_candidates(layout: SceneLayout, loc: Location, width: float) -> list[tuple[float, float]]:
+    """Places for an object of horizontal extent ``width`` inside ``loc``.
+
+    If the scene marks slots (smaller locations lying inside ``loc``, e.g. the two slots of a
+    central area), their centres; otherwise a grid of cells ``width + SLOT_GAP`` wide (one at
+    the centre when only one fits).
+    """
+    inner = [
+        (o.center[0], o.center[1]) for o in layout.locations
+        if o.name != loc.name and o.size[0] * o.size[1] < loc.size[0] * loc.size[1]
+        and loc.contains(o.center[0], o.center[1]) and o.size[0] <= loc.size[0] + 1e-9 and o.size[1] <= loc.size[1] + 1e-9
+    ]
+    if inner:
+        return inner
+    pitch = width + SLOT_GAP
+    nx = max(1, int((loc.size[0] + SLOT_GAP) / pitch + 1e-9))
+    ny = max(1, int((loc.size[1] + SLOT_GAP) / pitch + 1e-9))
+    xs = [loc.center[0] + (i - (nx - 1) / 2) * loc.size[0] / nx for i in range(nx)]
+    ys = [loc.center[1] + (j - (ny - 1) / 2) * loc.size[1] / ny for j in range(ny)]
+    return [(x, y) for x in xs for y in ys]
 
 
 def free_slot(
@@ -169,11 +184,11 @@ def free_slot(
     others = [(o.position[0], o.position[1], footprint(layout.object(o.name))) for o in state.objects if o.held_by is None and o.name != obj_name]
     others += [(x, y, width) for x, y in taken]
     free = [
-        (x, y) for x, y in slot_candidates(loc, width)
+        (x, y) for x, y in slot_candidates(layout, loc, width)
         if all(np.hypot(x - ox, y - oy) >= (width + ow) / 2 + SLOT_GAP / 2 for ox, oy, ow in others)
     ]
     if not free:
         return None
     sign = 1.0 if side == "left" else -1.0  # world y points to the robot's left
-    x, y = max(free, key=lambda p: sign * p[1])
+    x, y = max(free, key=lambda p: (round(sign * p[1], 6), -p[0]))  # own side first, then nearest the robot
     return (float(x), float(y), float(loc.center[2] + obj.height / 2))

@@ -1,0 +1,73 @@
+"""Wiring for one run: planner from a provider choice, validator and symbolic environment.
+
+The CLI, the replay and the benchmark all build their runs here, so they agree.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from drma_hw.description import RobotDescription
+from drma_hw.scene import SceneLayout
+
+from .dialogue import LLMSettings
+from .environment import SymbolicEnvironment
+from .errors import AgentError
+from .llm import LLMClient, make_client
+from .planners import DRMAPlanner, Planner, SingleAgentPlanner
+from .providers.script import ScriptReplies
+from .validation import MotionCheck, SceneKinematics, Validator
+
+MODES = ("drma", "single")
+
+
+@dataclass
+class ProviderChoice:
+    """Which LLM the agents use."""
+
+    provider: str = "embedded"
+    model: str | None = None  # GGUF path (embedded) or model name (ollama)
+    host: str | None = None  # ollama server
+    script: str | Path | ScriptReplies | None = None  # script: a JSONL file or loaded replies
+    n_ctx: int = 2048
+    n_threads: int = 2
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"provider": self.provider, "model": self.model, "host": self.host,
+                "script": None if isinstance(self.script, ScriptReplies) else (str(self.script) if self.script else None),
+                "n_ctx": self.n_ctx, "n_threads": self.n_threads}
+
+
+def clients(choice: ProviderChoice, names: tuple[str, ...]) -> dict[str, LLMClient]:
+    """One client per agent name. Script agents share one reply queue; embedded agents share
+    one loaded model (each still gets its own prompts and calls)."""
+    if choice.provider == "script":
+        if choice.script is None:
+            raise AgentError("the script provider needs a JSONL file of replies (--script FILE)")
+        replies = choice.script if isinstance(choice.script, ScriptReplies) else ScriptReplies.load(choice.script)
+        return {n: replies.client(n) for n in names}
+    if choice.provider == "embedded":
+        shared = make_client("embedded", model=choice.model, n_ctx=choice.n_ctx, n_threads=choice.n_threads)
+        return {n: shared for n in names}
+    return {n: make_client(choice.provider, model=choice.model, host=choice.host) for n in names}
+
+
+def make_planner(mode: str, choice: ProviderChoice, settings: LLMSettings | None = None, max_turns: int = 4) -> Planner:
+    """A DRMA or single-agent planner on the chosen provider."""
+    settings = settings or LLMSettings()
+    if mode == "drma":
+        c = clients(choice, ("left_arm", "right_arm"))
+        return DRMAPlanner(c["left_arm"], c["right_arm"], settings, max_turns)
+    if mode == "single":
+        return SingleAgentPlanner(clients(choice, ("central",))["central"], settings)
+    raise AgentError(f"unknown planning mode {mode!r}; choose {' or '.join(MODES)}")
+
+
+def symbolic_world(desc: RobotDescription, layout: SceneLayout, motion_check: MotionCheck | None = None) -> tuple[Validator, SymbolicEnvironment]:
+    """A validator with kinematics and a symbolic environment whose safety layer is a second,
+    independent validator (so the ablation's unvalidated steps are still refused)."""
+    validator = Validator(layout, SceneKinematics(desc, layout, motion_check=motion_check))
+    safety = Validator(layout, SceneKinematics(desc, layout, motion_check=motion_check))
+    return validator, SymbolicEnvironment(layout, safety, desc.home)

@@ -1,0 +1,72 @@
+"""Skill model and the fewest-steps search over the twin's four scenes."""
+
+from __future__ import annotations
+
+import pytest
+
+from drma_hw.description import load_description
+from drma_sim.scenes import build_scene
+
+from drma_agents.search import fewest_steps
+from drma_agents.skills import Action, Skill, StepPlan, apply_step, check_step, parse_action
+from drma_agents.world import HOME, Observation, goal_reached, initial_state, state_from_observation
+
+
+@pytest.fixture(scope="module")
+def desc():
+    return load_description()
+
+
+@pytest.mark.parametrize(
+    ("scene", "placed_only", "with_reset"),
+    [("bottles-1", 3, 4), ("bottles-2", 3, 4), ("rope", 3, 4), ("blocks", 9, 10)],
+)
+def test_search_optimum_per_scene(desc, scene: str, placed_only: int, with_reset: int) -> None:
+    layout = build_scene(scene, desc, 0).layout
+    assert fewest_steps(layout, require_home=False).steps == placed_only
+    if scene != "blocks":  # blocks is covered by the next test (same search, 2 s)
+        assert fewest_steps(layout).steps == with_reset
+
+
+def test_blocks_optimum_hands_over_through_the_central_area_and_ends_home(desc) -> None:
+    layout = build_scene("blocks", desc, 0).layout
+    result = fewest_steps(layout)
+    assert result.steps == 10 == layout.max_steps  # the optimum uses the paper's whole 10-step budget
+    plan = result.plan
+    assert any(a.skill is Skill.MOVE_TO and a.target == "central_area" for s in plan for a in (s.left, s.right))
+    assert plan[-1] == StepPlan(Action(Skill.RESET), Action(Skill.RESET)) or all(
+        a.skill in (Skill.RESET, Skill.WAIT) for a in (plan[-1].left, plan[-1].right))
+    state = initial_state(layout)
+    for step in plan:  # the optimum obeys the very rules validation applies
+        assert check_step(layout, state, step) == []
+        state = apply_step(layout, state, step)
+    assert goal_reached(layout, state)
+
+
+def test_rope_ends_are_grasped_moved_and_placed_together(desc) -> None:
+    layout = build_scene("rope", desc, 0).layout
+    plan = fewest_steps(layout).plan
+    for step in plan:
+        assert step.left.skill is step.right.skill
+    state = initial_state(layout)
+    lone = StepPlan(Action(Skill.GRASP, "rope_end_left"), Action(Skill.WAIT))
+    (failure,) = check_step(layout, state, lone)
+    assert "at the same time" in failure.reason
+
+
+def test_parse_action_is_tolerant_but_exact_about_skills() -> None:
+    assert parse_action("grasp 'bottle_1'.") == Action(Skill.GRASP, "bottle_1")
+    assert parse_action("MOVE_TO left_tray") == Action(Skill.MOVE_TO, "left_tray")
+    assert parse_action(" Wait ") == Action(Skill.WAIT)
+    for bad in ("Throw bottle_1", "Grasp", "Reset now", ""):
+        with pytest.raises(ValueError):
+            parse_action(bad)
+
+
+def test_state_from_observation_reads_positions_and_suction(desc) -> None:
+    layout = build_scene("bottles-2", desc, 0).layout
+    obs = Observation(objects={"bottle_1": (0.40, 0.055, 0.79)}, holding={"left": None, "right": "bottle_2"})
+    state = state_from_observation(layout, obs)
+    assert state.obj("bottle_1").location == "central_slot_left"  # the smallest location containing it
+    assert state.obj("bottle_2").held_by == "right" and state.arm("right").holding == "bottle_2"
+    assert state.arm("left").at == HOME
