@@ -25,6 +25,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     kin.add_argument("--fit-frame", action="store_true", help="positions are in an unknown device frame (tracker, camera): fit it")
     kin.add_argument("--fix", action="append", default=[], metavar="PARAM",
                      help="hold a parameter (or glob, e.g. 'a.*') at its file value; repeatable")
+    kin.add_argument("--truth", type=Path, metavar="FILE.json", help="rehearsal: compare with the true errors of `synthesize --truth`")
     _output_args(kin)
     kin.set_defaults(func=cmd_kinematics)
 
@@ -111,23 +112,31 @@ def cmd_kinematics(args: argparse.Namespace) -> int:
         "parameters": params, "held": result.held, "warnings": list(result.warnings),
         "device_frame": result.frame, **saved,
     }
+    truth = _truth(args.truth) if args.truth else None
     rows = []
-    for fp in result.parameters:
+    for fp, entry in zip(result.parameters, params):
         u = fp.parameter.unit
         extra = f"{math.degrees(fp.correction):+.4f}°" if fp.parameter.kind == "offset" else ""
-        rows.append([fp.name, f"{fp.parameter.nominal:+.5f} {u}" if fp.parameter.kind in ("a", "d") else "",
-                     _fmt(fp.correction, u), f"{fp.std * 1e3:.3f} m{u}", extra])
+        row = [fp.name, f"{fp.parameter.nominal:+.5f} {u}" if fp.parameter.kind in ("a", "d") else "",
+               _fmt(fp.correction, u), f"{fp.std * 1e3:.3f} m{u}", extra]
+        if truth is not None:
+            true = truth.get(fp.name)
+            entry["true"] = true
+            row += ["", ""] if true is None else [_fmt(true, u), f"{(fp.correction - true) / fp.std:+.1f}"]
+        rows.append(row)
     text = [
         f"kinematic calibration of {desc.path} from {args.data}: {result.n_samples} samples at {result.n_poses} poses",
         f"residual RMS per coordinate: {result.rms_before * 1e3:.3f} mm before, {result.rms_after * 1e3:.3f} mm after "
         f"(largest {result.max_before * 1e3:.3f} -> {result.max_after * 1e3:.3f} mm); noise estimate {result.noise_estimate * 1e3:.3f} mm; "
         f"condition {result.condition:.3g}",
         "",
-        table(rows, ["parameter", "file value", "correction", "1σ", ""]),
+        table(rows, ["parameter", "file value", "correction", "1σ", ""] + (["true", "error/σ"] if truth is not None else [])),
     ]
     if result.held:
         text += ["", "held at the file value (not identifiable):" if not args.fix else "held at the file value:"]
-        text += [f"  {n}: {why}" for n, why in result.held.items()]
+        for n, why in result.held.items():
+            true = truth.get(n) if truth is not None else None
+            text.append(f"  {n}: {why}" + ("" if true is None else f" [true error {_fmt(true, 'rad' if n.startswith('offset') else 'm')}]"))
     if result.frame is not None:
         import pinocchio as pin
 
@@ -139,6 +148,19 @@ def cmd_kinematics(args: argparse.Namespace) -> int:
     text += _save_text(saved)
     emit(args, data_out, "\n".join(text))
     return 0
+
+
+def _truth(path: Path) -> dict[str, float]:
+    """Parameter name -> true correction, from the JSON `calibrate synthesize --truth` writes."""
+    from ..calibrate.errors import CalibrationError
+
+    try:
+        raw = json.loads(path.read_text(encoding="utf-8"))
+        out = {f"offset.{j}": float(v) for j, v in raw["offsets"].items()}
+        out.update({f"{k}.{j}": float(v) for j, e in raw["lengths"].items() for k, v in e.items()})
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+        raise CalibrationError(f"{path}: not a truth file written by `calibrate synthesize --truth`: {exc}") from None
+    return out
 
 
 def cmd_synthesize(args: argparse.Namespace) -> int:
