@@ -179,6 +179,17 @@ class ControlLoop:
         sup = self.supervisor
         if sup.fault is not None:
             raise SafetyError(f"latched fault {sup.fault.code} ({sup.fault.message}): reset before moving")
+        gc_was_enabled = gc.isenabled()
+        gc.collect()  # before the first read: the collection must not age the feedback
+        try:
+            return self._checked_run(trajectory, on_tick)
+        finally:
+            if gc_was_enabled:
+                gc.enable()
+
+    def _checked_run(self, trajectory: JointTrajectory, on_tick: TickCallback | None) -> ExecutionResult:
+        sup = self.supervisor
+        gc.disable()
         state = self.backend.read()
         pre = sup.check_feedback(state)
         if pre is not None:
@@ -196,14 +207,9 @@ class ControlLoop:
         self._stop_reason = ""
 
         old_handlers = self._install_signals()
-        gc_was_enabled = gc.isenabled()
-        gc.collect()
-        gc.disable()
         try:
             return self._run(trajectory, on_tick)
         finally:
-            if gc_was_enabled:
-                gc.enable()
             self._restore_signals(old_handlers)
 
     def _run(self, traj: JointTrajectory, on_tick: TickCallback | None) -> ExecutionResult:

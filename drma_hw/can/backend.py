@@ -1,0 +1,276 @@
+"""``CanBackend``: the control loop's view of the CANopen robot.
+
+The same class runs the real robot (SocketCAN ``can0`` or any python-can interface) and
+emulated drives on python-can's in-process ``virtual`` bus; only the ``can.Bus(...)``
+arguments differ. Lifecycle (see :mod:`drma_hw.backend`):
+
+- ``connect()``: bus budget check, NMT reset, boot-up of every node, SDO configuration
+  (CSP, interpolation period, PDO mapping, heartbeats, software limits), NMT start.
+- ``enable()``: fault-free drives only; CiA 402 state machine to Operation Enabled with
+  the targets seeded from the measured positions.
+- ``write()`` + ``sync()`` each tick: RPDO1 (controlword + target) per drive, the I/O
+  node's outputs, then SYNC; the drives answer with TPDO1 (statusword + position).
+- ``read()``: the latest feedback, converted to radians, with every fault raised since:
+  EMCY, heartbeat loss, malformed PDOs, error frames / bus-off, drives that left
+  Operation Enabled. Faults latch until ``reset()``.
+- ``estop()``: quick stop to every drive at once (the drives ramp down themselves).
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import os
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+
+from ..backend import Backend, Fault, Lifecycle, RobotState
+from ..description import SIDES, RobotDescription
+from ..errors import BackendError
+from .budget import DEFAULT_MAX_LOAD, BusLoad, check_budget
+from .cia402 import Command, State, decode_statusword
+from .driver import CanopenMaster, DriverConfig, NodeInfo, suction_outputs, vacuum_inputs
+from .trace import BusTrace
+
+log = logging.getLogger(__name__)
+
+_virtual_ids = itertools.count()
+
+
+class CanBackend(Backend):
+    """CiA 402 drives and the suction I/O node over python-can buses (one per channel)."""
+
+    def __init__(self, description: RobotDescription, buses: dict[str, can.BusABC], config: DriverConfig, *,
+                 trace: str | Path | None = None, max_load: float = DEFAULT_MAX_LOAD, name: str = "can",
+                 emulator=None) -> None:
+        super().__init__(description)
+        self.name = name
+        self.config = config
+        self.max_load = max_load
+        self.buses = buses
+        self.emulator = emulator  # a DriveEmulator this backend started (vcan) and stops on close
+        self.loads: list[BusLoad] = []
+        self._trace = BusTrace(trace) if trace else None
+        self.master = CanopenMaster(description, buses, config, trace=self._trace)
+        cans = [j.can for j in description.joints]
+        self._zero = np.array([c.zero_offset for c in cans], dtype=float)
+        self._scale = np.array([c.sign * c.counts_per_rad for c in cans])  # counts per rad, signed
+        self._suction_cmd = {s: False for s in SIDES}
+        self._prev_q: np.ndarray | None = None
+        self._prev_stamps: np.ndarray | None = None
+        self._dq = np.zeros(description.n_joints)
+
+    # ------------------------------------------------------------------ lifecycle
+    def connect(self) -> None:
+        if self.lifecycle != Lifecycle.UNCONFIGURED:
+            return
+        self.loads = check_budget(self.description, self.config.period, self.config.layout, self.max_load)
+        for ld in self.loads:
+            log.info("bus budget %s", ld.describe())
+        m = self.master
+        m.start()
+        m.boot()
+        m.configure()
+        m.start_heartbeat()
+        m.operational()
+        m.refresh()
+        self.lifecycle = Lifecycle.INACTIVE
+        log.info("%s: %d nodes configured, period %.4g ms", self.name, len(m.nodes), self.config.period * 1e3)
+
+    def enable(self) -> None:
+        if self.lifecycle == Lifecycle.ACTIVE:
+            return
+        if self.lifecycle != Lifecycle.INACTIVE:
+            raise BackendError(f"cannot enable from {self.lifecycle.value}: connect first, or reset() after a fault")
+        m = self.master
+        faults = m.faults()
+        if faults:
+            raise BackendError(f"cannot enable with active faults: {'; '.join(f.message for f in faults)}; run reset")
+        states = m._read_states(list(range(self.description.n_joints)))
+        faulted = [self.description.joints[j].name for j, s in states.items() if s == State.FAULT]
+        if faulted:
+            raise BackendError(f"drives in FAULT: {', '.join(faulted)}; run reset to clear them")
+        m.refresh()
+        with m._lock:
+            m.targets[:] = m.counts  # seed: enabling never moves a joint
+        m.drive_to(State.OPERATION_ENABLED)
+        m.controlword = int(Command.ENABLE_OPERATION)
+        m.refresh()
+        with m._lock:
+            m.targets[:] = m.counts
+        not_on = [self.description.joints[j].name for j, s in m.drive_states().items() if s != State.OPERATION_ENABLED]
+        if not_on:
+            m.controlword = int(Command.SHUTDOWN)
+            raise BackendError(f"drives left Operation Enabled right after enabling: {', '.join(not_on)}")
+        self._prev_q = None
+        self.lifecycle = Lifecycle.ACTIVE
+
+    def disable(self) -> None:
+        if self.lifecycle != Lifecycle.ACTIVE:
+            return
+        m = self.master
+        m.controlword = int(Command.SHUTDOWN)
+        m.drive_to(State.SWITCH_ON_DISABLED)
+        self.lifecycle = Lifecycle.INACTIVE
+
+    def estop(self) -> None:
+        """Quick stop to every drive in one burst of RPDOs + SYNC; ERROR (latched)."""
+        m = self.master
+        m.controlword = int(Command.QUICK_STOP)
+        try:
+            m.send_rpdos()
+            for ch in m.buses:
+                m._send(ch, m._sync_msg)
+        except BackendError as exc:
+            log.error("quick stop could not be sent: %s", exc)
+        self.lifecycle = Lifecycle.ERROR
+
+    def reset(self) -> None:
+        """Fault reset of the drives and clear the latched faults; INACTIVE afterwards."""
+        m = self.master
+        m.controlword = int(Command.SHUTDOWN)
+        m.clear_faults()
+        m.drive_to(State.SWITCH_ON_DISABLED)
+        m.refresh()
+        m.check_heartbeats(time.monotonic())
+        still = m.faults()
+        if still:
+            self.lifecycle = Lifecycle.ERROR
+            raise BackendError(f"faults persist after reset: {'; '.join(f.message for f in still)}")
+        self.lifecycle = Lifecycle.INACTIVE
+
+    def _shutdown(self) -> None:
+        self.master.close()
+        if self.emulator is not None:
+            self.emulator.stop()
+
+    # ------------------------------------------------------------------ cyclic
+    def counts_to_rad(self, counts: np.ndarray) -> np.ndarray:
+        return (np.asarray(counts, dtype=float) - self._zero) / self._scale
+
+    def rad_to_counts(self, q: np.ndarray) -> np.ndarray:
+        return np.round(self._zero + self._scale * np.asarray(q, dtype=float)).astype(np.int64)
+
+    def read(self) -> RobotState:
+        m = self.master
+        now = time.monotonic()
+        if self.lifecycle != Lifecycle.UNCONFIGURED and now - m.last_sync > 3 * self.config.period:
+            m.refresh(1)  # loop idle: fresh feedback before someone acts on it
+            now = time.monotonic()
+        m.check_heartbeats(now)
+        with m._lock:
+            counts = m.counts.copy()
+            stamps = m.stamps.copy()
+            sws = m.statuswords.copy()
+            vel = m.vel_counts.copy()
+            inputs = m.inputs
+        q = self.counts_to_rad(counts)
+        if self.config.velocity_feedback:
+            dq = vel / self._scale
+        else:
+            if self._prev_q is not None:
+                dt = stamps - self._prev_stamps
+                moved = dt > 0
+                self._dq = np.where(moved, (q - self._prev_q) / np.where(moved, dt, 1.0), self._dq)
+            dq = self._dq.copy()
+            self._prev_q, self._prev_stamps = q, stamps
+        faults = list(m.faults())
+        if self.lifecycle == Lifecycle.ACTIVE:
+            for j, sw in enumerate(sws):
+                s = decode_statusword(int(sw))
+                if s != State.OPERATION_ENABLED and stamps[j] > 0:
+                    name = self.description.joints[j].name
+                    code = "drive_fault" if s in (State.FAULT, State.FAULT_REACTION_ACTIVE) else "drive_disabled"
+                    faults.append(Fault(name, code, f"{name} left Operation Enabled: now {s.name} (statusword 0x{int(sw):04X})", now))
+        return RobotState(now, q, dq, stamps, dict(self._suction_cmd), vacuum_inputs(self.description, inputs),
+                          tuple(faults), self.lifecycle, {"statuswords": sws, "sync_count": m.sync_count, "frames_sent": m.frames_sent})
+
+    def write(self, q: np.ndarray, suction: dict[str, bool] | None = None) -> None:
+        if self.lifecycle != Lifecycle.ACTIVE:
+            raise BackendError(f"{self.name}: write() while {self.lifecycle.value}; setpoints are only accepted when active")
+        m = self.master
+        m.targets[:] = self.rad_to_counts(q)
+        m.send_rpdos()
+        if suction is not None:
+            self._suction_cmd.update(suction)
+            m.outputs = suction_outputs(self.description, suction, m.outputs)
+        m.send_outputs()
+
+    def sync(self) -> None:
+        self.master.send_sync()
+
+    # ------------------------------------------------------------------ diagnostics
+    def node_info(self) -> list[NodeInfo]:
+        """Identity and state of every node (after connect)."""
+        m = self.master
+        states = m.drive_states()
+        for j, s in states.items():
+            info = m.nodes[(m.joint_channel[j], m.node_of_joint[j])]
+            info.drive_state = s.name.lower()
+            info.statusword = int(m.statuswords[j])
+        return list(m.nodes.values())
+
+
+# ---------------------------------------------------------------------- factories
+def open_bus(channel: str, interface: str | None = None, bitrate: int | None = None) -> can.BusABC:
+    """A python-can bus on ``channel``. Without ``interface``, python-can's configuration
+    (``~/.canrc``, ``CAN_INTERFACE`` …) decides and SocketCAN is the fallback."""
+    kwargs: dict = {"channel": channel}
+    if interface is None:
+        try:
+            cfg = can.util.load_config()
+        except Exception:  # a broken config file: fall back, python-can logs it
+            cfg = {}
+        interface = cfg.get("interface") or "socketcan"
+    kwargs["interface"] = interface
+    if bitrate and interface not in ("socketcan", "virtual"):  # socketcan's bitrate is set with `ip link`
+        kwargs["bitrate"] = bitrate
+    try:
+        return can.Bus(**kwargs)
+    except (can.CanError, OSError, ValueError, ImportError) as exc:
+        hint = f" (is it up? `ip -details link show {channel}`)" if interface == "socketcan" else ""
+        raise BackendError(f"cannot open CAN channel {channel!r} with interface {interface!r}: {exc}{hint}") from None
+
+
+def hardware_backend(desc: RobotDescription, channel: str, config: DriverConfig, *, interface: str | None = None,
+                     trace: str | Path | None = None, max_load: float = DEFAULT_MAX_LOAD) -> CanBackend:
+    """The real robot. ``channel``: if it is one of the description's channel names, every
+    channel of the description is opened under its own name; otherwise the description
+    must use a single channel, which is opened as ``channel``."""
+    names = sorted({j.can.channel for j in desc.joints} | {desc.suction.channel})
+    if channel in names:
+        mapping = {ch: ch for ch in names}
+    elif len(names) == 1:
+        mapping = {names[0]: channel}
+    else:
+        raise BackendError(f"the robot uses channels {', '.join(names)}; --backend must be one of them "
+                           f"(each is then opened under its own name), not {channel!r}")
+    buses: dict[str, can.BusABC] = {}
+    try:
+        for ch, os_ch in mapping.items():
+            buses[ch] = open_bus(os_ch, interface, desc.buses.get(ch))
+    except BackendError:
+        for b in buses.values():
+            b.shutdown()
+        raise
+    return CanBackend(desc, buses, config, trace=trace, max_load=max_load, name=channel)
+
+
+def virtual_backend(desc: RobotDescription, config: DriverConfig, *, plant=None, q0: np.ndarray | None = None,
+                    trace: str | Path | None = None, max_load: float = DEFAULT_MAX_LOAD) -> CanBackend:
+    """Emulated drives + I/O node on python-can ``virtual`` channels (one per channel of the
+    description, private to this backend), and the master on the same channels."""
+    from .emulator import DriveEmulator
+
+    names = sorted({j.can.channel for j in desc.joints} | {desc.suction.channel})
+    run = f"drma-vcan-{os.getpid()}-{next(_virtual_ids)}"
+    os_names = {ch: f"{run}-{ch}" for ch in names}
+    emu_buses = {ch: can.Bus(interface="virtual", channel=os_names[ch]) for ch in names}
+    emulator = DriveEmulator(emu_buses, desc, plant=plant, q0=q0, owns_buses=True).start()
+    buses = {ch: can.Bus(interface="virtual", channel=os_names[ch]) for ch in names}
+    backend = CanBackend(desc, buses, config, trace=trace, max_load=max_load, name="vcan", emulator=emulator)
+    backend.virtual_channels = os_names
+    return backend

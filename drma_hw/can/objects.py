@@ -1,0 +1,131 @@
+"""CANopen identifiers and object dictionary indices used by the driver and the emulator.
+
+Numbers from CiA 301 (communication profile), CiA 402 (drives) and CiA 401 (generic I/O).
+Written out here, once, so the master and the emulated slaves cannot disagree.
+"""
+
+from __future__ import annotations
+
+import enum
+import struct
+
+# ------------------------------------------------------------------ COB-IDs (CiA 301 predefined set)
+NMT = 0x000
+SYNC = 0x080
+EMCY_BASE = 0x080  # + node id
+TPDO_BASE = (0x180, 0x280, 0x380, 0x480)  # + node id, TPDO1..4 (slave → master)
+RPDO_BASE = (0x200, 0x300, 0x400, 0x500)  # + node id, RPDO1..4 (master → slave)
+SDO_TX = 0x580  # + node id (server → client)
+SDO_RX = 0x600  # + node id (client → server)
+HEARTBEAT = 0x700  # + node id
+
+COB_ID_INVALID = 0x8000_0000  # bit 31 of a PDO COB-ID: PDO disabled
+
+
+class NmtCommand(enum.IntEnum):
+    START = 0x01
+    STOP = 0x02
+    PRE_OPERATIONAL = 0x80
+    RESET_NODE = 0x81
+    RESET_COMMUNICATION = 0x82
+
+
+class NmtState(enum.IntEnum):
+    """Heartbeat payload values."""
+
+    BOOTUP = 0x00
+    STOPPED = 0x04
+    OPERATIONAL = 0x05
+    PRE_OPERATIONAL = 0x7F
+
+
+# ------------------------------------------------------------------ communication objects
+DEVICE_TYPE = 0x1000
+ERROR_REGISTER = 0x1001
+COMM_CYCLE_PERIOD = 0x1006  # µs
+DEVICE_NAME = 0x1008
+HW_VERSION = 0x1009
+SW_VERSION = 0x100A
+CONSUMER_HEARTBEAT = 0x1016  # sub n: (node id << 16) | time ms
+PRODUCER_HEARTBEAT = 0x1017  # ms
+IDENTITY = 0x1018  # sub 1 vendor, 2 product, 3 revision, 4 serial
+RPDO_COMM = 0x1400  # + n
+RPDO_MAP = 0x1600  # + n
+TPDO_COMM = 0x1800  # + n
+TPDO_MAP = 0x1A00  # + n
+
+# ------------------------------------------------------------------ CiA 402
+ERROR_CODE = 0x603F
+CONTROLWORD = 0x6040
+STATUSWORD = 0x6041
+QUICK_STOP_OPTION = 0x605A
+MODES_OF_OPERATION = 0x6060
+MODES_DISPLAY = 0x6061
+POSITION_ACTUAL = 0x6064
+FOLLOWING_ERROR_WINDOW = 0x6065
+VELOCITY_ACTUAL = 0x606C
+TORQUE_ACTUAL = 0x6077
+TARGET_POSITION = 0x607A
+SOFTWARE_POSITION_LIMIT = 0x607D  # sub 1 min, sub 2 max
+INTERPOLATION_PERIOD = 0x60C2  # sub 1 value, sub 2 index: period = value · 10^index s
+SUPPORTED_DRIVE_MODES = 0x6502
+
+DEVICE_TYPE_SERVO = 0x0002_0192  # CiA 402, servo drive
+MODE_CSP = 8  # cyclic synchronous position
+SUPPORTED_CSP = 1 << 7
+
+# ------------------------------------------------------------------ CiA 401
+DIGITAL_INPUTS = 0x6000  # sub 1: inputs 1..8
+DIGITAL_OUTPUTS = 0x6200  # sub 1: outputs 1..8
+DEVICE_TYPE_IO = 0x0003_0191  # CiA 401, digital inputs + outputs
+
+
+# ------------------------------------------------------------------ data types
+class DataType(enum.Enum):
+    """CANopen basic types with their little-endian struct codes."""
+
+    BOOLEAN = "?"
+    INTEGER8 = "b"
+    INTEGER16 = "h"
+    INTEGER32 = "i"
+    UNSIGNED8 = "B"
+    UNSIGNED16 = "H"
+    UNSIGNED32 = "I"
+    VISIBLE_STRING = "s"
+
+    @property
+    def size(self) -> int | None:
+        return None if self is DataType.VISIBLE_STRING else struct.calcsize("<" + self.value)
+
+    @property
+    def bits(self) -> int:
+        return 8 * (self.size or 0)
+
+    def encode(self, value: int | str | bytes) -> bytes:
+        if self is DataType.VISIBLE_STRING:
+            return value.encode("ascii") if isinstance(value, str) else bytes(value)
+        return struct.pack("<" + self.value, value)
+
+    def decode(self, data: bytes) -> int | str:
+        if self is DataType.VISIBLE_STRING:
+            return bytes(data).decode("ascii", "replace")
+        return struct.unpack("<" + self.value, bytes(data[: self.size]))[0]
+
+
+def pdo_mapping_entry(index: int, subindex: int, bits: int) -> int:
+    """The 32-bit value of one PDO mapping entry (CiA 301 §7.4.7.2)."""
+    return (index << 16) | (subindex << 8) | bits
+
+
+def parse_mapping_entry(value: int) -> tuple[int, int, int]:
+    """Inverse of :func:`pdo_mapping_entry`: (index, subindex, bits)."""
+    return (value >> 16) & 0xFFFF, (value >> 8) & 0xFF, value & 0xFF
+
+
+def interpolation_period(period: float) -> tuple[int, int]:
+    """0x60C2 (value, index) for a period in seconds: value · 10^index, value ≤ 255."""
+    for exp in (-3, -4, -5, -6):
+        value = period / 10.0**exp
+        if abs(value - round(value)) < 1e-6 and 1 <= round(value) <= 255:
+            return int(round(value)), exp
+    raise ValueError(f"interpolation period {period} s cannot be written as 1..255 × 10^-3..-6 s")
