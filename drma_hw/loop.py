@@ -28,6 +28,7 @@ import gc
 import logging
 import math
 import signal
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -207,9 +208,15 @@ class ControlLoop:
         self._stop_reason = ""
 
         old_handlers = self._install_signals()
+        old_switch = sys.getswitchinterval()
+        if self.realtime:
+            # The bus threads (Notifier, emulator) hold the GIL for up to the switch interval
+            # (5 ms by default) when the loop wakes up; a shorter slice bounds that wait.
+            sys.setswitchinterval(min(old_switch, self.period / 20))
         try:
             return self._run(trajectory, on_tick)
         finally:
+            sys.setswitchinterval(old_switch)
             self._restore_signals(old_handlers)
 
     def _run(self, traj: JointTrajectory, on_tick: TickCallback | None) -> ExecutionResult:
@@ -338,12 +345,10 @@ class ControlLoop:
         result = ExecutionResult(status, fault, stats, i, fault_tick, final, final_err,
                                  rep.clamped_ticks, tuple(rep.notes), stop_reason)
         log.info("execution %s after %d ticks: %s", status, tick, stats.summary())
-        if fault is not None:
-            log.error("execution ended by %s at tick %s: %s", fault.code, fault_tick, fault.message)
         return result
 
     def _safe_estop(self, fault: Fault) -> None:
-        log.error("e-stop: %s: %s (%s)", fault.source, fault.message, fault.code)
+        log.error("e-stop on %s from %s", fault.code, fault.source)
         try:
             self.backend.estop()
         except Exception:  # the e-stop path must not raise out of the loop

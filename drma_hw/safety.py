@@ -162,7 +162,7 @@ class SafetySupervisor:
         if self._fault is None:
             self._fault = fault
             self.report.faults.append(fault)
-            log.error("safety: %s: %s (%s)", fault.source, fault.message, fault.code)
+            log.error("fault %s from %s: %s", fault.code, fault.source, fault.message)
         return self._fault
 
     def estop(self, reason: str = "e-stop requested") -> Fault:

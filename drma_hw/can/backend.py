@@ -67,16 +67,20 @@ class CanBackend(Backend):
     def connect(self) -> None:
         if self.lifecycle != Lifecycle.UNCONFIGURED:
             return
-        self.loads = check_budget(self.description, self.config.period, self.config.layout, self.max_load)
-        for ld in self.loads:
-            log.info("bus budget %s", ld.describe())
-        m = self.master
-        m.start()
-        m.boot()
-        m.configure()
-        m.start_heartbeat()
-        m.operational()
-        m.refresh()
+        try:
+            self.loads = check_budget(self.description, self.config.period, self.config.layout, self.max_load)
+            for ld in self.loads:
+                log.info("bus budget %s", ld.describe())
+            m = self.master
+            m.start()
+            m.boot()
+            m.configure()
+            m.start_heartbeat()
+            m.operational()
+            m.refresh()
+        except BaseException:
+            self.close()  # nothing left open behind a failed connect (buses, threads, emulator)
+            raise
         self.lifecycle = Lifecycle.INACTIVE
         log.info("%s: %d nodes configured, period %.4g ms", self.name, len(m.nodes), self.config.period * 1e3)
 
@@ -203,9 +207,14 @@ class CanBackend(Backend):
         self.master.send_sync()
 
     # ------------------------------------------------------------------ diagnostics
-    def node_info(self) -> list[NodeInfo]:
-        """Identity and state of every node (after connect)."""
+    def node_info(self, wait: bool = True) -> list[NodeInfo]:
+        """Identity and state of every node (after connect). ``wait``: first let one
+        heartbeat period pass so the NMT states are the ones the nodes report now."""
         m = self.master
+        if wait:
+            deadline = m.started_at + 1.5 * self.config.heartbeat_period
+            while time.monotonic() < deadline:
+                time.sleep(0.01)
         states = m.drive_states()
         for j, s in states.items():
             info = m.nodes[(m.joint_channel[j], m.node_of_joint[j])]

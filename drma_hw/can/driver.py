@@ -154,6 +154,7 @@ class CanopenMaster:
         self._sync_msg = can.Message(arbitration_id=od.SYNC, data=b"", is_extended_id=False)
         self._bootups: set[tuple[str, int]] = set()
         self._started = False
+        self.started_at = 0.0
 
     # ------------------------------------------------------------------ start / stop
     def start(self) -> None:
@@ -204,6 +205,8 @@ class CanopenMaster:
             except Exception as exc:
                 log.debug("disconnect: %s", exc)
         self.networks = {}
+        for bus in self.buses.values():
+            bus.shutdown()  # idempotent; covers buses that never got a Network
         if self.trace is not None:
             self.trace.stop()
 
@@ -291,7 +294,7 @@ class CanopenMaster:
         with self._lock:
             if not any(f.code == fault.code and f.source == fault.source for f in self._faults):
                 self._faults.append(fault)
-                log.error("%s: %s (%s)", fault.source, fault.message, fault.code)
+                log.warning("%s (%s)", fault.message, fault.code)
 
     # ------------------------------------------------------------------ faults
     def faults(self) -> tuple[Fault, ...]:
@@ -499,7 +502,7 @@ class CanopenMaster:
 
     def operational(self) -> None:
         self.nmt(od.NmtCommand.START)
-        now = time.monotonic()
+        now = self.started_at = time.monotonic()
         for info in self.nodes.values():
             info.last_heartbeat = max(info.last_heartbeat, now)  # heartbeats start now
 

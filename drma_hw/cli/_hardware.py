@@ -1,0 +1,156 @@
+"""Backend selection shared by the commands that talk to drives (not a command module).
+
+``--backend vcan`` emulated drives on python-can's virtual bus (plant: motor model or the
+twin), ``--backend mujoco`` the twin itself, anything else a CAN channel name (SocketCAN by
+default, ``--can-interface`` for pcan, kvaser, slcan, …). Other CLI modules (``run``) reuse
+:func:`add_backend_arguments` and :func:`open_backend`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..backend import Backend
+from ..description import RobotDescription
+from ..errors import BackendError, DrmaError
+
+log = logging.getLogger("drma_hw.cli")
+
+FAULT_KINDS = ("drop", "delay", "drive-fault", "silence", "bus-off", "corrupt")
+
+
+def add_backend_arguments(p: argparse.ArgumentParser, *, mujoco: bool = True) -> None:
+    g = p.add_argument_group("backend")
+    g.add_argument("--backend", default="vcan", metavar="NAME",
+                   help="vcan (emulated drives on a virtual bus)" + (", mujoco (the twin)" if mujoco else "")
+                   + " or a CAN channel such as can0 (default: vcan)")
+    g.add_argument("--can-interface", default=None, metavar="IF",
+                   help="python-can interface for a channel backend: socketcan (default), pcan, kvaser, slcan, ...; "
+                        "python-can's config file and environment variables apply when omitted")
+    g.add_argument("--period", type=_millis, default=None, metavar="MS",
+                   help="control period in ms (default: the shortest the bus budget allows)")
+    g.add_argument("--velocity-feedback", action="store_true", help="map velocity actual 0x606C into a second TPDO")
+    g.add_argument("--max-bus-load", type=float, default=None, metavar="FRACTION", help="bus budget (default 0.75)")
+    g.add_argument("--trace", type=Path, default=None, metavar="FILE", help="record the bus to a candump .log / .asc / .blf file")
+    g.add_argument("--plant", choices=("motor", "twin"), default="motor", help="vcan: what the emulated drives move (default: motor model)")
+    g.add_argument("--scene", default="bottles-1", help="twin scene for --backend mujoco or --plant twin (default: bottles-1)")
+    g.add_argument("--seed", type=int, default=0, help="twin scene seed (default 0)")
+    g.add_argument("--emulator-offset", type=float, default=0.15, metavar="RAD",
+                   help="vcan: the emulated joints power up this far from home (default 0.15 rad)")
+    g.add_argument("--realtime-off", action="store_true", help="run the loop as fast as possible (simulated backends, tests)")
+
+
+def _millis(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"period must be a number of milliseconds, got {text!r}") from None
+    if not 0.1 <= v <= 1000:
+        raise argparse.ArgumentTypeError(f"period must be between 0.1 and 1000 ms, got {v}")
+    return v / 1e3
+
+
+def is_can(args: argparse.Namespace) -> bool:
+    return args.backend != "mujoco"
+
+
+def control_period(args: argparse.Namespace, desc: RobotDescription) -> float:
+    """--period, or the shortest round period the bus budget allows (CAN), or 4 ms (twin)."""
+    if args.period is not None:
+        return args.period
+    if not is_can(args):
+        return 0.004
+    from ..can.budget import DEFAULT_MAX_LOAD, TrafficLayout, default_period
+
+    return default_period(desc, TrafficLayout.with_velocity(args.velocity_feedback), args.max_bus_load or DEFAULT_MAX_LOAD)
+
+
+def emulator_start(desc: RobotDescription, offset: float) -> np.ndarray:
+    """Where the emulated joints power up: home shifted by ``offset`` (inside the limits)."""
+    return np.clip(desc.home + offset, desc.lower + 1e-3, desc.upper - 1e-3)
+
+
+def open_backend(args: argparse.Namespace, desc: RobotDescription, period: float, *, wait_for_feedback: bool = False) -> Backend:
+    """The backend the arguments select, not yet connected."""
+    if args.backend == "mujoco":
+        from drma_sim.backend import MujocoBackend
+
+        return MujocoBackend(desc, args.scene, seed=args.seed, period=period)
+    from ..can.backend import hardware_backend, virtual_backend
+    from ..can.budget import DEFAULT_MAX_LOAD
+    from ..can.driver import DriverConfig
+
+    cfg = DriverConfig(period=period, velocity_feedback=args.velocity_feedback,
+                       wait_for_feedback=(3 * period) if wait_for_feedback else None)
+    max_load = args.max_bus_load or DEFAULT_MAX_LOAD
+    if args.trace is not None and not args.trace.parent.exists():
+        raise BackendError(f"cannot write trace {args.trace}: directory {args.trace.parent} does not exist")
+    if args.backend == "vcan":
+        plant = None
+        if args.plant == "twin":
+            from drma_sim.plant import TwinPlant
+            from drma_sim.scenes import build_scene
+
+            plant = TwinPlant(build_scene(args.scene, desc, args.seed))
+        return virtual_backend(desc, cfg, plant=plant, q0=emulator_start(desc, args.emulator_offset),
+                               trace=args.trace, max_load=max_load)
+    return hardware_backend(desc, args.backend, cfg, interface=args.can_interface, trace=args.trace, max_load=max_load)
+
+
+def parse_injection(text: str, desc: RobotDescription) -> tuple[str, int | None, float]:
+    """``KIND[:JOINT]@SECONDS`` → (kind, node id or None, time after the motion starts)."""
+    try:
+        what, at = text.rsplit("@", 1)
+        t = float(at)
+    except ValueError:
+        raise DrmaError(f"--inject {text!r}: expected KIND[:JOINT]@SECONDS, e.g. drive-fault:left_3@0.5") from None
+    kind, _, joint = what.partition(":")
+    if kind not in FAULT_KINDS:
+        raise DrmaError(f"--inject {text!r}: unknown fault {kind!r}; one of {', '.join(FAULT_KINDS)}")
+    node = None
+    if kind != "bus-off":
+        joint = joint or desc.joint_names[3]
+        try:
+            node = desc.joint(joint).can.node_id
+        except KeyError as exc:
+            raise DrmaError(f"--inject {text!r}: {exc.args[0]}") from None
+    return kind, node, t
+
+
+def apply_injection(backend: Backend, kind: str, node: int | None) -> None:
+    """Switch a fault on in the emulator behind a vcan backend."""
+    emu = getattr(backend, "emulator", None)
+    if emu is None:
+        raise DrmaError("--inject needs --backend vcan (emulated drives)")
+    inj = emu.inject
+    if kind == "drop":
+        inj.drop(node)
+    elif kind == "delay":
+        inj.delay(node, 0.05)
+    elif kind == "drive-fault":
+        inj.drive_fault(node)
+    elif kind == "silence":
+        inj.silence(node)
+    elif kind == "corrupt":
+        inj.corrupt(node)
+    elif kind == "bus-off":
+        inj.bus_off(next(iter(emu.buses)))
+
+
+def write_run_log(path: Path | None, record: dict) -> None:
+    """Append one JSON line per command run (statistics, faults, result)."""
+    if path is None:
+        return
+    if not path.parent.exists():
+        raise OSError(f"cannot write run log {path}: directory {path.parent} does not exist")
+    from ._common import to_json
+
+    record = {"time": time.strftime("%Y-%m-%dT%H:%M:%S%z"), **record}
+    with path.open("a", encoding="utf-8") as f:
+        f.write(json.dumps(json.loads(to_json(record))) + "\n")
