@@ -25,6 +25,7 @@ import numpy as np
 
 from drma_hw.backend import Backend, Fault, Lifecycle, RobotState
 from drma_hw.description import SIDES, RobotDescription
+from drma_hw.motion import DEFAULT_PERIOD  # the control period the planner samples at
 
 from .errors import TwinError
 from .scenes import Scene, build_scene
@@ -32,7 +33,7 @@ from .twin import Twin
 
 log = logging.getLogger(__name__)
 
-DEFAULT_PERIOD = 0.004  # s; the motion planner's default control period (drma_hw.motion.DEFAULT_PERIOD)
+__all__ = ["DEFAULT_PERIOD", "MujocoBackend"]
 
 
 class MujocoBackend(Backend):

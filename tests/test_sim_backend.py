@@ -115,11 +115,20 @@ def test_injected_drive_fault_ends_the_loop_with_that_fault(desc, scene):
         assert be.lifecycle == Lifecycle.ERROR
 
 
-def test_scripted_pick_and_place_through_planner_and_loop_reaches_the_goal(scene):
-    r = run_demo(scene)
+@pytest.mark.parametrize("name, objects, whole_task", [
+    ("bottles-1", {"bottle_1", "bottle_2"}, True),
+    ("bottles-2", {"bottle_1", "bottle_2"}, True),
+    ("rope", {"rope_end_left", "rope_end_right"}, True),  # both ends carried together
+    ("blocks", {"block_1"}, False),  # the others need hand-overs: left to the agents
+])
+def test_scripted_pick_and_place_through_planner_and_loop(desc, name, objects, whole_task):
+    r = run_demo(build_scene(name, desc, 2))
     assert r.execution.status == COMPLETED
-    assert {p.object for p in r.picks} == {"bottle_1", "bottle_2"}
-    assert r.success.success, r.success.reasons()
+    assert {p.object for p in r.picks} == objects
+    placed = {p.object for p in r.success.placements if p.ok}
+    assert objects <= placed, r.success.reasons()
+    assert r.success.arms_home
+    assert r.success.success == whole_task, r.success.reasons()
 
 
 def test_twin_plant_follows_targets_and_reports_vacuum(desc, scene):
