@@ -225,6 +225,8 @@ class _Model:
         self.desc, self.params, self.sides, self.q, self.p_meas = desc, params, sides, q, p_meas
         self.frame0 = frame0
         self.n = len(params)
+        self.names = desc.joint_names
+        self.index = {name: i for i, name in enumerate(self.names)}
         self.offset_cols = [(k, desc.index(p.joint)) for k, p in enumerate(params) if p.kind == "offset"]  # type: ignore[arg-type]
         self.length_cols = [(k, p) for k, p in enumerate(params) if p.kind in ("a", "d")]
         self.frame_cols = [k for k, p in enumerate(params) if p.kind == "frame"]
@@ -265,7 +267,7 @@ class _Model:
         delta = np.zeros(self.desc.n_joints)
         for k, j in self.offset_cols:
             delta[j] = x[k]
-        jid = {name: model.getJointId(name) for name in self.desc.joint_names}
+        jid = {name: model.getJointId(name) for name in self.names}
         N = len(self.sides)
         p_model = np.empty((N, 3))
         J = np.zeros((N, 3, self.n))
@@ -275,10 +277,11 @@ class _Model:
             p_model[i] = p
             for k, j in self.offset_cols:
                 if j in self.chain[side]:
-                    M = data.oMi[jid[self.desc.joint_names[j]]]
-                    J[i, :, k] = np.cross(M.rotation[:, 2], p - M.translation)
+                    M = data.oMi[jid[self.names[j]]]
+                    z, v = M.rotation[:, 2], p - M.translation
+                    J[i, :, k] = (z[1] * v[2] - z[2] * v[1], z[2] * v[0] - z[0] * v[2], z[0] * v[1] - z[1] * v[0])  # z × v
             for k, par in self.length_cols:
-                if self.desc.index(par.joint) not in self.chain[side]:  # type: ignore[arg-type]
+                if self.index[par.joint] not in self.chain[side]:  # type: ignore[index]
                     continue
                 if par.kind == "d":
                     J[i, :, k] = data.oMi[jid[par.joint]].rotation[:, 2]  # type: ignore[index]
@@ -337,7 +340,8 @@ def identifiability(J: np.ndarray, names: tuple[str, ...], tol: float = IDENTIFI
         coef, *_ = np.linalg.lstsq(Jn, J[:, k] / norms[k], rcond=None)
         order = np.argsort(-np.abs(coef))
         confounded[names[k]] = tuple((names[kept[i]], float(coef[i])) for i in order if abs(coef[i]) > 0.05)[:4]
-    sv = np.linalg.svd(Jn, compute_uv=False) if kept else np.zeros(0)
+    # singular values from the n×n normal matrix: cheap, and precise enough for a condition number
+    sv = np.sqrt(np.maximum(np.linalg.eigvalsh(Jn.T @ Jn)[::-1], 0.0)) if kept else np.zeros(0)
     cond = float(sv[0] / sv[-1]) if len(sv) and sv[-1] > 0 else float("inf")
     return Identifiability(
         names=names,
@@ -452,14 +456,20 @@ def calibrate_kinematics(
         raise DegenerateDataError(f"{len(data)} samples give {m} equations for {len(active)} parameters; measure more poses")
 
     r0 = model.residuals(x0)
-    sol = least_squares(model.residuals, x0, jac=model.jacobian, method="trf", x_scale="jac",
-                        ftol=1e-12, xtol=1e-12, gtol=1e-12, max_nfev=100)
+    # Levenberg–Marquardt (MINPACK): small dense problem, m > n checked above. It also avoids
+    # LAPACK's SVD-with-vectors, which is very slow when BLAS threads compete for few cores.
+    sol = least_squares(model.residuals, x0, jac=model.jacobian, method="lm", x_scale="jac",
+                        ftol=1e-12, xtol=1e-12, gtol=1e-12, max_nfev=200)
     x = sol.x
     r, Jx = model.residuals(x), model.jacobian(x)
     dof = m - len(active)
     sigma2 = float(r @ r) / dof
-    U, s, Vt = np.linalg.svd(Jx, full_matrices=False)
-    cov = (Vt.T / s**2) @ Vt * sigma2
+    # cov = σ̂² (JᵀJ)⁻¹, from the eigen-decomposition of the column-scaled normal matrix (n×n,
+    # well conditioned here: every parameter left is identifiable).
+    scale = np.linalg.norm(Jx, axis=0)
+    Jn = Jx / scale
+    w, V = np.linalg.eigh(Jn.T @ Jn)
+    cov = (V / w) @ V.T / np.outer(scale, scale) * sigma2
     std = np.sqrt(np.maximum(np.diag(cov), 0.0))
     fitted = tuple(FittedParameter(p, float(v), float(e)) for p, v, e in zip(active, x, std))
     at_solution = identifiability(Jx, tuple(p.name for p in active), tol)
