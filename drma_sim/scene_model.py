@@ -138,8 +138,8 @@ def scene_root(desc: RobotDescription, name: str) -> tuple[ET.Element, ET.Elemen
 
     top = table_top(desc)
     # In front of the table, facing the robot: both arms, the table top and every area in view.
-    target = np.array([c[0] - 0.20, 0.0, top + 0.05])
-    cam = np.array([c[0] + s[0] + 0.30, 0.0, top + 0.80])
+    target = np.array([c[0] - 0.26, 0.0, top + 0.12])
+    cam = np.array([c[0] + s[0] + 0.40, 0.0, top + 0.95])
     ET.SubElement(world, "camera", name=OVERVIEW_CAMERA, pos=fmt(cam), xyaxes=_look_at(cam, target), fovy="50")
     cam_top = np.array([c[0] + 0.05, 0.0, top + 1.55])
     ET.SubElement(world, "camera", name=TOP_CAMERA, pos=fmt(cam_top), xyaxes=_look_at(cam_top, np.array([c[0], 0.0, top])), fovy="55")
