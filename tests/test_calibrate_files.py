@@ -158,3 +158,10 @@ def test_calibrate_kinematics_command_refuses_one_pose(robot, capsys):
     err = capsys.readouterr().err
     assert "all 12 samples" in err and "one pose" in err and "Traceback" not in err
     assert sorted(p.name for p in robot.parent.iterdir()) == ["one.csv", "robot.toml"]
+
+
+def test_lengths_are_written_in_fixed_point_to_a_tenth_of_a_micron(robot):
+    rendered = render_update(robot, CalibrationUpdate(dh={"left_3": {"a": 1.23456789e-5, "d": 0.28000004}}))
+    assert 'a = 0.0000123, d = 0.28,' in rendered.text
+    row = next(r for r in rendered.description.arms["left"].dh if r.joint == "left_3")
+    assert (row.a, row.d) == (0.0000123, 0.28)

@@ -112,11 +112,15 @@ class Identifiability:
     def rank(self) -> int:
         return len(self.identifiable)
 
-    def explain(self, name: str) -> str:
+    def why(self, name: str) -> str:
+        """Why ``name`` is not identifiable, in words."""
         partners = self.confounded.get(name, ())
         if not partners:
-            return f"{name}: moves no measured point"
-        return f"{name}: indistinguishable from a combination of " + ", ".join(f"{n} ({w:+.2f})" for n, w in partners)
+            return "moves no measured point"
+        return "indistinguishable from a combination of " + ", ".join(f"{n} ({w:+.2f})" for n, w in partners)
+
+    def explain(self, name: str) -> str:
+        return f"{name}: {self.why(name)}"
 
 
 @dataclass(frozen=True)
@@ -437,7 +441,7 @@ def calibrate_kinematics(
     structural = identifiability(_Model(desc, active, d_sides, d_q, p_design, frame0).jacobian(np.zeros(len(active))),
                                  tuple(p.name for p in active), tol)
     for n in structural.unidentifiable:
-        held[n] = "no position measurement identifies it with this parameter set: " + structural.explain(n).split(": ", 1)[1]
+        held[n] = "no position measurement identifies it with this parameter set: " + structural.why(n)
     active = tuple(p for p in active if p.name not in held)
 
     # Identifiability on the data itself: anything beyond the structural set is the data's fault.

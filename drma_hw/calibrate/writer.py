@@ -22,7 +22,7 @@ import logging
 import os
 import tempfile
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
@@ -106,6 +106,8 @@ def render_update(current: str | Path, update: CalibrationUpdate) -> RenderedCal
     """
     source = Path(current)
     load_description(source)  # the starting point must itself be valid
+    # Lengths are written to 0.1 µm; round once so the written and the expected values agree.
+    update = replace(update, dh={j: {k: float(_length_text(v)) for k, v in e.items()} for j, e in update.dh.items()})
     old_text = source.read_text(encoding="utf-8")
     expected = tomllib.loads(old_text)
     _apply_plain(expected, update, source)
@@ -133,12 +135,15 @@ def render_update(current: str | Path, update: CalibrationUpdate) -> RenderedCal
     return RenderedCalibration(source=source, old_text=old_text, text=text, diff=diff, description=description)
 
 
-def _length_item(value: float) -> Any:
-    """A TOML float written in fixed point to 0.1 µm (1e-5 m reads badly as ``1e-05``)."""
+def _length_text(value: float) -> str:
+    """A length in fixed point to 0.1 µm (1e-5 m reads badly as ``1e-05``)."""
     raw = f"{value:.7f}".rstrip("0")
     raw = raw + "0" if raw.endswith(".") else raw
-    if raw in ("-0.0", "-0."):
-        raw = "0.0"
+    return "0.0" if raw == "-0.0" else raw
+
+
+def _length_item(value: float) -> Any:
+    raw = _length_text(value)
     return tomlkit.items.Float(float(raw), tomlkit.items.Trivia(), raw)
 
 
