@@ -24,8 +24,8 @@ import logging
 import math
 
 import numpy as np
-from scipy.interpolate import CubicSpline
-from ruckig import InputParameter, OutputParameter, Result, Ruckig, Synchronization, Trajectory
+from scipy.interpolate import CubicSpline, PchipInterpolator
+from ruckig import InputParameter, OutputParameter, Result, Ruckig, RuckigError, Trajectory
 
 from ..description import RobotDescription
 from ..errors import PlanningError
@@ -37,7 +37,8 @@ DEFAULT_PERIOD = 0.004  # s; 250 Hz control loop
 # Fraction of each limit the time scaling aims the input at: leaves ruckig headroom to catch
 # up with the small lag it has when the input starts moving.
 SCALE_HEADROOM = 0.85
-POSITION_TOLERANCE = 1e-9  # rad; float noise allowed at a position limit
+POSITION_TOLERANCE = 1e-9  # rad; float noise at a position limit, clamped away; more is refused
+LIMIT_CLEARANCE = 1e-4  # rad; the limited reference keeps this far from the position limits
 MAX_SETTLE_TIME = 60.0  # s; bound on the stop phase after the input ends (never reached by feasible inputs)
 
 
@@ -51,11 +52,11 @@ def _check_path(desc: RobotDescription, q_path: np.ndarray, what: str) -> np.nda
     if not np.all(np.isfinite(q)):
         bad = np.argwhere(~np.isfinite(q))[0]
         raise PlanningError(f"{what} has a non-finite value at sample {bad[0]}, joint {desc.joint_names[bad[1]]}")
-    _check_positions(desc, q, what)
-    return q
+    return _check_positions(desc, q, what)
 
 
-def _check_positions(desc: RobotDescription, q: np.ndarray, what: str) -> None:
+def _check_positions(desc: RobotDescription, q: np.ndarray, what: str) -> np.ndarray:
+    """``q`` with float noise at the limits clamped away; refuses anything further out."""
     lo, hi = desc.lower - POSITION_TOLERANCE, desc.upper + POSITION_TOLERANCE
     bad = np.argwhere((q < lo) | (q > hi))
     if bad.size:
@@ -64,23 +65,56 @@ def _check_positions(desc: RobotDescription, q: np.ndarray, what: str) -> None:
             f"{what}: joint {desc.joint_names[j]} at sample {i} is {q[i, j]:.4f} rad, outside its limits "
             f"[{desc.lower[j]:.4f}, {desc.upper[j]:.4f}]"
         )
+    return np.clip(q, desc.lower, desc.upper)
 
 
-def time_scale(desc: RobotDescription, q_path: np.ndarray, dt_in: float, headroom: float = SCALE_HEADROOM) -> float:
-    """Smallest factor s ≥ 1 such that the path played at ``s·dt_in`` per sample keeps its
-    finite-difference velocity and acceleration under ``headroom`` × the limits. (Jerk is
-    left to the moving-average stage: slowing a path down for one acceleration step, as at
-    the start of an attractor motion, would slow the whole motion.)"""
-    q = np.asarray(q_path, dtype=float)
-    s = 1.0
-    if len(q) < 2:
-        return s
-    v = np.diff(q, axis=0) / dt_in
-    s = max(s, float(np.max(np.abs(v) / (headroom * desc.velocity_limit))))
-    if len(q) >= 3:
-        a = np.diff(v, axis=0) / dt_in
-        s = max(s, math.sqrt(float(np.max(np.abs(a) / (headroom * desc.acceleration_limit)))))
-    return s
+def _reference(desc: RobotDescription, q: np.ndarray, dt_in: float) -> tuple[CubicSpline | PchipInterpolator, float]:
+    """A smooth curve through the samples and the time stretch s ≥ 1 that keeps its velocity
+    and acceleration under SCALE_HEADROOM × the limits.
+
+    Why two kinds of curve: a C² cubic spline at rest at both ends adds no jerk of its own
+    (linear or Hermite pieces would, at every knot), but it can bulge past a position limit
+    that samples touch; PCHIP never leaves the range of neighbouring samples, so it is used
+    whenever the spline would leave the limits."""
+    t = np.arange(len(q)) * dt_in
+    dense = np.linspace(0.0, t[-1], 8 * (len(q) - 1) + 1)
+    curve: CubicSpline | PchipInterpolator = CubicSpline(t, q, axis=0, bc_type="clamped")
+    xs = curve(dense)
+    if np.any(xs < desc.lower) or np.any(xs > desc.upper):
+        curve = PchipInterpolator(t, q, axis=0)
+    v, a = np.abs(curve(dense, 1)), np.abs(curve(dense, 2))
+    s = max(1.0, float(np.max(v / (SCALE_HEADROOM * desc.velocity_limit))),
+            math.sqrt(float(np.max(a / (SCALE_HEADROOM * desc.acceleration_limit)))))
+    return curve, s
+
+
+def _smoothing_length(x: np.ndarray, period: float, limit: np.ndarray, order: int) -> int:
+    """Moving-average length (samples) that brings the ``order``-th finite derivative of ``x``,
+    held at rest before and after, under SCALE_HEADROOM × ``limit`` (1: already there)."""
+    padded = np.concatenate([x[:1], x[:1], x[:1], x, x[-1:], x[-1:], x[-1:]])
+    d = np.abs(np.diff(padded, n=order, axis=0)) / period**order
+    if not np.any(d > SCALE_HEADROOM * limit):
+        return 1
+    lower = np.abs(np.diff(padded, n=order - 1, axis=0)).max(axis=0) / period ** (order - 1)
+    # After a moving average over L samples, |Δᵏy| ≤ 2·max|Δᵏ⁻¹x| / L.
+    return max(1, int(math.ceil(float(np.max(2.0 * lower / (SCALE_HEADROOM * limit * period))))))
+
+
+def _keep_off_limits(desc: RobotDescription, x: np.ndarray) -> np.ndarray:
+    """Shrink, towards the middle of its range, each joint's reference that comes closer than
+    LIMIT_CLEARANCE to a position limit, so it keeps that clearance. Why: ruckig follows the
+    finite-difference targets to within ~1e-5 rad, and it does not know position limits;
+    the clearance keeps that residue inside them. The shrink is smooth (no kink to chase)
+    and moves the reference by at most LIMIT_CLEARANCE."""
+    lo, hi = desc.lower + LIMIT_CLEARANCE, desc.upper - LIMIT_CLEARANCE
+    xmin, xmax = x.min(axis=0), x.max(axis=0)
+    close = (xmin < lo) | (xmax > hi)
+    if not close.any():
+        return x
+    mid = 0.5 * (desc.lower + desc.upper)
+    half = 0.5 * (desc.upper - desc.lower)
+    factor = np.where(close, (half - LIMIT_CLEARANCE) / half, 1.0)
+    return mid + (x - mid) * factor
 
 
 def moving_average(x: np.ndarray, length: int) -> np.ndarray:
@@ -96,6 +130,17 @@ def moving_average(x: np.ndarray, length: int) -> np.ndarray:
     padded = np.concatenate([np.repeat(x[:1], length - 1, axis=0), x, np.repeat(x[-1:], length - 1, axis=0)])
     c = np.concatenate([np.zeros((1, x.shape[1])), np.cumsum(padded, axis=0)])
     return (c[length:] - c[:-length])[: len(x) + length - 1] / length
+
+
+def _reachable_targets(desc: RobotDescription, v: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Clip target velocities and accelerations to states ruckig can pass through inside the
+    limits: |a| under the acceleration limit and |v| + a²/2j under the velocity limit (the
+    velocity that ramping the acceleration from or to zero at the jerk limit adds, before or
+    after the target). Ruckig refuses a target past that point, or follows it over the limit."""
+    vmax = 0.999 * desc.velocity_limit
+    a = np.clip(a, -0.999 * desc.acceleration_limit, 0.999 * desc.acceleration_limit)
+    room = vmax - a**2 / (2.0 * desc.jerk_limit)
+    return np.clip(v, -room, room), a
 
 
 def _limits(desc: RobotDescription, inp: InputParameter) -> None:
@@ -131,27 +176,23 @@ def limit_trajectory(
         raise PlanningError(f"control period must be a positive number of seconds, got {period}")
     q = _check_path(desc, q_path, "joint path")
     n_in, n = q.shape
-    s = time_scale(desc, q, dt_in)
-    # The stretched path at the output ticks 0..M (cubic Hermite between the input samples).
-    t_end = (n_in - 1) * dt_in * s
-    m = int(math.ceil(t_end / period - 1e-9))
-    tau = np.minimum(np.arange(m + 1) * period / s, (n_in - 1) * dt_in)  # input time of each tick
     if n_in > 1:
-        # C² cubic spline through the samples, at rest at both ends: continuous acceleration,
-        # so resampling adds no jerk of its own (linear or Hermite pieces would, at every knot).
-        spline = CubicSpline(np.arange(n_in) * dt_in, q, axis=0, bc_type="clamped")
-        x = np.clip(spline(tau), desc.lower, desc.upper)  # a piece can bulge past a limit its samples touch
+        spline, s = _reference(desc, q, dt_in)
+        # The stretched path at the output ticks 0..M.
+        t_in = (n_in - 1) * dt_in
+        m = int(math.ceil(t_in * s / period - 1e-9))
+        tau = np.minimum(np.arange(m + 1) * period / s, t_in)
+        x = np.clip(spline(tau), desc.lower, desc.upper)  # float noise only: the reference stays inside
     else:
-        x = q[:1].copy()
-    # Jerk: a moving average just long enough to bound it (see moving_average).
-    jmax = desc.jerk_limit
-    length = 1
-    if len(x) >= 4:
-        acc = np.abs(np.diff(x, n=2, axis=0)) / period**2
-        jerk = np.abs(np.diff(x, n=3, axis=0)) / period**3
-        if np.any(jerk > SCALE_HEADROOM * jmax):
-            length = int(math.ceil(float(np.max(2.0 * acc.max(axis=0) / (SCALE_HEADROOM * jmax * period)))))
-    x = moving_average(x, length)
+        s, x = 1.0, q[:1].copy()
+    # Moving averages just long enough to bound the acceleration (a PCHIP reference ends
+    # moving), then the jerk (an attractor starts with a step in acceleration).
+    lengths = []
+    for limit, order in ((desc.acceleration_limit, 2), (desc.jerk_limit, 3)):
+        length = _smoothing_length(x, period, limit, order)
+        x = moving_average(x, length)
+        lengths.append(length)
+    x = _keep_off_limits(desc, x)
     # Targets for ruckig: the smoothed path and its finite-difference velocity and acceleration.
     if len(x) >= 2:
         xv = np.gradient(x, period, axis=0)
@@ -160,10 +201,7 @@ def limit_trajectory(
         xv = xa = np.zeros_like(x)
     target_q, target_v, target_a = x[1:], xv[1:], xa[1:]
     m = len(target_q)
-    vmax, amax = desc.velocity_limit, desc.acceleration_limit
-    # Ruckig rejects targets above the limits.
-    target_v = np.clip(target_v, -0.999 * vmax, 0.999 * vmax)
-    target_a = np.clip(target_a, -0.999 * amax, 0.999 * amax)
+    target_v, target_a = _reachable_targets(desc, target_v, target_a)
 
     otg = Ruckig(n, period)
     inp, out = InputParameter(n), OutputParameter(n)
@@ -182,13 +220,15 @@ def limit_trajectory(
         inp.target_acceleration = target_a[i].tolist()
         try:
             result = otg.update(inp, out)
-        except RuntimeError:
-            result = Result.ErrorInvalidInput
-        if result not in (Result.Working, Result.Finished):
-            # A target state ruckig cannot accept (acceleration too close to a velocity limit):
-            # aim at it with zero acceleration instead.
+        except RuckigError:
+            # A target state ruckig refuses (its acceleration would carry it past a velocity
+            # limit): aim at the same position and velocity without acceleration, else at rest.
             inp.target_acceleration = [0.0] * n
-            result = otg.update(inp, out)
+            try:
+                result = otg.update(inp, out)
+            except RuckigError:
+                inp.target_velocity = [0.0] * n
+                result = otg.update(inp, out)
         if result not in (Result.Working, Result.Finished):
             raise PlanningError(f"ruckig could not follow the path at tick {i + 1}: {result}")
         pos.append(np.array(out.new_position))
@@ -212,8 +252,8 @@ def limit_trajectory(
         raise PlanningError(f"the limited trajectory did not come to rest within {MAX_SETTLE_TIME} s")
     qs, dqs = np.array(pos), np.array(vel)
     qs[-1], dqs[-1] = q[-1], 0.0  # remove float noise from the final state
-    _check_positions(desc, qs, "limited trajectory")
-    return JointTrajectory(period, qs, dqs, label=label, meta={"time_scale": s, "source_dt": dt_in, "smoothing_samples": length})
+    qs = _check_positions(desc, qs, "limited trajectory")
+    return JointTrajectory(period, qs, dqs, label=label, meta={"time_scale": s, "source_dt": dt_in, "smoothing_samples": tuple(lengths)})
 
 
 def plan_joint_move(
@@ -224,8 +264,8 @@ def plan_joint_move(
     *,
     label: str = "move",
 ) -> JointTrajectory:
-    """Time-optimal jerk-limited move from rest at ``q_start`` to rest at ``q_goal``, all
-    joints phase-synchronised (a straight line in joint space), sampled every ``period`` s.
+    """Time-optimal jerk-limited move from rest at ``q_start`` to rest at ``q_goal`` along the
+    straight line in joint space (all joints start and stop together), sampled every ``period`` s.
 
     Both configurations must be inside the position limits (:class:`PlanningError` names the
     joint otherwise). The first sample is ``q_start``, the last exactly ``q_goal``.
@@ -235,22 +275,31 @@ def plan_joint_move(
     qa = _check_path(desc, q_start, "start configuration")[0]
     qb = _check_path(desc, q_goal, "goal configuration")[0]
     n = desc.n_joints
-    inp = InputParameter(n)
-    _limits(desc, inp)
-    inp.current_position, inp.target_position = qa.tolist(), qb.tolist()
-    inp.current_velocity = inp.current_acceleration = inp.target_velocity = inp.target_acceleration = [0.0] * n
-    inp.synchronization = Synchronization.Phase
-    traj = Trajectory(n)
-    result = Ruckig(n).calculate(inp, traj)
+    d = qb - qa
+    moving = np.abs(d) > 1e-12
+    if not moving.any():
+        return JointTrajectory(period, qa[None, :], np.zeros((1, n)), label=label, meta={"duration": 0.0})
+    # One ruckig problem on the path parameter s ∈ [0, 1] of q = qa + s·d, with each limit
+    # divided by the joint's share of the move: exactly straight, every joint inside its
+    # limits (ruckig's own phase synchronisation falls back to a curved time-synchronised
+    # move when the scaled limits of the other joints do not fit).
+    inp = InputParameter(1)
+    inp.current_position, inp.target_position = [0.0], [1.0]
+    inp.current_velocity = inp.current_acceleration = inp.target_velocity = inp.target_acceleration = [0.0]
+    inp.max_velocity = [float(np.min(desc.velocity_limit[moving] / np.abs(d[moving])))]
+    inp.max_acceleration = [float(np.min(desc.acceleration_limit[moving] / np.abs(d[moving])))]
+    inp.max_jerk = [float(np.min(desc.jerk_limit[moving] / np.abs(d[moving])))]
+    traj = Trajectory(1)
+    result = Ruckig(1).calculate(inp, traj)
     if result not in (Result.Working, Result.Finished):
         raise PlanningError(f"ruckig could not plan the joint move: {result}")
     m = int(math.ceil(traj.duration / period - 1e-9))
     pos, vel = [qa.copy()], [np.zeros(n)]
     for i in range(1, m + 1):
         p, v, _a = traj.at_time(min(i * period, traj.duration))
-        pos.append(np.array(p))
-        vel.append(np.array(v))
+        pos.append(qa + min(max(p[0], 0.0), 1.0) * d)
+        vel.append(v[0] * d)
     qs, dqs = np.array(pos), np.array(vel)
     qs[-1], dqs[-1] = qb, 0.0
-    _check_positions(desc, qs, "joint move")
+    qs = _check_positions(desc, qs, "joint move")
     return JointTrajectory(period, qs, dqs, label=label, meta={"duration": traj.duration})
