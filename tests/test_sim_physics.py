@@ -178,3 +178,22 @@ def test_releasing_early_leaves_the_bottle_outside_its_tray(desc, robot):
     verdict = placement(tw, "bottle_1", "left_tray")
     assert verdict.released and not verdict.ok
     assert "not inside left_tray" in verdict.reason()
+
+
+@pytest.mark.parametrize("name, obj", [("bottles-1", "bottle_1"), ("blocks", "block_1"), ("rope", "rope_end_left")])
+def test_sealing_keeps_the_part_where_it_is(desc, robot, name, obj):
+    """The weld takes the relative pose of the moment of sealing: the part does not jump."""
+    scene = build_scene(name, desc, 0)
+    tw = Twin(scene)
+    sc = Script(robot, tw, "left")
+    o = scene.layout.object(obj)
+    top = np.array(o.position) + [0, 0, o.height / 2]
+    sc.to(top + [0, 0, 0.1], 1.5)
+    sc.to(top - [0, 0, 0.001])
+    tw.advance(sc.q, 0.2)
+    p0, q0 = tw.body_position(obj), tw.data.body(obj).xquat.copy()
+    tw.set_suction({"left": True})
+    tw.advance(sc.q, 0.2)
+    assert tw.suction.held()["left"] == obj
+    assert np.linalg.norm(tw.body_position(obj) - p0) < 2e-4
+    assert abs(np.dot(q0, tw.data.body(obj).xquat)) > 1 - 1e-5
