@@ -165,3 +165,16 @@ def test_lengths_are_written_in_fixed_point_to_a_tenth_of_a_micron(robot):
     assert 'a = 0.0000123, d = 0.28,' in rendered.text
     row = next(r for r in rendered.description.arms["left"].dh if r.joint == "left_3")
     assert (row.a, row.d) == (0.0000123, 0.28)
+
+
+def test_an_outlier_is_named_by_its_csv_line(tmp_path):
+    desc = load_description()
+    data = synthesize(desc, KinematicErrors(), np.random.default_rng(5), n_per_side=30)
+    p = data.p.copy()
+    p[17] += (0.02, 0.0, 0.0)  # one bumped measurement
+    write_csv(tmp_path / "m.csv", desc, type(data)(data.sides, data.q, p), comment="one comment line")
+    from drma_hw.calibrate.kinematic import calibrate_kinematics
+
+    result = calibrate_kinematics(desc, read_csv(tmp_path / "m.csv", desc))
+    outliers = [w for w in result.warnings if "check that measurement" in w]
+    assert len(outliers) == 1 and outliers[0].startswith(f"{tmp_path / 'm.csv'}:20 ")  # comment, header, then rows

@@ -14,6 +14,8 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
 
 from drma_hw.calibrate.errors import CalibrationError, UnsafeCalibrationError
 from drma_hw.calibrate.joints import Target, calibrate_joints, load_references
@@ -149,3 +151,18 @@ def test_reference_file_errors_name_the_key(desc, tmp_path, edit, match):
     path.write_text(edit(path.read_text()))
     with pytest.raises(CalibrationError, match=match):
         load_references(desc, path)
+
+
+@settings(max_examples=40, deadline=None)
+@given(joint=st.sampled_from([j.name for j in load_description().joints]), sign=st.sampled_from([1, -1]),
+       zero=st.integers(-(2**30), 2**30), marks=st.lists(st.floats(0.0, 1.0), min_size=2, max_size=5))
+def test_noise_free_marks_give_the_exact_mapping(desc, joint, sign, zero, marks):
+    """Whatever the true sign and offset, readings at the marks give them back to the count."""
+    spec = desc.joint(joint)
+    qs = [spec.lower + m * (spec.upper - spec.lower) for m in marks]
+    assume(max(qs) - min(qs) >= 0.2)
+    refs = replace(load_references(desc), marks={**load_references(desc).marks, joint: tuple(qs)}, record_stops=False, reads=1)
+    joints = HeldJoints(desc, {joint: zero}, {joint: sign}, np.random.default_rng(0), noise_counts=0)
+    hands = Hands(joints, {joint: (spec.lower, spec.upper)}, np.random.default_rng(0), placement=0.0)
+    fit = calibrate_joints(desc, refs, joints, hands, joints=(joint,)).fits[joint]
+    assert (fit.sign, fit.zero_offset) == (sign, zero)

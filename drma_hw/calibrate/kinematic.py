@@ -63,6 +63,7 @@ SUSPICIOUS_OFFSET = 0.1  # rad (5.7°): more than a mis-mounted encoder usually 
 SUSPICIOUS_LENGTH = 0.01  # m: more than machining/assembly tolerance
 POORLY_DETERMINED = {"rad": 2e-3, "m": 2e-3}  # 1-σ above this: add poses that move the joint
 LARGE_NOISE = 3e-3  # m per coordinate: the model does not explain the data
+OUTLIER_SIGMAS = 5.0  # a sample whose residual distance exceeds this × σ̂·√3 is named in a warning
 # Two readings closer than this (rad, every joint) are the same pose.
 SAME_POSE = 1e-6
 
@@ -494,6 +495,12 @@ def calibrate_kinematics(
         warnings.append(f"least squares stopped early: {sol.message}")
     dist0 = np.linalg.norm(r0.reshape(-1, 3), axis=1)
     dist = np.linalg.norm(r.reshape(-1, 3), axis=1)
+    # A sample far outside the rest (wrong side label, a bumped target) is named, not dropped.
+    limit = OUTLIER_SIGMAS * math.sqrt(3.0 * sigma2)
+    for i in np.argsort(-dist)[:5]:
+        if dist[i] > limit:
+            warnings.append(f"{data.where(int(i))} ({data.sides[i]}): residual {dist[i] * 1e3:.2f} mm is more than "
+                            f"{OUTLIER_SIGMAS:g}× the typical {math.sqrt(3.0 * sigma2) * 1e3:.2f} mm: check that measurement")
     frame = None
     if frame0 is not None:
         R, t = model.frame(x)

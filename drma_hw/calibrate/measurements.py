@@ -36,11 +36,18 @@ class MeasurementSet:
     q: np.ndarray
     p: np.ndarray
     source: str = "<memory>"
+    lines: tuple[int, ...] = ()  # line number of each sample in the source file (empty: none)
 
     def __post_init__(self) -> None:
         n = len(self.sides)
         if self.q.ndim != 2 or self.q.shape[0] != n or self.p.shape != (n, 3):
             raise ValueError(f"inconsistent shapes: {n} sides, q {self.q.shape}, p {self.p.shape}")
+        if self.lines and len(self.lines) != n:
+            raise ValueError(f"{len(self.lines)} line numbers for {n} samples")
+
+    def where(self, i: int) -> str:
+        """Where sample ``i`` came from, for messages: ``file.csv:12`` or ``sample 12``."""
+        return f"{self.source}:{self.lines[i]}" if self.lines else f"sample {i}"
 
     def __len__(self) -> int:
         return len(self.sides)
@@ -107,6 +114,7 @@ def read_csv(path: str | Path, desc: RobotDescription) -> MeasurementSet:
     sides: list[str] = []
     qs: list[list[float]] = []
     ps: list[list[float]] = []
+    linenos: list[int] = []
     for lineno, row_text in lines[1:]:
         row = [c.strip() for c in next(csv.reader([row_text]))]
         if len(row) != len(header):
@@ -126,8 +134,9 @@ def read_csv(path: str | Path, desc: RobotDescription) -> MeasurementSet:
             return value
 
         sides.append(side)
+        linenos.append(lineno)
         qs.append([number(j) for j in desc.joint_names])
         ps.append([number(c) for c in POSITION_COLUMNS])
     if not sides:
         raise MeasurementFileError(f"{path}: header but no measurements")
-    return MeasurementSet(tuple(sides), np.array(qs), np.array(ps), source=str(path))
+    return MeasurementSet(tuple(sides), np.array(qs), np.array(ps), source=str(path), lines=tuple(linenos))
