@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -56,7 +58,7 @@ class MujocoBackend(Backend):
         self._hold: np.ndarray | None = None  # brake position while not ACTIVE
         self._setpoint: np.ndarray | None = None
         self._faults: list[Fault] = []
-        self._observers: list = []
+        self._observers: list[Callable[[Any], None]] = []
 
     # -- lifecycle ------------------------------------------------------------------
     def connect(self) -> None:
@@ -136,7 +138,7 @@ class MujocoBackend(Backend):
         tw.advance(target, self.period, on_step)
 
     # -- twin extras ----------------------------------------------------------------
-    def add_observer(self, callback) -> None:
+    def add_observer(self, callback: Callable[[Any], None]) -> None:
         """``callback(data)`` after every physics step (e.g. ``VideoRecorder.maybe_capture``)."""
         self._observers.append(callback)
 
@@ -145,7 +147,7 @@ class MujocoBackend(Backend):
         self._faults.append(Fault(source, code, message, time.monotonic()))
         self.estop()
 
-    def _on_step(self, data) -> None:
+    def _on_step(self, data: Any) -> None:
         for cb in self._observers:
             cb(data)
 

@@ -8,6 +8,9 @@ The physics stays reachable (``.twin``) for success checks and rendering.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import Any
+
 import numpy as np
 
 from drma_hw.description import SIDES
@@ -21,7 +24,7 @@ class TwinPlant:
 
     def __init__(self, scene: Scene) -> None:
         self.twin = Twin(scene)
-        self._observers: list = []
+        self._observers: list[Callable[[Any], None]] = []
 
     def reset(self, q: np.ndarray) -> None:
         """Objects back at their seeded placement, joints at ``q`` at rest, vacuum off."""
@@ -34,11 +37,11 @@ class TwinPlant:
         tw.advance(q_target, dt, self._on_step if self._observers else None)
         return tw.q, tw.dq, tw.suction.vacuum_ok()
 
-    def add_observer(self, callback) -> None:
+    def add_observer(self, callback: Callable[[Any], None]) -> None:
         """``callback(data)`` after every physics step (video capture)."""
         self._observers.append(callback)
 
-    def _on_step(self, data) -> None:
+    def _on_step(self, data: Any) -> None:
         for cb in self._observers:
             cb(data)
 

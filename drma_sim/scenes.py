@@ -18,6 +18,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -27,6 +28,9 @@ from drma_hw.scene import Location, SceneLayout, SceneObject
 
 from . import scene_model as sm
 from .errors import SceneError
+
+if TYPE_CHECKING:
+    import mujoco
 
 log = logging.getLogger(__name__)
 
@@ -61,8 +65,8 @@ class Scene:
     graspable: tuple[str, ...]  # MuJoCo body names the suction cups can hold (= layout object names)
     rope_bodies: tuple[str, ...] = ()  # rope bodies end to end (empty if the scene has no rope)
 
-    def compile(self):  # -> mujoco.MjModel (imported lazily: building layouts needs no MuJoCo)
-        """Compile the MJCF into a MuJoCo model."""
+    def compile(self) -> "mujoco.MjModel":
+        """Compile the MJCF into a MuJoCo model (imported here: building layouts needs no MuJoCo)."""
         import mujoco
 
         try:

@@ -14,6 +14,8 @@ class, so there is one servo model:
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -119,7 +121,7 @@ class Twin:
                 raise TwinError(f"unknown suction cup {side!r}; cups are {', '.join(SIDES)}")
             self.suction.command(self.data, side, on)
 
-    def advance(self, q_target: np.ndarray, duration: float, on_step=None) -> None:
+    def advance(self, q_target: np.ndarray, duration: float, on_step: Callable[[Any], None] | None = None) -> None:
         """Move the servo setpoint to ``q_target`` over ``duration`` seconds of physics.
 
         The setpoint ramps linearly from the previous one (CSP interpolation) and its

@@ -135,7 +135,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
             "execution": ex.summary(), "success": r.success.success, "reasons": list(r.success.reasons()),
             "sim_time_s": r.sim_time, "video": None if video is None else str(video)}
     lines = [f"demo {scene.name} (seed {scene.seed}): " + "; ".join(f"{p.side} arm {p.object} → {p.location}" for p in r.picks),
-             f"execution {ex.status} in {r.sim_time:.2f} s simulated ({ex.stats.wall_time:.2f} s wall, {ex.stats.ticks} ticks)",
+             f"execution {ex.status}: {ex.stats.ticks} ticks in {ex.stats.wall_time:.2f} s wall; "
+             f"{r.sim_time:.2f} s simulated including the settle at home",
              f"goal reached: {'yes' if r.success.success else 'no'}" + ("" if r.success.success else " — " + "; ".join(r.success.reasons()))]
     if video is not None:
         lines.append(f"video: {video}")
