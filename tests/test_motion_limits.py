@@ -43,7 +43,7 @@ def joint_paths(draw, desc):  # noqa: ANN001, ANN201
     return q, dt_in
 
 
-@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 @given(data=st.data())
 def test_limit_stage_never_exceeds_a_limit(desc, data) -> None:  # noqa: ANN001
     q, dt_in = data.draw(joint_paths(desc))

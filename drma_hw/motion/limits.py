@@ -234,22 +234,24 @@ def limit_trajectory(
         pos.append(np.array(out.new_position))
         vel.append(np.array(out.new_velocity))
         out.pass_to_input(inp)
-    # Come to rest exactly on the last planned sample.
+    # Come to rest on the end of the reference, then (rest to rest, so without overshoot)
+    # exactly on the last planned sample, which may sit on a limit the reference keeps off.
     inp.minimum_duration = None
-    inp.target_position = q[-1].tolist()
     inp.target_velocity = [0.0] * n
     inp.target_acceleration = [0.0] * n
-    for _ in range(int(MAX_SETTLE_TIME / period)):
-        result = otg.update(inp, out)
-        if result not in (Result.Working, Result.Finished):
-            raise PlanningError(f"ruckig could not stop at the end of the path: {result}")
-        pos.append(np.array(out.new_position))
-        vel.append(np.array(out.new_velocity))
-        out.pass_to_input(inp)
-        if result == Result.Finished:
-            break
-    else:
-        raise PlanningError(f"the limited trajectory did not come to rest within {MAX_SETTLE_TIME} s")
+    for target in (x[-1], q[-1]) if np.any(x[-1] != q[-1]) else (q[-1],):
+        inp.target_position = target.tolist()
+        for _ in range(int(MAX_SETTLE_TIME / period)):
+            result = otg.update(inp, out)
+            if result not in (Result.Working, Result.Finished):
+                raise PlanningError(f"ruckig could not stop at the end of the path: {result}")
+            pos.append(np.array(out.new_position))
+            vel.append(np.array(out.new_velocity))
+            out.pass_to_input(inp)
+            if result == Result.Finished:
+                break
+        else:
+            raise PlanningError(f"the limited trajectory did not come to rest within {MAX_SETTLE_TIME} s")
     qs, dqs = np.array(pos), np.array(vel)
     qs[-1], dqs[-1] = q[-1], 0.0  # remove float noise from the final state
     qs = _check_positions(desc, qs, "limited trajectory")
