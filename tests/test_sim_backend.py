@@ -145,3 +145,30 @@ def test_twin_plant_follows_targets_and_reports_vacuum(desc, scene):
         qm, dq, vac = plant.step(q, {"left": True}, 0.004)
     assert abs(qm[desc.index("left_7")] - q[desc.index("left_7")]) < 5e-3
     assert vac == {"left": False, "right": False}  # sucking air: no part, no vacuum
+
+
+def test_observation_follows_the_physics(desc):
+    from drma_sim.observe import observe, observed_layout
+
+    scene = build_scene("bottles-2", desc, 1)
+    with MujocoBackend(desc, scene, period=PERIOD) as be:
+        before = observe(be.twin)
+        assert before.locations == {"bottle_1": "left_area", "bottle_2": "right_area"}
+        assert before.held == {"left": None, "right": None}
+    # the demo's trajectory played straight into a twin, observed on the way
+    from drma_sim.demo import choose_picks, plan_demo
+    from drma_sim.twin import Twin
+
+    tw = Twin(scene)
+    traj = plan_demo(scene, choose_picks(scene), PERIOD)
+    held_midway = None
+    for i in range(len(traj)):
+        tw.set_suction(traj.suction_at(i))
+        tw.advance(traj.q[i], PERIOD)
+        if i == len(traj) // 2:
+            held_midway = observe(tw)
+    assert held_midway.locations == {"bottle_1": "held:left", "bottle_2": "held:right"}
+    tw.advance(desc.home, 0.5)
+    after = observed_layout(tw)
+    assert {o.name: o.location for o in after.objects} == {"bottle_1": "central_slot_left", "bottle_2": "central_slot_right"}
+    assert after.object("bottle_1").position != scene.layout.object("bottle_1").position
