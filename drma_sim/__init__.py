@@ -3,7 +3,8 @@
 Modules: ``scenes`` (the four task scenes and their layouts), ``scene_model`` (MJCF
 building blocks), ``twin`` (physics with the servo model), ``suction``, ``success``
 (predicates read from physics), ``backend`` (the ``mujoco`` backend), ``plant`` (the twin as
-the drive emulator's plant), ``render`` (PNG/MP4), ``demo`` (scripted pick-and-place).
+the drive emulator's plant), ``observe`` (where things are, from physics), ``render`` (PNG/MP4), ``demo`` (scripted
+pick-and-place).
 
 MuJoCo picks its OpenGL platform when it is first imported; the twin renders offscreen, so
 EGL is chosen here unless the user has set ``MUJOCO_GL`` (e.g. ``osmesa``).
