@@ -157,3 +157,9 @@ def test_offsets_become_zero_offset_counts(desc):
     # true angle = reading + 0.01 rad ⇒ the count at q = 0 moves by −sign·0.01·counts/rad
     assert update.zero_offsets["left_2"] == pytest.approx(can.zero_offset - can.sign * 0.01 * can.counts_per_rad, abs=2)
     assert all(abs(z - desc.joint(j).can.zero_offset) < 50 for j, z in update.zero_offsets.items() if j != "left_2")
+
+
+def test_holding_everything_identifiable_leaves_nothing_to_fit(desc):
+    data = synthesize(desc, _truth(desc, 8), np.random.default_rng(9), n_per_side=10, sides=("left",))
+    with pytest.raises(CalibrationError, match="nothing left to fit"):
+        calibrate_kinematics(desc, data, fix=("offset.left_[1-6]", "offset.torso"))  # offset.left_7 moves no point

@@ -319,12 +319,14 @@ def identifiability(J: np.ndarray, names: tuple[str, ...], tol: float = IDENTIFI
     The order matters only inside a confounded group (which member is held); the count does not.
     """
     norms = np.linalg.norm(J, axis=0)
-    scale = max(float(norms.max(initial=0.0)), 1e-300)
+    # A column is zero if it is tiny next to the others or in absolute terms (its entries are
+    # metres per radian or per metre, so 1e-9 RMS is far below anything measurable).
+    zero = max(1e-12 * float(norms.max(initial=0.0)), 1e-9 * math.sqrt(J.shape[0]), 1e-300)
     basis: list[np.ndarray] = []
     kept: list[int] = []
     dropped: list[int] = []
     for k in range(J.shape[1]):
-        if norms[k] <= 1e-12 * scale:
+        if norms[k] <= zero:
             dropped.append(k)
             continue
         v = J[:, k] / norms[k]
@@ -339,7 +341,7 @@ def identifiability(J: np.ndarray, names: tuple[str, ...], tol: float = IDENTIFI
     confounded: dict[str, tuple[tuple[str, float], ...]] = {}
     Jn = J[:, kept] / norms[kept] if kept else np.zeros((J.shape[0], 0))
     for k in dropped:
-        if norms[k] <= 1e-12 * scale or not kept:
+        if norms[k] <= zero or not kept:
             confounded[names[k]] = ()
             continue
         coef, *_ = np.linalg.lstsq(Jn, J[:, k] / norms[k], rcond=None)
@@ -434,6 +436,8 @@ def calibrate_kinematics(
 
     # Structural identifiability: what a rich design cannot identify either is held, and said.
     active = tuple(p for p in params if p.name not in held)
+    if not active:
+        raise CalibrationError(f"nothing left to fit: --fix holds every parameter ({', '.join(held)})")
     d_sides, d_q = _design(desc, sides, max(40, 2 * len(active)))
     p_design = tool_positions(desc, d_sides, d_q)
     if frame0 is not None:
@@ -445,12 +449,17 @@ def calibrate_kinematics(
         held[n] = "no position measurement identifies it with this parameter set: " + structural.why(n)
     active = tuple(p for p in active if p.name not in held)
 
+    if not active:
+        raise CalibrationError(f"nothing left to fit: every parameter is held ({', '.join(held)})")
     # Identifiability on the data itself: anything beyond the structural set is the data's fault.
     model = _Model(desc, active, data.sides, data.q, data.p, frame0)
     x0 = np.zeros(len(active))
     on_data = identifiability(model.jacobian(x0), tuple(p.name for p in active), tol)
     if on_data.unidentifiable:
-        detail = "; ".join(on_data.explain(n) for n in on_data.unidentifiable)
+        shown = on_data.unidentifiable[:6]
+        detail = "; ".join(on_data.explain(n) for n in shown)
+        if len(on_data.unidentifiable) > len(shown):
+            detail += f"; and {', '.join(on_data.unidentifiable[len(shown):])}"
         raise DegenerateDataError(
             f"the {len(data)} samples ({n_poses} distinct poses) in {data.source} cannot identify "
             f"{len(on_data.unidentifiable)} of {len(active)} parameters: {detail}. Add samples at more varied poses "
