@@ -62,6 +62,7 @@ class CanBackend(Backend):
         self._prev_q: np.ndarray | None = None
         self._prev_stamps: np.ndarray | None = None
         self._dq = np.zeros(description.n_joints)
+        self._cycled = False  # sync() called since the last read()
 
     # ------------------------------------------------------------------ lifecycle
     def connect(self) -> None:
@@ -161,9 +162,13 @@ class CanBackend(Backend):
     def read(self) -> RobotState:
         m = self.master
         now = time.monotonic()
-        if self.lifecycle != Lifecycle.UNCONFIGURED and now - m.last_sync > 3 * self.config.period:
-            m.refresh(1)  # loop idle: fresh feedback before someone acts on it
+        if not self._cycled and self.lifecycle != Lifecycle.UNCONFIGURED and now - m.last_sync > 3 * self.config.period:
+            # No sync() since the last read: nobody is cycling the bus (no loop running), so
+            # one SYNC for fresh feedback before someone acts on it. A running loop calls
+            # sync() every tick and never gets here — a late tick must see its feedback's age.
+            m.refresh(1)
             now = time.monotonic()
+        self._cycled = False
         m.check_heartbeats(now)
         with m._lock:
             counts = m.counts.copy()
@@ -205,6 +210,7 @@ class CanBackend(Backend):
 
     def sync(self) -> None:
         self.master.send_sync()
+        self._cycled = True
 
     # ------------------------------------------------------------------ diagnostics
     def node_info(self, wait: bool = True) -> list[NodeInfo]:

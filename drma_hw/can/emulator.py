@@ -631,6 +631,16 @@ class DriveEmulator:
     def drive(self, joint: str) -> EmulatedDrive:
         return self.drives[self.desc.index(joint)]
 
+    def set_position(self, joint: str, q: float) -> None:
+        """Move a joint by hand (rad), as if back-driven with the brake released: the plant
+        and the drive's position actual jump there, at rest. For rehearsals and tests."""
+        i = self.desc.index(joint)
+        with self._lock:
+            self.q[i] = float(q)
+            self.dq[i] = 0.0
+            self.plant.reset(self.q)
+            self.drives[i].update_feedback(float(q), 0.0)
+
     def positions(self) -> np.ndarray:
         """True joint positions of the plant (rad) — what an encoder-independent observer sees."""
         with self._lock:

@@ -76,8 +76,12 @@ def emulator_start(desc: RobotDescription, offset: float) -> np.ndarray:
     return np.clip(desc.home + offset, desc.lower + 1e-3, desc.upper - 1e-3)
 
 
-def open_backend(args: argparse.Namespace, desc: RobotDescription, period: float, *, wait_for_feedback: bool = False) -> Backend:
-    """The backend the arguments select, not yet connected."""
+def open_backend(args: argparse.Namespace, desc: RobotDescription, period: float, *, wait_for_feedback: bool | None = None) -> Backend:
+    """The backend the arguments select, not yet connected. ``wait_for_feedback`` (default:
+    on for vcan, off for real channels): each SYNC waits up to one period for the drives'
+    TPDOs — on the virtual bus the emulated drives share the CPU with the loop."""
+    if wait_for_feedback is None:
+        wait_for_feedback = args.backend == "vcan"
     if args.backend == "mujoco":
         from drma_sim.backend import MujocoBackend
 
@@ -87,7 +91,7 @@ def open_backend(args: argparse.Namespace, desc: RobotDescription, period: float
     from ..can.driver import DriverConfig
 
     cfg = DriverConfig(period=period, velocity_feedback=args.velocity_feedback,
-                       wait_for_feedback=(3 * period) if wait_for_feedback else None)
+                       wait_for_feedback=period if wait_for_feedback else None)
     max_load = args.max_bus_load or DEFAULT_MAX_LOAD
     if args.trace is not None and not args.trace.parent.exists():
         raise BackendError(f"cannot write trace {args.trace}: directory {args.trace.parent} does not exist")

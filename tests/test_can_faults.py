@@ -1,0 +1,203 @@
+"""Faults injected mid-motion on the virtual bus end in the safe state within a bounded
+number of ticks, named, with no setpoint after them but the quick stop.
+
+The loop runs on the wall clock (as on the robot) with the backend waiting for each
+cycle's TPDOs (``wait_for_feedback``), so a busy test host does not fake a fault.
+Bound: a fault shows within FAULT_BOUND_TICKS ticks of its injection — EMCY, bus-off and
+corrupted frames within 2 (they arrive with the next cycle), lost or late feedback within
+stale_ticks + 1 = 4 (the staleness limit is 3 periods).
+"""
+
+from __future__ import annotations
+
+import struct
+import time
+
+import can
+import numpy as np
+import pytest
+
+from drma_hw.can.backend import virtual_backend
+from drma_hw.can.cia402 import State, decode_statusword
+from drma_hw.can.driver import DriverConfig
+from drma_hw.loop import COMPLETED, FAULTED, ControlLoop
+from drma_hw.motion import plan_joint_move
+from drma_hw.safety import SafetySupervisor
+
+PERIOD = 0.005
+INJECT_AT = 30
+FAULT_BOUND_TICKS = 4
+CW_ENABLE, CW_QUICK_STOP = 0x000F, 0x0002
+
+
+class Spy:
+    """A third bus on the virtual channel: sees every frame master and emulator send."""
+
+    def __init__(self, channel: str) -> None:
+        self.bus = can.Bus(interface="virtual", channel=channel)
+
+    def frames(self) -> list[can.Message]:
+        out = []
+        while (m := self.bus.recv(0)) is not None:
+            out.append(m)
+        return out
+
+    def close(self) -> None:
+        self.bus.shutdown()
+
+
+@pytest.fixture
+def rig(desc):
+    q0 = desc.home - 0.05
+    be = virtual_backend(desc, DriverConfig(period=PERIOD, wait_for_feedback=PERIOD), q0=q0)
+    spy = Spy(be.virtual_channels["can0"])
+    be.connect()
+    be.enable()
+    yield be, spy
+    be.close()
+    spy.close()
+
+
+def _run(be, desc, inject, *, stale_ticks=3):
+    sup = SafetySupervisor.for_robot(desc, PERIOD, stale_ticks=stale_ticks)
+    loop = ControlLoop(be, sup, PERIOD, realtime=True, handle_signals=False)
+    q0 = be.read().q
+    traj = plan_joint_move(desc, q0, desc.home, PERIOD)
+    assert len(traj) > INJECT_AT + 20
+
+    def on_tick(tick, state, verdict):
+        if tick == INJECT_AT:
+            inject(be.emulator.inject)
+
+    return loop.execute(traj, on_tick=on_tick)
+
+
+def _rpdos(frames, desc):
+    """(node id, controlword, target) of every RPDO1 the master sent, in order."""
+    ids = {j.can.node_id for j in desc.joints}
+    out = []
+    for m in frames:
+        nid = m.arbitration_id - 0x200
+        if nid in ids and len(m.data) == 6:
+            cw, target = struct.unpack("<Hi", bytes(m.data))
+            out.append((nid, cw, target))
+    return out
+
+
+def _check_safe_end(res, be, spy, desc, code, faulty_node=None):
+    assert res.status == FAULTED, res.summary()
+    assert res.fault.code == code, res.fault
+    assert res.fault_tick - INJECT_AT <= FAULT_BOUND_TICKS, (res.fault_tick, res.fault)
+    rp = _rpdos(spy.frames(), desc)
+    enabled = [r for r in rp if r[1] == CW_ENABLE]
+    stops = [r for r in rp if r[1] == CW_QUICK_STOP]
+    # Setpoints went out on ticks 0 .. fault_tick−1 only, one per drive per tick.
+    assert len(enabled) == res.fault_tick * desc.n_joints
+    # After the fault: only the quick stop, one per drive, holding the last target.
+    first_stop = next(i for i, r in enumerate(rp) if r[1] == CW_QUICK_STOP)
+    assert all(r[1] == CW_QUICK_STOP for r in rp[first_stop:])
+    assert len(stops) == desc.n_joints
+    last_target = {nid: t for nid, cw, t in enabled}
+    assert all(t == last_target[nid] for nid, _, t in stops)
+    # The drives that can still hear the master leave Operation Enabled (quick stop ramp).
+    deadline = time.monotonic() + 1.0
+    while time.monotonic() < deadline:
+        states = [d.state for d in be.emulator.drives if d.node_id != faulty_node]
+        if all(s != State.OPERATION_ENABLED for s in states):
+            break
+        time.sleep(0.01)
+    assert all(s != State.OPERATION_ENABLED for s in states)
+
+
+def test_drive_fault_mid_motion(rig, desc):
+    be, spy = rig
+    node = desc.joint("left_3").can.node_id
+    res = _run(be, desc, lambda inj: inj.drive_fault(node, 0x2310))
+    _check_safe_end(res, be, spy, desc, "emcy_overcurrent")
+    assert res.fault.source == "left_3" and "over current" in res.fault.message
+    assert be.emulator.drive("left_3").state == State.FAULT
+
+
+def test_silent_node_mid_motion(rig, desc):
+    be, spy = rig
+    node = desc.joint("right_2").can.node_id
+    res = _run(be, desc, lambda inj: inj.silence(node))
+    _check_safe_end(res, be, spy, desc, "stale_feedback", faulty_node=node)
+    assert res.fault.source == "right_2"
+
+
+def test_dropped_feedback_frames_mid_motion(rig, desc):
+    be, spy = rig
+    node = desc.joint("left_6").can.node_id
+    res = _run(be, desc, lambda inj: inj.drop(node))
+    _check_safe_end(res, be, spy, desc, "stale_feedback")
+    assert res.fault.source == "left_6"
+
+
+def test_delayed_feedback_frames_mid_motion(rig, desc):
+    be, spy = rig
+    node = desc.joint("torso").can.node_id
+    res = _run(be, desc, lambda inj: inj.delay(node, 0.05))
+    _check_safe_end(res, be, spy, desc, "stale_feedback")
+    assert res.fault.source == "torso"
+
+
+def test_bus_off_mid_motion(rig, desc):
+    be, spy = rig
+    res = _run(be, desc, lambda inj: inj.bus_off("can0"))
+    assert res.fault is not None and res.fault.code == "bus_off" and res.fault.source == "bus"
+    assert res.fault_tick - INJECT_AT <= FAULT_BOUND_TICKS
+    rp = _rpdos(spy.frames(), desc)
+    assert len([r for r in rp if r[1] == CW_ENABLE]) == res.fault_tick * desc.n_joints
+
+
+def test_corrupted_frame_mid_motion(rig, desc):
+    be, spy = rig
+    node = desc.joint("right_5").can.node_id
+    res = _run(be, desc, lambda inj: inj.corrupt(node, mode="length"))
+    _check_safe_end(res, be, spy, desc, "malformed_pdo")
+    assert res.fault.source == "right_5"
+
+
+def test_implausible_position_in_a_well_formed_frame(rig, desc):
+    be, spy = rig
+    node = desc.joint("left_1").can.node_id
+    res = _run(be, desc, lambda inj: inj.corrupt(node, mode="position"))
+    assert res.status == FAULTED and res.fault.source == "left_1"
+    assert res.fault.code in ("following_error", "position_limit")
+    assert res.fault_tick - INJECT_AT <= FAULT_BOUND_TICKS
+
+
+def test_one_lost_frame_is_tolerated(rig, desc):
+    be, spy = rig
+    node = desc.joint("left_2").can.node_id
+    res = _run(be, desc, lambda inj: inj.drop(node, count=1))
+    assert res.status == COMPLETED, res.summary()
+    assert res.final_error < 0.005
+
+
+def test_heartbeat_loss_is_named_when_feedback_checks_are_slack(rig, desc):
+    be, spy = rig
+    node = desc.joint("right_7").can.node_id
+    # With the staleness limit out of the way, the heartbeat consumer (350 ms) catches it.
+    res = _run(be, desc, lambda inj: inj.silence(node), stale_ticks=1000)
+    assert res.status == FAULTED and res.fault.code == "heartbeat_lost" and res.fault.source == "right_7"
+    assert "no heartbeat" in res.fault.message
+    limit = be.config.heartbeat_timeout + be.config.heartbeat_period
+    assert (res.fault_tick - INJECT_AT) * PERIOD <= limit + 0.1 * limit + 10 * PERIOD
+
+
+def test_faults_latch_until_reset_and_reset_clears_them(rig, desc):
+    be, spy = rig
+    node = desc.joint("left_3").can.node_id
+    res = _run(be, desc, lambda inj: inj.drive_fault(node))
+    assert res.status == FAULTED
+    from drma_hw.errors import BackendError
+
+    with pytest.raises(BackendError, match="enable from error"):
+        be.enable()
+    be.reset()
+    assert be.read().faults == ()
+    assert decode_statusword(int(be.master.statuswords[desc.index("left_3")])) == State.SWITCH_ON_DISABLED
+    be.enable()
+    assert all(s == State.OPERATION_ENABLED for s in be.master.drive_states().values())
