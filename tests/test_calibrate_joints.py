@@ -166,3 +166,13 @@ def test_noise_free_marks_give_the_exact_mapping(desc, joint, sign, zero, marks)
     hands = Hands(joints, {joint: (spec.lower, spec.upper)}, np.random.default_rng(0), placement=0.0)
     fit = calibrate_joints(desc, refs, joints, hands, joints=(joint,)).fits[joint]
     assert (fit.sign, fit.zero_offset) == (sign, zero)
+
+
+def test_offset_change_uses_the_kinematic_convention(desc):
+    """offset_change = true angle − old reading, like the kinematic offsets δ."""
+    spec = desc.joint("left_2")
+    true_zero = spec.can.zero_offset + int(0.01 * spec.can.counts_per_rad) * spec.can.sign  # old file reads 0.01 rad too high
+    joints = HeldJoints(desc, {"left_2": true_zero}, {"left_2": spec.can.sign}, np.random.default_rng(0), noise_counts=0)
+    hands = Hands(joints, {"left_2": (spec.lower - 0.05, spec.upper + 0.05)}, np.random.default_rng(0), placement=0.0)
+    fit = calibrate_joints(desc, load_references(desc), joints, hands, joints=("left_2",)).fits["left_2"]
+    assert fit.offset_change == pytest.approx(-0.01, abs=1e-6)

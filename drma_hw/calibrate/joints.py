@@ -171,8 +171,9 @@ class JointFit:
 
     @property
     def offset_change(self) -> float:
-        """How far (rad) the joint's q = 0 moved physically: >0 means the old file read too high."""
-        return (self.zero_offset - self.old_zero_offset) * self.sign / self.counts_per_rad
+        """True angle − what the old file read (rad), for an unchanged sign; the same
+        convention as the kinematic calibration's offsets."""
+        return -(self.zero_offset - self.old_zero_offset) * self.sign / self.counts_per_rad
 
 
 @dataclass(frozen=True)
@@ -241,6 +242,8 @@ def fit_joint(desc: RobotDescription, joint: str, readings: list[Reading], refer
         )
     stops = None
     ends = {r.target.kind: sign * (r.counts - zero) / k for r in readings if r.target.kind != "mark"}
+    if ends and set(ends) != {"lower_stop", "upper_stop"}:
+        raise CalibrationError(f"{joint}: record both hard stops or neither (got {', '.join(sorted(ends))})")
     if ends:
         lo, hi = sorted((ends["lower_stop"], ends["upper_stop"]))
         stops = (lo, hi)
