@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from drma_hw.description import load_description
 from drma_hw.kinematics import build_model, solve_ik
@@ -197,3 +199,21 @@ def test_sealing_keeps_the_part_where_it_is(desc, robot, name, obj):
     assert tw.suction.held()["left"] == obj
     assert np.linalg.norm(tw.body_position(obj) - p0) < 2e-4
     assert abs(np.dot(q0, tw.data.body(obj).xquat)) > 1 - 1e-5
+
+
+_DESC = load_description()
+
+
+@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(targets=st.lists(st.lists(st.floats(0.0, 1.0), min_size=15, max_size=15), min_size=1, max_size=4),
+       suction=st.lists(st.booleans(), min_size=2, max_size=2))
+def test_any_setpoints_inside_the_limits_keep_the_physics_finite(targets, suction):
+    """Even violent, unfiltered setpoint jumps (the supervisor would never send them) and
+    crashes into the table leave the simulation finite and stable."""
+    tw = Twin(build_scene("bottles-1", _DESC, 0))
+    tw.set_suction({"left": suction[0], "right": suction[1]})
+    for u in targets:
+        q = _DESC.lower + np.array(u) * (_DESC.upper - _DESC.lower)
+        tw.advance(q, 0.25)
+        assert tw.stable()
+        assert np.all(np.isfinite(tw.q)) and np.all(np.isfinite(tw.dq))
