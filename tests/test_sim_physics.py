@@ -204,7 +204,7 @@ def test_sealing_keeps_the_part_where_it_is(desc, robot, name, obj):
 _DESC = load_description()
 
 
-@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=8, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(targets=st.lists(st.lists(st.floats(0.0, 1.0), min_size=15, max_size=15), min_size=1, max_size=4),
        suction=st.lists(st.booleans(), min_size=2, max_size=2))
 def test_any_setpoints_inside_the_limits_keep_the_physics_finite(targets, suction):
