@@ -271,7 +271,7 @@ def cmd_joints(args: argparse.Namespace) -> int:
                      f"{math.degrees(fit.offset_change):+.3f}°" if fit.sign == fit.old_sign else "",
                      f"{max(abs(r) for r in fit.mark_residuals) * 1e3:.3f} mrad", stops])
     text = [f"joint calibration of {desc.path} on --backend {args.backend} (marks from {refs.path})", "",
-            table(rows, ["joint", "sign", "zero offset (counts)", "zero moved", "worst mark", "hard stops (rad)"])]
+            table(rows, ["joint", "sign", "zero offset (counts)", "offset (true − old)", "worst mark", "hard stops (rad)"])]
     if result.warnings:
         text += ["", "warnings:"] + [f"  {w}" for w in result.warnings]
     text += _save_text(saved)
