@@ -176,3 +176,41 @@ def test_realtime_loop_keeps_absolute_deadlines(desc):
     # (no drift accumulates); generous upper bound for a loaded CI host.
     assert elapsed >= (res.stats.ticks - 1) * PERIOD - 1e-3
     assert len(res.stats.lateness) == res.stats.ticks
+
+
+def test_sigint_mid_motion_is_a_controlled_stop(desc):
+    import os
+    import signal
+
+    q0 = desc.home.copy()
+    be = PlantBackend(desc, q0)
+    loop, _ = _loop(be, desc)
+    before = signal.getsignal(signal.SIGINT)
+
+    def interrupt(tick, state, verdict):
+        if tick == 40:
+            os.kill(os.getpid(), signal.SIGINT)
+
+    res = loop.execute(_move(desc, q0, q0 + 0.3), on_tick=interrupt)
+    assert res.status == STOPPED and "SIGINT" in res.stop_reason
+    assert be.lifecycle == Lifecycle.INACTIVE and not be.estopped
+    assert signal.getsignal(signal.SIGINT) is before  # handler restored
+    w = np.array(be.writes)
+    assert np.allclose(w[-1], w[-2])  # ramped to rest, then disabled
+
+
+def test_second_sigint_during_the_stop_is_an_estop(desc):
+    import os
+    import signal
+
+    q0 = desc.home.copy()
+    be = PlantBackend(desc, q0)
+    loop, sup = _loop(be, desc)
+
+    def interrupt(tick, state, verdict):
+        if tick in (40, 42):
+            os.kill(os.getpid(), signal.SIGINT)
+
+    res = loop.execute(_move(desc, q0, q0 + 0.3), on_tick=interrupt)
+    assert res.status == FAULTED and res.fault.code == "estop"
+    assert be.estopped and sup.fault is not None

@@ -167,6 +167,8 @@ class CanopenMaster:
             if self.trace is not None:
                 net.listeners.append(self.trace)
             net.connect()
+            if self.trace is not None:
+                net.send_message = self._traced_send(net, ch)  # canopen's own frames (SDO, NMT) into the trace
             self.networks[ch] = net
             for (c, nid), info in self.nodes.items():
                 if c != ch:
@@ -185,6 +187,15 @@ class CanopenMaster:
                 else:
                     net.subscribe(od.TPDO_BASE[0] + nid, self._cb_inputs(nid))
         self._started = True
+
+    def _traced_send(self, net, ch: str):
+        send = net.send_message
+
+        def traced(can_id: int, data: bytes, remote: bool = False) -> None:
+            send(can_id, data, remote)
+            self.trace.sent(can.Message(arbitration_id=can_id, data=bytes(data), is_extended_id=can_id > 0x7FF,
+                                        is_remote_frame=remote, timestamp=time.time()), ch)
+        return traced
 
     def start_heartbeat(self) -> None:
         hb = can.Message(arbitration_id=od.HEARTBEAT + MASTER_NODE_ID, data=bytes([od.NmtState.OPERATIONAL]), is_extended_id=False)

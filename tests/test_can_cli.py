@@ -1,0 +1,79 @@
+"""The drive commands on the emulated bus, as a user runs them."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from drma_hw.cli import main
+
+
+def test_home_on_vcan_enables_all_drives_and_arrives(capsys):
+    assert main(["home", "--backend", "vcan"]) == 0
+    out = capsys.readouterr().out
+    assert "15 drives in Operation Enabled" in out
+    assert "result: completed" in out
+
+
+def test_bus_check_lists_every_node_and_the_budget(capsys):
+    assert main(["--json", "bus", "check", "--backend", "vcan"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert len(data["nodes"]) == 16
+    assert {n["nmt"] for n in data["nodes"]} == {"operational"}
+    assert data["nodes"][0]["name"] == "DRMA emulated CiA402 servo"
+    assert data["budget"][0]["frames_per_cycle"] == 33
+    assert data["period_ms"] == 5.0
+
+
+def test_a_period_the_bus_cannot_carry_is_refused_with_numbers(capsys):
+    assert main(["home", "--backend", "vcan", "--period", "4"]) == 2
+    err = capsys.readouterr().err
+    assert "over the bus budget" in err and "92.0%" in err and "Shortest period that fits" in err
+
+
+def test_injected_drive_fault_is_named_in_output_log_and_run_log(capsys, caplog, tmp_path):
+    log = tmp_path / "runs.jsonl"
+    rc = main(["jog", "left_3", "8", "--deg", "--backend", "vcan", "--inject", "drive-fault:left_3@0.15", "--run-log", str(log)])
+    assert rc == 1
+    out = capsys.readouterr().out
+    assert "result: faulted" in out and "emcy_overcurrent from left_3" in out
+    assert any("emcy_overcurrent" in r.getMessage() for r in caplog.records)
+    record = json.loads(log.read_text().splitlines()[-1])
+    assert record["result"]["fault"]["code"] == "emcy_overcurrent"
+    assert record["result"]["loop"]["ticks"] > 0
+
+
+def test_jog_outside_the_limits_is_refused_before_anything_moves(capsys):
+    assert main(["jog", "torso", "5", "--backend", "vcan"]) == 2
+    assert "outside its limits" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["jog", "elbow", "0.1", "--backend", "vcan"], "no joint named 'elbow'"),
+    (["home", "--backend", "nosuchcan0", "--can-interface", "virtualx"], "cannot open CAN channel"),
+    (["move", "--to", "left=0.5,0.2", "--backend", "vcan"], "3 (x,y,z) or 6"),
+])
+def test_bad_arguments_get_one_clear_error(capsys, argv, message):
+    assert main(argv) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_move_to_a_joint_target(capsys, desc):
+    q = desc.home.copy()
+    q[5] += 0.1
+    assert main(["move", "--to", "q=" + ",".join(f"{v:.6f}" for v in q), "--backend", "vcan", "--emulator-offset", "0"]) == 0
+    assert "result: completed" in capsys.readouterr().out
+
+
+def test_move_to_a_tool_pose_plans_with_the_attractor_and_arrives(capsys, desc, robot):
+    import numpy as np
+
+    from drma_hw.kinematics import tool_poses
+
+    goal = np.array([0.45, 0.25, 0.85])
+    assert main(["--json", "move", "--to", "left=0.45,0.25,0.85", "--backend", "vcan", "--emulator-offset", "0", "--realtime-off"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["result"]["status"] == "completed"
+    T = tool_poses(robot, robot.create_data(), np.array(data["measured"]))["left"]
+    assert np.linalg.norm(T[:3, 3] - goal) < 0.01
