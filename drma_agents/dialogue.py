@@ -23,7 +23,7 @@ from drma_hw.scene import SceneLayout
 from . import prompts
 from .llm import LLMClient, Message, Reply
 from .parse import FormatError, parse_turn, turn_schema
-from .skills import Failure, feasible_actions
+from .skills import Failure, candidate_actions, feasible_actions
 from .transcript import Transcript
 from .world import AGENT_OF, WorldState
 
@@ -89,12 +89,12 @@ def call_llm(
     return reply
 
 
-def masks(layout: SceneLayout, state: WorldState, sides: tuple[str, ...]) -> dict[str, list[str] | None]:
-    """Admissible action strings per arm: feasible ones for ``sides``, free text otherwise."""
-    out: dict[str, list[str] | None] = {"left": None, "right": None}
-    for s in sides:
-        out[s] = [str(a) for a in feasible_actions(layout, state, s)]
-    return out
+def masks(layout: SceneLayout, state: WorldState, sides: tuple[str, ...]) -> dict[str, list[str]]:
+    """Admissible action strings per arm for feasibility-masked decoding: the actions that are
+    feasible now for each arm in ``sides`` (the speaker's own arm), and every well-formed
+    action of the scene for the other arm (its feasibility is the other agent's business)."""
+    every = [str(a) for a in candidate_actions(layout)]
+    return {s: ([str(a) for a in feasible_actions(layout, state, s)] if s in sides else every) for s in ("left", "right")}
 
 
 def dialogue_round(

@@ -59,6 +59,44 @@ def extract_json(text: str) -> dict[str, Any] | None:
     return None
 
 
+def repair_truncated(text: str) -> dict[str, Any] | None:
+    """A JSON object cut off by the token limit, closed: the open string and brackets are
+    terminated in order. Only the text that was written is kept; nothing is invented."""
+    start = text.find("{")
+    if start < 0:
+        return None
+    stack: list[str] = []
+    in_str = esc = False
+    for ch in text[start:]:
+        if in_str:
+            if esc:
+                esc = False
+            elif ch == "\\":
+                esc = True
+            elif ch == '"':
+                in_str = False
+        elif ch == '"':
+            in_str = True
+        elif ch in "{[":
+            stack.append("}" if ch == "{" else "]")
+        elif ch in "}]":
+            if not stack or stack.pop() != ch:
+                return None
+            if not stack:
+                return None  # a complete object exists; extract_json would have found it
+    body = text[start:].rstrip()
+    if esc:
+        body = body[:-1]
+    tail = ('"' if in_str else "")
+    for candidate in (body + tail, (body + tail).rstrip(",: ")):
+        try:
+            obj = json.loads(candidate + "".join(reversed(stack)))
+        except json.JSONDecodeError:
+            continue
+        return obj if isinstance(obj, dict) else None
+    return None
+
+
 _LINE_RE = re.compile(r"^\W*(left[\s_]*arm|right[\s_]*arm|round|next|message)\W*[:=]\s*(.+?)\s*$", re.IGNORECASE | re.MULTILINE)
 
 
@@ -80,7 +118,11 @@ def parse_turn(text: Any) -> Turn:
         raise FormatError(f"the reply was {len(text)} characters long; answer with one short JSON object (at most {MAX_REPLY_CHARS} characters)")
     if not text.strip():
         raise FormatError("the reply was empty; answer with one JSON object")
-    obj = extract_json(text)
+    # An object cut off by the token limit first (else its inner plan object would be taken
+    # for the whole reply), then the first complete object anywhere.
+    obj = repair_truncated(text)
+    if obj is None:
+        obj = extract_json(text)
     fields = {_norm_key(k): v for k, v in obj.items()} if obj is not None else _from_lines(text)
     if not fields:
         raise FormatError(f"the reply '{clip(text)}' holds no JSON object with the keys message, next and plan")

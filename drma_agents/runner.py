@@ -94,7 +94,8 @@ def run_task(
     settings = getattr(planner, "settings", None)
     masked = bool(getattr(settings, "masked", False))
     tr.write("run_start", scene=layout.name, layout=layout_to_dict(layout), mode=planner.mode, feedback=cfg.feedback, masked=masked,
-             max_replans=K, max_rounds=T, settings=settings.__dict__ if settings else None, meta=meta or {})
+             max_replans=K, max_rounds=T, max_turns=getattr(planner, "max_turns", None),
+             settings=settings.__dict__ if settings else None, meta=meta or {})
     t0 = time.perf_counter()
     s0 = dataclasses.replace(planner.stats)  # a planner may serve several trials
     steps = plans = 0

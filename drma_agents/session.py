@@ -41,16 +41,16 @@ class ProviderChoice:
 
 
 def clients(choice: ProviderChoice, names: tuple[str, ...]) -> dict[str, LLMClient]:
-    """One client per agent name. Script agents share one reply queue; embedded agents share
-    one loaded model (each still gets its own prompts and calls)."""
+    """One client per agent name (script agents share one reply queue)."""
     if choice.provider == "script":
         if choice.script is None:
             raise AgentError("the script provider needs a JSONL file of replies (--script FILE)")
         replies = choice.script if isinstance(choice.script, ScriptReplies) else ScriptReplies.load(choice.script)
         return {n: replies.client(n) for n in names}
     if choice.provider == "embedded":
-        shared = make_client("embedded", model=choice.model, n_ctx=choice.n_ctx, n_threads=choice.n_threads)
-        return {n: shared for n in names}
+        # One model instance per agent: each keeps its own KV cache, so its (unchanging)
+        # system prompt is evaluated once, not on every turn.
+        return {n: make_client("embedded", model=choice.model, n_ctx=choice.n_ctx, n_threads=choice.n_threads) for n in names}
     return {n: make_client(choice.provider, model=choice.model, host=choice.host) for n in names}
 
 

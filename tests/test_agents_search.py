@@ -8,6 +8,7 @@ from drma_hw.description import load_description
 from drma_sim.scenes import build_scene
 
 from drma_agents.search import fewest_steps
+from drma_agents.session import symbolic_world
 from drma_agents.skills import Action, Skill, StepPlan, apply_step, check_step, parse_action
 from drma_agents.world import HOME, Observation, goal_reached, initial_state, state_from_observation
 
@@ -41,6 +42,17 @@ def test_blocks_optimum_hands_over_through_the_central_area_and_ends_home(desc) 
         assert check_step(layout, state, step) == []
         state = apply_step(layout, state, step)
     assert goal_reached(layout, state)
+
+
+@pytest.mark.parametrize("scene", ["bottles-1", "bottles-2", "rope", "blocks"])
+def test_optimum_passes_full_validation_and_reaches_the_goal(desc, scene: str) -> None:
+    layout = build_scene(scene, desc, 1).layout
+    validator, env = symbolic_world(desc, layout)
+    for step in fewest_steps(layout).plan:  # IK and collision checks included
+        verdict = validator.validate_plan(step, env.state, env.q)
+        assert verdict.ok, f"{step}: {verdict.failure}"
+        assert env.execute(step, verdict.keyframes).ok
+    assert env.success()
 
 
 def test_rope_ends_are_grasped_moved_and_placed_together(desc) -> None:

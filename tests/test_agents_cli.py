@@ -1,0 +1,54 @@
+"""``drma-hw agents`` and ``drma-hw replay`` from the command line."""
+
+from __future__ import annotations
+
+import json
+
+from drma_hw.cli import main
+
+
+def _script(path) -> None:
+    def talk(a):
+        return {"agent": a, "content": json.dumps({"message": "Please summarize.", "next": "summarize"})}
+
+    def plan(a, r, left, right):
+        return {"agent": a, "content": json.dumps({"plan": {"round": r, "left_arm": left, "right_arm": right}, "message": "ok"})}
+
+    lines = [talk("left_arm"), plan("right_arm", 1, "Grasp bottle_1", "Grasp bottle_9"),  # refused: unknown object
+             talk("left_arm"), plan("right_arm", 1, "Grasp bottle_1", "Grasp bottle_2"),
+             talk("right_arm"), plan("left_arm", 2, "Move To left_tray", "Move To right_tray"),
+             talk("left_arm"), plan("right_arm", 3, "Place", "Place"),
+             talk("right_arm"), plan("left_arm", 4, "Reset", "Reset")]
+    path.write_text("\n".join(json.dumps(x) for x in lines) + "\n")
+
+
+def test_run_then_replay_reproduces_the_transcript(tmp_path, capsys) -> None:
+    script, tr = tmp_path / "s.jsonl", tmp_path / "t.jsonl"
+    _script(script)
+    assert main(["--json", "agents", "run", "bottles-1", "--provider", "script", "--script", str(script), "--transcript", str(tr)]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["success"] and out["steps"] == 4 and out["plans"] == 5 and out["failures"] == {"capability": 1}
+    kinds = [json.loads(line)["type"] for line in tr.read_text().splitlines()]
+    assert kinds[0] == "run_start" and kinds[-1] == "run_end" and {"llm_call", "proposal", "verdict", "step"} <= set(kinds)
+    assert main(["--json", "replay", str(tr)]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["identical"] and rep["result"]["steps"] == 4 and rep["compared"] >= 19
+
+
+def test_replay_reports_where_a_tampered_transcript_diverges(tmp_path, capsys) -> None:
+    script, tr = tmp_path / "s.jsonl", tmp_path / "t.jsonl"
+    _script(script)
+    main(["agents", "run", "bottles-1", "--provider", "script", "--script", str(script), "--transcript", str(tr)])
+    records = [json.loads(line) for line in tr.read_text().splitlines()]
+    verdict = next(r for r in records if r["type"] == "verdict")
+    verdict["reason"] = "edited by hand"
+    tr.write_text("\n".join(json.dumps(r) for r in records) + "\n")
+    capsys.readouterr()
+    assert main(["replay", str(tr)]) == 2
+    assert "replay diverged at verdict #1 (round 1): reason" in capsys.readouterr().err
+
+
+def test_optimum_command_lists_each_scene(capsys) -> None:
+    assert main(["--json", "agents", "optimum", "--scene", "rope"]) == 0
+    (row,) = json.loads(capsys.readouterr().out)
+    assert row["steps"] == 4 and row["plan"][0] == "left_arm: Grasp rope_end_left; right_arm: Grasp rope_end_right"

@@ -1,0 +1,95 @@
+"""Provider errors a user can act on: Ollama down or missing the model, script files."""
+
+from __future__ import annotations
+
+import json
+import threading
+from http.server import BaseHTTPRequestHandler, HTTPServer
+
+import pytest
+
+from drma_agents.errors import ProviderError, ScriptExhaustedError
+from drma_agents.llm import make_client
+from drma_agents.providers.ollama import OllamaClient
+from drma_agents.providers.script import ScriptReplies
+
+MESSAGES = [{"role": "user", "content": "hi"}]
+
+
+def test_ollama_server_down_says_to_run_ollama_serve() -> None:
+    client = OllamaClient("qwen2.5:0.5b", host="http://127.0.0.1:9", timeout_s=2)
+    with pytest.raises(ProviderError, match="ollama serve"):
+        client.complete(MESSAGES)
+
+
+class _Fake(BaseHTTPRequestHandler):
+    """An Ollama server that knows one model."""
+
+    def do_POST(self) -> None:  # noqa: N802 (http.server API)
+        body = json.loads(self.rfile.read(int(self.headers["Content-Length"])))
+        if body["model"] != "known:1b":
+            self._send(404, {"error": f"model '{body['model']}' not found"})
+            return
+        type(self).seen.append(body)
+        self._send(200, {"model": body["model"], "created_at": "2025-01-01T00:00:00Z", "done": True,
+                         "message": {"role": "assistant", "content": '{"message": "hello", "next": "continue"}'},
+                         "prompt_eval_count": 12, "eval_count": 7})
+
+    def _send(self, code: int, obj: dict) -> None:
+        data = json.dumps(obj).encode()
+        self.send_response(code)
+        self.send_header("Content-Type", "application/json")
+        self.send_header("Content-Length", str(len(data)))
+        self.end_headers()
+        self.wfile.write(data)
+
+    def log_message(self, *args: object) -> None:
+        pass
+
+
+@pytest.fixture()
+def fake_ollama():
+    _Fake.seen = []
+    server = HTTPServer(("127.0.0.1", 0), _Fake)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    yield f"http://127.0.0.1:{server.server_address[1]}"
+    server.shutdown()
+    server.server_close()
+    thread.join()
+
+
+def test_ollama_missing_model_says_to_pull_it(fake_ollama: str) -> None:
+    with pytest.raises(ProviderError, match=r"ollama pull nothere:7b"):
+        OllamaClient("nothere:7b", host=fake_ollama).complete(MESSAGES)
+
+
+def test_ollama_passes_schema_seed_temperature_and_counts_tokens(fake_ollama: str, monkeypatch) -> None:
+    monkeypatch.setenv("OLLAMA_HOST", fake_ollama)
+    client = make_client("ollama", model="known:1b")  # host from OLLAMA_HOST
+    schema = {"type": "object", "properties": {"message": {"type": "string"}}}
+    reply = client.complete(MESSAGES, schema, seed=7, temperature=0.3, max_tokens=50)
+    assert reply.content.startswith('{"message"') and (reply.prompt_tokens, reply.completion_tokens) == (12, 7)
+    sent = _Fake.seen[-1]
+    assert sent["format"] == schema and sent["options"]["seed"] == 7 and sent["options"]["temperature"] == 0.3 and sent["options"]["num_predict"] == 50
+
+
+def test_script_file_errors_name_the_line(tmp_path) -> None:
+    bad = tmp_path / "r.jsonl"
+    bad.write_text('{"content": "ok"}\nnot json\n')
+    with pytest.raises(ProviderError, match=r"r.jsonl:2: not a JSON line"):
+        ScriptReplies.load(bad)
+    with pytest.raises(ProviderError, match="cannot read the script file"):
+        ScriptReplies.load(tmp_path / "missing.jsonl")
+    good = tmp_path / "g.jsonl"
+    good.write_text('{"content": "a"}\n{"content": "b", "agent": "right_arm"}\n')
+    replies = ScriptReplies.load(good)
+    assert replies.client("left_arm").complete(MESSAGES).content == "a"
+    assert replies.client("right_arm").complete(MESSAGES).content == "b"
+    with pytest.raises(ScriptExhaustedError, match="ran out of replies after 2 lines"):
+        replies.client("left_arm").complete(MESSAGES)
+
+
+def test_unknown_provider_is_named() -> None:
+    with pytest.raises(ProviderError, match="choose one of embedded, ollama, script"):
+        make_client("openai")
