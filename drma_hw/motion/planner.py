@@ -44,6 +44,7 @@ from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
+from scipy.linalg.lapack import dposv
 
 from ..description import SIDES, RobotDescription
 from ..errors import PlanningError
@@ -186,15 +187,6 @@ def _check_goals(goals: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     return out
 
 
-def _rotation_error(R: np.ndarray, Rg: np.ndarray, orientation: Orientation) -> float:
-    if orientation == "full":
-        cos = 0.5 * (float(np.sum(R * Rg)) - 1.0)  # trace(Rᵀ Rg) without the product
-        return math.acos(max(-1.0, min(1.0, cos)))
-    if orientation == "axis":
-        return math.acos(max(-1.0, min(1.0, float(R[:, 2] @ Rg[:, 2]))))
-    return 0.0
-
-
 # --------------------------------------------------------------------------- planner
 def plan_cartesian(
     robot: RobotModel,
@@ -246,7 +238,6 @@ def plan_cartesian(
     dt = p.dt
     vmax, amax = desc.velocity_limit, desc.acceleration_limit
     margin = max(p.limit_margin, 1e-9)
-    eye_k = np.eye(k)
     thr2 = p.singular_threshold**2
     lam2_max = p.damping**2
 
@@ -259,6 +250,13 @@ def plan_cartesian(
     jdq = np.empty(k)
     e = np.empty(k)
     goal_R = {s: goal[s][:3, :3] for s in SIDES}
+    goal_p = {s: goal[s][:3, 3] for s in SIDES}
+    inv_vmax = 1.0 / vmax
+    two_amax = 2.0 * amax
+    alpha, beta, mu, c, kind = p.alpha, p.beta, p.mu, p.c, p.constraint
+    inv_eps_p, inv_eps_r = 1.0 / p.position_tolerance, 1.0 / p.rotation_tolerance
+    refresh = 5  # steps between singular-value updates (50 ms at the default dt; they change slowly)
+    lam2 = 1e-10
 
     stall_steps = max(1, int(round(p.stall_window / dt)))
     window_error = math.inf
@@ -270,26 +268,36 @@ def plan_cartesian(
         for i, side in enumerate(SIDES):
             T = ks.poses[side]
             R = T[:3, :3]
-            X, W = pose_deviation(T, goal[side])
+            Rc = R.T @ goal_R[side]  # R_c^p: goal orientation relative to the current one
+            W = np.array([  # ZYX angles of R_c^p as the paper extracts them, paired with x, y, z
+                math.atan2(Rc[2, 1], Rc[2, 2]),
+                -math.asin(max(-1.0, min(1.0, Rc[2, 0]))),
+                math.atan2(Rc[1, 0], Rc[0, 0]),
+            ])
             Js, jd = ks.jacobians[side], ks.jdot_qdot[side]
             r0 = i * rows
-            e[r0 : r0 + 3] = R @ X
+            # R_p X_c^p: the goal position relative to the current pose, back in world axes.
+            dp = goal_p[side] - T[:3, 3]
+            e[r0 : r0 + 3] = dp
             J[r0 : r0 + 3] = Js[:3]
             jdq[r0 : r0 + 3] = jd[:3]
             if orientation == "full":
                 e[r0 + 3 : r0 + 6] = R @ W
                 J[r0 + 3 : r0 + 6] = Js[3:]
                 jdq[r0 + 3 : r0 + 6] = jd[3:]
+                rot_err = math.acos(max(-1.0, min(1.0, 0.5 * (Rc[0, 0] + Rc[1, 1] + Rc[2, 2] - 1.0))))
             elif orientation == "axis":
                 Rt = R[:, :2].T  # rotation about the tool's own z axis is free
                 e[r0 + 3 : r0 + 5] = W[:2]
                 J[r0 + 3 : r0 + 5] = Rt @ Js[3:]
                 jdq[r0 + 3 : r0 + 5] = Rt @ jd[3:]
-            pos_err = float(np.linalg.norm(e[r0 : r0 + 3]))
-            rot_err = _rotation_error(R, goal_R[side], orientation)
+                rot_err = math.acos(max(-1.0, min(1.0, Rc[2, 2])))  # angle between the tool z axes
+            else:
+                rot_err = 0.0
+            pos_err = math.sqrt(dp[0] * dp[0] + dp[1] * dp[1] + dp[2] * dp[2])
             poses[side][n] = T
             errs[side][n] = (pos_err, rot_err)
-            score = max(score, pos_err / p.position_tolerance, rot_err / p.rotation_tolerance)
+            score = max(score, pos_err * inv_eps_p, rot_err * inv_eps_r)
         Q[n], DQ[n] = q, v
         if score <= 1.0:
             success, reason = True, f"converged in {n * dt:.2f} s"
@@ -303,41 +311,56 @@ def plan_cartesian(
                 break
             window_error = score
 
-        # --- improved attractor: f_a, p̈ = M⁻¹ f_a
+        # --- improved attractor: f_a = σ[α(β d − ẏ) − μ f(c ẏ)], p̈ = M⁻¹ f_a
         ydot = J @ v
-        f = p.alpha * (p.beta * e - ydot) - constraint_term(ydot, p.mu, p.c, p.constraint)
+        f = alpha * (beta * e - ydot)
+        if kind != "none":
+            f -= constraint_term(ydot, mu, c, kind)
         pdd = gain * f
 
-        # --- joint-limit weights and null-space task
+        # --- joint limits: weights and null-space push, only where a joint is in its margin
         d_lo, d_hi = q - lower, upper - q
-        w = np.ones(nq)
-        toward_hi, toward_lo = (v > 0) & (d_hi < margin), (v < 0) & (d_lo < margin)
-        w[toward_hi] = np.maximum((d_hi[toward_hi] / margin) ** 2, 1e-3)
-        w[toward_lo] = np.maximum((d_lo[toward_lo] / margin) ** 2, 1e-3)
-        push = p.limit_push * (np.clip(1.0 - d_lo / margin, 0.0, 1.0) - np.clip(1.0 - d_hi / margin, 0.0, 1.0))
-        qdd0 = push - p.nullspace_damping * v
+        near = (d_lo < margin) | (d_hi < margin)
+        if near.any():
+            w = np.ones(nq)
+            toward_hi, toward_lo = (v > 0) & (d_hi < margin), (v < 0) & (d_lo < margin)
+            w[toward_hi] = np.maximum((d_hi[toward_hi] / margin) ** 2, 1e-3)
+            w[toward_lo] = np.maximum((d_lo[toward_lo] / margin) ** 2, 1e-3)
+            push = p.limit_push * (np.maximum(1.0 - d_lo / margin, 0.0) - np.maximum(1.0 - d_hi / margin, 0.0))
+            qdd0 = push - p.nullspace_damping * v
+            JW = J * w
+        else:
+            qdd0 = -p.nullspace_damping * v
+            JW = J
 
-        # --- damped weighted pseudo-inverse: q̈ = q̈0 + J⁺(p̈ − J̇q̇ − J q̈0)
-        JW = J * w
+        # --- damped weighted pseudo-inverse: q̈ = q̈0 + J⁺(p̈ − J̇q̇ − J q̈0), J⁺ = W Jᵀ(J W Jᵀ + λ²I)⁻¹
         A = JW @ J.T
-        s2 = float(np.linalg.eigvalsh(A)[0])
-        lam2 = 1e-10 if s2 >= thr2 else lam2_max * (1.0 - max(s2, 0.0) / thr2) + 1e-10
-        X = np.linalg.solve(A + lam2 * eye_k, JW)  # k×nq; J⁺ = Xᵀ
-        qdd = qdd0 + X.T @ (pdd - jdq - J @ qdd0)
-        if not np.all(np.isfinite(qdd)):
+        if n % refresh == 0 or near.any():
+            s2 = float(np.linalg.eigvalsh(A)[0])  # σ_min² of J√W
+            lam2 = 1e-10 if s2 >= thr2 else lam2_max * (1.0 - max(s2, 0.0) / thr2) + 1e-10
+        A.flat[:: k + 1] += lam2
+        # Cholesky solve straight through LAPACK: A is symmetric positive definite, and
+        # numpy's general solver costs more in argument checks than in arithmetic here.
+        _, X, info = dposv(A, JW)  # k×nq; J⁺ = Xᵀ
+        if info != 0:  # not positive definite: exactly singular; fall back to full damping
+            A.flat[:: k + 1] += lam2_max
+            X = np.linalg.lstsq(A, JW, rcond=None)[0]
+        qdd = qdd0 + (pdd - jdq - J @ qdd0) @ X
+        if not math.isfinite(float(qdd.sum())):
             reason = f"numerical failure at t = {n * dt:.2f} s (non-finite joint acceleration); plan cut there"
             break
 
         # --- semi-implicit Euler, then the limits: speed, stopping distance, position
         v = v + qdd * dt
-        ratio = float(np.max(np.abs(v) / vmax))
+        ratio = float((np.abs(v) * inv_vmax).max())
         if ratio > 1.0:
             v /= ratio  # keep the direction, so the tools stay on their way
-        v = np.clip(v, -np.sqrt(2.0 * amax * d_lo), np.sqrt(2.0 * amax * d_hi))
+        # No faster towards a limit than the acceleration limit can still stop before it.
+        v = np.minimum(np.maximum(v, -np.sqrt(two_amax * d_lo)), np.sqrt(two_amax * d_hi))
         q_new = q + v * dt
         hit = (q_new < lower) | (q_new > upper)
         if hit.any():
-            q_new = np.clip(q_new, lower, upper)
+            q_new = np.minimum(np.maximum(q_new, lower), upper)
             v[hit] = 0.0
         q = q_new
         n += 1

@@ -1,0 +1,43 @@
+"""``drma-hw motion``: the paper comparisons from the command line."""
+
+from __future__ import annotations
+
+import json
+
+from drma_hw.cli import main
+
+
+def test_attractor_1d_json_reports_the_paper_numbers(capsys, tmp_path) -> None:  # noqa: ANN001
+    png = tmp_path / "fig5.png"
+    assert main(["--json", "motion", "attractor-1d", "--plot", str(png)]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert set(data) == {"plain", "tanh", "arctan"}
+    assert data["plain"]["peak_velocity"] > 2.5 > data["tanh"]["peak_velocity"]
+    assert data["tanh"]["peak_velocity"] < data["arctan"]["peak_velocity"] < data["plain"]["peak_velocity"]
+    assert all(d["converged"] for d in data.values())
+    assert png.stat().st_size > 10_000
+
+
+def test_attractor_1d_text_table(capsys) -> None:  # noqa: ANN001
+    assert main(["motion", "attractor-1d"]) == 0
+    out = capsys.readouterr().out
+    assert "plain" in out and "tanh" in out and "arctan" in out and "2.5 m/s" in out
+
+
+def test_compare_writes_metrics_and_figures(capsys, tmp_path) -> None:  # noqa: ANN001
+    assert main(["--json", "motion", "compare", "-o", str(tmp_path)]) == 0
+    data = json.loads(capsys.readouterr().out)
+    for name in ("improved", "attractor", "rrt"):
+        assert data[name]["success"], data[name]["reason"]
+        for key in ("peak_joint_speed", "rms_jerk", "sparc", "time_to_converge", "joint_path_length", "planning_time"):
+            assert isinstance(data[name][key], float)
+    assert data["improved"]["peak_joint_speed"] < data["attractor"]["peak_joint_speed"]
+    for fig in ("fig10_joint_velocities.png", "fig11_joint_positions.png", "fig12_tool_pose.png", "fig13_workspace.png"):
+        assert (tmp_path / fig).stat().st_size > 10_000
+
+
+def test_bad_arguments_get_a_clear_error(capsys, tmp_path) -> None:  # noqa: ANN001
+    assert main(["motion", "attractor-1d", "--duration", "-1"]) == 2
+    assert "--duration" in capsys.readouterr().err
+    assert main(["motion", "attractor-1d", "--plot", str(tmp_path / "missing" / "x.png")]) == 2
+    assert "does not exist" in capsys.readouterr().err
