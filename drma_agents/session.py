@@ -18,7 +18,7 @@ from .errors import AgentError
 from .llm import LLMClient, make_client
 from .planners import DRMAPlanner, Planner, SingleAgentPlanner
 from .providers.script import ScriptReplies
-from .validation import MotionCheck, SceneKinematics, Validator
+from .validation import MotionCheckFactory, SceneKinematics, Validator, attractor_motion_check
 
 MODES = ("drma", "single")
 
@@ -65,9 +65,11 @@ def make_planner(mode: str, choice: ProviderChoice, settings: LLMSettings | None
     raise AgentError(f"unknown planning mode {mode!r}; choose {' or '.join(MODES)}")
 
 
-def symbolic_world(desc: RobotDescription, layout: SceneLayout, motion_check: MotionCheck | None = None) -> tuple[Validator, SymbolicEnvironment]:
+def symbolic_world(desc: RobotDescription, layout: SceneLayout, motion_check: MotionCheckFactory | None = attractor_motion_check) -> tuple[Validator, SymbolicEnvironment]:
     """A validator with kinematics and a symbolic environment whose safety layer is a second,
-    independent validator (so the ablation's unvalidated steps are still refused)."""
+    independent validator (so the ablation's unvalidated steps are still refused).
+    ``motion_check``: how motions between key configurations are checked (default: along the
+    motion layer's own attractor path; None: the straight joint-space segment)."""
     validator = Validator(layout, SceneKinematics(desc, layout, motion_check=motion_check))
     safety = Validator(layout, SceneKinematics(desc, layout, motion_check=motion_check))
     return validator, SymbolicEnvironment(layout, safety, desc.home)

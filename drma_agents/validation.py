@@ -26,7 +26,7 @@ import numpy as np
 
 from drma_hw.collision import CollisionChecker, CollisionReport, Obstacle
 from drma_hw.description import SIDES, RobotDescription
-from drma_hw.kinematics import build_model, solve_ik, tool_poses
+from drma_hw.kinematics import RobotModel, build_model, solve_ik, tool_poses
 from drma_hw.scene import SceneLayout
 
 from .parse import FormatError, parse_plan
@@ -38,8 +38,11 @@ TOOL_DOWN = np.diag([1.0, -1.0, -1.0])  # tool z axis along −world z (yaw abou
 
 #: ``check(q_from, q_to, collides) -> reason or None``: is the motion between two key
 #: configurations free? ``collides(q)`` returns the collision report at a configuration
-#: (objects and ignores already set for this segment).
+#: (objects and ignores already set for this segment). The reason completes the sentence
+#: "on the way to <phase>, ...".
 MotionCheck = Callable[[np.ndarray, np.ndarray, Callable[[np.ndarray], CollisionReport]], str | None]
+#: Builds a :data:`MotionCheck` for a robot model (what :class:`SceneKinematics` is given).
+MotionCheckFactory = Callable[[RobotModel], MotionCheck]
 
 
 def straight_joint_motion(samples: int = 8) -> MotionCheck:
@@ -50,7 +53,33 @@ def straight_joint_motion(samples: int = 8) -> MotionCheck:
         for s in np.linspace(0.0, 1.0, samples + 2)[1:-1]:
             report = collides((1 - s) * q_from + s * q_to)
             if report.colliding:
-                return report.describe()
+                return f"the robot would be in {_pairs(report)}"
+        return None
+
+    return check
+
+
+def attractor_motion_check(robot: RobotModel, params: Any = None, stride: int = 20) -> MotionCheck:
+    """Motion check along the path the motion layer plans (Algorithm 2, improved attractor,
+    :func:`drma_hw.motion.plan_cartesian`) from one key configuration to the tool poses of
+    the next, every ``stride``-th sample and the last; a path that does not converge fails."""
+    from drma_hw.motion import plan_cartesian
+
+    data = robot.create_data()
+    desc = robot.description
+
+    def check(q_from: np.ndarray, q_to: np.ndarray, collides: Callable[[np.ndarray], CollisionReport]) -> str | None:
+        moving = [s for s in SIDES if not np.allclose(q_from[desc.arm_indices(s)], q_to[desc.arm_indices(s)], atol=1e-6)]
+        if not moving:
+            return None
+        poses = tool_poses(robot, data, q_to)
+        plan = plan_cartesian(robot, q_from, {s: poses[s] for s in moving}, params, orientation="axis")
+        if not plan.success:
+            return f"the motion planner finds no motion that gets there ({plan.reason})"
+        for q in list(plan.q[::stride]) + [plan.q[-1]]:
+            report = collides(q)
+            if report.colliding:
+                return f"the robot would be in {_pairs(report)}"
         return None
 
     return check
@@ -113,7 +142,7 @@ class SceneKinematics:
         approach: float = APPROACH,
         margin: float = 0.005,
         ik_seeds: int = 6,
-        motion_check: MotionCheck | None = None,
+        motion_check: MotionCheckFactory | None = None,
     ) -> None:
         self.desc = desc
         self.layout = layout
@@ -123,7 +152,7 @@ class SceneKinematics:
         self.data = self.robot.create_data()
         obstacles = [Obstacle(o.name, o.shape, o.size, _pose(o.position)) for o in layout.objects]
         self.checker = CollisionChecker(self.robot, obstacles, margin=margin)
-        self.motion_check = motion_check or straight_joint_motion()
+        self.motion_check = motion_check(self.robot) if motion_check is not None else straight_joint_motion()
 
     # ------------------------------------------------------------------ key poses
     def waypoints(self, layout: SceneLayout, state: WorldState, plan: StepPlan) -> dict[str, list[Waypoint]]:
@@ -254,7 +283,7 @@ class SceneKinematics:
                 return None, Failure("safety", f"unsafe plan: with {label}, the robot would be in {_pairs(report)}.")
             reason = self.motion_check(q_prev, qk, collides)
             if reason:
-                return None, Failure("safety", f"unsafe plan: on the way to {label}, the motion would be in {reason}.")
+                return None, Failure("safety", f"unsafe plan: on the way to {label}, {reason}.")
             combined.append(qk)
             labels.append(label)
             prev_wp = phase_wp
@@ -305,4 +334,5 @@ class Validator:
         return Verdict(True, plan, None, keyframes, elapsed_s=time.perf_counter() - t0)
 
 
-__all__ = ["Validator", "Verdict", "Keyframes", "SceneKinematics", "MotionCheck", "straight_joint_motion", "HOME"]
+__all__ = ["Validator", "Verdict", "Keyframes", "SceneKinematics", "MotionCheck", "MotionCheckFactory", "straight_joint_motion",
+           "attractor_motion_check", "HOME"]

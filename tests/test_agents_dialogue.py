@@ -162,3 +162,27 @@ def test_script_line_for_the_wrong_agent_is_a_clear_error(desc) -> None:
     layout = build_scene("bottles-1", desc, 0).layout
     with pytest.raises(ProviderError, match="is for right_arm, but left_arm is speaking"):
         run(desc, layout, [talk("right_arm")], rounds=1)
+
+
+def test_motion_check_is_one_injected_dependency_and_its_reason_is_fed_back(desc) -> None:
+    from drma_agents.session import symbolic_world as world
+
+    seen = []
+
+    def blocked(robot):
+        def check(q_from, q_to, collides):
+            seen.append((q_from.copy(), q_to.copy()))
+            report = collides(0.5 * (q_from + q_to))  # the validator's collision query is available to the check
+            assert report.min_distance > 0
+            return "the motion planner's path would sweep through the tray"
+        return check
+
+    layout = build_scene("bottles-1", desc, 0).layout
+    validator, env = world(desc, layout, motion_check=blocked)
+    replies = ScriptReplies.of(exchange(1, "Grasp bottle_1", "Grasp bottle_2") + exchange(1, "Wait", "Wait"))
+    planner = DRMAPlanner(replies.client("left_arm"), replies.client("right_arm"), LLMSettings())
+    tr = Transcript()
+    run_task(layout, planner, validator, env, RunConfig(max_replans=2, max_rounds=1), tr)
+    stage, reason, next_prompt = reason_then_next_prompt(tr)
+    assert stage == "safety" and reason.startswith("unsafe plan: on the way to left_arm above bottle_1 while right_arm above bottle_2")
+    assert "sweep through the tray" in next_prompt and seen
