@@ -154,6 +154,7 @@ def plot_workspace(robot: RobotModel, traj: JointTrajectory, path: Path, title: 
     for side in SIDES:
         P = poses[side][:, :3, 3]
         ax.plot(P[:, 0], P[:, 1], P[:, 2], "r-", lw=1.5)
+    ax.set_box_aspect(np.ptp(np.array([ax.get_xlim3d(), ax.get_ylim3d(), ax.get_zlim3d()]), axis=1))  # metres look like metres
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.set_zlabel("z [m]")

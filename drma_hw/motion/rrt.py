@@ -97,8 +97,9 @@ def plan_rrt(
     checked with ``checker`` (default: the robot in its bare work cell), then timed.
 
     Returns an :class:`RRTPlan`; ``success`` is False with a ``reason`` when no path was found
-    within ``time_budget`` seconds of search. OMPL's random generator is seeded with ``seed``
-    (it is process-global in OMPL, so concurrent planners share it).
+    within ``time_budget`` seconds of search. OMPL's random generator is process-global and
+    accepts a seed only before its first use: ``seed`` makes the first plan of a process
+    reproducible, later plans continue the same random sequence.
     """
     from ompl import base as ob, geometric as og, util as ou
 
@@ -152,7 +153,11 @@ def plan_rrt(
         a[i] = float((q_start[i] - lo[i]) / span[i])
         b[i] = float((q_goal[i] - lo[i]) / span[i])
     ss.setStartAndGoalStates(a, b, 1e-9)
+    # OMPL's generator is process-global and takes a seed only before its first use; later
+    # calls would log an error and keep the running sequence, so they are made silently.
+    ou.setLogLevel(ou.LogLevel.LOG_NONE)
     ou.RNG.setSeed(int(seed) + 1)  # OMPL treats seed 0 as "pick one"
+    ou.setLogLevel(ou.LogLevel.LOG_WARN)
     planner = og.RRTConnect(ss.getSpaceInformation())
     ss.setPlanner(planner)
     try:
