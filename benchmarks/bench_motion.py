@@ -81,7 +81,8 @@ def main() -> int:
         rows.append({
             "goals": name,
             "improved": {"success": imp.success, "plan_s": t_imp, "duration_s": imp.duration, "rtf": imp.duration / t_imp,
-                         "steps": len(imp.q), "us_per_step": t_imp / len(imp.q) * 1e6, "limit_stage_s": t_lim},
+                         "steps": len(imp.q), "us_per_step": t_imp / len(imp.q) * 1e6, "limit_stage_s": t_lim,
+                         "rtf_with_limit_stage": imp.duration / (t_imp + t_lim)},
             "attractor": {"success": pl.success, "plan_s": t_pl, "duration_s": pl.duration, "rtf": pl.duration / t_pl},
             "rrt": rrt_row,
         })
@@ -132,7 +133,8 @@ def main() -> int:
             continue
         print(f"| {r['goals']} | {i['plan_s'] * 1e3:.0f} | {i['duration_s']:.2f} | {i['rtf']:.0f} | {a['plan_s'] * 1e3:.0f} | {a['rtf']:.0f} | "
               f"{b['plan_s'] * 1e3:.0f} | {b['duration_s']:.2f} | {b['rtf']:.1f} | {i['limit_stage_s'] * 1e3:.0f} |")
-    print(f"\nmedian RTF: improved {med('improved', 'rtf'):.0f}×, attractor {med('attractor', 'rtf'):.0f}×, RRT {med('rrt', 'rtf'):.1f}×; "
+    print(f"\nmedian RTF: improved {med('improved', 'rtf'):.0f}× (with the limit stage {med('improved', 'rtf_with_limit_stage'):.0f}×), "
+          f"attractor {med('attractor', 'rtf'):.0f}×, RRT {med('rrt', 'rtf'):.1f}×; "
           f"improved {med('improved', 'us_per_step'):.0f} µs per step, of which kinematic_state {kin_us:.1f} µs")
     failed = [f"{r['goals']}: {r['rrt']['reason']}" for r in rows if not r["rrt"]["success"]]
     if failed:

@@ -7,10 +7,17 @@ import json
 from drma_hw.cli import main
 
 
+def _strict_json(text: str) -> dict:
+    def refuse(token: str) -> None:
+        raise AssertionError(f"not valid JSON: {token}")
+
+    return json.loads(text, parse_constant=refuse)
+
+
 def test_attractor_1d_json_reports_the_paper_numbers(capsys, tmp_path) -> None:  # noqa: ANN001
     png = tmp_path / "fig5.png"
     assert main(["--json", "motion", "attractor-1d", "--plot", str(png)]) == 0
-    data = json.loads(capsys.readouterr().out)
+    data = _strict_json(capsys.readouterr().out)
     assert set(data) == {"plain", "tanh", "arctan"}
     assert data["plain"]["peak_velocity"] > 2.5 > data["tanh"]["peak_velocity"]
     assert data["tanh"]["peak_velocity"] < data["arctan"]["peak_velocity"] < data["plain"]["peak_velocity"]
@@ -26,7 +33,7 @@ def test_attractor_1d_text_table(capsys) -> None:  # noqa: ANN001
 
 def test_compare_writes_metrics_and_figures(capsys, tmp_path) -> None:  # noqa: ANN001
     assert main(["--json", "motion", "compare", "-o", str(tmp_path)]) == 0
-    data = json.loads(capsys.readouterr().out)
+    data = _strict_json(capsys.readouterr().out)
     for name in ("improved", "attractor", "rrt"):
         assert data[name]["success"], data[name]["reason"]
         for key in ("peak_joint_speed", "rms_jerk", "sparc", "time_to_converge", "joint_path_length", "planning_time"):

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -105,7 +105,7 @@ def compare_planners(
     if "improved" in models:
         runs["improved"] = _attractor_run("improved", robot, q0, goals, params, orientation, period)
     if "attractor" in models:
-        plain = AttractorParams(**{**params.__dict__, "constraint": "none"})
+        plain = replace(params, constraint="none")
         runs["attractor"] = _attractor_run("attractor", robot, q0, goals, plain, orientation, period)
     if "rrt" in models:
         rrt = plan_rrt(robot, q0, goals, checker=checker, orientation=orientation, period=period, seed=seed)

@@ -25,7 +25,7 @@ import math
 
 import numpy as np
 from scipy.interpolate import CubicSpline, PchipInterpolator
-from ruckig import InputParameter, OutputParameter, Result, Ruckig, RuckigError, Trajectory
+from ruckig import InputParameter, Result, Ruckig, RuckigError, Trajectory
 
 from ..description import RobotDescription
 from ..errors import PlanningError
@@ -39,7 +39,6 @@ DEFAULT_PERIOD = 0.004  # s; 250 Hz control loop
 SCALE_HEADROOM = 0.85
 POSITION_TOLERANCE = 1e-9  # rad; float noise at a position limit, clamped away; more is refused
 LIMIT_CLEARANCE = 1e-4  # rad; the limited reference keeps this far from the position limits
-MAX_SETTLE_TIME = 60.0  # s; bound on the stop phase after the input ends (never reached by feasible inputs)
 
 
 def _check_path(desc: RobotDescription, q_path: np.ndarray, what: str) -> np.ndarray:
@@ -203,55 +202,52 @@ def limit_trajectory(
     m = len(target_q)
     target_v, target_a = _reachable_targets(desc, target_v, target_a)
 
-    otg = Ruckig(n, period)
-    inp, out = InputParameter(n), OutputParameter(n)
+    # Ruckig follows the reference tick by tick: from the current state to the reference's
+    # state at the next tick, in no less than one period. A feasible reference is then
+    # reached exactly at every tick; an infeasible one is chased at the limits (the tick ends
+    # before ruckig's profile does, and the next one starts from where it got to). Replanning
+    # less often is cheaper but fills the longer segments with jerk pulses (RMS jerk of the
+    # paper grasp: 1.1 rad/s³ per tick, 7 at 8 ms, 13 at 20 ms).
+    otg, traj = Ruckig(n), Trajectory(n)
+    inp = InputParameter(n)
     _limits(desc, inp)
-    inp.current_position = q[0].tolist()
-    inp.current_velocity = [0.0] * n
-    inp.current_acceleration = [0.0] * n
-    # Reach each tick's target in no less than one period: a feasible input is then followed
-    # exactly (no time-optimal bang-bang jerk between ticks), an infeasible one is chased at
-    # the limits.
-    inp.minimum_duration = period
+    state = (q[0].tolist(), [0.0] * n, [0.0] * n)
     pos, vel = [q[0].copy()], [np.zeros(n)]
-    for i in range(m):
-        inp.target_position = target_q[i].tolist()
-        inp.target_velocity = target_v[i].tolist()
-        inp.target_acceleration = target_a[i].tolist()
+
+    def follow(target: tuple[list, list, list], min_duration: float | None, ticks: int | None) -> None:
+        """Plan from ``state`` to ``target`` and emit ``ticks`` samples (None: until it ends)."""
+        nonlocal state
+        inp.current_position, inp.current_velocity, inp.current_acceleration = state
+        inp.target_position, inp.target_velocity, inp.target_acceleration = target
+        inp.minimum_duration = min_duration
         try:
-            result = otg.update(inp, out)
+            result = otg.calculate(inp, traj)
         except RuckigError:
             # A target state ruckig refuses (its acceleration would carry it past a velocity
             # limit): aim at the same position and velocity without acceleration, else at rest.
             inp.target_acceleration = [0.0] * n
             try:
-                result = otg.update(inp, out)
+                result = otg.calculate(inp, traj)
             except RuckigError:
                 inp.target_velocity = [0.0] * n
-                result = otg.update(inp, out)
+                result = otg.calculate(inp, traj)
         if result not in (Result.Working, Result.Finished):
-            raise PlanningError(f"ruckig could not follow the path at tick {i + 1}: {result}")
-        pos.append(np.array(out.new_position))
-        vel.append(np.array(out.new_velocity))
-        out.pass_to_input(inp)
+            raise PlanningError(f"ruckig could not follow the path at sample {len(pos)}: {result}")
+        duration = traj.duration
+        count = ticks if ticks is not None else int(math.ceil(duration / period - 1e-9))
+        for j in range(1, count + 1):
+            p, v, acc = traj.at_time(min(j * period, duration))
+            pos.append(np.array(p))
+            vel.append(np.array(v))
+        state = (p, v, acc) if count else state
+
+    for i in range(m):
+        follow((target_q[i].tolist(), target_v[i].tolist(), target_a[i].tolist()), period, 1)
     # Come to rest on the end of the reference, then (rest to rest, so without overshoot)
     # exactly on the last planned sample, which may sit on a limit the reference keeps off.
-    inp.minimum_duration = None
-    inp.target_velocity = [0.0] * n
-    inp.target_acceleration = [0.0] * n
+    rest = [0.0] * n
     for target in (x[-1], q[-1]) if np.any(x[-1] != q[-1]) else (q[-1],):
-        inp.target_position = target.tolist()
-        for _ in range(int(MAX_SETTLE_TIME / period)):
-            result = otg.update(inp, out)
-            if result not in (Result.Working, Result.Finished):
-                raise PlanningError(f"ruckig could not stop at the end of the path: {result}")
-            pos.append(np.array(out.new_position))
-            vel.append(np.array(out.new_velocity))
-            out.pass_to_input(inp)
-            if result == Result.Finished:
-                break
-        else:
-            raise PlanningError(f"the limited trajectory did not come to rest within {MAX_SETTLE_TIME} s")
+        follow((target.tolist(), rest, rest), None, None)
     qs, dqs = np.array(pos), np.array(vel)
     qs[-1], dqs[-1] = q[-1], 0.0  # remove float noise from the final state
     qs = _check_positions(desc, qs, "limited trajectory")
