@@ -77,10 +77,10 @@ def run_plain_sleep_loop(be, desc, period, traj) -> dict:
     import gc
 
     sup = SafetySupervisor.for_robot(desc, period)
+    gc.collect()
     sup.seed(be.read().q)
     lat, cpu = [], []
     f0 = frames_now(be)
-    gc.collect()
     t0, p0 = time.monotonic(), time.process_time()
     status = "completed"
     for k in range(len(traj)):

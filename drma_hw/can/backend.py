@@ -162,7 +162,7 @@ class CanBackend(Backend):
     def read(self) -> RobotState:
         m = self.master
         now = time.monotonic()
-        if not self._cycled and self.lifecycle != Lifecycle.UNCONFIGURED and now - m.last_sync > 3 * self.config.period:
+        if not self._cycled and self.lifecycle != Lifecycle.UNCONFIGURED and now - m.last_sync > self.config.period:
             # No sync() since the last read: nobody is cycling the bus (no loop running), so
             # one SYNC for fresh feedback before someone acts on it. A running loop calls
             # sync() every tick and never gets here — a late tick must see its feedback's age.

@@ -118,6 +118,7 @@ class CanopenMaster:
         self._faults: list[Fault] = []
         self._replies = 0
         self._expect = 0
+        self._answered = np.zeros(n, dtype=bool)
         # Command side, written by the owner's thread.
         self.targets = np.zeros(n, dtype=np.int64)
         self.controlword = int(Command.SHUTDOWN)
@@ -234,9 +235,11 @@ class CanopenMaster:
                 self.statuswords[j] = sw
                 self.counts[j] = pos
                 self.stamps[j] = now
-                self._replies += 1
-                if self._replies >= self._expect:
-                    self._fed.notify_all()
+                if not self._answered[j]:  # count each drive once per cycle
+                    self._answered[j] = True
+                    self._replies += 1
+                    if self._replies >= self._expect:
+                        self._fed.notify_all()
         return cb
 
     def _cb_tpdo2(self, j: int, nid: int):
@@ -358,6 +361,7 @@ class CanopenMaster:
         if wait:
             with self._lock:
                 self._replies = 0
+                self._answered[:] = False
                 self._expect = len(self._rpdo_msgs)
         for ch in self.buses:
             self._send(ch, self._sync_msg)
@@ -377,6 +381,7 @@ class CanopenMaster:
         for _ in range(cycles):
             with self._lock:
                 self._replies = 0
+                self._answered[:] = False
                 self._expect = len(self._rpdo_msgs)
             for ch in self.buses:
                 self._send(ch, self._sync_msg)
