@@ -101,7 +101,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
         if name == "figures":
             continue
         if not d["success"]:
-            rows.append([name, "FAILED: " + d["reason"]] + [""] * 8)
+            rows.append([name, "FAILED"] + ["—"] * 8)
             continue
         rows.append([name, _fmt(d["planning_time"] * 1000, ".1f"), _fmt(d.get("real_time_factor", math.nan), ".0f"), _fmt(d["duration"], ".2f"),
                      _fmt(d["time_to_converge"], ".2f"), _fmt(d["peak_joint_speed"], ".3f"), _fmt(d["rms_jerk"], ".3f"),
@@ -113,6 +113,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
             table(rows, header), "",
             "duration, speeds and jerk are of the streamed trajectories (after the ruckig limit stage, "
             f"{1 / args.period:.0f} Hz); RTF = planned motion time / planning time"]
+    text += [f"{name} failed: {d['reason']}" for name, d in data.items() if name != "figures" and not d["success"]]
     text += [f"wrote {f}" for f in figures]
     emit(args, data, "\n".join(text))
     return 0 if all(r.success for r in runs.values()) else 1

@@ -14,6 +14,7 @@ import numpy as np
 
 from ..collision import CollisionChecker
 from ..description import SIDES
+from ..errors import PlanningError
 from ..kinematics import RobotModel, tool_poses
 from ..trajectory import JointTrajectory
 from .limits import DEFAULT_PERIOD, limit_trajectory
@@ -108,7 +109,12 @@ def compare_planners(
         plain = replace(params, constraint="none")
         runs["attractor"] = _attractor_run("attractor", robot, q0, goals, plain, orientation, period)
     if "rrt" in models:
-        rrt = plan_rrt(robot, q0, goals, checker=checker, orientation=orientation, period=period, seed=seed)
+        t = time.perf_counter()
+        try:
+            rrt = plan_rrt(robot, q0, goals, checker=checker, orientation=orientation, period=period, seed=seed)
+        except PlanningError as exc:  # no IK solution, start or goal in collision: a failed row, not a crash
+            runs["rrt"] = ModelRun("rrt", False, str(exc), None, time.perf_counter() - t, 0.0, None, None)
+            return runs
         m = None
         if rrt.success and rrt.trajectory is not None:
             m = trajectory_metrics(rrt.trajectory, robot, goals, planning_time=rrt.planning_time,

@@ -192,10 +192,14 @@ def limit_trajectory(
         x = moving_average(x, length)
         lengths.append(length)
     x = _keep_off_limits(desc, x)
-    # Targets for ruckig: the smoothed path and its finite-difference velocity and acceleration.
+    # Targets for ruckig: the smoothed path and its central-difference velocity and (compact,
+    # three-point) acceleration. Targets consistent to O(p²) matter: with the wider stencil of
+    # a twice-applied gradient, ruckig sometimes finds no profile of exactly one period, falls
+    # behind and catches up at full jerk.
     if len(x) >= 2:
         xv = np.gradient(x, period, axis=0)
-        xa = np.gradient(xv, period, axis=0)
+        xa = np.zeros_like(x)
+        xa[1:-1] = (x[2:] - 2 * x[1:-1] + x[:-2]) / period**2
     else:
         xv = xa = np.zeros_like(x)
     target_q, target_v, target_a = x[1:], xv[1:], xa[1:]
