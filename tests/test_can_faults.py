@@ -14,7 +14,6 @@ import struct
 import time
 
 import can
-import numpy as np
 import pytest
 
 from drma_hw.can.backend import virtual_backend

@@ -57,11 +57,12 @@ def _motion_args(p: argparse.ArgumentParser) -> None:
 
 
 # ---------------------------------------------------------------------- enable / disable
-def _node_rows(backend) -> list[dict]:
+def _node_rows(backend, wait: bool = False) -> list[dict]:
+    """Node states (CAN backends); ``wait``: let a heartbeat arrive so the NMT states are current."""
     if not hasattr(backend, "node_info"):
         return []
     return [{"node": n.node_id, "channel": n.channel, "role": n.role, "nmt": n.nmt_state, "state": n.drive_state,
-             "statusword": n.statusword} for n in backend.node_info(wait=False)]
+             "statusword": n.statusword} for n in backend.node_info(wait=wait)]
 
 
 def cmd_enable(args: argparse.Namespace) -> int:
@@ -72,7 +73,8 @@ def cmd_enable(args: argparse.Namespace) -> int:
             be.reset()
         be.enable()
         state = be.read()
-        rows = _node_rows(be)
+        rows = _node_rows(be, wait=True)
+        enabled = [r["role"] for r in rows if r["state"] == "operation_enabled"]
         if args.hold > 0:
             from ..loop import ControlLoop
             from ..safety import SafetySupervisor
@@ -83,8 +85,9 @@ def cmd_enable(args: argparse.Namespace) -> int:
             if not res.ok and res.fault is not None:
                 raise DrmaError(f"while holding: {res.fault.source}: {res.fault.message} ({res.fault.code})")
         be.disable()
-    data = {"backend": args.backend, "enabled": True, "period_ms": period * 1e3, "q": state.q, "nodes": rows}
-    text = f"{len(rows) or desc.n_joints} nodes reached Operation Enabled on {args.backend} at {period * 1e3:g} ms, then powered down"
+    data = {"backend": args.backend, "enabled_drives": enabled, "period_ms": period * 1e3, "q": state.q, "nodes": rows}
+    text = (f"{len(enabled) if rows else desc.n_joints} drives reached Operation Enabled on {args.backend} at {period * 1e3:g} ms"
+            f"{f', held {args.hold:g} s' if args.hold > 0 else ''}, then powered down")
     emit(args, data, text)
     return 0
 
@@ -97,7 +100,7 @@ def cmd_disable(args: argparse.Namespace) -> int:
             from ..can.cia402 import State
 
             be.master.drive_to(State.SWITCH_ON_DISABLED)
-        rows = _node_rows(be)
+        rows = _node_rows(be, wait=True)
     emit(args, {"backend": args.backend, "nodes": rows},
          table([[str(r["node"]), r["role"], r["nmt"], r["state"]] for r in rows], ["node", "role", "nmt", "state"]) if rows
          else f"{args.backend}: drives disabled")
