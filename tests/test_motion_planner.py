@@ -65,9 +65,11 @@ def test_an_arm_without_a_goal_holds_its_pose(robot, desc) -> None:  # noqa: ANN
 @pytest.mark.parametrize("orientation", ["axis", "none"])
 def test_relaxed_orientation_modes_converge(robot, desc, orientation) -> None:  # noqa: ANN001
     goals = grasp_goals(robot, desc.home)
-    for G in goals.values():  # a yaw about the cup axis that "axis" and "none" may ignore
-        c, s = math.cos(0.6), math.sin(0.6)
-        G[:3, :3] = G[:3, :3] @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+    for G in goals.values():  # a large yaw about the cup axis, which "axis" and "none" ignore, and a tilt
+        c, s = math.cos(2.5), math.sin(2.5)
+        t = 0.15
+        tilt = np.array([[1, 0, 0], [0, math.cos(t), -math.sin(t)], [0, math.sin(t), math.cos(t)]])
+        G[:3, :3] = G[:3, :3] @ tilt @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
     plan = plan_cartesian(robot, desc.home, goals, orientation=orientation)
     assert plan.success, plan.reason
     if orientation == "axis":

@@ -246,9 +246,6 @@ def plan_cartesian(
     DQ = np.empty((n_max, nq))
     poses = {s: np.empty((n_max, 4, 4)) for s in SIDES}
     errs = {s: np.empty((n_max, 2)) for s in SIDES}
-    J = np.empty((k, nq))
-    jdq = np.empty(k)
-    e = np.empty(k)
     goal_R = {s: goal[s][:3, :3] for s in SIDES}
     goal_p = {s: goal[s][:3, 3] for s in SIDES}
     inv_vmax = 1.0 / vmax
@@ -265,39 +262,55 @@ def plan_cartesian(
     while True:
         # --- pose deviation of each tool, task Jacobian rows (world axes; axis mode: tool x, y)
         score = 0.0  # worst error relative to its tolerance, for convergence and stall checks
-        for i, side in enumerate(SIDES):
+        parts_e, parts_J, parts_jd = [], [], []
+        for side in SIDES:
             T = ks.poses[side]
             R = T[:3, :3]
-            Rc = R.T @ goal_R[side]  # R_c^p: goal orientation relative to the current one
-            W = np.array([  # ZYX angles of R_c^p as the paper extracts them, paired with x, y, z
-                math.atan2(Rc[2, 1], Rc[2, 2]),
-                -math.asin(max(-1.0, min(1.0, Rc[2, 0]))),
-                math.atan2(Rc[1, 0], Rc[0, 0]),
-            ])
             Js, jd = ks.jacobians[side], ks.jdot_qdot[side]
-            r0 = i * rows
+            Rg = goal_R[side]
             # R_p X_c^p: the goal position relative to the current pose, back in world axes.
             dp = goal_p[side] - T[:3, 3]
-            e[r0 : r0 + 3] = dp
-            J[r0 : r0 + 3] = Js[:3]
-            jdq[r0 : r0 + 3] = jd[:3]
+            parts_e.append(dp)
             if orientation == "full":
-                e[r0 + 3 : r0 + 6] = R @ W
-                J[r0 + 3 : r0 + 6] = Js[3:]
-                jdq[r0 + 3 : r0 + 6] = jd[3:]
+                Rc = R.T @ Rg  # R_c^p: goal orientation relative to the current one
+                W = (  # ZYX angles of R_c^p as the paper extracts them, paired with x, y, z
+                    math.atan2(Rc[2, 1], Rc[2, 2]),
+                    -math.asin(max(-1.0, min(1.0, Rc[2, 0]))),
+                    math.atan2(Rc[1, 0], Rc[0, 0]),
+                )
+                parts_e.append(R @ W)
+                parts_J.append(Js)
+                parts_jd.append(jd)
                 rot_err = math.acos(max(-1.0, min(1.0, 0.5 * (Rc[0, 0] + Rc[1, 1] + Rc[2, 2] - 1.0))))
             elif orientation == "axis":
-                Rt = R[:, :2].T  # rotation about the tool's own z axis is free
-                e[r0 + 3 : r0 + 5] = W[:2]
-                J[r0 + 3 : r0 + 5] = Rt @ Js[3:]
-                jdq[r0 + 3 : r0 + 5] = Rt @ jd[3:]
-                rot_err = math.acos(max(-1.0, min(1.0, Rc[2, 2])))  # angle between the tool z axes
+                # Not in the paper: only the tilt of the cup axis. Its error is the rotation that
+                # carries the tool z axis onto the goal's (ZYX angles would mix a large yaw into
+                # the tilt), in tool x, y; rotation about the tool's own z axis is free.
+                z, zg = R[:, 2], Rg[:, 2]
+                axis = np.cross(z, zg)
+                sin_t, cos_t = math.sqrt(float(axis @ axis)), float(z @ zg)
+                rot_err = math.atan2(sin_t, cos_t)
+                if sin_t > 1e-12:
+                    w_tool = (R.T @ axis) * (rot_err / sin_t)
+                else:  # aligned, or exactly opposite: then tilt about the tool x axis
+                    w_tool = np.array([rot_err, 0.0, 0.0])
+                Rt = R[:, :2].T
+                parts_e.append(w_tool[:2])
+                parts_J.append(Js[:3])
+                parts_J.append(Rt @ Js[3:])
+                parts_jd.append(jd[:3])
+                parts_jd.append(Rt @ jd[3:])
             else:
+                parts_J.append(Js[:3])
+                parts_jd.append(jd[:3])
                 rot_err = 0.0
             pos_err = math.sqrt(dp[0] * dp[0] + dp[1] * dp[1] + dp[2] * dp[2])
             poses[side][n] = T
             errs[side][n] = (pos_err, rot_err)
             score = max(score, pos_err * inv_eps_p, rot_err * inv_eps_r)
+        e = np.concatenate(parts_e)
+        J = np.concatenate(parts_J)
+        jdq = np.concatenate(parts_jd)
         Q[n], DQ[n] = q, v
         if score <= 1.0:
             success, reason = True, f"converged in {n * dt:.2f} s"
