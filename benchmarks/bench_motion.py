@@ -106,14 +106,29 @@ def main() -> int:
     pstats.Stats(prof, stream=buf).sort_stats("tottime").print_stats(8)
     data = robot.create_data()
     q, v = desc.home.copy(), np.full(desc.n_joints, 0.1)
-    n = 2000
-    t = time.perf_counter()
-    for _ in range(n):
-        kinematic_state(robot, data, q, v)
-    kin_us = (time.perf_counter() - t) / n * 1e6
+    ks = kinematic_state(robot, data, q, v)
+    J = np.concatenate([ks.jacobians["left"], ks.jacobians["right"]])
+    A = J @ J.T + 1e-6 * np.eye(12)
+    R, Rg = ks.poses["left"][:3, :3], goals["left"][:3, :3]
+    from scipy.linalg.lapack import dposv
+
+    def cost(fn, n: int = 3000) -> float:  # µs per call
+        t = time.perf_counter()
+        for _ in range(n):
+            fn()
+        return (time.perf_counter() - t) / n * 1e6
+
+    kin_us = cost(lambda: kinematic_state(robot, data, q, v))
+    parts = {
+        "kinematic_state (FK, 2 Jacobians, 2 J̇q̇: one pinocchio pass)": kin_us,
+        "J W Jᵀ (12×15)": cost(lambda: J @ J.T),
+        "Cholesky solve (LAPACK dposv, 12×12, 15 rhs)": cost(lambda: dposv(A, J)),
+        "eigvalsh 12×12 (every 5th step)": cost(lambda: np.linalg.eigvalsh(A)) / 5,
+        "one small numpy op (e.g. R.T @ Rg)": cost(lambda: R.T @ Rg),
+    }
 
     result = {"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}",
-              "reps": args.reps, "runs": rows, "smoothness": smooth, "kinematic_state_us": kin_us}
+              "reps": args.reps, "runs": rows, "smoothness": smooth, "kinematic_state_us": kin_us, "step_parts_us": parts}
     if args.json:
         print(json.dumps(result, indent=2, default=float))
         return 0
@@ -145,6 +160,9 @@ def main() -> int:
     for name, m in smooth.items():
         print(f"| {name} | {m['duration']:.2f} | {m['time_to_converge']:.2f} | {m['peak_joint_speed']:.3f} | {m['rms_jerk']:.2f} | "
               f"{m['sparc']:.3f} | {m['joint_path_length']:.3f} | {m['planning_time'] * 1e3:.0f} |")
+    print("\ncost of the pieces of one planner step (µs):\n")
+    for name, us in parts.items():
+        print(f"- {name}: {us:.1f}")
     print("\nprofile of one improved plan (tottime):\n")
     print("\n".join(line for line in buf.getvalue().splitlines() if line.strip())[:3000])
     return 0
