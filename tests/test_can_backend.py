@@ -198,3 +198,25 @@ def test_no_setpoint_outside_the_limits_reaches_the_bus(rig, steps, cumulative):
         # and no step larger than the velocity limit allows
         step = spec.velocity * PERIOD * spec.can.counts_per_rad + 1
         assert all(abs(b - a) <= step for a, b in zip(sent[j], sent[j][1:])), spec.name
+
+
+def test_nan_smuggled_past_trajectory_validation_never_reaches_the_bus(rig):
+    desc, be, spy = rig
+    if be.lifecycle == Lifecycle.ERROR:
+        be.reset()
+    be.enable()
+    q0 = be.read().q
+    traj = JointTrajectory(PERIOD, np.repeat(q0[None, :], 40, axis=0))
+    hostile = traj.q.copy()
+    hostile[20:, 2] = np.nan
+    hostile[25:, 7] = np.inf
+    object.__setattr__(traj, "q", hostile)  # what a buggy planner could hand over without the constructor
+    _drain(spy)
+    res = ControlLoop(be, SafetySupervisor.for_robot(desc, PERIOD), PERIOD, realtime=False, handle_signals=False).execute(traj)
+    assert res.fault is not None and res.fault.code == "invalid_setpoint" and res.fault.source == desc.joint_names[2]
+    assert res.status == "stopped" and be.lifecycle == Lifecycle.INACTIVE
+    sent = _targets(_drain(spy), desc)
+    for j, spec in enumerate(desc.joints):
+        lo, hi = sorted((spec.can.rad_to_counts(spec.lower), spec.can.rad_to_counts(spec.upper)))
+        assert sent[j] and all(lo <= t <= hi for t in sent[j])
+        assert len(set(sent[j][20:])) <= 1  # held still from the refused sample on

@@ -77,3 +77,14 @@ def test_move_to_a_tool_pose_plans_with_the_attractor_and_arrives(capsys, desc, 
     assert data["result"]["status"] == "completed"
     T = tool_poses(robot, robot.create_data(), np.array(data["measured"]))["left"]
     assert np.linalg.norm(T[:3, 3] - goal) < 0.01
+
+
+@pytest.mark.parametrize("kind, code", [
+    ("drop", "stale_feedback"), ("delay", "stale_feedback"), ("silence", "stale_feedback"),
+    ("corrupt", "malformed_pdo"), ("bus-off", "bus_off"), ("drive-fault", "emcy_overcurrent"),
+])
+def test_every_injectable_fault_is_named_by_the_command(capsys, kind, code):
+    target = "" if kind == "bus-off" else ":left_3"
+    assert main(["jog", "left_3", "0.2", "--backend", "vcan", "--inject", f"{kind}{target}@0.1"]) == 1
+    out = capsys.readouterr().out
+    assert "result: faulted" in out and code in out
