@@ -96,6 +96,7 @@ def run_task(
     tr.write("run_start", scene=layout.name, layout=layout_to_dict(layout), mode=planner.mode, feedback=cfg.feedback, masked=masked,
              max_replans=K, max_rounds=T, max_turns=getattr(planner, "max_turns", None),
              settings=settings.__dict__ if settings else None, meta=meta or {})
+    plan_layout = layout if layout.max_steps == T else dataclasses.replace(layout, max_steps=T)  # prompts say "round t of at most T"
     t0 = time.perf_counter()
     s0 = dataclasses.replace(planner.stats)  # a planner may serve several trials
     steps = plans = 0
@@ -116,7 +117,7 @@ def run_task(
         executable = None
         keyframes = None
         for attempt in range(1, K + 1):
-            proposal = planner.propose(layout, state, round_no, attempt, fh if cfg.feedback else [], tr)
+            proposal = planner.propose(plan_layout, state, round_no, attempt, fh if cfg.feedback else [], tr)
             plans += 1
             tr.write("proposal", round=round_no, attempt=attempt, speaker=proposal.speaker, plan_fields=proposal.plan_fields,
                      format_failure=proposal.format_failure.reason if proposal.format_failure else None)
