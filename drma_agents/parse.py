@@ -156,8 +156,11 @@ def parse_plan(plan: dict[str, Any] | None, round_no: int) -> StepPlan:
     if "round" not in plan:
         raise FormatError(f'the plan has no "round"; write "round": {round_no}')
     try:
-        r = int(str(plan["round"]).strip())
-    except ValueError:
+        r_float = float(str(plan["round"]).strip())
+        if not r_float.is_integer():
+            raise ValueError
+        r = int(r_float)
+    except (ValueError, OverflowError):
         raise FormatError(f"the plan's round '{clip(str(plan['round']))}' is not a number; this is round {round_no}") from None
     if r != round_no:
         raise FormatError(f"the plan is for round {r}, but this is round {round_no}")

@@ -19,6 +19,7 @@ passes comes with its :class:`Keyframes` — the only thing the motion layer is 
 from __future__ import annotations
 
 import time
+import zlib
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -202,7 +203,9 @@ class SceneKinematics:
                 T = np.eye(4)
                 T[:3, :3] = TOOL_DOWN
                 T[:3, 3] = wp.xyz
-                rng = np.random.default_rng(hash((side, k, tuple(round(c, 4) for c in wp.xyz))) & 0xFFFFFFFF)
+                # Seeded from the query itself (not Python's per-process hash): same plan, same
+                # IK restarts, so a replay reproduces every verdict.
+                rng = np.random.default_rng(zlib.crc32(f"{side}|{k}|{wp.xyz[0]:.4f}|{wp.xyz[1]:.4f}|{wp.xyz[2]:.4f}".encode()))
                 res = solve_ik(self.robot, self.data, side, T, q, orientation="axis", lock_torso=True, seeds=self.ik_seeds, rng=rng)
                 if not res.success:
                     x, y, z = wp.xyz

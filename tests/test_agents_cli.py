@@ -52,3 +52,21 @@ def test_optimum_command_lists_each_scene(capsys) -> None:
     assert main(["--json", "agents", "optimum", "--scene", "rope"]) == 0
     (row,) = json.loads(capsys.readouterr().out)
     assert row["steps"] == 4 and row["plan"][0] == "left_arm: Grasp rope_end_left; right_arm: Grasp rope_end_right"
+
+
+def test_replay_in_another_process_is_identical(tmp_path) -> None:
+    """Nothing in a run depends on per-process state (hash seeds, dict order, clocks)."""
+    import os
+    import subprocess
+    import sys
+
+    script, tr = tmp_path / "s.jsonl", tmp_path / "t.jsonl"
+    _script(script)
+    run = [sys.executable, "-m", "drma_hw.cli"]
+    env = dict(os.environ, PYTHONHASHSEED="1")
+    subprocess.run(run + ["agents", "run", "bottles-1", "--provider", "script", "--script", str(script), "--transcript", str(tr)],
+                   check=True, env=env, capture_output=True)
+    env["PYTHONHASHSEED"] = "2"
+    out = subprocess.run(run + ["replay", str(tr)], env=env, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert "identical" in out.stdout
