@@ -52,6 +52,23 @@ def test_paper_grasp_converges_and_streams_within_limits(robot, desc) -> None:  
     assert np.all(np.abs(traj.dq) <= desc.velocity_limit)
 
 
+@pytest.mark.parametrize(("constraint", "model"), [("tanh", "tanh"), ("none", "plain"), ("arctan", "arctan")])
+def test_tool_moves_like_the_papers_virtual_mass(robot, desc, constraint, model) -> None:  # noqa: ANN001
+    # A pure 0.12 m forward goal: q̈ = J⁺(p̈ − J̇q̇) realises p̈ = M⁻¹f_a exactly, so each tool
+    # coordinate follows the 1-D attractor with the paper's Cartesian parameters.
+    from drma_hw.motion import attractor_1d
+
+    goals = grasp_goals(robot, desc.home, forward=0.12, down=0.0)
+    plan = plan_cartesian(robot, desc.home, goals, AttractorParams(constraint=constraint))
+    assert plan.success
+    x = plan.tool_poses["left"][:, 0, 3] - plan.tool_poses["left"][0, 0, 3]
+    ref = attractor_1d(model, 0.0, 0.12, alpha=4.0, beta=0.25, mu=0.5, c=1.0, dt=plan.dt, duration=plan.duration)
+    n = min(len(x), len(ref.y))
+    assert np.abs(x[:n] - ref.y[:n]).max() < 1e-4  # m
+    yz = plan.tool_poses["left"][:, 1:3, 3] - plan.tool_poses["left"][0, 1:3, 3]
+    assert np.abs(yz).max() < 1e-4  # the other coordinates stay put
+
+
 def test_an_arm_without_a_goal_holds_its_pose(robot, desc) -> None:  # noqa: ANN001
     goals = grasp_goals(robot, desc.home, sides=("left",))
     plan = plan_cartesian(robot, desc.home, goals)
