@@ -94,18 +94,16 @@ class CanBackend(Backend):
         faults = m.faults()
         if faults:
             raise BackendError(f"cannot enable with active faults: {'; '.join(f.message for f in faults)}; run reset")
-        states = m._read_states(list(range(self.description.n_joints)))
+        states = m.read_states(list(range(self.description.n_joints)))
         faulted = [self.description.joints[j].name for j, s in states.items() if s == State.FAULT]
         if faulted:
             raise BackendError(f"drives in FAULT: {', '.join(faulted)}; run reset to clear them")
         m.refresh()
-        with m._lock:
-            m.targets[:] = m.counts  # seed: enabling never moves a joint
+        m.seed_targets()  # enabling never moves a joint
         m.drive_to(State.OPERATION_ENABLED)
         m.controlword = int(Command.ENABLE_OPERATION)
         m.refresh()
-        with m._lock:
-            m.targets[:] = m.counts
+        m.seed_targets()
         not_on = [self.description.joints[j].name for j, s in m.drive_states().items() if s != State.OPERATION_ENABLED]
         if not_on:
             m.controlword = int(Command.SHUTDOWN)
@@ -123,12 +121,8 @@ class CanBackend(Backend):
 
     def estop(self) -> None:
         """Quick stop to every drive in one burst of RPDOs + SYNC; ERROR (latched)."""
-        m = self.master
-        m.controlword = int(Command.QUICK_STOP)
         try:
-            m.send_rpdos()
-            for ch in m.buses:
-                m._send(ch, m._sync_msg)
+            self.master.quick_stop()
         except BackendError as exc:
             log.error("quick stop could not be sent: %s", exc)
         self.lifecycle = Lifecycle.ERROR
@@ -170,12 +164,7 @@ class CanBackend(Backend):
             now = time.monotonic()
         self._cycled = False
         m.check_heartbeats(now)
-        with m._lock:
-            counts = m.counts.copy()
-            stamps = m.stamps.copy()
-            sws = m.statuswords.copy()
-            vel = m.vel_counts.copy()
-            inputs = m.inputs
+        counts, stamps, sws, vel, inputs = m.snapshot()
         q = self.counts_to_rad(counts)
         if self.config.velocity_feedback:
             dq = vel / self._scale

@@ -352,6 +352,37 @@ class CanopenMaster:
             msg.data = bytearray(_RPDO1.pack(cw, int(self.targets[j])))
             self._send(self.joint_channel[j], msg)
 
+    def seed_targets(self) -> None:
+        """Targets := measured positions (enabling must not move a joint)."""
+        with self._lock:
+            self.targets[:] = self.counts
+
+    def snapshot(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
+        """Consistent copy of the feedback: counts, stamps, statuswords, velocity counts, inputs."""
+        with self._lock:
+            return self.counts.copy(), self.stamps.copy(), self.statuswords.copy(), self.vel_counts.copy(), self.inputs
+
+    def quick_stop(self) -> None:
+        """Quick stop (transition 11) to every drive in one burst, then SYNC so synchronous
+        RPDOs take effect; the targets stay where they were."""
+        self.controlword = int(Command.QUICK_STOP)
+        cw, errors = self.controlword, []
+        # Best effort to every drive and channel: one dead channel must not keep the quick
+        # stop from the others (the drives on it fall back on their heartbeat consumer).
+        for j, msg in self._rpdo_msgs.items():
+            msg.data = bytearray(_RPDO1.pack(cw, int(self.targets[j])))
+            try:
+                self._send(self.joint_channel[j], msg)
+            except BackendError as exc:
+                errors.append(str(exc))
+        for ch in self.buses:
+            try:
+                self._send(ch, self._sync_msg)
+            except BackendError as exc:
+                errors.append(str(exc))
+        if errors:
+            raise BackendError(f"quick stop not delivered everywhere: {'; '.join(sorted(set(errors)))}")
+
     def send_outputs(self) -> None:
         self._send(self.io_channel, can.Message(arbitration_id=od.RPDO_BASE[0] + self.io_node, data=bytes([self.outputs]), is_extended_id=False))
 
@@ -528,7 +559,8 @@ class CanopenMaster:
         with self._lock:
             return {j: decode_statusword(int(sw)) for j, sw in enumerate(self.statuswords)}
 
-    def _read_states(self, joints: list[int]) -> dict[int, State]:
+    def read_states(self, joints: list[int]) -> dict[int, State]:
+        """joint index → state, read over SDO (outside the cycle)."""
         out = {}
         for j in joints:
             ch, nid = self.joint_channel[j], self.node_of_joint[j]
@@ -543,7 +575,7 @@ class CanopenMaster:
         drives step together); raises naming the drives that did not follow."""
         joints = list(range(self.desc.n_joints)) if joints is None else joints
         for _ in range(6):
-            states = self._read_states(joints)
+            states = self.read_states(joints)
             todo = {j: step_towards(s, target) for j, s in states.items() if s != target}
             if not todo:
                 return
@@ -560,11 +592,11 @@ class CanopenMaster:
             deadline = time.monotonic() + self.config.state_timeout
             pending = dict(todo)
             while pending and time.monotonic() < deadline:
-                states = self._read_states(list(pending))
+                states = self.read_states(list(pending))
                 pending = {j: st for j, st in pending.items() if states[j] == _STEP[st[1]][0]}
                 if pending:
                     time.sleep(0.002)
-        states = self._read_states(joints)
+        states = self.read_states(joints)
         bad = [j for j, s in states.items() if s != target]
         if bad:
             raise BackendTimeoutError("drives did not reach " + target.name + ": "
