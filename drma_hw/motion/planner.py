@@ -109,8 +109,8 @@ class CartesianPlan:
 
     success: bool
     reason: str
-    q: np.ndarray  # N×nq joint positions [rad], one per dt
-    dq: np.ndarray  # N×nq joint velocities [rad/s]
+    q: np.ndarray = field(repr=False)  # N×nq joint positions [rad], one per dt
+    dq: np.ndarray = field(repr=False)  # N×nq joint velocities [rad/s]
     dt: float  # s
     position_error: dict[str, float]  # final, per tool [m]
     rotation_error: dict[str, float]  # final, per tool [rad] (tool-axis angle for orientation="axis")

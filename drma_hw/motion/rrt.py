@@ -40,7 +40,7 @@ class RRTPlan:
 
     success: bool
     reason: str
-    path: np.ndarray  # K×nq waypoints (rad), start and goal included; empty on failure
+    path: np.ndarray = field(repr=False)  # K×nq waypoints (rad), start and goal included; empty on failure
     trajectory: JointTrajectory | None = field(repr=False)
     q_goal: np.ndarray | None = field(repr=False)
     planning_time: float  # s, wall clock: IK + search + simplification + timing
