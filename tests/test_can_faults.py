@@ -200,3 +200,12 @@ def test_faults_latch_until_reset_and_reset_clears_them(rig, desc):
     assert decode_statusword(int(be.master.statuswords[desc.index("left_3")])) == State.SWITCH_ON_DISABLED
     be.enable()
     assert all(s == State.OPERATION_ENABLED for s in be.master.drive_states().values())
+
+
+def test_bus_that_goes_away_mid_motion_is_a_named_fault(rig, desc):
+    be, spy = rig
+    res = _run(be, desc, lambda inj: be.buses["can0"].shutdown())  # the adapter is unplugged
+    assert res.status == FAULTED
+    assert res.fault.code in ("write_failed", "bus_receive_failed")
+    assert "can0" in res.fault.message or "closed" in res.fault.message
+    assert res.fault_tick - INJECT_AT <= FAULT_BOUND_TICKS

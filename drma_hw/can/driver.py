@@ -381,7 +381,7 @@ class CanopenMaster:
             except BackendError as exc:
                 errors.append(str(exc))
         if errors:
-            raise BackendError(f"quick stop not delivered everywhere: {'; '.join(sorted(set(errors)))}")
+            raise BackendError(f"quick stop: {len(errors)} frames not delivered, first: {errors[0]}")
 
     def send_outputs(self) -> None:
         self._send(self.io_channel, can.Message(arbitration_id=od.RPDO_BASE[0] + self.io_node, data=bytes([self.outputs]), is_extended_id=False))
