@@ -220,3 +220,14 @@ def test_nan_smuggled_past_trajectory_validation_never_reaches_the_bus(rig):
         lo, hi = sorted((spec.can.rad_to_counts(spec.lower), spec.can.rad_to_counts(spec.upper)))
         assert sent[j] and all(lo <= t <= hi for t in sent[j])
         assert len(set(sent[j][20:])) <= 1  # held still from the refused sample on
+
+
+def test_disable_leaves_a_faulted_drive_faulted(desc):
+    be = virtual_backend(desc, DriverConfig(period=PERIOD))
+    with be:
+        be.enable()
+        with be.emulator._lock:
+            be.emulator.drive("right_6").fault(0x7121)
+        be.disable()
+        assert be.emulator.drive("right_6").state == State.FAULT  # not silently reset
+        assert be.emulator.drive("right_5").state == State.SWITCH_ON_DISABLED

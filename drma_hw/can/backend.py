@@ -132,7 +132,7 @@ class CanBackend(Backend):
         m = self.master
         m.controlword = int(Command.SHUTDOWN)
         m.clear_faults()
-        m.drive_to(State.SWITCH_ON_DISABLED)
+        m.drive_to(State.SWITCH_ON_DISABLED, reset_faults=True)
         m.refresh()
         m.check_heartbeats(time.monotonic())
         still = m.faults()

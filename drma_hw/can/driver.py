@@ -570,12 +570,19 @@ class CanopenMaster:
             out[j] = decode_statusword(sw)
         return out
 
-    def drive_to(self, target: State, joints: list[int] | None = None) -> None:
+    def drive_to(self, target: State, joints: list[int] | None = None, *, reset_faults: bool = False) -> None:
         """Walk every drive's state machine to ``target`` through SDO controlwords (all
-        drives step together); raises naming the drives that did not follow."""
+        drives step together); raises naming the drives that did not follow. A drive in
+        FAULT is only reset with ``reset_faults``; otherwise it counts as powered down when
+        ``target`` is SWITCH_ON_DISABLED and as an error when it is OPERATION_ENABLED."""
         joints = list(range(self.desc.n_joints)) if joints is None else joints
         for _ in range(6):
             states = self.read_states(joints)
+            if not reset_faults:
+                faulted = [j for j, s in states.items() if s == State.FAULT]
+                if faulted and target == State.OPERATION_ENABLED:
+                    raise BackendError("drives in FAULT: " + ", ".join(self.desc.joints[j].name for j in faulted) + "; reset them first")
+                states = {j: s for j, s in states.items() if s != State.FAULT}
             todo = {j: step_towards(s, target) for j, s in states.items() if s != target}
             if not todo:
                 return
@@ -597,7 +604,7 @@ class CanopenMaster:
                 if pending:
                     time.sleep(0.002)
         states = self.read_states(joints)
-        bad = [j for j, s in states.items() if s != target]
+        bad = [j for j, s in states.items() if s != target and not (s == State.FAULT and not reset_faults and target == State.SWITCH_ON_DISABLED)]
         if bad:
             raise BackendTimeoutError("drives did not reach " + target.name + ": "
                                       + ", ".join(f"{self.desc.joints[j].name} is {states[j].name}" for j in bad))
