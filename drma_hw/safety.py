@@ -156,6 +156,7 @@ class SafetySupervisor:
         self._q = q
         self._v = np.zeros_like(q)
         self._stopping = False
+        self.report = SupervisorReport(faults=list(self.report.faults))  # clamp counts are per motion
 
     def latch(self, fault: Fault) -> Fault:
         """Latch ``fault`` (an e-stop, a drive fault, ...). Only :meth:`reset` clears it."""
