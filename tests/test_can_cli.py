@@ -88,3 +88,11 @@ def test_every_injectable_fault_is_named_by_the_command(capsys, kind, code):
     assert main(["jog", "left_3", "0.2", "--backend", "vcan", "--inject", f"{kind}{target}@0.1"]) == 1
     out = capsys.readouterr().out
     assert "result: faulted" in out and code in out
+
+
+def test_channel_backend_honours_python_can_environment_and_names_silent_nodes(capsys, monkeypatch):
+    # No --can-interface: python-can's configuration (here CAN_INTERFACE) picks the interface.
+    monkeypatch.setenv("CAN_INTERFACE", "virtual")
+    assert main(["bus", "check", "--backend", "drma-test-empty-channel"]) == 2
+    err = capsys.readouterr().err
+    assert "no boot-up within" in err and "torso (node 1 on can0)" in err and "Check power" in err
