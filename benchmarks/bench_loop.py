@@ -8,6 +8,7 @@ Configurations:
   one-bus  the calibration file as is (15 drives on can0): at the period the bus budget
            allows (5 ms); 250 Hz is refused there (92 % worst-case load).
   two-bus  the right arm moved to can1: 250 Hz (4 ms), the target.
+  one-bus 250 Hz (no budget)  software only: the budget lifted (the virtual bus has no bitrate).
 
 Run:  /work/venv/bin/python benchmarks/bench_loop.py [--seconds 4] [--repeats 3] [--json out.json]
 Medians over the repeats are printed; figures go to docs/can.md by hand.
@@ -109,10 +110,10 @@ def run_plain_sleep_loop(be, desc, period, traj) -> dict:
             "process_cpu_per_tick_ms": proc / n * 1e3}
 
 
-def bench(name: str, desc, period: float, seconds: float, repeats: int, wait: bool) -> dict:
+def bench(name: str, desc, period: float, seconds: float, repeats: int, wait: bool, max_load: float = 0.75) -> dict:
     cfg = DriverConfig(period=period, wait_for_feedback=period if wait else None)
     out: dict[str, list[dict]] = {"control_loop": [], "sleep_loop": []}
-    be = virtual_backend(desc, cfg)
+    be = virtual_backend(desc, cfg, max_load=max_load)
     with be:
         be.enable()
         for r in range(repeats):
@@ -143,6 +144,9 @@ def main(argv: list[str] | None = None) -> int:
             bench("one-bus 200 Hz", one, 0.005, args.seconds, args.repeats, wait=False),
             bench("two-bus 250 Hz", two, 0.004, args.seconds, args.repeats, wait=False),
             bench("two-bus 250 Hz lockstep", two, 0.004, args.seconds, args.repeats, wait=True),
+            # Software only: the virtual bus has no bitrate, so this shows what the loop and the
+            # stack can do with 15 drives on one channel; a real 1 Mbit/s bus cannot carry it.
+            bench("one-bus 250 Hz (no budget)", one, 0.004, args.seconds, args.repeats, wait=False, max_load=1.0),
         ]
     machine = {"python": sys.version.split()[0], "platform": platform.platform(), "cpus": os.cpu_count(),
                "load_avg_1min": os.getloadavg()[0]}
