@@ -128,3 +128,14 @@ def test_state_machine_tables_round_trip():
     assert step_towards(State.FAULT, State.OPERATION_ENABLED) == (Command.FAULT_RESET, 15)
     assert next_state(State.OPERATION_ENABLED, 0x000B) == (State.QUICK_STOP_ACTIVE, 11)
     assert next_state(State.FAULT, 0x80, 0x80)[0] == State.FAULT  # reset needs a rising edge
+
+
+def test_reset_node_keeps_the_encoder_position(desc):
+    from drma_hw.can.emulator import EmulatedDrive
+
+    d = EmulatedDrive(5, "can0", desc.index("left_4"), desc)
+    d.update_feedback(1.234, 0.0)
+    before = d.get(od.POSITION_ACTUAL, 0)
+    d.nmt_command(od.NmtCommand.RESET_NODE)
+    assert d.get(od.POSITION_ACTUAL, 0) == before == d.map.rad_to_counts(1.234)
+    assert d.nmt == od.NmtState.PRE_OPERATIONAL and d.state == State.SWITCH_ON_DISABLED

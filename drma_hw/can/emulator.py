@@ -478,6 +478,7 @@ class EmulatedDrive(EmulatedNode):
         return self.q_target
 
     def update_feedback(self, q: float, dq: float) -> None:
+        self._feedback = (q, dq)
         counts = self.map.rad_to_counts(q)
         self.set(od.POSITION_ACTUAL, 0, max(min(counts, 2**31 - 1), -(2**31)))
         self.set(od.VELOCITY_ACTUAL, 0, max(min(self.map.rad_s_to_counts_s(dq), 2**31 - 1), -(2**31)))
@@ -503,11 +504,14 @@ class EmulatedDrive(EmulatedNode):
             sw |= SW_FOLLOWING_ERROR
         self.set(od.STATUSWORD, 0, sw)
 
+    _feedback = (0.0, 0.0)
+
     def reset(self, application: bool) -> None:
         super().reset(application)
         if application and self.state != State.FAULT:
             self.state = State.SWITCH_ON_DISABLED
-        self._update_statusword(0.0, False)
+        q, dq = self._feedback
+        self.update_feedback(q, dq)  # the encoder does not forget where the joint is
 
 
 class EmulatedIONode(EmulatedNode):
