@@ -666,11 +666,14 @@ class DriveEmulator:
             except can.CanError as exc:  # a closed bus ends the worker
                 log.debug("emulator %s: bus error %s", channel, exc)
                 break
-            if msg is not None and not msg.is_error_frame and not msg.is_remote_frame:
-                if not self.inject.is_bus_off(channel):
-                    self.frames_in += 1
-                    self._dispatch(channel, bus, nodes, msg)
-            self._timers(channel, bus, nodes)
+            try:
+                if msg is not None and not msg.is_error_frame and not msg.is_remote_frame:
+                    if not self.inject.is_bus_off(channel):
+                        self.frames_in += 1
+                        self._dispatch(channel, bus, nodes, msg)
+                self._timers(channel, bus, nodes)
+            except Exception:  # one bad frame must not take the emulated bus down
+                log.exception("emulator %s: frame %s not handled", channel, msg)
 
     def _next_timer(self, channel: str, nodes: dict[int, EmulatedNode]) -> float:
         nxt = self._delayed[channel].next_due()
