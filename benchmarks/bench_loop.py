@@ -9,6 +9,7 @@ Configurations:
            allows (5 ms); 250 Hz is refused there (92 % worst-case load).
   two-bus  the right arm moved to can1: 250 Hz (4 ms), the target.
   one-bus 250 Hz (no budget)  software only: the budget lifted (the virtual bus has no bitrate).
+  ... FIFO   the control loop's thread at SCHED_FIFO priority 20 (ControlLoop(rt_priority=20)).
 
 Run:  /work/venv/bin/python benchmarks/bench_loop.py [--seconds 4] [--repeats 3] [--json out.json]
 Medians over the repeats are printed; figures go to docs/can.md by hand.
@@ -58,8 +59,9 @@ def frames_now(be) -> int:
     return be.master.frames_sent + be.emulator.frames_out
 
 
-def run_control_loop(be, desc, period, traj) -> dict:
-    loop = ControlLoop(be, SafetySupervisor.for_robot(desc, period), period, handle_signals=False, settle_timeout=0.0)
+def run_control_loop(be, desc, period, traj, rt_priority=None) -> dict:
+    loop = ControlLoop(be, SafetySupervisor.for_robot(desc, period), period, handle_signals=False, settle_timeout=0.0,
+                       rt_priority=rt_priority)
     f0, t0, p0 = frames_now(be), time.monotonic(), time.process_time()
     res = loop.execute(traj)
     wall = time.monotonic() - t0
@@ -73,7 +75,7 @@ def run_control_loop(be, desc, period, traj) -> dict:
             "late_fraction": float(np.mean(lat > 0.1 * period)), "process_cpu_per_tick_ms": proc / max(1, s["ticks"]) * 1e3}
 
 
-def run_plain_sleep_loop(be, desc, period, traj) -> dict:
+def run_plain_sleep_loop(be, desc, period, traj, rt_priority=None) -> dict:
     """Same work per tick, then time.sleep(period): what the deadline loop is compared with."""
     import gc
 
@@ -110,7 +112,8 @@ def run_plain_sleep_loop(be, desc, period, traj) -> dict:
             "process_cpu_per_tick_ms": proc / n * 1e3}
 
 
-def bench(name: str, desc, period: float, seconds: float, repeats: int, wait: bool, max_load: float = 0.75) -> dict:
+def bench(name: str, desc, period: float, seconds: float, repeats: int, wait: bool, max_load: float = 0.75,
+          rt_priority: int | None = None) -> dict:
     cfg = DriverConfig(period=period, wait_for_feedback=period if wait else None)
     out: dict[str, list[dict]] = {"control_loop": [], "sleep_loop": []}
     be = virtual_backend(desc, cfg, max_load=max_load)
@@ -122,7 +125,7 @@ def bench(name: str, desc, period: float, seconds: float, repeats: int, wait: bo
                     be.reset()
                     be.enable()
                 traj = sine_trajectory(desc, be.read().q, period, seconds)
-                out[kind].append(fn(be, desc, period, traj))
+                out[kind].append(fn(be, desc, period, traj, rt_priority if kind == "control_loop" else None))
     med = {}
     for kind, runs in out.items():
         med[kind] = {k: (statistics.median(r[k] for r in runs) if isinstance(runs[0][k], (int, float)) else runs[-1][k])
@@ -147,6 +150,9 @@ def main(argv: list[str] | None = None) -> int:
             # Software only: the virtual bus has no bitrate, so this shows what the loop and the
             # stack can do with 15 drives on one channel; a real 1 Mbit/s bus cannot carry it.
             bench("one-bus 250 Hz (no budget)", one, 0.004, args.seconds, args.repeats, wait=False, max_load=1.0),
+            # The loop thread with SCHED_FIFO 20 (the sleep loop stays as it is: it is the baseline).
+            bench("one-bus 200 Hz FIFO", one, 0.005, args.seconds, args.repeats, wait=False, rt_priority=20),
+            bench("two-bus 250 Hz FIFO", two, 0.004, args.seconds, args.repeats, wait=False, rt_priority=20),
         ]
     machine = {"python": sys.version.split()[0], "platform": platform.platform(), "cpus": os.cpu_count(),
                "load_avg_1min": os.getloadavg()[0]}

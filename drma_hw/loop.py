@@ -27,6 +27,7 @@ from __future__ import annotations
 import gc
 import logging
 import math
+import os
 import signal
 import sys
 import threading
@@ -137,6 +138,7 @@ class ControlLoop:
         start_tolerance: float = 0.02,
         late_fraction: float = 0.1,
         handle_signals: bool = True,
+        rt_priority: int | None = None,
     ) -> None:
         if not (period > 0 and math.isfinite(period)):
             raise ValueError(f"loop period must be a positive number of seconds, got {period}")
@@ -151,6 +153,10 @@ class ControlLoop:
         self.start_tolerance = start_tolerance  # rad, first sample vs measured position
         self.late_fraction = late_fraction  # a tick this fraction of a period late counts as late
         self.handle_signals = handle_signals
+        # SCHED_FIFO priority (1..99) of the loop's thread while it runs on the wall clock: on
+        # a loaded host the kernel otherwise lets the woken loop wait for another task's
+        # time slice (measured: ~3 ms late ticks every 100-150 ms). Needs CAP_SYS_NICE.
+        self.rt_priority = rt_priority
         self._stop = threading.Event()
         self._stop_reason = ""
         self._signals = 0
@@ -209,6 +215,7 @@ class ControlLoop:
 
         old_handlers = self._install_signals()
         old_switch = sys.getswitchinterval()
+        old_sched = self._raise_priority() if self.realtime and self.rt_priority else None
         if self.realtime:
             # The bus threads (Notifier, emulator) hold the GIL for up to the switch interval
             # (5 ms by default) when the loop wakes up; a shorter slice bounds that wait.
@@ -217,7 +224,19 @@ class ControlLoop:
             return self._run(trajectory, on_tick)
         finally:
             sys.setswitchinterval(old_switch)
+            if old_sched is not None:
+                os.sched_setscheduler(0, old_sched[0], os.sched_param(old_sched[1]))
             self._restore_signals(old_handlers)
+
+    def _raise_priority(self) -> tuple[int, int] | None:
+        """SCHED_FIFO for this thread; the old (policy, priority), None if not permitted."""
+        try:
+            old = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(self.rt_priority)))
+            return old
+        except (OSError, AttributeError, ValueError) as exc:
+            log.warning("cannot run the loop with SCHED_FIFO priority %s (%s): continuing without", self.rt_priority, exc)
+            return None
 
     def _run(self, traj: JointTrajectory, on_tick: TickCallback | None) -> ExecutionResult:
         be, sup, period = self.backend, self.supervisor, self.period

@@ -214,3 +214,16 @@ def test_second_sigint_during_the_stop_is_an_estop(desc):
     res = loop.execute(_move(desc, q0, q0 + 0.3), on_tick=interrupt)
     assert res.status == FAULTED and res.fault.code == "estop"
     assert be.estopped and sup.fault is not None
+
+
+def test_rt_priority_is_restored_after_the_run(desc):
+    import os
+
+    q0 = desc.home.copy()
+    be = PlantBackend(desc, q0)
+    be.connect(); be.enable()
+    before = os.sched_getscheduler(0)
+    loop = ControlLoop(be, SafetySupervisor.for_robot(desc, PERIOD), PERIOD, realtime=True, rt_priority=10)
+    res = loop.execute(JointTrajectory.hold(q0, PERIOD, 0.02))
+    assert res.status == COMPLETED  # with or without the privilege (a warning if refused)
+    assert os.sched_getscheduler(0) == before

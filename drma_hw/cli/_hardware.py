@@ -44,6 +44,8 @@ def add_backend_arguments(p: argparse.ArgumentParser, *, mujoco: bool = True) ->
     g.add_argument("--emulator-offset", type=float, default=0.15, metavar="RAD",
                    help="vcan: the emulated joints power up this far from home (default 0.15 rad)")
     g.add_argument("--realtime-off", action="store_true", help="run the loop as fast as possible (simulated backends, tests)")
+    g.add_argument("--rt-priority", type=int, default=None, metavar="N",
+                   help="run the control loop's thread with SCHED_FIFO priority N (1-99; needs CAP_SYS_NICE)")
 
 
 def _millis(text: str) -> float:

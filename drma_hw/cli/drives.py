@@ -80,7 +80,8 @@ def cmd_enable(args: argparse.Namespace) -> int:
             from ..safety import SafetySupervisor
             from ..trajectory import JointTrajectory
 
-            loop = ControlLoop(be, SafetySupervisor.for_robot(desc, period), period, realtime=not args.realtime_off)
+            loop = ControlLoop(be, SafetySupervisor.for_robot(desc, period), period, realtime=not args.realtime_off,
+                               rt_priority=args.rt_priority)
             res = loop.execute(JointTrajectory.hold(state.q, period, args.hold))
             if not res.ok and res.fault is not None:
                 raise DrmaError(f"while holding: {res.fault.source}: {res.fault.message} ({res.fault.code})")
@@ -211,7 +212,8 @@ def _run_motion(args: argparse.Namespace, desc, make_trajectory, what: str) -> i
         enabled = [r["role"] for r in _node_rows(be) if r["state"] == "operation_enabled"]
         traj = make_trajectory(state.q, period)
         sup = SafetySupervisor.for_robot(desc, period)
-        loop = ControlLoop(be, sup, period, realtime=not args.realtime_off, settle_tolerance=args.tolerance)
+        loop = ControlLoop(be, sup, period, realtime=not args.realtime_off, settle_tolerance=args.tolerance,
+                           rt_priority=args.rt_priority)
         pending = sorted((round(t / period), kind, node) for kind, node, t in injections)
 
         def on_tick(tick: int, st, verdict) -> None:
