@@ -96,3 +96,8 @@ def test_channel_backend_honours_python_can_environment_and_names_silent_nodes(c
     assert main(["bus", "check", "--backend", "drma-test-empty-channel"]) == 2
     err = capsys.readouterr().err
     assert "no boot-up within" in err and "torso (node 1 on can0)" in err and "Check power" in err
+
+
+def test_bus_emulate_serves_the_robot_for_a_while(capsys):
+    assert main(["bus", "emulate", "--channel", "drma-test-emulate", "--can-interface", "virtual", "--seconds", "0.1"]) == 0
+    assert "emulated 15 drives + I/O node" in capsys.readouterr().out
