@@ -27,6 +27,7 @@ def net(desc):
     emu_bus = can.Bus(interface="virtual", channel=channel)
     emu = emulate_drives(emu_bus, desc)
     network = canopen.Network(can.Bus(interface="virtual", channel=channel))
+    network.NOTIFIER_CYCLE = 0.1
     network.connect()
     yield network, emu
     network.disconnect()

@@ -164,6 +164,7 @@ class CanopenMaster:
 
         for ch, bus in self.buses.items():
             net = canopen.Network(bus)
+            net.NOTIFIER_CYCLE = 0.1  # s the Notifier blocks in recv: bounds how long close() waits
             net.listeners.append(_ErrorFrames(self, ch))
             if self.trace is not None:
                 net.listeners.append(self.trace)
