@@ -231,3 +231,20 @@ def test_disable_leaves_a_faulted_drive_faulted(desc):
         be.disable()
         assert be.emulator.drive("right_6").state == State.FAULT  # not silently reset
         assert be.emulator.drive("right_5").state == State.SWITCH_ON_DISABLED
+
+
+def test_velocity_feedback_from_the_second_tpdo(desc):
+    cfg = DriverConfig(period=0.008, velocity_feedback=True, wait_for_feedback=0.008)
+    be = virtual_backend(desc, cfg, q0=desc.home - 0.1)
+    speeds = []
+    with be:
+        assert be.loads[0].frames_per_cycle == 48
+        be.enable()
+        traj = plan_joint_move(desc, be.read().q, desc.home, 0.008)
+        loop = ControlLoop(be, SafetySupervisor.for_robot(desc, 0.008), 0.008, realtime=False, handle_signals=False)
+        res = loop.execute(traj, on_tick=lambda tick, st, v: speeds.append(st.dq.copy()))
+        assert res.ok
+    speeds = np.array(speeds)
+    planned = np.abs(np.diff(traj.q, axis=0) / 0.008).max(axis=0)
+    measured = np.abs(speeds).max(axis=0)
+    assert np.all(measured > 0.5 * planned) and np.all(measured < 1.5 * planned + 1e-6)
