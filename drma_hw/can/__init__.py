@@ -4,7 +4,7 @@ bus budget and bus traces.
 
 Modules: ``objects`` (object dictionary indices), ``cia402`` (the drive state machine as
 tables), ``emcy`` (emergency codes → named faults), ``budget`` (bus load), ``plant``
-(what emulated drives move), ``emulator`` (drives + I/O node on a python-can bus),
+(what emulated drives move), ``nodes`` (the emulated devices), ``emulator`` (them on a python-can bus),
 ``driver`` (the master), ``backend`` (``CanBackend``, the control loop's view),
 ``trace`` (candump/ASC/BLF logs), ``faults`` (fault injection).
 """
