@@ -64,6 +64,8 @@ def is_can(args: argparse.Namespace) -> bool:
 
 def control_period(args: argparse.Namespace, desc: RobotDescription) -> float:
     """--period, or the shortest round period the bus budget allows (CAN), or 4 ms (twin)."""
+    if args.max_bus_load is not None and not 0 < args.max_bus_load <= 1:
+        raise DrmaError(f"--max-bus-load is a fraction of the bitrate in (0, 1], got {args.max_bus_load}")
     if args.period is not None:
         return args.period
     if not is_can(args):
