@@ -106,3 +106,13 @@ def test_bad_paths_are_refused_with_the_joint_named(desc) -> None:  # noqa: ANN0
         limit_trajectory(desc, desc.home, 0.01, period=0.0)
     with pytest.raises(PlanningError, match="goal configuration"):
         plan_joint_move(desc, desc.home, desc.upper + 1.0)
+
+
+def test_joint_move_on_a_ruckig_profile_boundary(desc) -> None:  # noqa: ANN001
+    """A 0.1 rad move of left_3 from home + 0.15 made ruckig's step 1 raise; it must plan."""
+    q0 = np.clip(desc.home + 0.15, desc.lower + 1e-3, desc.upper - 1e-3)
+    q1 = q0.copy()
+    q1[3] += 0.1
+    traj = plan_joint_move(desc, q0, q1, 0.005)
+    np.testing.assert_array_equal(traj.q[-1], q1)
+    assert np.all(np.abs(np.diff(traj.q, axis=0)) / 0.005 <= desc.velocity_limit * (1 + 1e-9))

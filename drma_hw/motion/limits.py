@@ -288,11 +288,23 @@ def plan_joint_move(
     inp = InputParameter(1)
     inp.current_position, inp.target_position = [0.0], [1.0]
     inp.current_velocity = inp.current_acceleration = inp.target_velocity = inp.target_acceleration = [0.0]
-    inp.max_velocity = [float(np.min(desc.velocity_limit[moving] / np.abs(d[moving])))]
-    inp.max_acceleration = [float(np.min(desc.acceleration_limit[moving] / np.abs(d[moving])))]
-    inp.max_jerk = [float(np.min(desc.jerk_limit[moving] / np.abs(d[moving])))]
+    v_max = float(np.min(desc.velocity_limit[moving] / np.abs(d[moving])))
+    a_max = float(np.min(desc.acceleration_limit[moving] / np.abs(d[moving])))
+    j_max = float(np.min(desc.jerk_limit[moving] / np.abs(d[moving])))
     traj = Trajectory(1)
-    result = Ruckig(1).calculate(inp, traj)
+    # Ruckig's step 1 can raise on inputs that sit exactly on a boundary between two profile
+    # shapes (seen: a 0.1 rad move of left_3). Slightly lower limits move the input off that
+    # boundary and are always safe, so retry with them before giving up.
+    for scale in (1.0, 0.999, 0.99):
+        inp.max_velocity, inp.max_acceleration, inp.max_jerk = [v_max * scale], [a_max * scale], [j_max * scale]
+        try:
+            result = Ruckig(1).calculate(inp, traj)
+        except RuckigError:
+            continue
+        break
+    else:
+        raise PlanningError(f"ruckig could not plan the joint move of {np.count_nonzero(moving)} joints (largest step "
+                            f"{np.max(np.abs(d)):.4f} rad) even with 1% lower limits")
     if result not in (Result.Working, Result.Finished):
         raise PlanningError(f"ruckig could not plan the joint move: {result}")
     m = int(math.ceil(traj.duration / period - 1e-9))
