@@ -33,8 +33,8 @@ class EmulatedHands:
     """The operator for the emulated robot: puts a joint exactly at the requested mark, or
     at its hard stop (``stop_overtravel`` rad beyond the soft limit), as a person would by hand.
 
-    The emulator has no hand-move call yet, so this sets its plant under its lock while the
-    drives are disabled (no SYNC runs during joint calibration, so nothing else moves them).
+    Uses the emulator's hand-move call while the drives are disabled (no SYNC runs during
+    joint calibration, so nothing else moves them).
     """
 
     def __init__(self, emulator, *, stop_overtravel: float = 0.05) -> None:  # emulator: drma_hw.can.emulator.DriveEmulator
@@ -47,9 +47,4 @@ class EmulatedHands:
         emu = self.emulator
         spec = emu.desc.joint(target.joint)
         q = {"mark": target.q, "lower_stop": spec.lower - self.overtravel, "upper_stop": spec.upper + self.overtravel}[target.kind]
-        i = emu.desc.index(target.joint)
-        with emu._lock:  # noqa: SLF001 — see the class docstring
-            emu.q[i] = q
-            emu.dq[i] = 0.0
-            emu.plant.reset(emu.q)
-            emu.drives[i].update_feedback(q, 0.0)
+        emu.set_position(target.joint, q)
