@@ -32,7 +32,7 @@ from drma_hw.scene import SceneLayout
 
 from .parse import FormatError, parse_plan
 from .skills import Failure, Skill, StepPlan, check_step, place_slots
-from .world import AGENT_OF, HOME, WorldState
+from .world import AGENT_OF, HOME, WorldState, free_slot
 
 APPROACH = 0.10  # m above an object top / a place pose: where approach and lift start and end
 TOOL_DOWN = np.diag([1.0, -1.0, -1.0])  # tool z axis along −world z (yaw about the cup is free)
@@ -172,8 +172,6 @@ class SceneKinematics:
             elif act.skill is Skill.MOVE_TO:
                 loc = layout.location(act.target)
                 if arm.holding:
-                    from .world import free_slot
-
                     slot = free_slot(layout, state, act.target, arm.holding, side) or loc.center
                     h = layout.object(arm.holding).height
                     z = loc.center[2] + h + self.approach
