@@ -114,7 +114,7 @@ def run_plain_sleep_loop(be, desc, period, traj, rt_priority=None) -> dict:
 
 def bench(name: str, desc, period: float, seconds: float, repeats: int, wait: bool, max_load: float = 0.75,
           rt_priority: int | None = None) -> dict:
-    cfg = DriverConfig(period=period, wait_for_feedback=period if wait else None)
+    cfg = DriverConfig.for_robot(desc, period, wait_for_feedback=period if wait else None)
     out: dict[str, list[dict]] = {"control_loop": [], "sleep_loop": []}
     be = virtual_backend(desc, cfg, max_load=max_load)
     with be:

@@ -200,6 +200,18 @@ class TwinSpec:
 
 
 @dataclass(frozen=True)
+class SafetySpec:
+    """Supervision thresholds of the safety supervisor and the drives."""
+
+    following_error: float  # rad, supervisor fault threshold
+    drive_following_error: float  # rad, the drives' own window (0x6065)
+    stale_ticks: int  # loop periods after which feedback is stale
+    max_deviation: float  # rad, a setpoint this far beyond the limits is refused
+    heartbeat_period: float  # s
+    heartbeat_timeout: float  # s
+
+
+@dataclass(frozen=True)
 class RobotDescription:
     """The whole robot, validated. Build models from it; never edit it in place."""
 
@@ -217,6 +229,7 @@ class RobotDescription:
     suction: SuctionSpec
     buses: dict[str, int]  # channel -> bitrate (bit/s)
     twin: TwinSpec
+    safety: SafetySpec
 
     # -- joint bookkeeping -------------------------------------------------------------
     @property
@@ -545,6 +558,21 @@ def parse_description(raw: dict[str, Any], path: str | Path = "<memory>") -> Rob
     )
     twin_t.done()
 
+    safety_t = top.table("safety")
+    safety = SafetySpec(
+        following_error=safety_t.number("following_error", positive=True),
+        drive_following_error=safety_t.number("drive_following_error", positive=True),
+        stale_ticks=safety_t.integer("stale_ticks", 1, 1000),
+        max_deviation=safety_t.number("max_deviation", positive=True),
+        heartbeat_period=safety_t.number("heartbeat_period", positive=True),
+        heartbeat_timeout=safety_t.number("heartbeat_timeout", positive=True),
+    )
+    if safety.heartbeat_timeout <= safety.heartbeat_period:
+        raise safety_t.error("heartbeat_timeout", f"must exceed heartbeat_period ({safety.heartbeat_period} s), got {safety.heartbeat_timeout}")
+    if safety.drive_following_error < safety.following_error:
+        raise safety_t.error("drive_following_error", "the drives' window must not be tighter than the supervisor's following_error")
+    safety_t.done()
+
     home_t = top.table("home")
     n_arm = len(arms["left"].dh)
     home = np.concatenate([[home_t.number("torso")], home_t.vector("left", n_arm), home_t.vector("right", n_arm)])
@@ -569,4 +597,5 @@ def parse_description(raw: dict[str, Any], path: str | Path = "<memory>") -> Rob
         suction=suction,
         buses=buses,
         twin=twin,
+        safety=safety,
     )

@@ -37,8 +37,8 @@ log = logging.getLogger(__name__)
 class SafetyLimits:
     """What the supervisor enforces (SI units, one value per joint in q order).
 
-    The joint limits come from the robot description; the supervision thresholds are
-    properties of the controller, with defaults that suit the drives of this robot.
+    The joint limits and the supervision thresholds come from the robot description
+    (``[joints.*]`` and ``[safety]``).
     """
 
     names: tuple[str, ...]
@@ -47,14 +47,14 @@ class SafetyLimits:
     velocity: np.ndarray  # rad/s
     acceleration: np.ndarray  # rad/s²
     # |measured − commanded| above this is a following-error fault (rad). The drive lags the
-    # setpoint by about v·τ plus one bus cycle; 0.1 rad leaves room for that at full speed.
+    # setpoint by about v·τ plus one bus cycle; the threshold must leave room for that.
     following_error: np.ndarray
     # Joint feedback older than this (s) is stale: the drive or its frames are gone.
     stale_after: float
     # A wanted setpoint further than this (rad) from what the limits allow is refused
     # (fault + controlled stop) instead of being chased: the trajectory is not one the
     # robot can follow, so nobody checked where clamping would take the arm.
-    max_deviation: float = 0.05
+    max_deviation: float
     # Measured positions may sit this far outside the limits (encoder noise, settling).
     position_tolerance: float = 0.01
 
@@ -64,13 +64,18 @@ class SafetyLimits:
         desc: RobotDescription,
         period: float,
         *,
-        following_error: float = 0.1,
-        stale_ticks: int = 3,
-        max_deviation: float = 0.05,
+        following_error: float | None = None,
+        stale_ticks: int | None = None,
+        max_deviation: float | None = None,
     ) -> "SafetyLimits":
         """Limits of ``desc`` for a loop running every ``period`` seconds; feedback is stale
-        after ``stale_ticks`` missed periods (at least 5 ms, the jitter of a loaded host)."""
+        after ``stale_ticks`` missed periods (at least 5 ms, the jitter of a loaded host).
+        Thresholds not given come from the description's ``[safety]`` table."""
         n = desc.n_joints
+        s = desc.safety
+        following_error = s.following_error if following_error is None else following_error
+        stale_ticks = s.stale_ticks if stale_ticks is None else stale_ticks
+        max_deviation = s.max_deviation if max_deviation is None else max_deviation
         return cls(
             names=desc.joint_names,
             lower=desc.lower,

@@ -57,7 +57,7 @@ def _loop(be, desc, realtime=True):
 
 def test_home_brings_every_drive_up_and_arrives_within_tolerance(desc):
     q0 = np.clip(desc.home + 0.15, desc.lower, desc.upper)
-    be = virtual_backend(desc, DriverConfig(period=PERIOD, wait_for_feedback=PERIOD), q0=q0)
+    be = virtual_backend(desc, DriverConfig.for_robot(desc, PERIOD, wait_for_feedback=PERIOD), q0=q0)
     spy = _spy(be)
     try:
         be.connect()
@@ -86,7 +86,7 @@ def test_home_brings_every_drive_up_and_arrives_within_tolerance(desc):
 
 
 def test_suction_valves_and_vacuum_switches_go_through_the_io_node(desc):
-    be = virtual_backend(desc, DriverConfig(period=PERIOD, wait_for_feedback=PERIOD))
+    be = virtual_backend(desc, DriverConfig.for_robot(desc, PERIOD, wait_for_feedback=PERIOD))
     with be:
         be.enable()
         q = be.read().q
@@ -103,7 +103,7 @@ def test_suction_valves_and_vacuum_switches_go_through_the_io_node(desc):
 def test_trace_records_both_directions_in_candump_and_asc(desc, tmp_path):
     for suffix in (".log", ".asc"):
         path = tmp_path / f"run{suffix}"
-        be = virtual_backend(desc, DriverConfig(period=PERIOD, wait_for_feedback=PERIOD), trace=path)
+        be = virtual_backend(desc, DriverConfig.for_robot(desc, PERIOD, wait_for_feedback=PERIOD), trace=path)
         with be:
             be.enable()
             res = _loop(be, desc, realtime=False).execute(JointTrajectory.hold(be.read().q, PERIOD, 0.05))
@@ -119,7 +119,7 @@ def test_trace_records_both_directions_in_candump_and_asc(desc, tmp_path):
 def test_two_channels_carry_250_hz(desc, tmp_path):
     d2 = two_bus_description(tmp_path)
     P = 0.004
-    be = virtual_backend(d2, DriverConfig(period=P, wait_for_feedback=P), q0=d2.home - 0.05)
+    be = virtual_backend(d2, DriverConfig.for_robot(d2, P, wait_for_feedback=P), q0=d2.home - 0.05)
     assert set(be.virtual_channels) == {"can0", "can1"}
     with be:
         assert {ld.channel for ld in be.loads} == {"can0", "can1"}
@@ -132,7 +132,7 @@ def test_two_channels_carry_250_hz(desc, tmp_path):
 
 
 def test_missing_node_is_named_at_connect(desc):
-    be = virtual_backend(desc, DriverConfig(period=PERIOD, boot_timeout=0.3))
+    be = virtual_backend(desc, DriverConfig.for_robot(desc, PERIOD, boot_timeout=0.3))
     be.emulator.inject.silence(desc.joint("right_4").can.node_id)
     with pytest.raises(BackendTimeoutError, match=r"right_4 \(node 12 on can0\)"):
         be.connect()
@@ -140,7 +140,7 @@ def test_missing_node_is_named_at_connect(desc):
 
 
 def test_enable_refuses_a_faulted_drive_until_reset(desc):
-    be = virtual_backend(desc, DriverConfig(period=PERIOD))
+    be = virtual_backend(desc, DriverConfig.for_robot(desc, PERIOD))
     with be:
         with be.emulator._lock:
             be.emulator.drive("left_2").fault(0x4310)
@@ -152,7 +152,7 @@ def test_enable_refuses_a_faulted_drive_until_reset(desc):
 
 
 def test_write_is_refused_unless_active(desc):
-    be = virtual_backend(desc, DriverConfig(period=PERIOD))
+    be = virtual_backend(desc, DriverConfig.for_robot(desc, PERIOD))
     with be:
         with pytest.raises(BackendError, match="only accepted when active"):
             be.write(desc.home)
@@ -164,7 +164,7 @@ def rig():
     from drma_hw.description import load_description
 
     d = load_description()
-    be = virtual_backend(d, DriverConfig(period=PERIOD, wait_for_feedback=PERIOD))
+    be = virtual_backend(d, DriverConfig.for_robot(d, PERIOD, wait_for_feedback=PERIOD))
     be.connect()
     spy = _spy(be)
     yield d, be, spy
@@ -223,7 +223,7 @@ def test_nan_smuggled_past_trajectory_validation_never_reaches_the_bus(rig):
 
 
 def test_disable_leaves_a_faulted_drive_faulted(desc):
-    be = virtual_backend(desc, DriverConfig(period=PERIOD))
+    be = virtual_backend(desc, DriverConfig.for_robot(desc, PERIOD))
     with be:
         be.enable()
         with be.emulator._lock:
@@ -234,7 +234,7 @@ def test_disable_leaves_a_faulted_drive_faulted(desc):
 
 
 def test_velocity_feedback_from_the_second_tpdo(desc):
-    cfg = DriverConfig(period=0.008, velocity_feedback=True, wait_for_feedback=0.008)
+    cfg = DriverConfig.for_robot(desc, 0.008, velocity_feedback=True, wait_for_feedback=0.008)
     be = virtual_backend(desc, cfg, q0=desc.home - 0.1)
     speeds = []
     with be:

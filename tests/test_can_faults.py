@@ -48,7 +48,7 @@ class Spy:
 @pytest.fixture
 def rig(desc):
     q0 = desc.home - 0.05
-    be = virtual_backend(desc, DriverConfig(period=PERIOD, wait_for_feedback=PERIOD), q0=q0)
+    be = virtual_backend(desc, DriverConfig.for_robot(desc, PERIOD, wait_for_feedback=PERIOD), q0=q0)
     spy = Spy(be.virtual_channels["can0"])
     be.connect()
     be.enable()

@@ -132,3 +132,17 @@ def test_not_toml(tmp_path):
 def test_missing_file(tmp_path):
     with pytest.raises(DescriptionError, match="file not found"):
         load_description(tmp_path / "absent.toml")
+
+
+def test_safety_thresholds_come_from_the_file(tmp_path):
+    from drma_hw.can.driver import DriverConfig
+    from drma_hw.safety import SafetyLimits
+
+    text = TEXT.replace("following_error = 0.1 ", "following_error = 0.07 ").replace("heartbeat_timeout = 0.35", "heartbeat_timeout = 0.5")
+    d = load_description(write(tmp_path, text))
+    assert SafetyLimits.from_description(d, 0.005).following_error[0] == 0.07
+    assert DriverConfig.for_robot(d, 0.005).heartbeat_timeout == 0.5
+
+
+def test_heartbeat_timeout_must_exceed_its_period(tmp_path):
+    expect(tmp_path, "heartbeat_timeout = 0.35", "heartbeat_timeout = 0.05", "safety.heartbeat_timeout", "must exceed heartbeat_period")

@@ -20,6 +20,7 @@ import struct
 import threading
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import can
 import numpy as np
@@ -62,17 +63,27 @@ class NodeInfo:
 
 @dataclass
 class DriverConfig:
-    """Settings of the cyclic traffic (defaults suit the drives of this robot)."""
+    """Settings of the cyclic traffic. Build it with :meth:`for_robot`: the heartbeat times
+    and the drives' following-error window are robot numbers from the description's
+    ``[safety]`` table."""
 
     period: float  # s, SYNC and interpolation period
-    heartbeat_period: float = 0.1  # s, producer heartbeat of every node and of the master
-    heartbeat_timeout: float = 0.35  # s, consumer time (master → nodes and nodes → master)
+    heartbeat_period: float  # s, producer heartbeat of every node and of the master
+    heartbeat_timeout: float  # s, consumer time (master → nodes and nodes → master)
+    following_error_window: float  # rad, drive-side backstop behind the supervisor's limit
     velocity_feedback: bool = False  # second TPDO with 0x606C (costs one frame per drive per cycle)
-    following_error_window: float = 0.15  # rad, drive-side backstop behind the supervisor's limit
     boot_timeout: float = 2.0  # s to wait for boot-up messages
     state_timeout: float = 1.0  # s for a state machine step
     sdo_timeout: float = 0.3  # s per SDO response
     wait_for_feedback: float | None = None  # s: sync() waits for every TPDO of the cycle (lockstep)
+
+    @classmethod
+    def for_robot(cls, desc: RobotDescription, period: float, **overrides: Any) -> "DriverConfig":
+        """Config for ``desc`` at ``period`` s; keyword arguments override any field."""
+        s = desc.safety
+        fields = {"heartbeat_period": s.heartbeat_period, "heartbeat_timeout": s.heartbeat_timeout,
+                  "following_error_window": s.drive_following_error, **overrides}
+        return cls(period=period, **fields)
 
     @property
     def layout(self) -> TrafficLayout:

@@ -94,7 +94,7 @@ def open_backend(args: argparse.Namespace, desc: RobotDescription, period: float
     from ..can.budget import DEFAULT_MAX_LOAD
     from ..can.driver import DriverConfig
 
-    cfg = DriverConfig(period=period, velocity_feedback=args.velocity_feedback,
+    cfg = DriverConfig.for_robot(desc, period, velocity_feedback=args.velocity_feedback,
                        wait_for_feedback=period if wait_for_feedback else None)
     max_load = args.max_bus_load or DEFAULT_MAX_LOAD
     if args.trace is not None and not args.trace.parent.exists():
