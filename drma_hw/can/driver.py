@@ -400,7 +400,16 @@ class CanopenMaster:
 
     def send_sync(self) -> None:
         """SYNC on every channel; with ``wait_for_feedback`` wait for the cycle's TPDOs."""
-        wait = self.config.wait_for_feedback
+        self._sync_and_wait(self.config.wait_for_feedback)
+
+    def refresh(self, cycles: int = 2, timeout: float = 0.05) -> None:
+        """Outside the loop: a few SYNCs, each waiting for the TPDOs, so the feedback is fresh."""
+        for _ in range(cycles):
+            self._sync_and_wait(timeout)
+
+    def _sync_and_wait(self, wait: float | None) -> None:
+        """One SYNC on every channel; if ``wait`` (s), block until every drive's TPDO of this
+        cycle arrived or the wait is over."""
         if wait:
             with self._lock:
                 self._replies = 0
@@ -418,22 +427,6 @@ class CanopenMaster:
                     if left <= 0:
                         break
                     self._fed.wait(left)
-
-    def refresh(self, cycles: int = 2, timeout: float = 0.05) -> None:
-        """Outside the loop: a few SYNCs, each waiting for the TPDOs, so the feedback is fresh."""
-        for _ in range(cycles):
-            with self._lock:
-                self._replies = 0
-                self._answered[:] = False
-                self._expect = len(self._rpdo_msgs)
-            for ch in self.buses:
-                self._send(ch, self._sync_msg)
-            self.sync_count += 1
-            self.last_sync = time.monotonic()
-            deadline = self.last_sync + timeout
-            with self._fed:
-                while self._replies < self._expect and time.monotonic() < deadline:
-                    self._fed.wait(max(0.0, deadline - time.monotonic()))
 
     # ------------------------------------------------------------------ SDO
     def _sdo(self, ch: str, nid: int):
