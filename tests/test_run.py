@@ -1,0 +1,96 @@
+"""``drma-hw run``: the agents' plan executed end to end on the twin and on emulated CAN drives.
+
+The ``script`` provider replays a correct plan of bottles-1 (``tests/data``); the verdict is
+the twin's physics (bottles standing in their trays, both arms home), and the supervisor
+must not have had to intervene once. The embedded model gets one small round: whatever it
+says, the run must end cleanly with every executed step validated.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from drma_hw.cli import main
+
+DATA = Path(__file__).parent / "data"
+SCRIPT = DATA / "bottles-1-drma-optimal.jsonl"
+
+
+def _records(path: Path) -> list[dict]:
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def _run(tmp_path: Path, capsys, *extra: str) -> tuple[dict, str]:
+    out = tmp_path / "run"
+    code = main(["--json", "run", "bottles-1", "--llm", f"script:{SCRIPT}", "--realtime-off", "--out", str(out), *extra])
+    assert code == 0
+    cap = capsys.readouterr()
+    metrics = json.loads(cap.out)
+    assert metrics == json.loads((out / "metrics.json").read_text())
+    return metrics, cap.err
+
+
+def _assert_physical_success(m: dict, out: Path) -> None:
+    assert m["success"] and m["physics_success"], m.get("physics_reasons")
+    assert m["arms_home"]
+    assert all(p["ok"] for p in m["placements"].values())
+    assert m["steps"] == 4 and m["planning_iterations"] == 4  # the optimum of bottles-1
+    assert m["safety_violations"] == 0, m["safety"]
+    assert m["motion_time_s"] > 60  # the attractor's slow, smooth phases really ran
+    motions = json.loads((out / "motions.json").read_text())
+    assert all(rec["status"] == "completed" and rec["clamped_ticks"] == 0 for rec in motions)
+    recs = _records(out / "transcript.jsonl")
+    assert [r["ok"] for r in recs if r["type"] == "step"] == [True] * 4
+
+
+def test_script_plan_on_the_twin_places_both_bottles(tmp_path, capsys) -> None:
+    m, progress = _run(tmp_path, capsys, "--backend", "mujoco", "--video-fps", "4")  # few frames: rendering dominates otherwise
+    out = tmp_path / "run"
+    _assert_physical_success(m, out)
+    assert m["backend"] == "mujoco"
+    # the run folder a user opens, and the progress they read while it ran
+    for name in ("transcript.jsonl", "metrics.json", "motions.json", "joints.png", "joints.csv", "twin.mp4", "final.png"):
+        assert (out / name).stat().st_size > 0, name
+    for words in ("round 1", "left_arm speaks", "verdict: valid", "motion 1/3", "step done", "SUCCESS"):
+        assert words in progress
+    assert "\r" not in progress  # not a TTY: plain lines for CI logs
+
+
+def test_script_plan_on_emulated_can_drives_with_the_twin_as_plant(tmp_path, capsys) -> None:
+    m, _ = _run(tmp_path, capsys, "--backend", "vcan", "--no-video", "--no-plots", "--trace", "bus.log")
+    out = tmp_path / "run"
+    _assert_physical_success(m, out)
+    assert m["backend"] == "vcan" and m["period_s"] == pytest.approx(0.005)
+    # the drives powered up off home: the run homed them first, through the same loop
+    assert json.loads((out / "motions.json").read_text())[0]["label"] == "homing"
+    trace = out / "bus.log"
+    text = trace.read_text()
+    assert len(text) > 100_000 and " 080#" in text  # candump lines: SDO set-up, then SYNC / PDO traffic
+
+
+def test_embedded_model_round_completes_cleanly(tmp_path, capsys) -> None:
+    pytest.importorskip("llama_cpp")
+    out = tmp_path / "run"
+    code = main(["--json", "run", "bottles-1", "--backend", "mujoco", "--llm", "embedded", "--realtime-off", "--no-video", "--no-plots",
+                 "--rounds", "1", "--replans", "2", "--turns", "2", "--max-tokens", "48", "--out", str(out)])
+    assert code == 0
+    m = json.loads(capsys.readouterr().out)
+    assert m["rounds"] == 1 and m["planning_iterations"] <= 2 and m["steps"] <= 1
+    assert m["safety_violations"] == 0
+    recs = _records(out / "transcript.jsonl")
+    assert recs[-1]["type"] == "run_end" and recs[-1]["result"]["success"] is False  # one step cannot finish bottles-1
+    verdicts = [r for r in recs if r["type"] == "verdict"]
+    assert len(verdicts) == m["planning_iterations"]
+    # every executed step had passed validation (feedback mode: nothing unvalidated runs)
+    for step in (r for r in recs if r["type"] == "step"):
+        assert any(v["ok"] and v["plan"] == step["plan"] for v in verdicts)
+
+
+def test_bad_llm_spec_is_a_clear_error(tmp_path, capsys) -> None:
+    assert main(["run", "bottles-1", "--llm", "gpt:x", "--out", str(tmp_path / "r")]) == 2
+    assert "expected embedded, ollama:MODEL or script:FILE" in capsys.readouterr().err
+    assert main(["run", "bottles-1", "--llm", "script:/nonexistent.jsonl", "--out", str(tmp_path / "r")]) == 2
+    assert "no such file" in capsys.readouterr().err
