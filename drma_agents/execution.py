@@ -34,7 +34,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from drma_hw.backend import Backend
+from drma_hw.backend import Backend, Lifecycle
 from drma_hw.description import SIDES, RobotDescription
 from drma_hw.errors import DrmaError
 from drma_hw.kinematics import build_model, tool_poses
@@ -87,6 +87,11 @@ class MotionRecord:
 
 class StepFailed(DrmaError):
     """A step could not be executed (planner or loop), with the reason for the agents."""
+
+
+class ExecutionAborted(DrmaError):
+    """The loop stopped the robot (Ctrl-C, refused setpoint, drive fault): the backend is no
+    longer enabled, so the run ends here instead of planning the next round."""
 
 
 @dataclass
@@ -294,6 +299,9 @@ class PhysicalEnvironment:
         self.motions.append(MotionRecord(self.round, label, traj, result, planning_s, t_start))
         if not result.ok:
             why = result.stop_reason or (f"{result.fault.code}: {result.fault.message}" if result.fault else result.status)
+            if self.backend.lifecycle != Lifecycle.ACTIVE:
+                raise ExecutionAborted(f"the motion to {label} was stopped ({result.status}: {why}); the robot is stopped and its drives "
+                                       f"are {self.backend.lifecycle.value} — check it, then start a new run")
             raise StepFailed(f"the motion to {label} did not complete ({result.status}: {why})")
 
     def _track_after_failure(self, before: WorldState) -> None:

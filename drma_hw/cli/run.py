@@ -243,9 +243,12 @@ def run_trial(args: argparse.Namespace, stream: TextIO | None = None) -> dict[st
                 observe_scene, success_check = _twin_callables(twin)
             env = PhysicalEnvironment(layout, desc, backend, loop, safety, observe_scene, success_check,
                                       ExecutionSettings(dwell_s=DWELL), progress.event)
-            env.go_home()
-            with _progress_transcript(out / "transcript.jsonl", progress, env) as tr:
-                result = run_task(layout, planner, validator, env, config, tr, meta={**meta, "period_s": period})
+            try:
+                env.go_home()
+                with _progress_transcript(out / "transcript.jsonl", progress, env) as tr:
+                    result = run_task(layout, planner, validator, env, config, tr, meta={**meta, "period_s": period})
+            finally:
+                (out / "motions.json").write_text(to_json([m.summary() for m in env.motions]) + "\n", encoding="utf-8")
             report = None
             if twin is not None:
                 from drma_sim.render import snapshot
@@ -261,7 +264,6 @@ def run_trial(args: argparse.Namespace, stream: TextIO | None = None) -> dict[st
         if recorder is not None:
             recorder.close()
     if env is not None:
-        (out / "motions.json").write_text(to_json([m.summary() for m in env.motions]) + "\n", encoding="utf-8")
         if not args.no_plots and env.samples:
             _plot_joints(desc, env, out)
     (out / "metrics.json").write_text(to_json(metrics) + "\n", encoding="utf-8")

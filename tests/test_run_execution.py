@@ -1,0 +1,66 @@
+"""PhysicalEnvironment on the twin: unvalidated steps meet the safety layer, faults end the run."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from drma_agents.execution import ExecutionAborted, PhysicalEnvironment
+from drma_agents.skills import Action, Skill, StepPlan
+from drma_agents.validation import SceneKinematics, Validator, attractor_motion_check
+from drma_agents.world import Observation
+from drma_hw.loop import ControlLoop
+from drma_hw.safety import SafetySupervisor
+from drma_sim.backend import MujocoBackend
+from drma_sim.observe import observe
+from drma_sim.scenes import build_scene
+from drma_sim.success import check_success
+
+PERIOD = 0.004
+
+
+@pytest.fixture
+def twin_env(desc):
+    scene = build_scene("bottles-1", desc, 0)
+    layout = scene.layout
+    events: list[tuple[str, dict]] = []
+    with MujocoBackend(desc, scene, period=PERIOD) as be:
+        be.enable()
+        loop = ControlLoop(be, SafetySupervisor.for_robot(desc, PERIOD), PERIOD, realtime=False, handle_signals=False)
+        safety = Validator(layout, SceneKinematics(desc, layout, motion_check=attractor_motion_check))
+
+        def observe_scene() -> Observation:
+            o = observe(be.twin)
+            return Observation(objects=o.positions, holding=o.held)
+
+        env = PhysicalEnvironment(layout, desc, be, loop, safety, observe_scene, lambda: check_success(be.twin).success,
+                                  progress=lambda kind, f: events.append((kind, f)))
+        yield env, be, events
+
+
+def test_unvalidated_step_the_safety_layer_refuses_moves_nothing(twin_env) -> None:
+    env, be, _ = twin_env
+    q0 = be.read().q.copy()
+    # the no-feedback ablation: the left arm reaching for the right arm's bottle, never validated
+    out = env.execute(StepPlan(Action(Skill.GRASP, "bottle_2"), Action(Skill.WAIT)), None)
+    assert not out.ok and out.reason.startswith("refused by the safety layer")
+    assert env.motions == [] and len(env.refused) == 1
+    assert np.allclose(be.read().q, q0)
+
+
+def test_a_drive_fault_mid_motion_ends_the_run_with_the_fault_named(twin_env) -> None:
+    env, be, events = twin_env
+    plan = StepPlan(Action(Skill.GRASP, "bottle_1"), Action(Skill.GRASP, "bottle_2"))
+    verdict = env.safety.validate_plan(plan, env.state_now(), be.read().q.copy())
+    assert verdict.ok
+
+    def inject(kind: str, fields: dict) -> None:
+        events.append((kind, fields))
+        if kind == "motion" and not be.read().faults:
+            be.inject_fault("left_3", "overcurrent", "injected overcurrent")
+
+    env.progress = inject
+    with pytest.raises(ExecutionAborted, match="overcurrent"):
+        env.execute(plan, verdict.keyframes)
+    assert env.motions[-1].result.status == "faulted"
+    assert [k for k, _ in events][:2] == ["phase", "motion"]
