@@ -166,7 +166,7 @@ class PhysicalEnvironment:
                 keyframes = verdict.keyframes
             motion0 = self.motion_time_s
             try:
-                self._run_keyframes(keyframes)
+                self._run_keyframes(keyframes, {a.side for a in before.arms if a.at == HOME})
             except StepFailed as exc:
                 self._track_after_failure(before)
                 self._emit("step", ok=False, reason=str(exc))
@@ -200,7 +200,8 @@ class PhysicalEnvironment:
         """The symbolic state the current observation implies (arms' ``at`` from the record)."""
         return state_from_observation(self.layout, self.observe(), self.state)
 
-    def _run_keyframes(self, kf: Keyframes) -> None:
+    def _run_keyframes(self, kf: Keyframes, at_home: set[str]) -> None:
+        at_home = set(at_home)
         q_prev_cfg = kf.q_start
         for k, (q_to, label) in enumerate(zip(kf.configs, kf.labels)):
             wps = {s: (kf.waypoints.get(s) or []) for s in SIDES}
@@ -208,7 +209,7 @@ class PhysicalEnvironment:
             moving = [s for s in SIDES if not np.allclose(q_prev_cfg[self.desc.arm_indices(s)], q_to[self.desc.arm_indices(s)], atol=1e-6)]
             self._emit("phase", index=k + 1, phases=len(kf.configs), label=label)
             t0 = time.perf_counter()
-            traj = self._phase_trajectory(q_to, moving, phase, label)
+            traj = self._phase_trajectory(q_to, moving, phase, label, at_home)
             if k == len(kf.configs) - 1 and self.settings.settle_s > 0:
                 # Hold the last sample a while inside the same stream (no re-seeding of the
                 # supervisor on a still-moving arm): the loop stops streaming once the joints
@@ -220,13 +221,24 @@ class PhysicalEnvironment:
             self._touch(phase, q_to, label)
             q_prev_cfg = q_to
 
-    def _phase_trajectory(self, q_to: np.ndarray, moving: list[str], phase: dict[str, Waypoint | None], label: str) -> JointTrajectory:
+    def _phase_trajectory(self, q_to: np.ndarray, moving: list[str], phase: dict[str, Waypoint | None], label: str,
+                          at_home: set[str]) -> JointTrajectory:
+        """One phase as a trajectory from the measured configuration.
+
+        Arms with a Cartesian goal follow the attractor plan; an arm going home follows a joint
+        move; an arm at home that has nothing to do keeps its joints where they are — the
+        attractor would hold its *tool pose* and let the joints drift when the shared torso
+        turns under it, so it would no longer be at home. When every arm is (going) home the
+        torso goes home too. ``at_home`` is updated."""
         from drma_hw.motion import plan_cartesian, plan_joint_move
 
         period = self.loop.period
         q0 = self._measured()
         homing = [s for s in moving if phase[s] is not None and phase[s].xyz is None]
         cartesian = [s for s in moving if s not in homing]
+        resting = [s for s in SIDES if s not in moving and s in at_home and (phase[s] is None or phase[s].xyz is None)]
+        at_home.difference_update(cartesian)
+        at_home.update(homing)
         parts: dict[str, JointTrajectory] = {}
         if cartesian:
             poses = tool_poses(self.robot, self._data, q_to)
@@ -238,6 +250,9 @@ class PhysicalEnvironment:
             goal = q0.copy()
             for s in homing:
                 goal[self.desc.arm_indices(s)] = q_to[self.desc.arm_indices(s)]
+            if not cartesian:
+                torso = self.desc.index(self.desc.torso_joint)
+                goal[torso] = self.desc.home[torso]
             parts["home"] = plan_joint_move(self.desc, q0, goal, period, label=label)
         if not parts:  # nothing moves in this phase: hold (suction may still change)
             traj = JointTrajectory.hold(q0, period, 0.0, label=label)
@@ -245,6 +260,13 @@ class PhysicalEnvironment:
             traj = next(iter(parts.values()))
         else:
             traj = _merge(parts["cartesian"], parts["home"], np.concatenate([self.desc.arm_indices(s) for s in homing]), label)
+        if cartesian and resting:
+            q, dq = traj.q.copy(), (traj.dq.copy() if traj.dq is not None else np.zeros_like(traj.q))
+            for s in resting:
+                idx = self.desc.arm_indices(s)
+                q[:, idx] = q0[idx]
+                dq[:, idx] = 0.0
+            traj = JointTrajectory(traj.dt, q, dq, None, label)
         # Suction during the move into this phase's pose: on when descending to a grasp (the cup
         # seals at contact), as before otherwise.
         for s in SIDES:

@@ -57,6 +57,20 @@ def test_script_plan_on_the_twin_places_both_bottles(tmp_path, capsys) -> None:
     for words in ("round 1", "left_arm speaks", "verdict: valid", "motion 1/3", "step done", "SUCCESS"):
         assert words in progress
     assert "\r" not in progress  # not a TTY: plain lines for CI logs
+    # the physical run's planning replays exactly on the symbolic world
+    assert main(["replay", str(out / "transcript.jsonl")]) == 0
+
+
+def test_one_arm_resets_while_the_other_places(tmp_path, capsys) -> None:
+    # Place/Wait, then Reset/Place (joint move home merged with an attractor motion), then
+    # Wait/Reset: the arm that went home first stays home while the torso turns for the other
+    out = tmp_path / "run"
+    code = main(["--json", "run", "bottles-1", "--backend", "mujoco", "--llm", f"script:{DATA / 'bottles-1-drma-staggered.jsonl'}",
+                 "--realtime-off", "--no-video", "--no-plots", "--out", str(out)])
+    assert code == 0
+    m = json.loads(capsys.readouterr().out)
+    assert m["success"] and m["arms_home"] and m["steps"] == 5, m.get("physics_reasons")
+    assert m["safety_violations"] == 0
 
 
 def test_script_plan_on_emulated_can_drives_with_the_twin_as_plant(tmp_path, capsys) -> None:
