@@ -132,6 +132,35 @@ def group_rows(trials: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return rows
 
 
+def _pattern(reason: str) -> str:
+    """A refusal reason with names and numbers blanked, cut at its first clause: a pattern to count."""
+    import re
+
+    text = re.sub(r"'[^']*'", "'…'", reason)
+    text = re.sub(r"\b(bottle|block|rope|left|right|central|platform|groove|tray)[\w-]*", "X", text)
+    text = re.sub(r"-?\d+(\.\d+)?", "N", text)
+    return re.split(r"[;.](\s|$)", text, maxsplit=1)[0][:100]
+
+
+def failure_reasons(trials: list[dict[str, Any]], top: int = 12) -> list[tuple[str, str, int]]:
+    """The most common refusals over all trials' transcripts: (stage, pattern, count)."""
+    from collections import Counter
+
+    from drma_agents.transcript import read_transcript
+
+    counts: Counter[tuple[str, str]] = Counter()
+    for t in trials:
+        path = Path(t["out"]) / "transcript.jsonl"
+        if not path.is_file():
+            continue
+        for r in read_transcript(path):
+            if r["type"] == "verdict" and not r["ok"]:
+                counts[(r["stage"], _pattern(r["reason"] or ""))] += 1
+            elif r["type"] == "step" and not r["ok"]:
+                counts[("execution", _pattern(r.get("reason") or ""))] += 1
+    return [(stage, pat, n) for (stage, pat), n in counts.most_common(top)]
+
+
 def optimum(robot: str | None, tasks: list[str], seed: int) -> dict[str, int | None]:
     """Fewest steps per task (search over the skill model): the floor of ANS."""
     from drma_agents.search import fewest_steps
@@ -155,7 +184,8 @@ def _num(x: float | None, fmt: str = "{:.1f}") -> str:
     return "" if x is None else fmt.format(x)
 
 
-def markdown(rows: list[dict[str, Any]], best: dict[str, int | None], command: str, machine: str, wall: float, errors: list[str]) -> str:
+def markdown(rows: list[dict[str, Any]], best: dict[str, int | None], command: str, machine: str, wall: float, errors: list[str],
+             reasons: list[tuple[str, str, int]] = ()) -> str:
     head = ["task", "mode", "feedback", "N", "ASR", "ANS", "ANP", "AET", "paper ASR", "paper ANS", "paper ANP", "paper AET", "optimum steps",
             "refused: format / capability / safety / execution"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -171,6 +201,9 @@ def markdown(rows: list[dict[str, Any]], best: dict[str, int | None], command: s
             "(dialogue + validation + execution). Averages include failed trials (which spend the whole round limit). "
             "Refusals are counted over all trials of a group, by the validation stage that refused (execution: a step "
             "the environment did not complete, or that the safety layer refused in the no-feedback ablation)."]
+    if reasons:
+        text += ["", "Most common refusals (names and numbers blanked as X and N):", "", "| stage | reason | count |", "|---|---|---|",
+                 *[f"| {st} | {pat.replace('|', '/')} | {n} |" for st, pat, n in reasons]]
     if errors:
         text += ["", "Trials that failed to run:", *[f"- {e}" for e in errors]]
     return "\n".join(text) + "\n"
@@ -241,7 +274,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     best = optimum(args.robot, args.tasks, args.seed)
     machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, {args.jobs} job(s), load {os.getloadavg()[0]:.1f}"
     command = _command(args)
-    (out / "bench.md").write_text(markdown(rows, best, command, machine, wall, errors), encoding="utf-8")
+    (out / "bench.md").write_text(markdown(rows, best, command, machine, wall, errors, failure_reasons(trials)), encoding="utf-8")
     with (out / "bench.csv").open("w", newline="", encoding="utf-8") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]) + ["optimum_steps"])
         w.writeheader()
