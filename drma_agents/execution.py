@@ -218,7 +218,7 @@ class PhysicalEnvironment:
                 hold = JointTrajectory.hold(traj.q[-1], traj.dt, self.settings.settle_s, traj.suction_at(len(traj) - 1), "settle")
                 traj = JointTrajectory.concatenate([traj, hold], label=label)
             self._play(traj, label, time.perf_counter() - t0)
-            self._touch(phase, q_to, label)
+            self._touch(phase, label)
             q_prev_cfg = q_to
 
     def _phase_trajectory(self, q_to: np.ndarray, moving: list[str], phase: dict[str, Waypoint | None], label: str,
@@ -283,8 +283,9 @@ class PhysicalEnvironment:
         time.sleep(2 * self.loop.period)
         return self.backend.read().q.copy()
 
-    def _touch(self, phase: dict[str, Waypoint | None], q_at: np.ndarray, label: str) -> None:
+    def _touch(self, phase: dict[str, Waypoint | None], label: str) -> None:
         """At grasp poses dwell with vacuum on (seal); at place poses switch it off and dwell."""
+        grasps = []
         dwell = False
         for s in SIDES:
             wp = phase[s]
@@ -292,11 +293,24 @@ class PhysicalEnvironment:
                 continue
             if wp.attached == wp.contact:
                 self._suction[s] = False
+            else:
+                grasps.append((s, wp.contact))
             dwell = True
         if dwell:
             q = self._measured()
             hold = JointTrajectory.hold(q, self.loop.period, self.settings.dwell_s, dict(self._suction), "seal/release")
             self._play(hold, f"{label}: dwell", 0.0)
+        # The vacuum switch is the only word on whether the part is held: a cup that did not
+        # seal must not lift and carry "nothing" as if the grasp had worked.
+        vac = self.backend.read().vacuum_ok
+        missed = [(s, name) for s, name in grasps if not vac.get(s, False)]
+        if missed:
+            for s, _ in missed:
+                self._suction[s] = False
+            # valves off now (through the loop, one sample), not whenever the next motion starts
+            self._play(JointTrajectory.hold(self._measured(), self.loop.period, 0.0, dict(self._suction), "vacuum off"), f"{label}: vacuum off", 0.0)
+            raise StepFailed(" and ".join(f"the {s} suction cup did not seal on {name} (no vacuum after {self.settings.dwell_s:.1f} s)"
+                                          for s, name in missed))
 
     def _with_suction(self, traj: JointTrajectory, suction: dict[str, bool]) -> JointTrajectory:
         s = np.repeat(np.array([[bool(suction[side]) for side in SIDES]]), len(traj), axis=0)

@@ -64,3 +64,22 @@ def test_a_drive_fault_mid_motion_ends_the_run_with_the_fault_named(twin_env) ->
         env.execute(plan, verdict.keyframes)
     assert env.motions[-1].result.status == "faulted"
     assert [k for k, _ in events][:2] == ["phase", "motion"]
+
+
+def test_a_cup_that_does_not_seal_fails_the_grasp_with_the_reason(twin_env) -> None:
+    import mujoco
+
+    env, be, _ = twin_env
+    plan = StepPlan(Action(Skill.GRASP, "bottle_1"), Action(Skill.WAIT))
+    verdict = env.safety.validate_plan(plan, env.state_now(), be.read().q.copy())
+    assert verdict.ok
+    # someone moves the bottle 10 cm after the plan was validated: the cup comes down on nothing
+    tw = be.twin
+    bid = mujoco.mj_name2id(tw.model, mujoco.mjtObj.mjOBJ_BODY, "bottle_1")
+    tw.data.qpos[tw.model.jnt_qposadr[tw.model.body_jntadr[bid]]] += 0.10
+    mujoco.mj_forward(tw.model, tw.data)
+    out = env.execute(plan, verdict.keyframes)
+    assert not out.ok and "left suction cup did not seal on bottle_1" in out.reason
+    assert not any("lifting" in m.label for m in env.motions)  # it never lifted
+    assert not be.read().vacuum_ok["left"] and be.read().suction_command["left"] is False  # valve closed at once
+    assert env.observe().holding["left"] is None
