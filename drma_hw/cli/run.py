@@ -292,7 +292,7 @@ def _twin_callables(twin: Any):
 def _metrics(args: argparse.Namespace, result: Any, wall: float, env: Any, out: Path, report: Any = None, period: float | None = None) -> dict[str, Any]:
     m: dict[str, Any] = {
         "task": args.task, "backend": args.backend, "mode": result.mode, "feedback": result.feedback, "masked": result.masked,
-        "seed": args.seed, "llm": args.llm or "embedded",
+        "seed": args.seed, "llm": args.llm or provider_choice(args).provider,
         "success": result.success, "steps": result.steps, "planning_iterations": result.plans, "rounds": result.rounds,
         "execution_time_s": round(result.elapsed_s, 3),  # the paper's AET: the whole trial (dialogue + validation + execution)
         "wall_time_s": round(wall, 3),  # including homing, model loading and recording
