@@ -86,7 +86,6 @@ def test_script_plan_on_emulated_can_drives_with_the_twin_as_plant(tmp_path, cap
 
 
 def test_embedded_model_round_completes_cleanly(tmp_path, capsys) -> None:
-    pytest.importorskip("llama_cpp")
     out = tmp_path / "run"
     code = main(["--json", "run", "bottles-1", "--backend", "mujoco", "--llm", "embedded", "--realtime-off", "--no-video", "--no-plots",
                  "--rounds", "1", "--replans", "2", "--turns", "2", "--max-tokens", "48", "--out", str(out)])
