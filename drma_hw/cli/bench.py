@@ -107,6 +107,24 @@ def _worker(robot: str | None, argv: list[str]) -> dict[str, Any]:
         return {"error": str(exc), "argv": argv}
 
 
+def refusals(trial: dict[str, Any]) -> dict[str, int]:
+    """Refusals of one trial by stage, from its transcript: failed verdicts, and steps that did
+    not run (execution: refused by the safety layer, failed in motion, or — in the ablation —
+    no readable plan at all, which the runner's own failure counts leave out)."""
+    from drma_agents.transcript import read_transcript
+
+    path = Path(trial["out"]) / "transcript.jsonl"
+    if not path.is_file():
+        return dict(trial.get("failures", {}))
+    out: dict[str, int] = {}
+    for r in read_transcript(path):
+        if r["type"] == "verdict" and not r["ok"]:
+            out[r["stage"]] = out.get(r["stage"], 0) + 1
+        elif r["type"] == "step" and not r["ok"]:
+            out["execution"] = out.get("execution", 0) + 1
+    return out
+
+
 def group_rows(trials: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """ASR/ANS/ANP/AET per (task, mode, feedback), failed trials included in the averages."""
     groups: dict[tuple[str, str, bool], list[dict[str, Any]]] = {}
@@ -114,7 +132,7 @@ def group_rows(trials: list[dict[str, Any]]) -> list[dict[str, Any]]:
         groups.setdefault((t["task"], t["mode"], t["feedback"]), []).append(t)
     rows = []
     for (task, mode, fb), ts in groups.items():
-        fails = {s: sum(t["failures"].get(s, 0) for t in ts) for s in STAGES}
+        fails = {s: sum(refusals(t).get(s, 0) for t in ts) for s in STAGES}
         paper = PAPER.get((task, mode, fb))
         rows.append({
             "task": task, "mode": mode, "feedback": "yes" if fb else "no", "trials": len(ts),
@@ -200,7 +218,8 @@ def markdown(rows: list[dict[str, Any]], best: dict[str, int | None], command: s
             "ASR: success rate; ANS: executed steps; ANP: planning iterations (replans included); AET: wall time per trial "
             "(dialogue + validation + execution). Averages include failed trials (which spend the whole round limit). "
             "Refusals are counted over all trials of a group, by the validation stage that refused (execution: a step "
-            "the environment did not complete, or that the safety layer refused in the no-feedback ablation)."]
+            "the environment did not complete, that the safety layer refused in the no-feedback ablation, or an ablation step "
+            "with no readable plan at all)."]
     if reasons:
         text += ["", "Most common refusals (names and numbers blanked as X and N):", "", "| stage | reason | count |", "|---|---|---|",
                  *[f"| {st} | {pat.replace('|', '/')} | {n} |" for st, pat, n in reasons]]
