@@ -228,7 +228,7 @@ def markdown(rows: list[dict[str, Any]], best: dict[str, int | None], command: s
     return "\n".join(text) + "\n"
 
 
-def plot(rows: list[dict[str, Any]], path: Path) -> None:
+def plot(rows: list[dict[str, Any]], path: Path, best: dict[str, int | None] | None = None) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -243,6 +243,9 @@ def plot(rows: list[dict[str, Any]], path: Path) -> None:
         paper = [r[f"paper_{key}"] if r[f"paper_{key}"] is not None else np.nan for r in rows]
         ax.bar(x - 0.2, ours, 0.4, label="this run")
         ax.bar(x + 0.2, paper, 0.4, label="paper", alpha=0.6)
+        if key == "ans" and best:
+            ax.plot(x, [best.get(r["task"]) or np.nan for r in rows], "k_", ms=18, mew=2, label="optimum (search)")
+            ax.legend(fontsize=8)
         ax.set_ylabel(title)
         ax.grid(axis="y", lw=0.3)
     axes[0].legend(fontsize=8)
@@ -306,7 +309,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         w.writerow(keys)
         for t in sorted(trials, key=lambda t: (t["task"], t["mode"], not t["feedback"], t["seed"])):
             w.writerow([json.dumps(t.get(k)) if k == "failures" else t.get(k) for k in keys])
-    plot(rows, out / "bench.png")
+    plot(rows, out / "bench.png", best)
     text_rows = [[r["task"], r["mode"], r["feedback"], str(r["trials"]), _pct(r["asr"]), _num(r["ans"]), _num(r["anp"]), _num(r["aet_s"], "{:.1f} s"),
                   _pct(r["paper_asr"]), _num(r["paper_ans"]), _num(r["paper_anp"]), str(best.get(r["task"]))] for r in rows]
     text = (table(text_rows, ["task", "mode", "fb", "N", "ASR", "ANS", "ANP", "AET", "paper ASR", "paper ANS", "paper ANP", "optimum"])
