@@ -15,7 +15,6 @@ Everything a run produces goes into one folder (``--out``, default ``runs/<task>
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import os
 import sys
