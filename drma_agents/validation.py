@@ -61,23 +61,39 @@ def straight_joint_motion(samples: int = 8) -> MotionCheck:
 
 
 def attractor_motion_check(robot: RobotModel, params: Any = None, stride: int = 20) -> MotionCheck:
-    """Motion check along the path the motion layer plans (Algorithm 2, improved attractor,
-    :func:`drma_hw.motion.plan_cartesian`) from one key configuration to the tool poses of
-    the next, every ``stride``-th sample and the last; a path that does not converge fails."""
+    """Motion check along the path the executor will take: Algorithm 2 (improved attractor,
+    :func:`drma_hw.motion.plan_cartesian`) from one key configuration to the tool poses of the
+    next for an arm going to a pose, and the straight joint-space line for an arm going home
+    (the executor's ``plan_joint_move``), merged joint by joint as the executor merges them.
+    Every ``stride``-th sample and the last are checked; a path that does not converge fails."""
     from drma_hw.motion import plan_cartesian
 
     data = robot.create_data()
     desc = robot.description
+    torso = desc.index(desc.torso_joint)
 
     def check(q_from: np.ndarray, q_to: np.ndarray, collides: Callable[[np.ndarray], CollisionReport]) -> str | None:
         moving = [s for s in SIDES if not np.allclose(q_from[desc.arm_indices(s)], q_to[desc.arm_indices(s)], atol=1e-6)]
         if not moving:
             return None
-        poses = tool_poses(robot, data, q_to)
-        plan = plan_cartesian(robot, q_from, {s: poses[s] for s in moving}, params, orientation="axis")
-        if not plan.success:
-            return f"the motion planner finds no motion that gets there ({plan.reason})"
-        for q in list(plan.q[::stride]) + [plan.q[-1]]:
+        homing = [s for s in moving if np.allclose(q_to[desc.arm_indices(s)], desc.home[desc.arm_indices(s)], atol=1e-9)]
+        cartesian = [s for s in moving if s not in homing]
+        path = q_from[None, :]
+        if cartesian:
+            poses = tool_poses(robot, data, q_to)
+            plan = plan_cartesian(robot, q_from, {s: poses[s] for s in cartesian}, params, orientation="axis")
+            if not plan.success:
+                return f"the motion planner finds no motion that gets there ({plan.reason})"
+            path = plan.q
+        if homing:
+            n = max(len(path), 2 * stride)
+            u = np.linspace(0.0, 1.0, n)
+            path = path[np.round(u * (len(path) - 1)).astype(int)].copy()
+            joints = [j for s in homing for j in desc.arm_indices(s)]
+            if not cartesian:  # nothing else moves the torso: it goes straight to its target too
+                joints.append(torso)
+            path[:, joints] = (1 - u)[:, None] * q_from[joints] + u[:, None] * q_to[joints]
+        for q in list(path[::stride]) + [path[-1]]:
             report = collides(q)
             if report.colliding:
                 return f"the robot would be in {_pairs(report)}"
