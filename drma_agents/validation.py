@@ -234,8 +234,10 @@ class SceneKinematics:
             q = qn
         return configs, None
 
-    def _collides_factory(self, state: WorldState, phase: dict[str, Waypoint | None], prev: dict[str, Waypoint | None]):
-        """``collides(q)`` with objects posed and contacts ignored for one phase."""
+    def _collides_factory(self, state: WorldState, phase: dict[str, Waypoint | None], prev: dict[str, Waypoint | None],
+                          placed: dict[str, tuple[float, float, float]] | None = None):
+        """``collides(q)`` with objects posed and contacts ignored for one phase. ``placed``:
+        objects released earlier in this step, at the centre where they were set down."""
         ignore: set[tuple[str, str]] = set()
         attached: dict[str, str] = {}
         for side in SIDES:
@@ -252,6 +254,7 @@ class SceneKinematics:
             if phase[side] is not None and phase[side].attached:
                 attached[side] = phase[side].attached
         rest = {o.name: o.position for o in state.objects}
+        rest.update(placed or {})
 
         def collides(q: np.ndarray) -> CollisionReport:
             poses = tool_poses(self.robot, self.data, q) if attached else {}
@@ -278,6 +281,7 @@ class SceneKinematics:
         n = max(1, max(len(c) for c in per_side.values()))
         combined, labels = [], []
         prev_wp: dict[str, Waypoint | None] = {s: None for s in SIDES}
+        placed: dict[str, tuple[float, float, float]] = {}  # released in this step: where it now rests
         q_prev = q
         for k in range(n):
             qk = q.copy()
@@ -294,7 +298,7 @@ class SceneKinematics:
                 phase_wp[side] = wp
                 words.append(f"{AGENT_OF[side]} {wp.label}")
             label = " while ".join(words)
-            collides = self._collides_factory(state, phase_wp, prev_wp)
+            collides = self._collides_factory(state, phase_wp, prev_wp, placed)
             report = collides(qk)
             if report.colliding:
                 return None, Failure("safety", f"unsafe plan: with {label}, the robot would be in {_pairs(report)}.")
@@ -303,6 +307,12 @@ class SceneKinematics:
                 return None, Failure("safety", f"unsafe plan: on the way to {label}, {reason}.")
             combined.append(qk)
             labels.append(label)
+            for wp in phase_wp.values():
+                if wp is not None and wp.xyz is not None and wp.contact and wp.contact == wp.attached:
+                    # Released at this pose: from the next phase on the object stands under the
+                    # cup's last position, not where the step started from.
+                    h = self.layout.object(wp.contact).height
+                    placed[wp.contact] = (wp.xyz[0], wp.xyz[1], wp.xyz[2] - h / 2)
             prev_wp = phase_wp
             q_prev = qk
         return Keyframes(q, combined, labels, wps), None
