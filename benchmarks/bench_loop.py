@@ -21,10 +21,8 @@ import argparse
 import json
 import os
 import platform
-import re
 import statistics
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -32,19 +30,10 @@ import numpy as np
 
 from drma_hw.can.backend import virtual_backend
 from drma_hw.can.driver import DriverConfig
-from drma_hw.description import DEFAULT_DESCRIPTION, load_description
+from drma_hw.description import load_description, with_channel
 from drma_hw.loop import ControlLoop
 from drma_hw.safety import SafetySupervisor
 from drma_hw.trajectory import JointTrajectory
-
-
-def two_bus(directory: Path):
-    text = DEFAULT_DESCRIPTION.read_text(encoding="utf-8")
-    for nid in range(9, 16):
-        text = re.sub(rf'channel = "can0", node_id = {nid},', f'channel = "can1", node_id = {nid},', text)
-    path = directory / "two_bus.toml"
-    path.write_text(text + "\n[buses.can1]\nbitrate = 1000000\n", encoding="utf-8")
-    return load_description(path)
 
 
 def sine_trajectory(desc, q0: np.ndarray, period: float, seconds: float) -> JointTrajectory:
@@ -141,19 +130,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
     one = load_description()
-    with tempfile.TemporaryDirectory() as tmp:
-        two = two_bus(Path(tmp))
-        results = [
-            bench("one-bus 200 Hz", one, 0.005, args.seconds, args.repeats, wait=False),
-            bench("two-bus 250 Hz", two, 0.004, args.seconds, args.repeats, wait=False),
-            bench("two-bus 250 Hz lockstep", two, 0.004, args.seconds, args.repeats, wait=True),
-            # Software only: the virtual bus has no bitrate, so this shows what the loop and the
-            # stack can do with 15 drives on one channel; a real 1 Mbit/s bus cannot carry it.
-            bench("one-bus 250 Hz (no budget)", one, 0.004, args.seconds, args.repeats, wait=False, max_load=1.0),
-            # The loop thread with SCHED_FIFO 20 (the sleep loop stays as it is: it is the baseline).
-            bench("one-bus 200 Hz FIFO", one, 0.005, args.seconds, args.repeats, wait=False, rt_priority=20),
-            bench("two-bus 250 Hz FIFO", two, 0.004, args.seconds, args.repeats, wait=False, rt_priority=20),
-        ]
+    two = with_channel(one, one.arms["right"].joints, "can1")
+    results = [
+        bench("one-bus 200 Hz", one, 0.005, args.seconds, args.repeats, wait=False),
+        bench("two-bus 250 Hz", two, 0.004, args.seconds, args.repeats, wait=False),
+        bench("two-bus 250 Hz lockstep", two, 0.004, args.seconds, args.repeats, wait=True),
+        # Software only: the virtual bus has no bitrate, so this shows what the loop and the
+        # stack can do with 15 drives on one channel; a real 1 Mbit/s bus cannot carry it.
+        bench("one-bus 250 Hz (no budget)", one, 0.004, args.seconds, args.repeats, wait=False, max_load=1.0),
+        # The loop thread with SCHED_FIFO 20 (the sleep loop stays as it is: it is the baseline).
+        bench("one-bus 200 Hz FIFO", one, 0.005, args.seconds, args.repeats, wait=False, rt_priority=20),
+        bench("two-bus 250 Hz FIFO", two, 0.004, args.seconds, args.repeats, wait=False, rt_priority=20),
+    ]
     machine = {"python": sys.version.split()[0], "platform": platform.platform(), "cpus": os.cpu_count(),
                "load_avg_1min": os.getloadavg()[0]}
     cols = ["config", "loop", "period", "achieved", "p50", "p99", "max", "late", "skipped", "cpu/tick", "proc cpu/tick", "frames/s", "status"]

@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass, field
+from collections.abc import Iterable
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -599,3 +600,32 @@ def parse_description(raw: dict[str, Any], path: str | Path = "<memory>") -> Rob
         twin=twin,
         safety=safety,
     )
+
+
+def with_channel(desc: RobotDescription, joints: Iterable[str], channel: str, bitrate: int | None = None) -> RobotDescription:
+    """A copy of ``desc`` with the drives of ``joints`` moved to CAN ``channel`` (e.g. the right
+    arm on a second bus to reach 250 Hz). ``bitrate`` defaults to that of the joints' old bus.
+
+    Raises:
+        DescriptionError: unknown joint, or a node id already used on ``channel``.
+    """
+    moving = set(joints)
+    unknown = sorted(moving - set(desc.joint_names))
+    if unknown:
+        raise DescriptionError(desc.path, "joints", f"unknown joint {unknown[0]!r}")
+    new_joints = tuple(replace(j, can=replace(j.can, channel=channel)) if j.name in moving else j for j in desc.joints)
+    taken: dict[int, str] = {}
+    for j in new_joints:
+        if j.can.channel == channel:
+            if j.can.node_id in taken:
+                raise DescriptionError(desc.path, f"joints.{j.name}.can.node_id", f"node id {j.can.node_id} is already used on {channel} by {taken[j.can.node_id]}")
+            taken[j.can.node_id] = f"joints.{j.name}"
+    if desc.suction.channel == channel and desc.suction.node_id in taken:
+        raise DescriptionError(desc.path, "suction.node_id", f"node id {desc.suction.node_id} is already used on {channel} by {taken[desc.suction.node_id]}")
+    buses = dict(desc.buses)
+    if channel not in buses:
+        old = next(j.can.channel for j in desc.joints if j.name in moving) if moving else next(iter(buses))
+        buses[channel] = bitrate if bitrate is not None else buses[old]
+    elif bitrate is not None:
+        buses[channel] = bitrate
+    return replace(desc, joints=new_joints, buses=buses)

@@ -116,8 +116,8 @@ def test_trace_records_both_directions_in_candump_and_asc(desc, tmp_path):
         assert any(not m.is_rx for m in frames) and any(m.is_rx for m in frames)
 
 
-def test_two_channels_carry_250_hz(desc, tmp_path):
-    d2 = two_bus_description(tmp_path)
+def test_two_channels_carry_250_hz(desc):
+    d2 = two_bus_description()
     P = 0.004
     be = virtual_backend(d2, DriverConfig.for_robot(d2, P, wait_for_feedback=P), q0=d2.home - 0.05)
     assert set(be.virtual_channels) == {"can0", "can1"}

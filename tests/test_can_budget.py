@@ -8,22 +8,18 @@ import pytest
 from hypothesis import given, strategies as st
 
 from drma_hw.can.budget import BusBudgetError, TrafficLayout, bus_loads, check_budget, default_period, frame_bits, min_period
-from drma_hw.description import DEFAULT_DESCRIPTION, RobotDescription, load_description
+from drma_hw.description import RobotDescription, load_description, with_channel
 
 
-def two_bus_description(directory) -> RobotDescription:
+def two_bus_description() -> RobotDescription:
     """The robot with its right arm (nodes 9..15) on a second channel, can1."""
-    text = DEFAULT_DESCRIPTION.read_text(encoding="utf-8")
-    for nid in range(9, 16):
-        text = re.sub(rf'channel = "can0", node_id = {nid},', f'channel = "can1", node_id = {nid},', text)
-    path = directory / "two_bus.toml"
-    path.write_text(text + "\n[buses.can1]\nbitrate = 1000000\n", encoding="utf-8")
-    return load_description(path)
+    desc = load_description()
+    return with_channel(desc, desc.arms["right"].joints, "can1")
 
 
 @pytest.fixture(scope="module")
-def two_bus_desc(tmp_path_factory) -> RobotDescription:
-    return two_bus_description(tmp_path_factory.mktemp("two_bus"))
+def two_bus_desc() -> RobotDescription:
+    return two_bus_description()
 
 
 def test_frame_lengths_match_the_classic_can_figures():

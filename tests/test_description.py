@@ -146,3 +146,14 @@ def test_safety_thresholds_come_from_the_file(tmp_path):
 
 def test_heartbeat_timeout_must_exceed_its_period(tmp_path):
     expect(tmp_path, "heartbeat_timeout = 0.35", "heartbeat_timeout = 0.05", "safety.heartbeat_timeout", "must exceed heartbeat_period")
+
+
+def test_joints_can_be_moved_to_another_channel(desc):
+    from drma_hw.description import with_channel
+
+    d2 = with_channel(desc, desc.arms["right"].joints, "can1")
+    assert {d2.joint(j).can.channel for j in desc.arms["right"].joints} == {"can1"}
+    assert d2.joint("left_1").can.channel == "can0" and d2.buses["can1"] == desc.buses["can0"]
+    assert desc.joint("right_1").can.channel == "can0"  # the original is untouched
+    with pytest.raises(DescriptionError, match="unknown joint 'right_8'"):
+        with_channel(desc, ["right_8"], "can1")
