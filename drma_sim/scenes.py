@@ -209,6 +209,12 @@ def _bottles(b: _Builder, rng: np.random.Generator) -> tuple[SceneObject, SceneO
     return out[0], out[1]
 
 
+def _bottle_bounds(b1: SceneObject, b2: SceneObject) -> dict:
+    """Where each bottle may be placed by the seed (documented in the layout's extra data)."""
+    return {b1.name: {"around": "left_area", "dx": BOTTLE_JITTER[0], "dy": BOTTLE_JITTER[1]},
+            b2.name: {"around": "right_area", "dx": BOTTLE_JITTER[0], "dy": BOTTLE_JITTER[1]}}
+
+
 def _bottles_1(b: _Builder, rng: np.random.Generator) -> Scene:
     b1, b2 = _bottles(b, rng)
     b.location("left_tray", BOTTLE_X, 0.21, (0.10, 0.10), "target", "the left tray, the designated area for the left bottle")
@@ -219,8 +225,7 @@ def _bottles_1(b: _Builder, rng: np.random.Generator) -> Scene:
         ("objects on the left side must be grasped by the left arm, objects on the right side by the right arm",
          "a bottle is placed when it stands upright, at rest, inside its tray, released",
          "the task ends with both arms back in their initial posture"),
-        {"placement_bounds": {b1.name: {"around": "left_area", "dx": BOTTLE_JITTER[0], "dy": BOTTLE_JITTER[1]},
-                              b2.name: {"around": "right_area", "dx": BOTTLE_JITTER[0], "dy": BOTTLE_JITTER[1]}}},
+        {"placement_bounds": _bottle_bounds(b1, b2)},
     )
 
 
@@ -235,8 +240,7 @@ def _bottles_2(b: _Builder, rng: np.random.Generator) -> Scene:
         ("objects on the left side must be grasped by the left arm, objects on the right side by the right arm",
          "the central area has two slots; each arm places into its own slot so the arms never meet",
          "the task ends with both arms back in their initial posture"),
-        {"placement_bounds": {b1.name: {"around": "left_area", "dx": BOTTLE_JITTER[0], "dy": BOTTLE_JITTER[1]},
-                              b2.name: {"around": "right_area", "dx": BOTTLE_JITTER[0], "dy": BOTTLE_JITTER[1]}}},
+        {"placement_bounds": _bottle_bounds(b1, b2)},
     )
 
 
