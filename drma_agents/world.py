@@ -16,12 +16,11 @@ from typing import Iterable
 import numpy as np
 
 from drma_hw.description import SIDES
-from drma_hw.scene import Location, SceneLayout, SceneObject
+from drma_hw.scene import SLOT_GAP, SceneLayout, footprint, slot_candidates
 
 HOME = "home"
 AGENT_OF = {"left": "left_arm", "right": "right_arm"}  # agent names the prompts and replies use
 SIDE_OF = {v: k for k, v in AGENT_OF.items()}
-SLOT_GAP = 0.02  # m, free space between two objects placed side by side in one location
 
 
 @dataclass(frozen=True)
@@ -136,35 +135,6 @@ def workspace(layout: SceneLayout, side: str) -> tuple[str, ...]:
     return tuple(loc.name for loc in layout.locations if side in loc.reachable_by)
 
 
-def footprint(obj: SceneObject) -> float:
-    """Largest horizontal extent of an object (m)."""
-    if obj.shape == "box":
-        return float(max(obj.size[0], obj.size[1]))
-    return 2.0 * float(obj.size[0])
-
-
-def slot_candidates(layout: SceneLayout, loc: Location, width: float) -> list[tuple[float, float]]:
-    """Places for an object of horizontal extent ``width`` inside ``loc``.
-
-    If the scene marks slots (smaller locations lying inside ``loc``, e.g. the two slots of a
-    central area), their centres; otherwise a grid of cells ``width + SLOT_GAP`` wide (one at
-    the centre when only one fits).
-    """
-    inner = [
-        (o.center[0], o.center[1]) for o in layout.locations
-        if o.name != loc.name and o.size[0] * o.size[1] < loc.size[0] * loc.size[1]
-        and loc.contains(o.center[0], o.center[1]) and o.size[0] <= loc.size[0] + 1e-9 and o.size[1] <= loc.size[1] + 1e-9
-    ]
-    if inner:
-        return inner
-    pitch = width + SLOT_GAP
-    nx = max(1, int((loc.size[0] + SLOT_GAP) / pitch + 1e-9))
-    ny = max(1, int((loc.size[1] + SLOT_GAP) / pitch + 1e-9))
-    xs = [loc.center[0] + (i - (nx - 1) / 2) * loc.size[0] / nx for i in range(nx)]
-    ys = [loc.center[1] + (j - (ny - 1) / 2) * loc.size[1] / ny for j in range(ny)]
-    return [(x, y) for x in xs for y in ys]
-
-
 def free_slot(
     layout: SceneLayout,
     state: WorldState,
@@ -174,12 +144,18 @@ def free_slot(
     taken: Iterable[tuple[float, float]] = (),
 ) -> tuple[float, float, float] | None:
     """Where ``side`` would set ``obj_name`` down in ``location``: the free slot nearest to
-    that arm's side of the robot, or None if the location is full.
+    that arm's side of the robot, or None if the location is full (no free cell, or as many
+    objects resting in it as its ``capacity``).
 
     ``taken``: slots already promised to the other arm in the same step.
     """
+    taken = list(taken)
     loc = layout.location(location)
     obj = layout.object(obj_name)
+    if loc.capacity is not None:
+        resting = [o for o in state.objects if o.held_by is None and o.name != obj_name and loc.contains(o.position[0], o.position[1])]
+        if len(resting) + len(taken) >= loc.capacity:
+            return None
     width = footprint(obj)
     others = [(o.position[0], o.position[1], footprint(layout.object(o.name))) for o in state.objects if o.held_by is None and o.name != obj_name]
     others += [(x, y, width) for x, y in taken]

@@ -24,6 +24,8 @@ class Location:
     size: tuple[float, float]  # full extent in x and y
     reachable_by: tuple[str, ...]  # arms that can reach it ("left", "right")
     description: str = ""  # words for the prompt, e.g. "the left side area"
+    kind: str = "area"  # area, tray, shared, slot, region, platform, groove (scene files; colours the twin's marking)
+    capacity: int | None = None  # most objects it may hold at once (a tray's slots); None: as many as fit
 
     def contains(self, x: float, y: float, margin: float = 0.0) -> bool:
         """Whether a point's x, y lies inside the rectangle shrunk by ``margin``."""
@@ -87,3 +89,36 @@ class SceneLayout:
     @property
     def location_names(self) -> tuple[str, ...]:
         return tuple(loc.name for loc in self.locations)
+
+
+SLOT_GAP = 0.02  # m, free space between two objects placed side by side in one location
+
+
+def footprint(obj: SceneObject) -> float:
+    """Largest horizontal extent of an object (m)."""
+    if obj.shape == "box":
+        return float(max(obj.size[0], obj.size[1]))
+    return 2.0 * float(obj.size[0])
+
+
+def slot_candidates(layout: SceneLayout, loc: Location, width: float) -> list[tuple[float, float]]:
+    """Places for an object of horizontal extent ``width`` inside ``loc``.
+
+    If the scene marks slots (smaller locations lying inside ``loc``, e.g. the two slots of a
+    central area), their centres; otherwise a grid of cells ``width + SLOT_GAP`` wide (one at
+    the centre when only one fits). Shared by the world model (where an arm sets an object
+    down) and the scene checks (whether a goal location can hold its objects).
+    """
+    inner = [
+        (o.center[0], o.center[1]) for o in layout.locations
+        if o.name != loc.name and o.size[0] * o.size[1] < loc.size[0] * loc.size[1]
+        and loc.contains(o.center[0], o.center[1]) and o.size[0] <= loc.size[0] + 1e-9 and o.size[1] <= loc.size[1] + 1e-9
+    ]
+    if inner:
+        return inner
+    pitch = width + SLOT_GAP
+    nx = max(1, int((loc.size[0] + SLOT_GAP) / pitch + 1e-9))
+    ny = max(1, int((loc.size[1] + SLOT_GAP) / pitch + 1e-9))
+    xs = [loc.center[0] + (i - (nx - 1) / 2) * loc.size[0] / nx for i in range(nx)]
+    ys = [loc.center[1] + (j - (ny - 1) / 2) * loc.size[1] / ny for j in range(ny)]
+    return [(x, y) for x in xs for y in ys]

@@ -11,3 +11,18 @@ class SceneError(DrmaError, ValueError):
 
 class TwinError(BackendError):
     """The twin cannot do what was asked (wrong lifecycle state, bad setpoint shape, ...)."""
+
+
+class InvalidSceneError(SceneError):
+    """A scene that cannot exist or cannot be solved: objects overlapping, off the table, out
+    of every allowed arm's reach, a goal location too small for its objects, no plan within the
+    step limit. ``entry`` names the offending entry (``"object 'bottle_3'"``)."""
+
+    def __init__(self, message: str, entry: str = "") -> None:
+        super().__init__(message)
+        self.entry = entry
+
+
+class SceneFileError(InvalidSceneError):
+    """A scene file that cannot be read: not TOML, wrong format or version, a missing,
+    misspelt or mistyped field. The message starts with the file name and names the entry."""

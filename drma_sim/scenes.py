@@ -23,11 +23,12 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from drma_hw.description import RobotDescription, SIDES
-from drma_hw.kinematics import RobotModel, build_model, solve_ik
-from drma_hw.scene import Location, SceneLayout, SceneObject
+from drma_hw.scene import SceneLayout
 
 from . import scene_model as sm
-from .errors import SceneError
+from .errors import InvalidSceneError, SceneError
+from .scene_spec import (PLACE_CLEARANCE, FixtureSpec, LocationSpec, ObjectSpec, Reach, RopeModel, SceneSpec, check_physical,
+                         layout_of, mjcf_of)
 
 if TYPE_CHECKING:
     import mujoco
@@ -36,21 +37,12 @@ log = logging.getLogger(__name__)
 
 SCENE_NAMES = ("bottles-1", "bottles-2", "rope", "blocks")
 
-PLACE_CLEARANCE = 0.06  # m above a location's surface where reachability is checked
-_DOWN = np.diag([1.0, -1.0, -1.0])  # a tool orientation with its z axis pointing down
 
 # Medicine bottle: a 44 mm × 80 mm pill bottle with some pills in it.
 BOTTLE_RADIUS, BOTTLE_HEIGHT, BOTTLE_MASS = 0.022, 0.08, 0.06
 BLOCK_SIZE, BLOCK_MASS = 0.04, 0.05
 PLATFORM_HEIGHT = 0.02
 
-AREA_RGBA = {
-    "start": (0.55, 0.60, 0.70, 0.55),
-    "target": (0.30, 0.75, 0.35, 0.60),
-    "shared": (0.95, 0.80, 0.25, 0.60),
-    "slot": (0.95, 0.65, 0.20, 0.75),
-    "region": (0.60, 0.65, 0.75, 0.45),
-}
 
 
 @dataclass(frozen=True)
@@ -64,6 +56,7 @@ class Scene:
     mjcf_xml: str = field(repr=False)
     graspable: tuple[str, ...]  # MuJoCo body names the suction cups can hold (= layout object names)
     rope_bodies: tuple[str, ...] = ()  # rope bodies end to end (empty if the scene has no rope)
+    spec: SceneSpec | None = field(default=None, repr=False, compare=False)  # what it was built from (scene files save it)
 
     def compile(self) -> "mujoco.MjModel":
         """Compile the MJCF into a MuJoCo model (imported here: building layouts needs no MuJoCo)."""
@@ -75,112 +68,58 @@ class Scene:
             raise SceneError(f"scene {self.name!r} (seed {self.seed}) does not compile in MuJoCo: {exc}") from None
 
 
-@dataclass
-class _Reach:
-    """IK reachability queries against one pinocchio model."""
+def realise(spec: SceneSpec, desc: RobotDescription, reach: Reach | None = None) -> Scene:
+    """A spec as a scene: checked physically possible, ``reachable_by`` by IK, layout and MJCF.
 
-    desc: RobotDescription
-    robot: RobotModel
-    data: object
-
-    @classmethod
-    def of(cls, desc: RobotDescription) -> "_Reach":
-        robot = build_model(desc)
-        return cls(desc, robot, robot.create_data())
-
-    def arms(self, point: tuple[float, float, float]) -> tuple[str, ...]:
-        """Arms whose suction cup can point straight down at ``point`` (torso at home)."""
-        T = np.eye(4)
-        T[:3, :3] = _DOWN
-        T[:3, 3] = point
-        out = []
-        for side in SIDES:
-            r = solve_ik(self.robot, self.data, side, T, self.desc.home, orientation="axis", lock_torso=True,
-                         seeds=4, rng=np.random.default_rng(0), position_tolerance=1e-3, rotation_tolerance=1e-2)
-            if r.success:
-                out.append(side)
-        return tuple(out)
+    Raises:
+        InvalidSceneError: naming the entry that makes the scene impossible (see
+            :func:`drma_sim.scene_spec.check_physical` and :func:`drma_sim.scene_spec.layout_of`).
+    """
+    check_physical(spec, desc)
+    layout = layout_of(spec, reach or Reach.of(desc))
+    xml, graspable, rope_bodies = mjcf_of(spec, desc, layout)
+    return Scene(spec.name, spec.seed, desc, layout, xml, graspable, rope_bodies, spec)
 
 
 @dataclass
 class _Builder:
-    """Collects one scene's locations, objects and extras, then writes layout and MJCF."""
+    """Collects one built-in scene's locations, objects and fixtures into a :class:`SceneSpec`."""
 
     name: str
     desc: RobotDescription
     seed: int
-    reach: _Reach
-    locations: list[Location] = field(default_factory=list)
-    area_kinds: dict[str, str] = field(default_factory=dict)
-    objects: list[SceneObject] = field(default_factory=list)
-    visuals: dict[str, sm.ObjectVisual] = field(default_factory=dict)
-    statics: list[tuple[str, tuple[float, float, float], tuple[float, float, float], tuple[float, float, float, float]]] = field(default_factory=list)
-    rope: sm.RopeSpec | None = None
+    reach: Reach
+    locations: list[LocationSpec] = field(default_factory=list)
+    objects: list[ObjectSpec] = field(default_factory=list)
+    statics: list[FixtureSpec] = field(default_factory=list)
+    rope: RopeModel | None = None
 
     @property
     def top(self) -> float:
         return sm.table_top(self.desc)
 
-    def location(self, name: str, x: float, y: float, size: tuple[float, float], kind: str, words: str, z: float | None = None) -> Location:
+    def location(self, name: str, x: float, y: float, size: tuple[float, float], kind: str, words: str, z: float | None = None) -> LocationSpec:
         z = self.top if z is None else z
-        loc = Location(name, (x, y, z), size, self.reach.arms((x, y, z + PLACE_CLEARANCE)), words)
+        loc = LocationSpec(name, (x, y, z), size, kind, words)
         self.locations.append(loc)
-        self.area_kinds[name] = kind
         return loc
 
-    def obj(self, name: str, kind: str, shape: str, size: tuple[float, ...], xy: tuple[float, float], loc: Location,
-            visual: sm.ObjectVisual, handled_by: tuple[str, ...] = SIDES, words: str = "") -> SceneObject:
+    def obj(self, name: str, kind: str, shape: str, size: tuple[float, ...], xy: tuple[float, float], loc: LocationSpec,
+            visual: sm.ObjectVisual, handled_by: tuple[str, ...] = SIDES, words: str = "") -> ObjectSpec:
         height = size[1] if shape == "cylinder" else size[2] if shape == "box" else 2 * size[0]
         z = loc.center[2] + height / 2
-        o = SceneObject(name, kind, shape, size, (xy[0], xy[1], z), loc.name, handled_by, words)
+        o = ObjectSpec(name, kind, shape, size, (xy[0], xy[1], z), loc.name, handled_by, words, visual.mass, visual.rgba, visual.yaw)
         self.objects.append(o)
-        self.visuals[name] = visual
         return o
-
-    def reachable(self, o: SceneObject) -> tuple[str, ...]:
-        return self.reach.arms((o.position[0], o.position[1], o.position[2] + o.height / 2))
 
     def finish(self, task: str, goal: dict[str, str], constraints: tuple[str, ...], extra: dict,
                coupled: tuple[tuple[str, ...], ...] = ()) -> Scene:
-        reach = {o.name: self.reachable(o) for o in self.objects}
-        extra = dict(extra, object_reachable_by=reach, seed=self.seed,
-                     reachability="suction-down IK (tool z axis down, yaw free), torso at home yaw; objects at their top, "
-                                  f"locations {PLACE_CLEARANCE:.2f} m above the surface")
-        layout = SceneLayout(self.name, task, tuple(self.objects), tuple(self.locations), goal, coupled, constraints,
-                             self.seed, extra=extra)
-        _check_solvable(layout)
-        root, world = sm.scene_root(self.desc, self.name)
-        for loc in self.locations:
-            kind = self.area_kinds[loc.name]
-            sm.add_area(world, loc, AREA_RGBA[kind], layer=1 if kind == "slot" else 0)
-        for name, center, size, rgba in self.statics:
-            sm.add_static_box(world, name, center, size, rgba)
-        graspable = []
-        for o in self.objects:
-            if o.kind == "rope_end":
-                continue
-            sm.add_object(world, o, self.visuals[o.name])
-            graspable.append(o.name)
-        rope_bodies: tuple[str, ...] = ()
-        if self.rope is not None:
-            sm.add_rope(world, self.rope)
-            rope_bodies = (self.rope.start_name, *sm.rope_segment_names(self.rope), self.rope.end_name)
-            graspable += [self.rope.start_name, self.rope.end_name]
-        sm.add_suction_welds(root, self.desc, tuple(graspable))
-        return Scene(self.name, self.seed, self.desc, layout, sm.to_xml(root), tuple(graspable), rope_bodies)
-
-
-def _check_solvable(layout: SceneLayout) -> None:
-    """Every object can be picked by an arm allowed to handle it, and every goal location
-    can be reached by some arm. A seed that breaks this is a scene bug: raise."""
-    reach = layout.extra["object_reachable_by"]
-    for o in layout.objects:
-        if not set(o.handled_by) & set(reach[o.name]):
-            raise SceneError(f"scene {layout.name} seed {layout.seed}: {o.name} at {o.position} is not reachable by the arms "
-                             f"allowed to handle it ({', '.join(o.handled_by)}); reachable by: {', '.join(reach[o.name]) or 'none'}")
-    for obj, loc in layout.goal.items():
-        if not layout.location(loc).reachable_by:
-            raise SceneError(f"scene {layout.name} seed {layout.seed}: goal location {loc} of {obj} is out of reach of both arms")
+        spec = SceneSpec(self.name, task, tuple(self.locations), tuple(self.objects), goal, coupled, constraints,
+                         fixtures=tuple(self.statics), rope=self.rope, seed=self.seed, extra=dict(extra, source=f"built-in scene {self.name}"))
+        try:
+            return realise(spec, self.desc, self.reach)
+        except InvalidSceneError as exc:  # a seed that breaks a built-in scene is a scene bug
+            raise SceneError(f"scene {self.name} seed {self.seed}: {exc}") from None
 
 
 def _jitter(rng: np.random.Generator, bound: tuple[float, float]) -> tuple[float, float]:
@@ -192,13 +131,13 @@ BOTTLE_X = 0.40  # m, row of the bottle areas
 BOTTLE_JITTER = (0.025, 0.025)  # m, ± x, y of a bottle around its start area centre
 
 
-def _bottle_areas(b: _Builder) -> tuple[Location, Location]:
-    left = b.location("left_area", BOTTLE_X, 0.40, (0.12, 0.12), "start", "the left side area, where the left bottle stands")
-    right = b.location("right_area", BOTTLE_X, -0.40, (0.12, 0.12), "start", "the right side area, where the right bottle stands")
+def _bottle_areas(b: _Builder) -> tuple[LocationSpec, LocationSpec]:
+    left = b.location("left_area", BOTTLE_X, 0.40, (0.12, 0.12), "area", "the left side area, where the left bottle stands")
+    right = b.location("right_area", BOTTLE_X, -0.40, (0.12, 0.12), "area", "the right side area, where the right bottle stands")
     return left, right
 
 
-def _bottles(b: _Builder, rng: np.random.Generator) -> tuple[SceneObject, SceneObject]:
+def _bottles(b: _Builder, rng: np.random.Generator) -> tuple[ObjectSpec, ObjectSpec]:
     left, right = _bottle_areas(b)
     out = []
     for name, loc, side, rgba in (("bottle_1", left, "left", (0.95, 0.95, 0.98, 1)), ("bottle_2", right, "right", (0.85, 0.55, 0.25, 1))):
@@ -209,7 +148,7 @@ def _bottles(b: _Builder, rng: np.random.Generator) -> tuple[SceneObject, SceneO
     return out[0], out[1]
 
 
-def _bottle_bounds(b1: SceneObject, b2: SceneObject) -> dict:
+def _bottle_bounds(b1: ObjectSpec, b2: ObjectSpec) -> dict:
     """Where each bottle may be placed by the seed (documented in the layout's extra data)."""
     return {b1.name: {"around": "left_area", "dx": BOTTLE_JITTER[0], "dy": BOTTLE_JITTER[1]},
             b2.name: {"around": "right_area", "dx": BOTTLE_JITTER[0], "dy": BOTTLE_JITTER[1]}}
@@ -217,8 +156,8 @@ def _bottle_bounds(b1: SceneObject, b2: SceneObject) -> dict:
 
 def _bottles_1(b: _Builder, rng: np.random.Generator) -> Scene:
     b1, b2 = _bottles(b, rng)
-    b.location("left_tray", BOTTLE_X, 0.21, (0.10, 0.10), "target", "the left tray, the designated area for the left bottle")
-    b.location("right_tray", BOTTLE_X, -0.21, (0.10, 0.10), "target", "the right tray, the designated area for the right bottle")
+    b.location("left_tray", BOTTLE_X, 0.21, (0.10, 0.10), "tray", "the left tray, the designated area for the left bottle")
+    b.location("right_tray", BOTTLE_X, -0.21, (0.10, 0.10), "tray", "the right tray, the designated area for the right bottle")
     return b.finish(
         "put each medicine bottle into the tray on its own side",
         {b1.name: "left_tray", b2.name: "right_tray"},
@@ -263,15 +202,14 @@ def _rope(b: _Builder, rng: np.random.Generator) -> Scene:
     centre = np.array([ROPE_X + dx, dy, top + ROPE_END[2] / 2])
     start, end = centre - half * direction, centre + half * direction
     span = ROPE_LENGTH + 2 * ROPE_END[0]
-    rope_loc = b.location("rope_start", ROPE_X, 0.0, (0.08, span + 0.06), "start", "where the rope lies at the start")
-    groove = b.location("groove", GROOVE_X, 0.0, (GROOVE_WIDTH, span + 0.02), "target",
+    rope_loc = b.location("rope_start", ROPE_X, 0.0, (0.08, span + 0.06), "area", "where the rope lies at the start")
+    groove = b.location("groove", GROOVE_X, 0.0, (GROOVE_WIDTH, span + 0.02), "groove",
                         "the groove: a channel between two rails, parallel to the rope")
     for sign in (1, -1):
         x = GROOVE_X + sign * (GROOVE_WIDTH + RAIL[0]) / 2
-        b.statics.append((f"groove_rail_{'far' if sign > 0 else 'near'}", (x, 0.0, top + RAIL[1] / 2), (RAIL[0], span + 0.02, RAIL[1]),
-                          (0.35, 0.35, 0.4, 1)))
-    b.rope = sm.RopeSpec(tuple(start), tuple(end), segments=12, radius=0.008, mass=0.06, end_size=ROPE_END, end_mass=0.015,
-                         start_name="rope_end_left", end_name="rope_end_right")
+        b.statics.append(FixtureSpec(f"groove_rail_{'far' if sign > 0 else 'near'}", (x, 0.0, top + RAIL[1] / 2), (RAIL[0], span + 0.02, RAIL[1]),
+                                     (0.35, 0.35, 0.4, 1)))
+    b.rope = RopeModel(("rope_end_left", "rope_end_right"), segments=12, radius=0.008, mass=0.06)
     hx = ROPE_END[0] / 2
     for name, p, side in (("rope_end_left", start - hx * direction, "left"), ("rope_end_right", end + hx * direction, "right")):
         b.obj(name, "rope_end", "box", ROPE_END, (float(p[0]), float(p[1])), rope_loc, sm.ObjectVisual(0.015, (0.85, 0.35, 0.1, 1)),
@@ -298,13 +236,13 @@ REGIONS = ("left_of_platform_1", "platform_1", "right_of_platform_1", "central_a
 
 
 def _blocks(b: _Builder, rng: np.random.Generator) -> Scene:
-    locs: dict[str, Location] = {}
+    locs: dict[str, LocationSpec] = {}
     for i, name in enumerate(REGIONS):
         y = (3 - i) * REGION_PITCH  # region 0 is the robot's leftmost
         words = name.replace("_", " ")
         if name.startswith("platform"):
-            b.statics.append((name, (BLOCK_X, y, b.top + PLATFORM_HEIGHT / 2), (0.10, 0.10, PLATFORM_HEIGHT), (0.45, 0.45, 0.55, 1)))
-            locs[name] = b.location(name, BLOCK_X, y, (0.10, 0.10), "target", words, z=b.top + PLATFORM_HEIGHT)
+            b.statics.append(FixtureSpec(name, (BLOCK_X, y, b.top + PLATFORM_HEIGHT / 2), (0.10, 0.10, PLATFORM_HEIGHT), (0.45, 0.45, 0.55, 1)))
+            locs[name] = b.location(name, BLOCK_X, y, (0.10, 0.10), "platform", words, z=b.top + PLATFORM_HEIGHT)
         else:
             kind = "shared" if name == "central_area" else "region"
             locs[name] = b.location(name, BLOCK_X, y, REGION_SIZE, kind, words + (" (shared by both arms)" if kind == "shared" else ""))
@@ -345,7 +283,7 @@ def build_scene(name: str, desc: RobotDescription, seed: int = 0) -> Scene:
         raise SceneError(f"unknown scene {name!r}; scenes are {', '.join(SCENE_NAMES)}")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise SceneError(f"scene seed must be a non-negative integer, got {seed!r}")
-    b = _Builder(name, desc, int(seed), _Reach.of(desc))
+    b = _Builder(name, desc, int(seed), Reach.of(desc))
     scene = _BUILDERS[name](b, np.random.default_rng(int(seed)))
     log.debug("built scene %s seed %d: %d objects, %d locations", name, seed, len(scene.layout.objects), len(scene.layout.locations))
     return scene
