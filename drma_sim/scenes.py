@@ -115,7 +115,7 @@ class _Builder:
     def finish(self, task: str, goal: dict[str, str], constraints: tuple[str, ...], extra: dict,
                coupled: tuple[tuple[str, ...], ...] = ()) -> Scene:
         spec = SceneSpec(self.name, task, tuple(self.locations), tuple(self.objects), goal, coupled, constraints,
-                         fixtures=tuple(self.statics), rope=self.rope, seed=self.seed, extra=dict(extra, source=f"built-in scene {self.name}"))
+                         fixtures=tuple(self.statics), rope=self.rope, seed=self.seed, extra=dict(extra, source={"scene": self.name, "seed": self.seed}))
         try:
             return realise(spec, self.desc, self.reach)
         except InvalidSceneError as exc:  # a seed that breaks a built-in scene is a scene bug
