@@ -1,0 +1,340 @@
+"""Task families: seeded generators of scenes the planners have never seen.
+
+``generate_scene(family, seed, desc, **options)`` draws one scene of a family from
+``numpy.random.default_rng([FAMILY_ID, seed])`` and returns it built and checked like any
+other scene. What varies, and in which ranges, is stated per family below and in
+``docs/scenes.md``; the options narrow it (``bottles=4``, ``kinds=2``, ``blocks=5``).
+
+Every generated scene is checked twice: physically (:func:`drma_sim.scenes.realise`: nothing
+overlaps, everything on the table and in reach of an arm allowed to handle it, every tray cell
+reachable by the arms the tray is reachable by) and for solvability (``solver``, by default the
+fewest-steps search over the skill model). Its step limit is the paper's 10 where the
+optimum fits, else the optimum plus :data:`STEP_MARGIN`, and is written in the scene.
+A draw that fails a check is thrown away and the generator draws again from the same stream,
+so a seed still gives one scene.
+
+Seeds 0–999 may be used for training; seeds ≥ 1000 are for evaluation only.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+
+from drma_hw.description import RobotDescription, SIDES
+from drma_hw.scene import Location, SceneLayout, slot_candidates
+
+from . import scene_model as sm
+from .errors import InvalidSceneError, SceneError
+from .scene_file import Solver, search_solver
+from .scene_spec import PLACE_CLEARANCE, FixtureSpec, LocationSpec, ObjectSpec, Reach, RopeModel, SceneSpec
+from .scenes import (BLOCK_MASS, BLOCK_SIZE, BLOCK_X, BOTTLE_HEIGHT, BOTTLE_MASS, BOTTLE_RADIUS, PLATFORM_HEIGHT, REGION_PITCH,
+                     REGION_SIZE, REGIONS, ROPE_END, Scene, realise)
+
+log = logging.getLogger(__name__)
+
+FAMILIES: tuple[str, ...] = ("bottles", "blocks", "rope")
+PAPER_STEP_LIMIT = 10  # paper: 10 steps per task
+STEP_MARGIN = 3  # steps added to the optimum when it exceeds the paper's limit
+SEARCH_LIMIT = 40  # deepest optimum the generators look for
+ATTEMPTS = 60  # draws per seed before giving up (never reached in seeds 0-199, see tests)
+TRAIN_SEEDS = range(0, 1000)  # may be used to train or tune planners
+EVAL_SEEDS_FROM = 1000  # seeds >= this only evaluate
+
+# Where generated objects and locations may go (m, world). The table's near edge is at
+# x = 0.30; the arms' suction-down reach ends near x = 0.50 (see docs/robot.md).
+X_RANGE = (0.345, 0.475)
+Y_RANGE = (-0.47, 0.47)
+GAP = 0.015  # m, free space kept between generated rectangles
+
+KIND_SCHEMES = {
+    "medicine": ("aspirin", "insulin", "antibiotic", "vitamin_d", "painkiller"),
+    "patient": ("bed_1", "bed_2", "bed_3", "bed_4", "bed_5"),
+}
+KIND_RGBA = ((0.95, 0.95, 0.98, 1.0), (0.85, 0.55, 0.25, 1.0), (0.35, 0.55, 0.90, 1.0))
+
+
+def _family_id(family: str) -> int:
+    return FAMILIES.index(family) + 1
+
+
+def _options(family: str, options: dict[str, Any], allowed: dict[str, tuple[int, int]]) -> dict[str, int | None]:
+    out: dict[str, int | None] = {k: None for k in allowed}
+    for key, value in options.items():
+        if key not in allowed:
+            raise SceneError(f"family {family!r} has no option {key!r}; its options are {', '.join(allowed) or 'none'}")
+        if value is None:
+            continue
+        lo, hi = allowed[key]
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not lo <= value <= hi:
+            raise SceneError(f"family {family!r}: {key} must be an integer from {lo} to {hi}, got {value!r}")
+        out[key] = int(value)
+    return out
+
+
+def generate_scene(family: str, seed: int, desc: RobotDescription, *, solver: Solver | None = search_solver,
+                   reach: Reach | None = None, **options: int | None) -> Scene:
+    """One scene of ``family`` (one of :data:`FAMILIES`) from ``seed``.
+
+    Options: bottles ``bottles`` (1–6), ``kinds`` (1–3); blocks ``blocks`` (2–5); rope none.
+    ``solver(layout, limit) -> steps | None`` sets and checks the step limit (``None``: keep
+    the paper's 10 unchecked, for fast previews only). ``reach`` reuses an IK model.
+
+    Raises:
+        SceneError: unknown family or option, bad seed, or no valid draw in :data:`ATTEMPTS`.
+    """
+    if family not in FAMILIES:
+        raise SceneError(f"unknown task family {family!r}; families are {', '.join(FAMILIES)}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise SceneError(f"scene seed must be a non-negative integer, got {seed!r}")
+    draw: Callable[..., SceneSpec] = {"bottles": _draw_bottles, "blocks": _draw_blocks, "rope": _draw_rope}[family]
+    allowed = {"bottles": {"bottles": (1, 6), "kinds": (1, 3)}, "blocks": {"blocks": (2, 5)}, "rope": {}}[family]
+    opts = _options(family, options, allowed)
+    reach = reach or Reach.of(desc)
+    rng = np.random.default_rng([_family_id(family), int(seed)])
+    why = ""
+    for attempt in range(ATTEMPTS):
+        try:
+            spec = draw(rng, desc, reach, int(seed), **opts)
+            if spec is None:
+                why = "no free place for every location and object"
+                continue
+            scene = realise(spec, desc, reach)
+        except InvalidSceneError as exc:
+            why = str(exc)
+            continue
+        if solver is None:
+            return scene
+        optimum = solver(scene.layout, SEARCH_LIMIT)
+        if optimum is None:
+            why = f"no plan within {SEARCH_LIMIT} steps"
+            continue
+        limit = PAPER_STEP_LIMIT if optimum <= PAPER_STEP_LIMIT else optimum + STEP_MARGIN
+        note = (f"the paper's {PAPER_STEP_LIMIT}-step limit (optimum {optimum})" if limit == PAPER_STEP_LIMIT
+                else f"optimum {optimum} + margin {STEP_MARGIN}")
+        spec = replace(spec, max_steps=limit, extra=dict(spec.extra, step_limit=note, source={**spec.extra["source"], "optimum": optimum, "attempt": attempt}))
+        log.debug("generated %s seed %d after %d draws: optimum %d, limit %d", family, seed, attempt + 1, optimum, limit)
+        return realise(spec, desc, reach)
+    raise SceneError(f"family {family} seed {seed}: no valid scene in {ATTEMPTS} draws (last: {why})")
+
+
+# --------------------------------------------------------------------------- placement helpers
+def _free(rect: tuple[float, float, float, float], taken: list[tuple[float, float, float, float]]) -> bool:
+    """Whether rectangle (cx, cy, sx, sy) keeps :data:`GAP` from every taken one and lies in the work zone."""
+    cx, cy, sx, sy = rect
+    if cx - sx / 2 < X_RANGE[0] - 0.02 or cx + sx / 2 > X_RANGE[1] + 0.03 or cy - sy / 2 < Y_RANGE[0] - 0.03 or cy + sy / 2 > Y_RANGE[1] + 0.03:
+        return False
+    return all(abs(cx - x) >= (sx + w) / 2 + GAP or abs(cy - y) >= (sy + h) / 2 + GAP for x, y, w, h in taken)
+
+
+def _cells_reach(reach: Reach, loc: LocationSpec, width: float) -> tuple[str, ...]:
+    """Arms that reach the centre and every cell an object ``width`` wide can be set down in."""
+    bare = Location(loc.name, loc.center, loc.size, ())
+    lay = SceneLayout("probe", "", (), (bare,), {})
+    arms = set(reach.arms((loc.center[0], loc.center[1], loc.center[2] + PLACE_CLEARANCE)))
+    for x, y in slot_candidates(lay, bare, width):
+        arms &= set(reach.arms((x, y, loc.center[2] + PLACE_CLEARANCE)))
+    return tuple(s for s in SIDES if s in arms)
+
+
+def _side_words(y: float) -> str:
+    return "on the left of the table" if y > 0.12 else "on the right of the table" if y < -0.12 else "in the middle of the table"
+
+
+# --------------------------------------------------------------------------- bottles
+BOTTLE_SPOT = (0.07, 0.07)  # m, the area a loose bottle stands in
+SHARED_SIZE = (0.10, 0.22)  # m, the central hand-over area (long enough for both arms at once)
+SHARED_SMALL = (0.09, 0.12)  # m, the same when a tray also stands in the middle
+PRE_PLACED = 0.2  # probability that a bottle already stands in its tray
+
+
+def _tray_size(capacity: int) -> tuple[float, float]:
+    """A tray with at least ``capacity`` cells for a 44 mm bottle (cells 64 mm apart)."""
+    rows = min(capacity, 3) if capacity <= 3 else math.ceil(capacity / 2)
+    cols = 1 if capacity <= 3 else 2
+    return (0.08 if cols == 1 else 0.13, {1: 0.08, 2: 0.14, 3: 0.20}[rows])
+
+
+def _draw_bottles(rng: np.random.Generator, desc: RobotDescription, reach: Reach, seed: int,
+                  bottles: int | None = None, kinds: int | None = None) -> SceneSpec | None:
+    top = sm.table_top(desc)
+    n = bottles if bottles is not None else int(rng.integers(1, 5))  # default 1-4: 5-6 only when asked (search cost)
+    k = kinds if kinds is not None else int(rng.integers(1, min(3, n) + 1))
+    if k > n:
+        raise SceneError(f"family bottles: {k} kinds need at least {k} bottles, got {n}")
+    scheme = str(rng.choice(sorted(KIND_SCHEMES)))
+    labels = [str(x) for x in rng.choice(KIND_SCHEMES[scheme], size=k, replace=False)]
+    kind_of = list(range(k)) + [int(x) for x in rng.integers(0, k, size=n - k)]
+    rng.shuffle(kind_of)
+    counts = [kind_of.count(i) for i in range(k)]
+    capacity = [c + int(rng.integers(0, 2)) for c in counts]  # sometimes one spare slot
+    central_tray = int(rng.integers(0, k)) if rng.random() < 0.3 else None
+
+    taken: list[tuple[float, float, float, float]] = []
+    locations: list[LocationSpec] = []
+
+    def place(name: str, size: tuple[float, float], kind: str, words: str, y_range: tuple[float, float],
+              need: Callable[[tuple[str, ...]], bool], width: float, cap: int | None = None) -> LocationSpec | None:
+        for _ in range(40):
+            x = float(rng.uniform(X_RANGE[0] + size[0] / 2 - 0.02, X_RANGE[1] - size[0] / 2 + 0.03))
+            y = float(rng.uniform(*y_range))
+            if not _free((x, y, *size), taken):
+                continue
+            loc = LocationSpec(name, (x, y, top), size, kind, words, cap)
+            arms = _cells_reach(reach, loc, width)
+            if arms and need(arms):
+                taken.append((x, y, *size))
+                locations.append(loc)
+                return loc
+        return None
+
+    both = lambda arms: len(arms) == 2  # noqa: E731
+    shared = place("central_area", SHARED_SMALL if central_tray is not None else SHARED_SIZE, "shared",
+                   "the shared central area, which both arms reach: put a bottle here to hand it over to the other arm",
+                   (-0.10, 0.10), both, 2 * BOTTLE_RADIUS)
+    if shared is None:
+        return None
+    trays = []
+    for i, label in enumerate(labels):
+        size = _tray_size(capacity[i])
+        words = f"the tray for the {label.replace('_', ' ')} bottles, with {capacity[i]} slot{'s' if capacity[i] > 1 else ''}"
+        if i == central_tray:
+            tray = place(f"{label}_tray", size, "tray", words + ", in the middle of the table", (-0.12, 0.12), both, 2 * BOTTLE_RADIUS, capacity[i])
+        else:
+            side = 1.0 if rng.random() < 0.5 else -1.0
+            lo, hi = sorted((side * 0.16, side * 0.45))
+            tray = place(f"{label}_tray", size, "tray", words, (lo, hi), lambda arms: True, 2 * BOTTLE_RADIUS, capacity[i])
+        if tray is None:
+            return None
+        trays.append(tray)
+
+    objects: list[ObjectSpec] = []
+    in_tray: dict[str, list[tuple[float, float]]] = {t.name: [] for t in trays}
+    order = list(range(n))
+    loose = [i for i in order if rng.random() >= PRE_PLACED]
+    if not loose:
+        loose = [int(rng.integers(0, n))]  # at least one bottle has somewhere to go
+    for i in order:
+        name = f"bottle_{i + 1}"
+        label, tray = labels[kind_of[i]], trays[kind_of[i]]
+        words = f"a {label.replace('_', ' ')} bottle" if scheme == "medicine" else f"a medicine bottle for {label.replace('_', ' ')}"
+        rgba = KIND_RGBA[kind_of[i]]
+        if i not in loose:
+            bare = Location(tray.name, tray.center, tray.size, ())
+            cells = [c for c in slot_candidates(SceneLayout("probe", "", (), (bare,), {}), bare, 2 * BOTTLE_RADIUS) if c not in in_tray[tray.name]]
+            x, y = cells[int(rng.integers(0, len(cells)))]
+            in_tray[tray.name].append((x, y))
+            objects.append(ObjectSpec(name, f"{label}_bottle", "cylinder", (BOTTLE_RADIUS, BOTTLE_HEIGHT), (x, y, top + BOTTLE_HEIGHT / 2),
+                                      tray.name, SIDES, words + ", already in its tray", BOTTLE_MASS, rgba))
+            continue
+        spot = place(f"area_{i + 1}", BOTTLE_SPOT, "area", "", Y_RANGE, lambda arms: True, 2 * BOTTLE_RADIUS)
+        if spot is None:
+            return None
+        locations[-1] = replace(spot, description=f"where {name} stands, {_side_words(spot.center[1])}")
+        dx, dy = (float(v) for v in rng.uniform(-0.01, 0.01, size=2))
+        objects.append(ObjectSpec(name, f"{label}_bottle", "cylinder", (BOTTLE_RADIUS, BOTTLE_HEIGHT),
+                                  (spot.center[0] + dx, spot.center[1] + dy, top + BOTTLE_HEIGHT / 2), spot.name, SIDES, words,
+                                  BOTTLE_MASS, rgba))
+    goal = {f"bottle_{i + 1}": trays[kind_of[i]].name for i in order}
+    what = "medicine" if scheme == "medicine" else "patient"
+    task = (f"put each medicine bottle into the tray of its {what} ({', '.join(x.replace('_', ' ') for x in labels)})" if k > 1
+            else f"put every {labels[0].replace('_', ' ')} bottle into its tray" if scheme == "medicine"
+            else f"put every medicine bottle for {labels[0].replace('_', ' ')} into its tray")
+    rules = ("a bottle is placed when it stands upright, at rest, inside its tray, released",
+             "a tray holds at most as many bottles as it has slots",
+             "a bottle the other arm must bring to its tray is handed over through the central area: one arm puts it there, the other takes it",
+             "the task ends with both arms back in their initial posture")
+    source = {"family": "bottles", "seed": seed, "bottles": n, "kinds": k, "pre_placed": n - len(loose)}
+    return SceneSpec(f"bottles-gen-{seed}", task, tuple(locations), tuple(objects), goal, (), rules, PAPER_STEP_LIMIT, (), None, seed,
+                     {"source": source})
+
+
+# --------------------------------------------------------------------------- blocks
+BLOCK_TYPES = ("block_type_1", "block_type_2")
+BLOCK_RGBA = {"block_type_1": (0.2, 0.4, 0.85, 1), "block_type_2": (0.85, 0.2, 0.2, 1)}
+
+
+def _draw_blocks(rng: np.random.Generator, desc: RobotDescription, reach: Reach, seed: int, blocks: int | None = None) -> SceneSpec | None:
+    top = sm.table_top(desc)
+    n = blocks if blocks is not None else int(rng.integers(2, 5))  # default 2-4: 5 only when asked (search cost)
+    n1 = int(rng.integers(1, n))  # type 1 count, each type at least one
+    types = ["block_type_1"] * n1 + ["block_type_2"] * (n - n1)
+    rng.shuffle(types)
+    locations, fixtures = [], []
+    for i, name in enumerate(REGIONS):
+        y = (3 - i) * REGION_PITCH
+        words = name.replace("_", " ")
+        if name.startswith("platform"):
+            fixtures.append(FixtureSpec(name, (BLOCK_X, y, top + PLATFORM_HEIGHT / 2), (0.10, 0.10, PLATFORM_HEIGHT), (0.45, 0.45, 0.55, 1)))
+            locations.append(LocationSpec(name, (BLOCK_X, y, top + PLATFORM_HEIGHT), (0.10, 0.10), "platform", words))
+        else:
+            kind = "shared" if name == "central_area" else "region"
+            locations.append(LocationSpec(name, (BLOCK_X, y, top), REGION_SIZE, kind, words + (" (shared by both arms)" if kind == "shared" else "")))
+    by_name = {loc.name: loc for loc in locations}
+    used: dict[str, list[tuple[float, float]]] = {}
+    objects = []
+    for i, kind in enumerate(types):
+        where = str(rng.choice(REGIONS))
+        loc = by_name[where]
+        bare = Location(loc.name, loc.center, loc.size, ())
+        cells = [c for c in slot_candidates(SceneLayout("probe", "", (), (bare,), {}), bare, BLOCK_SIZE) if c not in used.get(where, [])]
+        if not cells:
+            return None
+        x, y = cells[int(rng.integers(0, len(cells)))]
+        used.setdefault(where, []).append((x, y))
+        dx, dy = (float(v) for v in rng.uniform(-0.003, 0.003, size=2))
+        objects.append(ObjectSpec(f"block_{i + 1}", kind, "box", (BLOCK_SIZE,) * 3, (x + dx, y + dy, loc.center[2] + BLOCK_SIZE / 2), where,
+                                  SIDES, f"a {kind.replace('_', ' ')} block", BLOCK_MASS, BLOCK_RGBA[kind], float(rng.uniform(-0.25, 0.25))))
+    goal = {o.name: "platform_1" if o.kind == "block_type_1" else "platform_2" for o in objects}
+    rules = ("type 1 blocks go to platform 1, type 2 blocks to platform 2",
+             "an arm can only reach the regions on its own side and the central area",
+             "a block out of an arm's reach is handed over through the central area: one arm puts it there, the other takes it",
+             "the task ends with both arms back in their initial posture")
+    return SceneSpec(f"blocks-gen-{seed}", "sort the blocks: type 1 blocks onto platform 1, type 2 blocks onto platform 2",
+                     tuple(locations), tuple(objects), goal, (), rules, PAPER_STEP_LIMIT, tuple(fixtures), None, seed,
+                     {"source": {"family": "blocks", "seed": seed, "blocks": n, "type_1": n1, "type_2": n - n1},
+                      "regions_left_to_right": list(REGIONS)})
+
+
+# --------------------------------------------------------------------------- rope
+GROOVE_WIDTH, RAIL = 0.05, (0.01, 0.016)  # m, as the paper scene
+
+
+def _draw_rope(rng: np.random.Generator, desc: RobotDescription, reach: Reach, seed: int) -> SceneSpec | None:
+    top = sm.table_top(desc)
+    length = float(rng.uniform(0.32, 0.42))  # between the end pieces
+    yaw = float(rng.uniform(-0.3, 0.3))
+    span = length + 2 * ROPE_END[0]
+    rope_x, rope_y = float(rng.uniform(0.34, 0.37)), float(rng.uniform(-0.05, 0.05))
+    groove_x, groove_y = float(rng.uniform(0.445, 0.475)), float(rng.uniform(-0.05, 0.05))
+    direction = np.array([math.sin(yaw), -math.cos(yaw)])  # left end -> right end
+    centre = np.array([rope_x, rope_y])
+    hx = ROPE_END[0] / 2
+    p_left = centre - (length / 2 + hx) * direction
+    p_right = centre + (length / 2 + hx) * direction
+    ext_x = abs(p_right[0] - p_left[0]) + 0.06
+    ext_y = abs(p_right[1] - p_left[1]) + 0.06
+    start = LocationSpec("rope_start", (rope_x, rope_y, top), (round(ext_x, 4), round(ext_y, 4)), "area", "where the rope lies at the start")
+    groove_len = span + 0.02
+    groove = LocationSpec("groove", (groove_x, groove_y, top), (GROOVE_WIDTH, groove_len), "groove",
+                          "the groove: a channel between two rails, parallel to the robot's shoulders")
+    if start.center[0] + start.size[0] / 2 > groove_x - GROOVE_WIDTH / 2 - RAIL[0]:
+        return None  # the rope's area would reach under the near rail
+    fixtures = tuple(FixtureSpec(f"groove_rail_{'far' if s > 0 else 'near'}", (groove_x + s * (GROOVE_WIDTH + RAIL[0]) / 2, groove_y, top + RAIL[1] / 2),
+                                 (RAIL[0], groove_len, RAIL[1]), (0.35, 0.35, 0.4, 1)) for s in (1, -1))
+    objects = tuple(ObjectSpec(name, "rope_end", "box", ROPE_END, (float(p[0]), float(p[1]), top + ROPE_END[2] / 2), "rope_start", SIDES,
+                               f"the {side} end of the rope", 0.015, (0.85, 0.35, 0.1, 1))
+                    for name, p, side in (("rope_end_left", p_left, "left"), ("rope_end_right", p_right, "right")))
+    rules = ("the two rope ends must be grasped at the same time, one by each arm, moved together and placed together",
+             "both arms must not grasp the same end",
+             "the arms must not collide while carrying the rope",
+             "the task ends with both arms back in their initial posture")
+    return SceneSpec(f"rope-gen-{seed}", "lay the rope into the groove", (start, groove), objects,
+                     {"rope_end_left": "groove", "rope_end_right": "groove"}, (("rope_end_left", "rope_end_right"),), rules,
+                     PAPER_STEP_LIMIT, fixtures, RopeModel(("rope_end_left", "rope_end_right")), seed,
+                     {"source": {"family": "rope", "seed": seed, "rope_length": round(length, 4), "yaw": round(yaw, 4)}})
