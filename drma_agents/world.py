@@ -154,7 +154,7 @@ def free_slot(
     obj = layout.object(obj_name)
     if loc.capacity is not None:
         resting = [o for o in state.objects if o.held_by is None and o.name != obj_name and loc.contains(o.position[0], o.position[1])]
-        if len(resting) + len(taken) >= loc.capacity:
+        if len(resting) + sum(loc.contains(x, y) for x, y in taken) >= loc.capacity:
             return None
     width = footprint(obj)
     others = [(o.position[0], o.position[1], footprint(layout.object(o.name))) for o in state.objects if o.held_by is None and o.name != obj_name]

@@ -31,7 +31,7 @@ from drma_hw.scene import Location, SceneLayout, slot_candidates
 
 from . import scene_model as sm
 from .errors import InvalidSceneError, SceneError
-from .scene_file import Solver, search_solver
+from .scene_file import Solver
 from .scene_spec import PLACE_CLEARANCE, FixtureSpec, LocationSpec, ObjectSpec, Reach, RopeModel, SceneSpec
 from .scenes import (BLOCK_MASS, BLOCK_SIZE, BLOCK_X, BOTTLE_HEIGHT, BOTTLE_MASS, BOTTLE_RADIUS, PLATFORM_HEIGHT, REGION_PITCH,
                      REGION_SIZE, REGIONS, ROPE_END, Scene, realise)
@@ -77,13 +77,15 @@ def _options(family: str, options: dict[str, Any], allowed: dict[str, tuple[int,
     return out
 
 
-def generate_scene(family: str, seed: int, desc: RobotDescription, *, solver: Solver | None = search_solver,
+def generate_scene(family: str, seed: int, desc: RobotDescription, *, solver: Solver | None = None, solve: bool = True,
                    reach: Reach | None = None, **options: int | None) -> Scene:
     """One scene of ``family`` (one of :data:`FAMILIES`) from ``seed``.
 
     Options: bottles ``bottles`` (1–6), ``kinds`` (1–3); blocks ``blocks`` (2–5); rope none.
-    ``solver(layout, limit) -> steps | None`` sets and checks the step limit (``None``: keep
-    the paper's 10 unchecked, for fast previews only). ``reach`` reuses an IK model.
+    ``solver(layout, limit) -> steps | None`` sets and checks the step limit (default:
+    :class:`drma_sim.solvable.ValidatedSearch`, the optimum whose every step passes the
+    validator); ``solve=False`` keeps the paper's 10 unchecked, for fast previews only.
+    ``reach`` reuses an IK model.
 
     Raises:
         SceneError: unknown family or option, bad seed, or no valid draw in :data:`ATTEMPTS`.
@@ -96,6 +98,10 @@ def generate_scene(family: str, seed: int, desc: RobotDescription, *, solver: So
     allowed = {"bottles": {"bottles": (1, 6), "kinds": (1, 3)}, "blocks": {"blocks": (2, 5)}, "rope": {}}[family]
     opts = _options(family, options, allowed)
     reach = reach or Reach.of(desc)
+    if solver is None:
+        from .solvable import ValidatedSearch
+
+        solver = ValidatedSearch(desc)
     rng = np.random.default_rng([_family_id(family), int(seed)])
     why = ""
     for attempt in range(ATTEMPTS):
@@ -108,11 +114,11 @@ def generate_scene(family: str, seed: int, desc: RobotDescription, *, solver: So
         except InvalidSceneError as exc:
             why = str(exc)
             continue
-        if solver is None:
+        if not solve:
             return scene
         optimum = solver(scene.layout, SEARCH_LIMIT)
         if optimum is None:
-            why = f"no plan within {SEARCH_LIMIT} steps"
+            why = f"no plan within {SEARCH_LIMIT} steps whose every step validates"
             continue
         limit = PAPER_STEP_LIMIT if optimum <= PAPER_STEP_LIMIT else optimum + STEP_MARGIN
         note = (f"the paper's {PAPER_STEP_LIMIT}-step limit (optimum {optimum})" if limit == PAPER_STEP_LIMIT

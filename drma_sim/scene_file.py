@@ -49,15 +49,10 @@ _REQUIRED = {"location": ("name", "center", "size"), "object": ("name", "kind", 
 
 
 def search_solver(layout: SceneLayout, limit: int) -> int | None:
-    """The default solver: the agents' fewest-steps search over the skill model.
+    """The default check of a file: the fewest-steps search over the skill model."""
+    from .solvable import search_optimum
 
-    Imported here, when called, because the skill model lives in ``drma_agents`` and
-    ``drma_sim`` must not depend on it at import time; callers that compose both (the CLI)
-    may pass any solver with this signature instead.
-    """
-    from drma_agents.search import fewest_steps
-
-    return fewest_steps(layout, max_steps=limit).steps
+    return search_optimum(layout, limit)
 
 
 def file_digest(text: str | bytes) -> str:

@@ -40,7 +40,8 @@ def scene_text(layout: SceneLayout) -> str:
     for loc in layout.locations:
         who = " and ".join(AGENT_OF[s] for s in loc.reachable_by) or "no arm"
         desc = f" ({loc.description})" if loc.description else ""
-        lines.append(f"- {loc.name}{desc}: reachable by {who}")
+        room = "" if loc.capacity is None else f"; holds at most {loc.capacity} object{'s' if loc.capacity != 1 else ''}"
+        lines.append(f"- {loc.name}{desc}: reachable by {who}{room}")
     lines.append("Objects:")
     for o in layout.objects:
         desc = f" ({o.description})" if o.description else ""

@@ -39,7 +39,8 @@ def add_backend_arguments(p: argparse.ArgumentParser, *, mujoco: bool = True) ->
     g.add_argument("--max-bus-load", type=float, default=None, metavar="FRACTION", help="bus budget (default 0.75)")
     g.add_argument("--trace", type=Path, default=None, metavar="FILE", help="record the bus to a candump .log / .asc / .blf file")
     g.add_argument("--plant", choices=("motor", "twin"), default="motor", help="vcan: what the emulated drives move (default: motor model)")
-    g.add_argument("--scene", default="bottles-1", help="twin scene for --backend mujoco or --plant twin (default: bottles-1)")
+    g.add_argument("--scene", default=None, metavar="NAME|FILE",
+                   help="twin scene for --backend mujoco or --plant twin: a built-in name or a scene file (default: bottles-1)")
     g.add_argument("--seed", type=int, default=0, help="twin scene seed (default 0)")
     g.add_argument("--emulator-offset", type=float, default=0.15, metavar="RAD",
                    help="vcan: the emulated joints power up this far from home (default 0.15 rad)")
@@ -89,7 +90,7 @@ def open_backend(args: argparse.Namespace, desc: RobotDescription, period: float
     if args.backend == "mujoco":
         from drma_sim.backend import MujocoBackend
 
-        return MujocoBackend(desc, args.scene, seed=args.seed, period=period)
+        return MujocoBackend(desc, twin_scene(args, desc), period=period)
     from ..can.backend import hardware_backend, virtual_backend
     from ..can.budget import DEFAULT_MAX_LOAD
     from ..can.driver import DriverConfig
@@ -103,12 +104,20 @@ def open_backend(args: argparse.Namespace, desc: RobotDescription, period: float
         plant = None
         if args.plant == "twin":
             from drma_sim.plant import TwinPlant
-            from drma_sim.scenes import build_scene
 
-            plant = TwinPlant(build_scene(args.scene, desc, args.seed))
+            plant = TwinPlant(twin_scene(args, desc))
         return virtual_backend(desc, cfg, plant=plant, q0=emulator_start(desc, args.emulator_offset),
                                trace=args.trace, max_load=max_load)
     return hardware_backend(desc, args.backend, cfg, interface=args.can_interface, trace=args.trace, max_load=max_load)
+
+
+def twin_scene(args: argparse.Namespace, desc: RobotDescription):
+    """The twin's scene: ``args.scene`` already built (``run`` shares its scene with the
+    agents), or a built-in name / scene file (default bottles-1) placed by ``--seed``."""
+    from ._scenes import load_scene
+
+    scene = args.scene if args.scene is not None else "bottles-1"
+    return load_scene(scene, desc, args.seed) if isinstance(scene, str) else scene
 
 
 def parse_injection(text: str, desc: RobotDescription) -> tuple[str, int | None, float]:

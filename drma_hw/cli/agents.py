@@ -18,14 +18,15 @@ import platform
 from pathlib import Path
 
 from ._common import emit, robot_description, table
+from ._scenes import SCENE_HELP, SCENES, is_file_ref, load_scene, scene_label, scene_meta, scene_ref
 
-SCENES = ("bottles-1", "bottles-2", "rope", "blocks")
+
+def _scene(args: argparse.Namespace, ref: str, seed: int):
+    return load_scene(ref, robot_description(args), seed)
 
 
-def _layout(args: argparse.Namespace, name: str, seed: int):
-    from drma_sim.scenes import build_scene
-
-    return build_scene(name, robot_description(args), seed).layout
+def _layout(args: argparse.Namespace, ref: str, seed: int):
+    return _scene(args, ref, seed).layout
 
 
 def _provider_args(p: argparse.ArgumentParser) -> None:
@@ -50,12 +51,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("agents", help="LLM agents: search optimum, one run, benchmark")
     asub = p.add_subparsers(dest="agents_command", metavar="ACTION", required=True)
     o = asub.add_parser("optimum", help="fewest-steps plan of each scene (the floor of ANS)")
-    o.add_argument("--scene", choices=SCENES + ("all",), default="all")
+    o.add_argument("--scene", default="all", metavar="NAME|FILE", help=f"{SCENE_HELP}, or all (default: the four built-ins)")
     o.add_argument("--seed", type=int, default=0)
     o.add_argument("--placed-only", action="store_true", help="goal without the final return home")
     o.set_defaults(func=cmd_optimum)
     r = asub.add_parser("run", help="plan and execute one task on the symbolic world")
-    r.add_argument("scene", choices=SCENES)
+    r.add_argument("name", nargs="?", default=None, metavar="SCENE", help=SCENE_HELP)
+    r.add_argument("--scene", default=None, metavar="FILE", help="a scene file (instead of the positional name)")
     r.add_argument("--seed", type=int, default=0, help="scene placement and LLM seed")
     r.add_argument("--transcript", type=Path, default=None, help="JSONL transcript file (default: agents-<scene>-<mode>.jsonl)")
     _provider_args(r)
@@ -76,8 +78,9 @@ def cmd_optimum(args: argparse.Namespace) -> int:
     from drma_agents.search import fewest_steps
 
     rows, data = [], []
-    for name in SCENES if args.scene == "all" else (args.scene,):
+    for name in SCENES if args.scene == "all" else (scene_ref(args, "no_positional"),):
         layout = _layout(args, name, args.seed)
+        name = name if not is_file_ref(name) else f"{layout.name} ({name})"
         res = fewest_steps(layout, require_home=not args.placed_only, max_steps=max(layout.max_steps, 14))
         plan = [str(s) for s in res.plan] if res.plan is not None else None
         data.append({"scene": name, "seed": args.seed, "steps": res.steps, "max_steps": layout.max_steps, "plan": plan, "expanded": res.expanded})
@@ -105,20 +108,22 @@ def _trial(args: argparse.Namespace, name: str, seed: int, mode: str, feedback: 
     from drma_agents.transcript import Transcript
 
     desc = robot_description(args)
-    layout = _layout(args, name, seed)
+    scene = _scene(args, name, seed)
+    layout = scene.layout
     choice = _choice(args)
     planner = make_planner(mode, choice, LLMSettings(seed, args.temperature, args.max_tokens, masked), args.turns)
     validator, env = symbolic_world(desc, layout)
     with Transcript(transcript) as tr:
         return run_task(layout, planner, validator, env, RunConfig(args.replans, args.rounds, feedback), tr,
-                        meta={"provider": choice.as_dict(), "scene_seed": seed})
+                        meta={"provider": choice.as_dict(), "scene_seed": layout.seed if is_file_ref(name) else seed, **scene_meta(scene)})
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    out = args.transcript or Path(f"agents-{args.scene}-{args.mode}.jsonl")
-    res = _trial(args, args.scene, args.seed, args.mode, not args.no_feedback, args.masked, out)
+    ref = scene_ref(args, "name")
+    out = args.transcript or Path(f"agents-{scene_label(ref)}-{args.mode}.jsonl")
+    res = _trial(args, ref, args.seed, args.mode, not args.no_feedback, args.masked, out)
     tps = res.completion_tokens / res.llm_s if res.llm_s > 0 else 0.0
-    text = (f"{args.scene} ({res.mode}, feedback {'on' if res.feedback else 'off'}, masking {'on' if res.masked else 'off'}): "
+    text = (f"{scene_label(ref)} ({res.mode}, feedback {'on' if res.feedback else 'off'}, masking {'on' if res.masked else 'off'}): "
             f"{'SUCCESS' if res.success else 'not done'} after {res.steps} steps, {res.plans} plans, {res.rounds} rounds\n"
             f"LLM: {res.llm_calls} calls, {res.prompt_tokens} prompt + {res.completion_tokens} completion tokens, {res.llm_s:.1f} s"
             + (f" ({tps:.1f} tok/s)" if res.llm_s > 0.05 else "") + "; "

@@ -37,7 +37,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("run", help="plan and execute a task end to end (agents → motion → loop → backend)",
                        description="Plan and execute one task: the agents plan each round, validated steps become motions, "
                                    "the shared control loop executes them on the backend, the scene's own predicate decides.")
-    p.add_argument("task", choices=TASKS)
+    p.add_argument("task", nargs="?", default=None, metavar="TASK",
+                   help=f"a built-in task ({', '.join(TASKS)}) or a scene file; or give the file with --scene FILE")
     p.add_argument("--mode", choices=("drma", "single"), default="drma", help="two arm agents in dialogue (default) or one central planner")
     p.add_argument("--feedback", action=argparse.BooleanOptionalAction, default=True,
                    help="validate before executing and tell the agents why a plan failed (default on; --no-feedback: the ablation)")
@@ -184,24 +185,28 @@ def run_trial(args: argparse.Namespace, stream: TextIO | None = None) -> dict[st
     from drma_agents.dialogue import LLMSettings
     from drma_agents.runner import RunConfig, run_task
     from drma_agents.session import make_planner, symbolic_world
-    from drma_sim.scenes import build_scene
 
     from ._hardware import control_period, open_backend
+    from ._scenes import is_file_ref, load_scene, scene_label, scene_meta, scene_ref
 
     desc = robot_description(args)
-    args.scene = args.task  # the backend's twin is the task's scene
-    out: Path = args.out or default_out(args.task)
+    ref = scene_ref(args, "task")
+    choice = provider_choice(args)
+    scene = load_scene(ref, desc, args.seed)
+    args.task = ref if not is_file_ref(ref) else scene.name
+    args.scene_file = ref if is_file_ref(ref) else None
+    args.scene = scene  # the backend's twin is the task's scene
+    out: Path = args.out or default_out(scene_label(ref))
     out.mkdir(parents=True, exist_ok=True)
     if args.trace is not None and args.trace.parent == Path("."):
         args.trace = out / args.trace.name
-    choice = provider_choice(args)
-    scene = build_scene(args.task, desc, args.seed)
     layout = scene.layout
     settings = LLMSettings(args.seed, args.temperature, args.max_tokens, args.masked)
     planner = make_planner(args.mode, choice, settings, args.turns)
     config = RunConfig(args.replans, args.rounds, args.feedback)
     progress = Progress(None if args.quiet else stream)
-    meta = {"provider": choice.as_dict(), "scene_seed": args.seed, "backend": args.backend, "command": "drma-hw run"}
+    meta = {"provider": choice.as_dict(), "scene_seed": layout.seed if args.scene_file else args.seed, "backend": args.backend,
+            "command": "drma-hw run", **scene_meta(scene)}
     t_start = time.perf_counter()
 
     if args.backend == "symbolic":
@@ -290,7 +295,7 @@ def _twin_callables(twin: Any):
 
 def _metrics(args: argparse.Namespace, result: Any, wall: float, env: Any, out: Path, report: Any = None, period: float | None = None) -> dict[str, Any]:
     m: dict[str, Any] = {
-        "task": args.task, "backend": args.backend, "mode": result.mode, "feedback": result.feedback, "masked": result.masked,
+        "task": args.task, "scene_file": getattr(args, "scene_file", None), "backend": args.backend, "mode": result.mode, "feedback": result.feedback, "masked": result.masked,
         "seed": args.seed, "llm": args.llm or provider_choice(args).provider,
         "success": result.success, "steps": result.steps, "planning_iterations": result.plans, "rounds": result.rounds,
         "execution_time_s": round(result.elapsed_s, 3),  # the paper's AET: the whole trial (dialogue + validation + execution)

@@ -10,8 +10,7 @@ import os
 from pathlib import Path
 
 from ._common import emit, robot_description, table
-
-SCENES = ("bottles-1", "bottles-2", "rope", "blocks")  # = drma_sim.scenes.SCENE_NAMES (checked by the tests)
+from ._scenes import SCENE_HELP, SCENES, load_scene, scene_label, scene_ref  # SCENES = drma_sim.scenes.SCENE_NAMES (checked by the tests)
 
 
 def _seed(text: str) -> int:
@@ -33,20 +32,23 @@ def register(sub: argparse._SubParsersAction) -> None:
     ls.set_defaults(func=cmd_list)
 
     show = ssub.add_parser("show", help="render a scene to a PNG")
-    show.add_argument("scene", choices=SCENES)
+    show.add_argument("name", nargs="?", default=None, metavar="SCENE", help=SCENE_HELP)
+    show.add_argument("--scene", default=None, metavar="FILE", help="a scene file (instead of the positional name)")
     show.add_argument("--seed", type=_seed, default=0, help="object placement seed (default 0)")
     show.add_argument("-o", "--output", type=Path, required=True, metavar="PNG")
     show.add_argument("--camera", choices=("overview", "top"), default="overview")
     show.set_defaults(func=cmd_show)
 
     exp = ssub.add_parser("export", help="write a scene's MJCF")
-    exp.add_argument("scene", choices=SCENES)
+    exp.add_argument("name", nargs="?", default=None, metavar="SCENE", help=SCENE_HELP)
+    exp.add_argument("--scene", default=None, metavar="FILE", help="a scene file (instead of the positional name)")
     exp.add_argument("--seed", type=_seed, default=0)
     exp.add_argument("-o", "--output", type=Path, required=True, metavar="XML")
     exp.set_defaults(func=cmd_export)
 
     demo = ssub.add_parser("demo", help="scripted pick-and-place through the planner and the control loop, with video")
-    demo.add_argument("scene", choices=SCENES)
+    demo.add_argument("name", nargs="?", default=None, metavar="SCENE", help=SCENE_HELP)
+    demo.add_argument("--scene", default=None, metavar="FILE", help="a scene file (instead of the positional name)")
     demo.add_argument("--seed", type=_seed, default=0)
     demo.add_argument("-o", "--output", type=Path, default=None, metavar="MP4", help="video file (default: demo-<scene>.mp4)")
     demo.add_argument("--no-video", action="store_true", help="do not record a video")
@@ -61,9 +63,7 @@ def _headless() -> None:
 
 def _scene(args: argparse.Namespace):
     _headless()
-    from drma_sim.scenes import build_scene
-
-    return build_scene(args.scene, robot_description(args), args.seed)
+    return load_scene(scene_ref(args, "name"), robot_description(args), args.seed)
 
 
 def _check_dir(path: Path) -> None:
@@ -125,7 +125,7 @@ def cmd_export(args: argparse.Namespace) -> int:
 def cmd_demo(args: argparse.Namespace) -> int:
     from drma_sim.demo import run_demo
 
-    video = None if args.no_video else (args.output or Path(f"demo-{args.scene}.mp4"))
+    video = None if args.no_video else (args.output or Path(f"demo-{scene_label(scene_ref(args, 'name'))}.mp4"))
     if video is not None:
         _check_dir(video)
     scene = _scene(args)

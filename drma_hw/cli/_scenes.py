@@ -1,0 +1,68 @@
+"""Scene selection shared by the commands that take a scene (not a command module).
+
+A scene reference is a built-in name (``bottles-1``, ``bottles-2``, ``rope``, ``blocks``,
+placed by ``--seed``) or the path of a scene file (``.toml``, see ``docs/scenes.md``; its
+seed is in the file). ``drma_sim`` is imported inside the functions: the CLI composes it.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from ..description import RobotDescription
+from ..errors import DrmaError
+
+SCENES = ("bottles-1", "bottles-2", "rope", "blocks")  # = drma_sim.scenes.SCENE_NAMES (checked by the tests)
+SCENE_HELP = f"a built-in scene ({', '.join(SCENES)}) or a scene FILE (.toml, docs/scenes.md)"
+
+
+def is_file_ref(ref: str) -> bool:
+    """Whether a scene reference names a file rather than a built-in scene."""
+    return ref not in SCENES and (ref.endswith(".toml") or Path(ref).exists())
+
+
+def scene_ref(args: argparse.Namespace, positional: str = "name") -> str:
+    """The one scene a command was given: the positional name or ``--scene``, not two different ones."""
+    pos, opt = getattr(args, positional, None), getattr(args, "scene", None)
+    if pos and opt and pos != opt:
+        raise DrmaError(f"two scenes given ({pos} and --scene {opt}); give one")
+    ref = pos or opt
+    if not ref:
+        raise DrmaError(f"no scene given: name {SCENE_HELP}")
+    check_ref(ref)
+    return ref
+
+
+def check_ref(ref: str) -> None:
+    if ref not in SCENES and not is_file_ref(ref):
+        raise DrmaError(f"unknown scene {ref!r}: expected {SCENE_HELP}")
+
+
+def load_scene(ref: str, desc: RobotDescription, seed: int) -> Any:
+    """The :class:`drma_sim.scenes.Scene` a reference names (a file is checked and solved on loading)."""
+    check_ref(ref)
+    if is_file_ref(ref):
+        from drma_sim.scene_file import load_scene_file
+
+        return load_scene_file(ref, desc)
+    from drma_sim.scenes import build_scene
+
+    return build_scene(ref, desc, seed)
+
+
+def scene_meta(scene: Any) -> dict[str, Any]:
+    """What a transcript records about a scene file (path, SHA-256 and the text itself), so a
+    run made on a file can be traced to it and replayed without it. Empty for built-ins."""
+    info = (scene.spec.extra.get("scene_file") if scene.spec is not None else None) or {}
+    if not info:
+        return {}
+    from drma_sim.scene_file import scene_text
+
+    return {"scene_file": {**info, "text": Path(info["path"]).read_text(encoding="utf-8") if Path(info["path"]).is_file() else scene_text(scene)}}
+
+
+def scene_label(ref: str) -> str:
+    """A short name for output files: the built-in name or the file's stem."""
+    return Path(ref).stem if is_file_ref(ref) else ref

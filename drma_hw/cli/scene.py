@@ -1,0 +1,105 @@
+"""``drma-hw scene export|generate|check``: scenes as files (format in ``docs/scenes.md``).
+
+- ``export NAME --seed N -o F.toml``: a built-in scene as a scene file;
+- ``generate FAMILY --seed N [--bottles K --kinds K --blocks K] -o F.toml``: one scene of a
+  task family (seeds 0–999 may train, seeds >= 1000 only evaluate);
+- ``check F.toml``: read, check and solve a scene file; prints its optimum.
+
+Every command that takes a scene also takes a file (``run``, ``agents``, ``sim``).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from ..errors import DrmaError
+from ._common import emit, robot_description, table
+from ._scenes import SCENES
+
+FAMILIES = ("bottles", "blocks", "rope")  # = drma_sim.families.FAMILIES (checked by the tests; drma_sim is imported only when used)
+
+
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"seed must be a non-negative integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"seed must be a non-negative integer, got {value}")
+    return value
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("scene", help="scene files: export the built-in scenes, generate task families, check a file")
+    ssub = p.add_subparsers(dest="scene_command", metavar="ACTION", required=True)
+    exp = ssub.add_parser("export", help="write a built-in scene as a scene file")
+    exp.add_argument("name", choices=SCENES)
+    exp.add_argument("--seed", type=_seed, default=0, help="object placement seed (default 0)")
+    exp.add_argument("-o", "--output", type=Path, required=True, metavar="TOML")
+    exp.set_defaults(func=cmd_export)
+    gen = ssub.add_parser("generate", help="write one generated scene of a task family",
+                          description="Draw one scene of a task family from a seed (seeds 0-999 may train, seeds >= 1000 only "
+                                      "evaluate), check it is possible and solvable, and write it with its step limit.")
+    gen.add_argument("family", choices=FAMILIES)
+    gen.add_argument("--seed", type=_seed, default=0)
+    gen.add_argument("--bottles", type=int, default=None, metavar="K", help="bottles: number of bottles, 1-6 (default: drawn, 1-4)")
+    gen.add_argument("--kinds", type=int, default=None, metavar="K", help="bottles: number of kinds (trays), 1-3 (default: drawn)")
+    gen.add_argument("--blocks", type=int, default=None, metavar="K", help="blocks: number of blocks, 2-5 (default: drawn, 2-4)")
+    gen.add_argument("-o", "--output", type=Path, required=True, metavar="TOML")
+    gen.set_defaults(func=cmd_generate)
+    chk = ssub.add_parser("check", help="read, check and solve a scene file; print its objects, reach and optimum")
+    chk.add_argument("file", type=Path)
+    chk.set_defaults(func=cmd_check)
+
+
+def _summary(scene, optimum: int | None) -> tuple[dict, str]:
+    lay = scene.layout
+    reach = lay.extra["object_reachable_by"]
+    rows = [[o.name, o.kind, o.location, lay.goal.get(o.name, ""), ",".join(reach[o.name])] for o in lay.objects]
+    locs = [[loc.name, loc.kind, f"({loc.center[0]:.3f}, {loc.center[1]:+.3f})", f"{loc.size[0]:.2f}×{loc.size[1]:.2f}",
+             "" if loc.capacity is None else str(loc.capacity), ",".join(loc.reachable_by)] for loc in lay.locations]
+    data = {"name": lay.name, "seed": lay.seed, "task": lay.task, "max_steps": lay.max_steps, "optimum": optimum,
+            "step_limit": (scene.spec.extra.get("step_limit") if scene.spec else None), "objects": len(lay.objects),
+            "locations": len(lay.locations)}
+    text = "\n".join([f"{lay.name}: {lay.task}; step limit {lay.max_steps}" + (f", optimum {optimum}" if optimum is not None else ""),
+                      table(rows, ["object", "kind", "at", "goal", "reachable by"]),
+                      table(locs, ["location", "kind", "centre (m)", "size (m)", "capacity", "reachable by"])])
+    return data, text
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from drma_sim.scene_file import save_scene_file
+    from drma_sim.scenes import build_scene
+
+    scene = build_scene(args.name, robot_description(args), args.seed)
+    save_scene_file(scene, args.output)
+    data, text = _summary(scene, None)
+    emit(args, {**data, "output": str(args.output)}, f"wrote {args.output}\n{text}")
+    return 0
+
+
+def cmd_generate(args: argparse.Namespace) -> int:
+    from drma_sim.families import generate_scene
+    from drma_sim.scene_file import save_scene_file
+
+    options = {"bottles": {"bottles": args.bottles, "kinds": args.kinds}, "blocks": {"blocks": args.blocks}, "rope": {}}[args.family]
+    given = [k for k, v in (("bottles", args.bottles), ("kinds", args.kinds), ("blocks", args.blocks)) if v is not None and k not in options]
+    if given:
+        raise DrmaError(f"--{given[0]} is not an option of the {args.family} family")
+    scene = generate_scene(args.family, args.seed, robot_description(args), **options)
+    save_scene_file(scene, args.output)
+    data, text = _summary(scene, scene.spec.extra["source"].get("optimum") if scene.spec else None)
+    emit(args, {**data, "output": str(args.output)}, f"wrote {args.output}\n{text}")
+    return 0
+
+
+def cmd_check(args: argparse.Namespace) -> int:
+    from drma_sim.scene_file import check_solvable, load_scene_file, search_solver
+
+    desc = robot_description(args)
+    scene = load_scene_file(args.file, desc, solver=None)
+    optimum = check_solvable(scene.layout, search_solver, str(args.file))
+    data, text = _summary(scene, optimum)
+    emit(args, {**data, "file": str(args.file), "ok": True}, f"{args.file}: OK\n{text}")
+    return 0
