@@ -43,6 +43,8 @@ PAPER_STEP_LIMIT = 10  # paper: 10 steps per task
 STEP_MARGIN = 3  # steps added to the optimum when it exceeds the paper's limit
 SEARCH_LIMIT = 40  # deepest optimum the generators look for
 ATTEMPTS = 60  # draws per seed before giving up (never reached in seeds 0-199, see tests)
+DEFAULT_MAX_BOTTLES = 4  # bottles drawn 1-4 unless --bottles asks for 5 or 6 (their optimum takes the search long)
+DEFAULT_MAX_BLOCKS = 4  # blocks drawn 2-4 unless --blocks 5
 TRAIN_SEEDS = range(0, 1000)  # may be used to train or tune planners
 EVAL_SEEDS_FROM = 1000  # seeds >= this only evaluate
 
@@ -103,30 +105,56 @@ def generate_scene(family: str, seed: int, desc: RobotDescription, *, solver: So
 
         solver = ValidatedSearch(desc)
     rng = np.random.default_rng([_family_id(family), int(seed)])
+    # The scene's size is drawn once per seed; only the placement is drawn again after a
+    # failed check, so the checks do not bias the counts toward easy scenes.
+    if family == "bottles":
+        if opts["bottles"] is None:
+            opts["bottles"] = int(rng.integers(1, DEFAULT_MAX_BOTTLES + 1))
+        if opts["kinds"] is None:
+            opts["kinds"] = int(rng.integers(1, min(3, opts["bottles"]) + 1))
+        if opts["kinds"] > opts["bottles"]:
+            raise SceneError(f"family bottles: {opts['kinds']} kinds need at least {opts['kinds']} bottles, got {opts['bottles']}")
+    elif family == "blocks" and opts["blocks"] is None:
+        opts["blocks"] = int(rng.integers(2, DEFAULT_MAX_BLOCKS + 1))
     why = ""
     for attempt in range(ATTEMPTS):
         try:
             spec = draw(rng, desc, reach, int(seed), **opts)
             if spec is None:
                 why = "no free place for every location and object"
+                log.debug("%s seed %d draw %d refused: %s", family, seed, attempt, why)
                 continue
             scene = realise(spec, desc, reach)
         except InvalidSceneError as exc:
             why = str(exc)
+            log.debug("%s seed %d draw %d refused: %s", family, seed, attempt, why)
             continue
         if not solve:
             return scene
         optimum = solver(scene.layout, SEARCH_LIMIT)
         if optimum is None:
             why = f"no plan within {SEARCH_LIMIT} steps whose every step validates"
+            log.debug("%s seed %d draw %d refused: %s", family, seed, attempt, why)
             continue
         limit = PAPER_STEP_LIMIT if optimum <= PAPER_STEP_LIMIT else optimum + STEP_MARGIN
+        source = {**spec.extra["source"], "hand_overs": len(hand_overs(scene.layout)), "optimum": optimum, "attempt": attempt}
         note = (f"the paper's {PAPER_STEP_LIMIT}-step limit (optimum {optimum})" if limit == PAPER_STEP_LIMIT
                 else f"optimum {optimum} + margin {STEP_MARGIN}")
-        spec = replace(spec, max_steps=limit, extra=dict(spec.extra, step_limit=note, source={**spec.extra["source"], "optimum": optimum, "attempt": attempt}))
+        spec = replace(spec, max_steps=limit, extra=dict(spec.extra, step_limit=note, source=source))
         log.debug("generated %s seed %d after %d draws: optimum %d, limit %d", family, seed, attempt + 1, optimum, limit)
         return realise(spec, desc, reach)
     raise SceneError(f"family {family} seed {seed}: no valid scene in {ATTEMPTS} draws (last: {why})")
+
+
+def hand_overs(layout: SceneLayout) -> tuple[str, ...]:
+    """Goal objects that no single arm can take from where they start to their goal: the arms
+    reaching the start location and those reaching the goal location have none in common."""
+    out = []
+    for obj, goal in layout.goal.items():
+        start = layout.object(obj).location
+        if start != goal and not set(layout.location(start).reachable_by) & set(layout.location(goal).reachable_by):
+            out.append(obj)
+    return tuple(out)
 
 
 # --------------------------------------------------------------------------- placement helpers
@@ -154,9 +182,17 @@ def _side_words(y: float) -> str:
 
 # --------------------------------------------------------------------------- bottles
 BOTTLE_SPOT = (0.07, 0.07)  # m, the area a loose bottle stands in
-SHARED_SIZE = (0.10, 0.22)  # m, the central hand-over area (long enough for both arms at once)
+SHARED_SIZE = (0.10, 0.16)  # m, the central hand-over area: one arm over it at a time (the elbows meet otherwise)
+SIDE_BAND = (0.17, 0.47)  # m, |y| of trays and loose bottles not in the middle: away from the other arm's elbow
 SHARED_SMALL = (0.09, 0.12)  # m, the same when a tray also stands in the middle
 PRE_PLACED = 0.2  # probability that a bottle already stands in its tray
+
+
+def _side_range(rng: np.random.Generator) -> tuple[float, float]:
+    """A y range on a random side of the table, outside the middle band."""
+    side = 1.0 if rng.random() < 0.5 else -1.0
+    lo, hi = sorted((side * SIDE_BAND[0], side * SIDE_BAND[1]))
+    return lo, hi
 
 
 def _tray_size(capacity: int) -> tuple[float, float]:
@@ -166,13 +202,9 @@ def _tray_size(capacity: int) -> tuple[float, float]:
     return (0.08 if cols == 1 else 0.13, {1: 0.08, 2: 0.14, 3: 0.20}[rows])
 
 
-def _draw_bottles(rng: np.random.Generator, desc: RobotDescription, reach: Reach, seed: int,
-                  bottles: int | None = None, kinds: int | None = None) -> SceneSpec | None:
+def _draw_bottles(rng: np.random.Generator, desc: RobotDescription, reach: Reach, seed: int, bottles: int, kinds: int) -> SceneSpec | None:
     top = sm.table_top(desc)
-    n = bottles if bottles is not None else int(rng.integers(1, 5))  # default 1-4: 5-6 only when asked (search cost)
-    k = kinds if kinds is not None else int(rng.integers(1, min(3, n) + 1))
-    if k > n:
-        raise SceneError(f"family bottles: {k} kinds need at least {k} bottles, got {n}")
+    n, k = bottles, kinds
     scheme = str(rng.choice(sorted(KIND_SCHEMES)))
     labels = [str(x) for x in rng.choice(KIND_SCHEMES[scheme], size=k, replace=False)]
     kind_of = list(range(k)) + [int(x) for x in rng.integers(0, k, size=n - k)]
@@ -212,9 +244,7 @@ def _draw_bottles(rng: np.random.Generator, desc: RobotDescription, reach: Reach
         if i == central_tray:
             tray = place(f"{label}_tray", size, "tray", words + ", in the middle of the table", (-0.12, 0.12), both, 2 * BOTTLE_RADIUS, capacity[i])
         else:
-            side = 1.0 if rng.random() < 0.5 else -1.0
-            lo, hi = sorted((side * 0.16, side * 0.45))
-            tray = place(f"{label}_tray", size, "tray", words, (lo, hi), lambda arms: True, 2 * BOTTLE_RADIUS, capacity[i])
+            tray = place(f"{label}_tray", size, "tray", words, _side_range(rng), lambda arms: True, 2 * BOTTLE_RADIUS, capacity[i])
         if tray is None:
             return None
         trays.append(tray)
@@ -238,7 +268,7 @@ def _draw_bottles(rng: np.random.Generator, desc: RobotDescription, reach: Reach
             objects.append(ObjectSpec(name, f"{label}_bottle", "cylinder", (BOTTLE_RADIUS, BOTTLE_HEIGHT), (x, y, top + BOTTLE_HEIGHT / 2),
                                       tray.name, SIDES, words + ", already in its tray", BOTTLE_MASS, rgba))
             continue
-        spot = place(f"area_{i + 1}", BOTTLE_SPOT, "area", "", Y_RANGE, lambda arms: True, 2 * BOTTLE_RADIUS)
+        spot = place(f"area_{i + 1}", BOTTLE_SPOT, "area", "", _side_range(rng), lambda arms: True, 2 * BOTTLE_RADIUS)
         if spot is None:
             return None
         locations[-1] = replace(spot, description=f"where {name} stands, {_side_words(spot.center[1])}")
@@ -265,9 +295,9 @@ BLOCK_TYPES = ("block_type_1", "block_type_2")
 BLOCK_RGBA = {"block_type_1": (0.2, 0.4, 0.85, 1), "block_type_2": (0.85, 0.2, 0.2, 1)}
 
 
-def _draw_blocks(rng: np.random.Generator, desc: RobotDescription, reach: Reach, seed: int, blocks: int | None = None) -> SceneSpec | None:
+def _draw_blocks(rng: np.random.Generator, desc: RobotDescription, reach: Reach, seed: int, blocks: int) -> SceneSpec | None:
     top = sm.table_top(desc)
-    n = blocks if blocks is not None else int(rng.integers(2, 5))  # default 2-4: 5 only when asked (search cost)
+    n = blocks
     n1 = int(rng.integers(1, n))  # type 1 count, each type at least one
     types = ["block_type_1"] * n1 + ["block_type_2"] * (n - n1)
     rng.shuffle(types)
@@ -325,10 +355,14 @@ def _draw_rope(rng: np.random.Generator, desc: RobotDescription, reach: Reach, s
     p_right = centre + (length / 2 + hx) * direction
     ext_x = abs(p_right[0] - p_left[0]) + 0.06
     ext_y = abs(p_right[1] - p_left[1]) + 0.06
-    start = LocationSpec("rope_start", (rope_x, rope_y, top), (round(ext_x, 4), round(ext_y, 4)), "area", "where the rope lies at the start")
+    turn = round(math.degrees(yaw))
+    lie = "across the table" if turn == 0 else f"across the table, turned {abs(turn)} degrees {'anticlockwise' if turn > 0 else 'clockwise'} seen from above"
+    start = LocationSpec("rope_start", (rope_x, rope_y, top), (round(ext_x, 4), round(ext_y, 4)), "area",
+                         f"where the rope, {length * 100:.0f} cm long, lies at the start, {lie}")
     groove_len = span + 0.02
     groove = LocationSpec("groove", (groove_x, groove_y, top), (GROOVE_WIDTH, groove_len), "groove",
-                          "the groove: a channel between two rails, parallel to the robot's shoulders")
+                          f"the groove: a channel between two rails, parallel to the robot's shoulders, "
+                          f"{(groove_x - rope_x) * 100:.0f} cm further from the robot than the rope")
     if start.center[0] + start.size[0] / 2 > groove_x - GROOVE_WIDTH / 2 - RAIL[0]:
         return None  # the rope's area would reach under the near rail
     fixtures = tuple(FixtureSpec(f"groove_rail_{'far' if s > 0 else 'near'}", (groove_x + s * (GROOVE_WIDTH + RAIL[0]) / 2, groove_y, top + RAIL[1] / 2),
