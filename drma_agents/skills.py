@@ -171,8 +171,13 @@ def check_step(layout: SceneLayout, state: WorldState, plan: StepPlan) -> list[F
     out: list[Failure] = []
     for side in SIDES:
         out += check_arm(layout, state, side, plan.action(side))
-    if out:
-        return out
+    return out or joint_failures(layout, state, plan)
+
+
+def joint_failures(layout: SceneLayout, state: WorldState, plan: StepPlan) -> list[Failure]:
+    """The rules of acting together, for a step whose two actions each pass
+    :func:`check_arm` (the search checks the arms once per state, then only this per pair)."""
+    out: list[Failure] = []
     a, b = plan.left, plan.right
     if a.skill is Skill.GRASP and b.skill is Skill.GRASP and a.target == b.target:
         out.append(Failure("capability", f"left_arm and right_arm both plan to Grasp {a.target}; one object can be grasped by one arm only."))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pytest
+from hypothesis import HealthCheck, given, settings, strategies as st
 
 from drma_hw.description import load_description
 from drma_sim.scenes import build_scene
@@ -82,3 +83,59 @@ def test_state_from_observation_reads_positions_and_suction(desc) -> None:
     assert state.obj("bottle_1").location == "central_slot_left"  # the smallest location containing it
     assert state.obj("bottle_2").held_by == "right" and state.arm("right").holding == "bottle_2"
     assert state.arm("left").at == HOME
+
+
+# --------------------------------------------------------------------------- heuristic search vs exhaustive search
+REGIONS = ("left_of_platform_1", "platform_1", "right_of_platform_1", "central_area", "left_of_platform_2", "platform_2", "right_of_platform_2")
+
+
+def regions_scene(desc, starts: dict[str, str], goal: dict[str, str], handlers: dict[str, tuple[str, ...]], max_steps: int = 12):
+    """The blocks table (seven regions, each arm reaching its side and the centre) with other
+    blocks, start regions, goals and handling rules: a small generated scene for the search."""
+    import dataclasses
+
+    base = build_scene("blocks", desc, 0).layout
+    proto = base.objects[0]
+    objs = []
+    for name, where in starts.items():
+        c = base.location(where).center
+        objs.append(dataclasses.replace(proto, name=name, location=where, position=(c[0], c[1], proto.position[2]), handled_by=handlers[name]))
+    return dataclasses.replace(base, objects=tuple(objs), goal=goal, max_steps=max_steps)
+
+
+@pytest.mark.parametrize("scene", ["bottles-1", "bottles-2", "rope"])
+@pytest.mark.parametrize("require_home", [True, False])
+def test_heuristic_search_finds_the_exhaustive_optimum_on_the_paper_scenes(desc, scene: str, require_home: bool) -> None:
+    layout = build_scene(scene, desc, 3).layout
+    exhaustive = fewest_steps(layout, require_home=require_home, heuristic="none")
+    tight = fewest_steps(layout, require_home=require_home)
+    assert tight.steps == exhaustive.steps
+    assert tight.expanded <= exhaustive.expanded
+
+
+def test_heuristic_search_finds_the_old_optimum_on_blocks_with_far_fewer_states(desc) -> None:
+    layout = build_scene("blocks", desc, 2).layout
+    old = fewest_steps(layout, heuristic="simple")  # the first A* bound, itself checked against "none" when it was written
+    new = fewest_steps(layout)
+    assert new.steps == old.steps == 10
+    assert new.expanded * 10 < old.expanded
+
+
+_SIDES = st.sampled_from([("left",), ("right",), ("left", "right")])
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@given(starts=st.lists(st.sampled_from(REGIONS), min_size=1, max_size=2), goals=st.lists(st.sampled_from(REGIONS), min_size=2, max_size=2),
+       handlers=st.lists(_SIDES, min_size=2, max_size=2), require_home=st.booleans())
+def test_heuristic_search_equals_exhaustive_search_on_generated_scenes(desc, starts, goals, handlers, require_home) -> None:
+    names = [f"block_{i + 1}" for i in range(len(starts))]
+    layout = regions_scene(desc, dict(zip(names, starts)), dict(zip(names, goals)), dict(zip(names, handlers)), max_steps=9)
+    exhaustive = fewest_steps(layout, require_home=require_home, heuristic="none")
+    tight = fewest_steps(layout, require_home=require_home)
+    assert tight.steps == exhaustive.steps  # both None when no plan fits in 9 steps
+    if tight.plan is not None:
+        state = initial_state(layout)
+        for step in tight.plan:
+            assert check_step(layout, state, step) == []
+            state = apply_step(layout, state, step)
+        assert goal_reached(layout, state, require_home)
