@@ -1,6 +1,6 @@
 """The LLM provider interface: one method, one reply type.
 
-Every provider (``ollama``, ``embedded`` llama.cpp, ``script``) implements
+Every provider (``ollama``, ``embedded`` llama.cpp, ``script``, ``search`` — the oracle) implements
 :class:`LLMClient`. ``schema`` is a JSON schema the reply must follow where the provider can
 enforce it (Ollama structured output, a llama.cpp grammar); the reply is parsed tolerantly
 either way, because the LLM is never trusted.
@@ -53,7 +53,7 @@ class LLMClient(Protocol):
         ...
 
 
-PROVIDERS = ("embedded", "ollama", "script")
+PROVIDERS = ("embedded", "ollama", "script", "search")
 
 
 def default_provider() -> str:
@@ -61,7 +61,8 @@ def default_provider() -> str:
     return "ollama" if os.environ.get("OLLAMA_HOST") else "embedded"
 
 
-def make_client(provider: str, *, model: str | None = None, host: str | None = None, script: str | None = None, agent: str | None = None, **options: Any) -> LLMClient:
+def make_client(provider: str, *, model: str | None = None, host: str | None = None, script: str | None = None, agent: str | None = None,
+                layout: Any = None, **options: Any) -> LLMClient:
     """A client for ``provider``.
 
     - ``embedded``: ``model`` is a GGUF path (default: the SmolLM2-135M-Instruct file the
@@ -69,6 +70,9 @@ def make_client(provider: str, *, model: str | None = None, host: str | None = N
     - ``ollama``: ``model`` is the Ollama model name (required), ``host`` the server URL
       (default ``OLLAMA_HOST`` or http://127.0.0.1:11434).
     - ``script``: ``script`` is the JSONL file of replies; ``agent`` names the caller.
+    - ``search``: the oracle (the search optimum as replies); ``layout`` is the scene's
+      :class:`~drma_hw.scene.SceneLayout`, ``agent`` names the caller. Agents of one run
+      should share one oracle: :func:`drma_agents.session.clients` does that.
     """
     if provider == "embedded":
         from .providers.embedded import EmbeddedClient
@@ -86,4 +90,10 @@ def make_client(provider: str, *, model: str | None = None, host: str | None = N
         from .providers.script import ScriptReplies
 
         return ScriptReplies.load(script).client(agent or "agent")
+    if provider == "search":
+        if layout is None:
+            raise ProviderError("the search provider (the oracle) needs the scene layout it plans on")
+        from .providers.search import SearchOracle
+
+        return SearchOracle(layout, **options).client(agent or "agent")
     raise ProviderError(f"unknown LLM provider {provider!r}; choose one of {', '.join(PROVIDERS)}")

@@ -40,13 +40,21 @@ class ProviderChoice:
                 "n_ctx": self.n_ctx, "n_threads": self.n_threads}
 
 
-def clients(choice: ProviderChoice, names: tuple[str, ...]) -> dict[str, LLMClient]:
-    """One client per agent name (script agents share one reply queue)."""
+def clients(choice: ProviderChoice, names: tuple[str, ...], layout: SceneLayout | None = None) -> dict[str, LLMClient]:
+    """One client per agent name (script agents share one reply queue, search agents one
+    oracle, which needs the scene's ``layout``)."""
     if choice.provider == "script":
         if choice.script is None:
             raise AgentError("the script provider needs a JSONL file of replies (--script FILE)")
         replies = choice.script if isinstance(choice.script, ScriptReplies) else ScriptReplies.load(choice.script)
         return {n: replies.client(n) for n in names}
+    if choice.provider == "search":
+        if layout is None:
+            raise AgentError("the search provider (the oracle) needs the scene layout: pass layout= to make_planner")
+        from .providers.search import SearchOracle
+
+        oracle = SearchOracle(layout)
+        return {n: oracle.client(n) for n in names}
     if choice.provider == "embedded":
         # One model instance per agent: each keeps its own KV cache, so its (unchanging)
         # system prompt is evaluated once, not on every turn.
@@ -54,14 +62,16 @@ def clients(choice: ProviderChoice, names: tuple[str, ...]) -> dict[str, LLMClie
     return {n: make_client(choice.provider, model=choice.model, host=choice.host) for n in names}
 
 
-def make_planner(mode: str, choice: ProviderChoice, settings: LLMSettings | None = None, max_turns: int = 4) -> Planner:
-    """A DRMA or single-agent planner on the chosen provider."""
+def make_planner(mode: str, choice: ProviderChoice, settings: LLMSettings | None = None, max_turns: int = 4,
+                 layout: SceneLayout | None = None) -> Planner:
+    """A DRMA or single-agent planner on the chosen provider (``layout``: the scene, which
+    the ``search`` oracle needs; the other providers read it from the prompts only)."""
     settings = settings or LLMSettings()
     if mode == "drma":
-        c = clients(choice, ("left_arm", "right_arm"))
+        c = clients(choice, ("left_arm", "right_arm"), layout)
         return DRMAPlanner(c["left_arm"], c["right_arm"], settings, max_turns)
     if mode == "single":
-        return SingleAgentPlanner(clients(choice, ("central",))["central"], settings)
+        return SingleAgentPlanner(clients(choice, ("central",), layout)["central"], settings)
     raise AgentError(f"unknown planning mode {mode!r}; choose {' or '.join(MODES)}")
 
 

@@ -42,7 +42,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--feedback", action=argparse.BooleanOptionalAction, default=True,
                    help="validate before executing and tell the agents why a plan failed (default on; --no-feedback: the ablation)")
     p.add_argument("--llm", default=None, metavar="PROVIDER",
-                   help="embedded (SmolLM2 in-process, the default), ollama:MODEL, or script:FILE (JSONL replies)")
+                   help="embedded (SmolLM2 in-process, the default), ollama:MODEL, script:FILE (JSONL replies), or search (the oracle: the search optimum as replies)")
     p.add_argument("--host", default=None, help="Ollama server URL (default: OLLAMA_HOST or http://127.0.0.1:11434)")
     p.add_argument("--gguf", default=None, metavar="FILE", help="embedded: another GGUF model file")
     p.add_argument("--out", type=Path, default=None, metavar="DIR", help="run folder (default: runs/<task>-<timestamp>)")
@@ -171,7 +171,9 @@ def provider_choice(args: argparse.Namespace):
         if not Path(arg).is_file():
             raise DrmaError(f"--llm script:{arg}: no such file")
         return ProviderChoice("script", script=Path(arg))
-    raise DrmaError(f"--llm {spec!r}: expected embedded, ollama:MODEL or script:FILE")
+    if kind == "search" and not arg:
+        return ProviderChoice("search")
+    raise DrmaError(f"--llm {spec!r}: expected embedded, ollama:MODEL, script:FILE or search")
 
 
 def default_out(task: str) -> Path:
@@ -198,7 +200,7 @@ def run_trial(args: argparse.Namespace, stream: TextIO | None = None) -> dict[st
     scene = build_scene(args.task, desc, args.seed)
     layout = scene.layout
     settings = LLMSettings(args.seed, args.temperature, args.max_tokens, args.masked)
-    planner = make_planner(args.mode, choice, settings, args.turns)
+    planner = make_planner(args.mode, choice, settings, args.turns, layout)
     config = RunConfig(args.replans, args.rounds, args.feedback)
     progress = Progress(None if args.quiet else stream)
     meta = {"provider": choice.as_dict(), "scene_seed": args.seed, "backend": args.backend, "command": "drma-hw run"}
