@@ -25,7 +25,7 @@ from itertools import product
 
 from drma_hw.scene import SceneLayout
 
-from .skills import Action, Skill, StepPlan, apply_step, candidate_actions, check_arm, joint_failures
+from .skills import Action, Skill, StepPlan, apply_step, candidate_actions, check_arm, joint_failures, place_slots
 from .world import HOME, WorldState, goal_reached, initial_state
 
 
@@ -113,11 +113,14 @@ class _Reach:
 
     locations: dict[str, frozenset[str]]
     handlers: dict[str, frozenset[str]]
+    bottleneck: str | None = None  # the one place of every hand-over, if the arms cannot both be above it
 
     @classmethod
-    def of(cls, layout: SceneLayout) -> "_Reach":
+    def of(cls, layout: SceneLayout, apart: bool = True) -> "_Reach":
+        shared = [loc.name for loc in layout.locations if {"left", "right"} <= set(loc.reachable_by)]
+        one = shared[0] if apart and len(shared) == 1 and not _roomy(layout, shared[0]) else None
         return cls({loc.name: frozenset(loc.reachable_by) for loc in layout.locations},
-                   {o.name: frozenset(o.handled_by) for o in layout.objects})
+                   {o.name: frozenset(o.handled_by) for o in layout.objects}, one)
 
     def at(self, location: str) -> frozenset[str]:
         return self.locations.get(location, frozenset())  # "table": outside every location, no arm reaches it
@@ -138,13 +141,20 @@ def _remaining(layout: SceneLayout, reach: _Reach, state: WorldState, require_ho
 
     1. all actions, two per step (one per arm);
     2. the actions one arm must do itself, one per step;
-    3. the longest chain of one object's actions, which follow each other, then a Reset.
+    3. the longest chain of one object's actions, which follow each other, then a Reset;
+    4. when every hand-over must pass one location that only one arm can be above at a time
+       (the blocks' central area): each hand-over still to come keeps one arm above it for
+       three steps (the giver's Move To and Place, the receiver's Grasp; fewer once under
+       way), no two at once, and the last of them (a Grasp) is followed by Move To, Place
+       and Reset.
 
     A state whose goal cannot be reached (an object no allowed arm can pick up or set down
     in its goal) gets :data:`DEAD`.
     """
     total = chain = 0
     forced = {"left": 0, "right": 0}
+    hub = reach.bottleneck
+    occupancy, lead = 0, 1  # steps an arm must spend above the hub; whether the first of them needs a Grasp before it
     for name, goal in layout.goal.items():
         o = state.obj(name)
         handlers = reach.handlers[name]
@@ -158,6 +168,10 @@ def _remaining(layout: SceneLayout, reach: _Reach, state: WorldState, require_ho
             if not start:
                 return DEAD
             n = 3 if start & finish else 6
+            if hub is not None and o.location == hub:
+                occupancy, lead = occupancy + 1, 0
+            elif hub is not None and n == 6:
+                occupancy += 3
             for side in forced:
                 if (start == {side}) or (finish == {side}):
                     forced[side] += 3
@@ -169,18 +183,44 @@ def _remaining(layout: SceneLayout, reach: _Reach, state: WorldState, require_ho
             else:
                 n = 4
                 forced[holder] += 1
+                if hub is not None:
+                    occupancy, lead = occupancy + (2 if state.arm(holder).at == hub else 3), 0
                 if len(finish) == 1:
                     forced[next(iter(finish))] += 3
         total += n
         chain = max(chain, n)
+    through_hub = lead + occupancy + 2 + int(require_home) if occupancy else 0
     if not require_home:
-        return max(-(-total // 2), max(forced.values()), chain)
+        return max(-(-total // 2), max(forced.values()), chain, through_hub)
     resets = {s: int(forced[s] > 0 or state.arm(s).at != HOME or state.arm(s).holding is not None) for s in forced}
     n_resets = max(sum(resets.values()), int(total > 0))
-    return max(-(-(total + n_resets) // 2), max(forced[s] + resets[s] for s in forced), chain + int(chain > 0))
+    return max(-(-(total + n_resets) // 2), max(forced[s] + resets[s] for s in forced), chain + int(chain > 0), through_hub)
 
 
 HEURISTICS = ("tight", "simple", "none")
+
+
+def _twin_classes(layout: SceneLayout) -> dict[str, int]:
+    """Object name -> class of interchangeable objects: same kind, shape, size, handling rule
+    and goal, not coupled to another. Swapping two objects of a class gives a state with the
+    same fewest steps to go, so the search keeps one of them (:func:`_canonical_key`)."""
+    coupled = {n for g in layout.coupled for n in g}
+    sig: dict[tuple, int] = {}
+    out = {}
+    for o in layout.objects:
+        key = ("coupled", o.name) if o.name in coupled else (o.kind, o.shape, tuple(o.size), tuple(o.handled_by), layout.goal.get(o.name))
+        out[o.name] = sig.setdefault(key, len(sig))
+    return out
+
+
+def _canonical_key(state: WorldState, classes: dict[str, int]) -> tuple:
+    """The state's identity up to renaming interchangeable objects: per class, the sorted
+    object states (location, position to a millimetre, holder); arms hold a class."""
+    by_class: dict[int, list[tuple]] = {}
+    for o in state.objects:
+        by_class.setdefault(classes[o.name], []).append((o.location, tuple(round(c, 3) for c in o.position), o.held_by or ""))
+    arms = tuple((a.at, -1 if a.holding is None else classes[a.holding]) for a in state.arms)
+    return (tuple(tuple(sorted(v)) for _, v in sorted(by_class.items())), arms)
 
 
 def fewest_steps(layout: SceneLayout, start: WorldState | None = None, max_steps: int | None = None, require_home: bool = True,
@@ -196,7 +236,8 @@ def fewest_steps(layout: SceneLayout, start: WorldState | None = None, max_steps
     """
     if heuristic not in HEURISTICS:
         raise ValueError(f"unknown heuristic {heuristic!r}; choose one of {', '.join(HEURISTICS)}")
-    reach = _Reach.of(layout)
+    reach = _Reach.of(layout, apart)
+    classes = _twin_classes(layout)
 
     def h_of(state: WorldState) -> int:
         if heuristic == "tight":
@@ -213,7 +254,7 @@ def fewest_steps(layout: SceneLayout, start: WorldState | None = None, max_steps
     # Cost is (steps, arm actions other than Wait), compared lexicographically: among the
     # fewest-steps plans, the one that moves the arms least (no idle arm grasping and
     # re-placing an object just because it has nothing else to do).
-    best_g: dict[tuple, tuple[int, int]] = {start.key(): (0, 0)}
+    best_g: dict[tuple, tuple[int, int]] = {_canonical_key(start, classes): (0, 0)}
     counter = 0  # FIFO tie-break keeps the search deterministic
     h0 = h_of(start)
     if h0 > limit:
@@ -223,7 +264,7 @@ def fewest_steps(layout: SceneLayout, start: WorldState | None = None, max_steps
     while heap:
         f, neg_g, moves, _, state, path = heapq.heappop(heap)
         g = -neg_g
-        if (g, moves) > best_g.get(state.key(), (g, moves)):
+        if (g, moves) > best_g.get(_canonical_key(state, classes), (g, moves)):
             continue
         if goal_reached(layout, state, require_home):
             return SearchResult(path, expanded)
@@ -231,14 +272,21 @@ def fewest_steps(layout: SceneLayout, start: WorldState | None = None, max_steps
             continue
         expanded += 1
         own = {side: [a for a in actions if _useful(state, side, a) and not check_arm(layout, state, side, a)] for side in ("left", "right")}
+        slots_by_placers: dict[tuple[bool, bool], dict] = {}  # where the placing arms set down, per which arms place
         for la, ra in product(own["left"], own["right"]):
             if la.skill is Skill.WAIT and ra.skill is Skill.WAIT:
                 continue
             step = StepPlan(la, ra)
-            if (not path and step in exclude_first) or (apart and not _apart(layout, state, step)) or joint_failures(layout, state, step):
+            if (not path and step in exclude_first) or (apart and not _apart(layout, state, step)):
                 continue
-            nxt = apply_step(layout, state, step)
-            k = nxt.key()
+            placers = (la.skill is Skill.PLACE, ra.skill is Skill.PLACE)
+            if placers not in slots_by_placers:
+                slots_by_placers[placers] = place_slots(layout, state, step)
+            slots = slots_by_placers[placers]
+            if joint_failures(layout, state, step, slots):
+                continue
+            nxt = apply_step(layout, state, step, slots)
+            k = _canonical_key(nxt, classes)
             cost = (g + 1, moves + (la.skill is not Skill.WAIT) + (ra.skill is not Skill.WAIT))
             if best_g.get(k, (limit + 1, 0)) <= cost:
                 continue

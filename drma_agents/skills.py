@@ -174,9 +174,10 @@ def check_step(layout: SceneLayout, state: WorldState, plan: StepPlan) -> list[F
     return out or joint_failures(layout, state, plan)
 
 
-def joint_failures(layout: SceneLayout, state: WorldState, plan: StepPlan) -> list[Failure]:
+def joint_failures(layout: SceneLayout, state: WorldState, plan: StepPlan, slots: dict[str, tuple[float, float, float]] | None = None) -> list[Failure]:
     """The rules of acting together, for a step whose two actions each pass
-    :func:`check_arm` (the search checks the arms once per state, then only this per pair)."""
+    :func:`check_arm` (the search checks the arms once per state, then only this per pair).
+    ``slots``: :func:`place_slots` of this step, if already known."""
     out: list[Failure] = []
     a, b = plan.left, plan.right
     if a.skill is Skill.GRASP and b.skill is Skill.GRASP and a.target == b.target:
@@ -201,16 +202,11 @@ def joint_failures(layout: SceneLayout, state: WorldState, plan: StepPlan) -> li
         if out:
             return out[:1]
     # Room to set objects down (slots promised to the first arm are taken for the second).
-    taken: list[tuple[float, float]] = []
+    slots = place_slots(layout, state, plan) if slots is None else slots
     for side in SIDES:
-        if plan.action(side).skill is not Skill.PLACE:
-            continue
-        arm = state.arm(side)
-        slot = free_slot(layout, state, arm.at, arm.holding, side, taken)
-        if slot is None:
+        if plan.action(side).skill is Skill.PLACE and side not in slots:
+            arm = state.arm(side)
             out.append(Failure("capability", f"{arm.at} has no free space for {arm.holding}; {AGENT_OF[side]} must place it elsewhere.", side))
-        else:
-            taken.append(slot[:2])
     return out
 
 
@@ -226,9 +222,10 @@ def place_slots(layout: SceneLayout, state: WorldState, plan: StepPlan) -> dict[
     return slots
 
 
-def apply_step(layout: SceneLayout, state: WorldState, plan: StepPlan) -> WorldState:
-    """The state after ``plan`` (which must have passed :func:`check_step`)."""
-    slots = place_slots(layout, state, plan)
+def apply_step(layout: SceneLayout, state: WorldState, plan: StepPlan, slots: dict[str, tuple[float, float, float]] | None = None) -> WorldState:
+    """The state after ``plan`` (which must have passed :func:`check_step`); ``slots``:
+    :func:`place_slots` of this step, if already known."""
+    slots = place_slots(layout, state, plan) if slots is None else slots
     new = state
     for side in SIDES:
         act, arm = plan.action(side), state.arm(side)

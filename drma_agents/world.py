@@ -11,6 +11,7 @@ An arm is ``at`` :data:`HOME` (its initial posture) or above a named location.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from typing import Iterable
 
 import numpy as np
@@ -64,9 +65,13 @@ class WorldState:
     def with_arm(self, new: ArmState) -> "WorldState":
         return replace(self, arms=tuple(new if a.side == new.side else a for a in self.arms))
 
-    def key(self) -> tuple:
-        """Identity for search: positions rounded to a millimetre."""
+    @cached_property
+    def _key(self) -> tuple:
         return (tuple((o.name, o.location, tuple(round(c, 3) for c in o.position), o.held_by) for o in self.objects), self.arms)
+
+    def key(self) -> tuple:
+        """Identity for search: positions rounded to a millimetre (computed once per state)."""
+        return self._key
 
 
 @dataclass

@@ -139,3 +139,14 @@ def test_heuristic_search_equals_exhaustive_search_on_generated_scenes(desc, sta
             assert check_step(layout, state, step) == []
             state = apply_step(layout, state, step)
         assert goal_reached(layout, state, require_home)
+
+
+@pytest.mark.parametrize(("family", "options"), [("bottles", {"bottles": 2}), ("blocks", {"blocks": 2}), ("rope", {})])
+def test_heuristic_search_equals_exhaustive_search_on_small_generated_family_scenes(desc, family: str, options: dict) -> None:
+    from drma_sim.families import generate_scene
+    from drma_sim.scene_spec import Reach
+
+    reach = Reach.of(desc)
+    for seed in range(4):
+        layout = generate_scene(family, seed, desc, solver=None, reach=reach, **options).layout
+        assert fewest_steps(layout, max_steps=12).steps == fewest_steps(layout, max_steps=12, heuristic="none").steps, (family, seed)
