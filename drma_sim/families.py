@@ -327,6 +327,8 @@ def _draw_blocks(rng: np.random.Generator, desc: RobotDescription, reach: Reach,
         objects.append(ObjectSpec(f"block_{i + 1}", kind, "box", (BLOCK_SIZE,) * 3, (x + dx, y + dy, loc.center[2] + BLOCK_SIZE / 2), where,
                                   SIDES, f"a {kind.replace('_', ' ')} block", BLOCK_MASS, BLOCK_RGBA[kind], float(rng.uniform(-0.25, 0.25))))
     goal = {o.name: "platform_1" if o.kind == "block_type_1" else "platform_2" for o in objects}
+    if all(o.location == goal[o.name] for o in objects):
+        return None  # nothing to do: draw again
     rules = ("type 1 blocks go to platform 1, type 2 blocks to platform 2",
              "an arm can only reach the regions on its own side and the central area",
              "a block out of an arm's reach is handed over through the central area: one arm puts it there, the other takes it",

@@ -133,3 +133,36 @@ def test_hand_written_scene_needs_a_hand_over_and_its_optimum_passes_full_valida
         assert verdict.ok, f"{step}: {verdict.failure}"
         assert env.execute(step, verdict.keyframes).ok
     assert env.success()
+
+
+# --------------------------------------------------------------------------- the commands
+def test_commands_take_a_scene_file_and_a_run_on_a_file_replays(tmp_path, capsys):
+    import json
+
+    from drma_hw.cli import main
+
+    out = tmp_path / "s.toml"
+    assert main(["scene", "generate", "rope", "--seed", "3", "-o", str(out)]) == 0
+    assert main(["--json", "agents", "optimum", "--scene", str(out)]) == 0
+    capsys.readouterr()
+    transcript = tmp_path / "t.jsonl"
+    assert main(["--json", "agents", "run", "--scene", str(out), "--provider", "search", "--transcript", str(transcript)]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["success"] is True
+    start = json.loads(transcript.read_text().splitlines()[0])
+    recorded = start["meta"]["scene_file"]
+    assert recorded["path"] == str(out) and recorded["text"] == out.read_text() and len(recorded["sha256"]) == 64
+    out.unlink()  # the replay needs only the transcript
+    assert main(["replay", str(transcript)]) == 0
+    assert "identical" in capsys.readouterr().out
+
+
+def test_bad_scene_reference_is_one_clear_error(tmp_path, capsys):
+    from drma_hw.cli import main
+
+    assert main(["agents", "optimum", "--scene", "kitchen"]) == 2
+    assert "unknown scene 'kitchen'" in capsys.readouterr().err
+    bad = tmp_path / "bad.toml"
+    bad.write_text(GOOD.replace("version = 1", "version = 7"))
+    assert main(["sim", "show", "--scene", str(bad), "-o", str(tmp_path / "x.png")]) == 2
+    assert "version" in capsys.readouterr().err
