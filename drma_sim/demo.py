@@ -21,6 +21,7 @@ import numpy as np
 from drma_hw.description import SIDES
 from drma_hw.kinematics import build_model, solve_ik
 from drma_hw.errors import PlanningError
+from drma_hw.scene import footprint, slot_candidates
 from drma_hw.trajectory import JointTrajectory
 
 from .backend import DEFAULT_PERIOD, MujocoBackend
@@ -63,15 +64,17 @@ def choose_picks(scene: Scene) -> tuple[Pick, ...]:
     for side in SIDES:
         for obj, loc_name in layout.goal.items():
             o, loc = layout.object(obj), layout.location(loc_name)
-            if obj in taken or side not in o.handled_by or side not in reach[obj] or side not in loc.reachable_by:
-                continue
+            if obj in taken or o.location == loc_name or side not in o.handled_by or side not in reach[obj] or side not in loc.reachable_by:
+                continue  # (an object already in its goal location stays there)
             slot = f"{loc_name.removesuffix('_area')}_slot_{side}"
             if slot in layout.location_names:  # bottles-2: each arm into its own slot
                 x, y = layout.location(slot).center[:2]
             elif o.kind == "rope_end":  # straight across into the groove
                 x, y = loc.center[0], o.position[1]
-            else:
-                x, y = loc.center[:2]
+            else:  # the free cell farthest from what already rests there (a tray with a bottle in it)
+                resting = [p.position[:2] for p in layout.objects if p.name != obj and loc.contains(p.position[0], p.position[1])]
+                cells = slot_candidates(layout, loc, footprint(o))
+                x, y = max(cells, key=lambda c: min((float(np.hypot(c[0] - a, c[1] - b)) for a, b in resting), default=0.0)) if resting else loc.center[:2]
             picks.append(Pick(side, obj, loc_name, (float(x), float(y))))
             taken.add(obj)
             break

@@ -166,12 +166,16 @@ def _free(rect: tuple[float, float, float, float], taken: list[tuple[float, floa
     return all(abs(cx - x) >= (sx + w) / 2 + GAP or abs(cy - y) >= (sy + h) / 2 + GAP for x, y, w, h in taken)
 
 
+def _cells(loc: LocationSpec, width: float) -> list[tuple[float, float]]:
+    """The cells of a location with nothing inside it, for objects ``width`` wide (as the world model sets them down)."""
+    bare = Location(loc.name, loc.center, loc.size, ())
+    return slot_candidates(SceneLayout("probe", "", (), (bare,), {}), bare, width)
+
+
 def _cells_reach(reach: Reach, loc: LocationSpec, width: float) -> tuple[str, ...]:
     """Arms that reach the centre and every cell an object ``width`` wide can be set down in."""
-    bare = Location(loc.name, loc.center, loc.size, ())
-    lay = SceneLayout("probe", "", (), (bare,), {})
     arms = set(reach.arms((loc.center[0], loc.center[1], loc.center[2] + PLACE_CLEARANCE)))
-    for x, y in slot_candidates(lay, bare, width):
+    for x, y in _cells(loc, width):
         arms &= set(reach.arms((x, y, loc.center[2] + PLACE_CLEARANCE)))
     return tuple(s for s in SIDES if s in arms)
 
@@ -261,8 +265,7 @@ def _draw_bottles(rng: np.random.Generator, desc: RobotDescription, reach: Reach
         words = f"a {label.replace('_', ' ')} bottle" if scheme == "medicine" else f"a medicine bottle for {label.replace('_', ' ')}"
         rgba = KIND_RGBA[kind_of[i]]
         if i not in loose:
-            bare = Location(tray.name, tray.center, tray.size, ())
-            cells = [c for c in slot_candidates(SceneLayout("probe", "", (), (bare,), {}), bare, 2 * BOTTLE_RADIUS) if c not in in_tray[tray.name]]
+            cells = [c for c in _cells(tray, 2 * BOTTLE_RADIUS) if c not in in_tray[tray.name]]
             x, y = cells[int(rng.integers(0, len(cells)))]
             in_tray[tray.name].append((x, y))
             objects.append(ObjectSpec(name, f"{label}_bottle", "cylinder", (BOTTLE_RADIUS, BOTTLE_HEIGHT), (x, y, top + BOTTLE_HEIGHT / 2),
@@ -317,8 +320,7 @@ def _draw_blocks(rng: np.random.Generator, desc: RobotDescription, reach: Reach,
     for i, kind in enumerate(types):
         where = str(rng.choice(REGIONS))
         loc = by_name[where]
-        bare = Location(loc.name, loc.center, loc.size, ())
-        cells = [c for c in slot_candidates(SceneLayout("probe", "", (), (bare,), {}), bare, BLOCK_SIZE) if c not in used.get(where, [])]
+        cells = [c for c in _cells(loc, BLOCK_SIZE) if c not in used.get(where, [])]
         if not cells:
             return None
         x, y = cells[int(rng.integers(0, len(cells)))]

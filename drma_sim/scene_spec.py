@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -26,9 +25,6 @@ from drma_hw.scene import Location, SceneLayout, SceneObject, footprint, slot_ca
 
 from . import scene_model as sm
 from .errors import InvalidSceneError
-
-if TYPE_CHECKING:
-    import mujoco
 
 PLACE_CLEARANCE = 0.06  # m above a location's surface where reachability is checked
 _DOWN = np.diag([1.0, -1.0, -1.0])  # a tool orientation with its z axis pointing down

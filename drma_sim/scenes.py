@@ -1,7 +1,9 @@
 """The four task scenes of the paper, each from a seed: MJCF for the twin and a
 :class:`drma_hw.scene.SceneLayout` for the agents.
 
-``build_scene(name, desc, seed)`` is the one entry point. Object placement is drawn from
+``build_scene(name, desc, seed)`` is the entry point for the paper's scenes; each builder
+fills a :class:`~drma_sim.scene_spec.SceneSpec` and :func:`realise` (shared with scene files
+and task families) checks it, computes reach and writes layout and MJCF. Object placement is drawn from
 ``numpy.random.default_rng(seed)`` inside the bounds stated per scene (``layout.extra
 ["placement_bounds"]``), so a seed always gives the same scene.
 

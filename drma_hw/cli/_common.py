@@ -13,6 +13,17 @@ import numpy as np
 from ..description import RobotDescription, load_description
 
 
+def seed_arg(text: str) -> int:
+    """argparse type of a scene seed: a non-negative integer."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"seed must be a non-negative integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"seed must be a non-negative integer, got {value}")
+    return value
+
+
 def robot_description(args: argparse.Namespace) -> RobotDescription:
     """The description selected by ``--robot`` (validated)."""
     return load_description(args.robot)

@@ -14,20 +14,10 @@ import argparse
 from pathlib import Path
 
 from ..errors import DrmaError
-from ._common import emit, robot_description, table
+from ._common import emit, robot_description, seed_arg, table
 from ._scenes import SCENES
 
 FAMILIES = ("bottles", "blocks", "rope")  # = drma_sim.families.FAMILIES (checked by the tests; drma_sim is imported only when used)
-
-
-def _seed(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"seed must be a non-negative integer, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"seed must be a non-negative integer, got {value}")
-    return value
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -35,14 +25,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     ssub = p.add_subparsers(dest="scene_command", metavar="ACTION", required=True)
     exp = ssub.add_parser("export", help="write a built-in scene as a scene file")
     exp.add_argument("name", choices=SCENES)
-    exp.add_argument("--seed", type=_seed, default=0, help="object placement seed (default 0)")
+    exp.add_argument("--seed", type=seed_arg, default=0, help="object placement seed (default 0)")
     exp.add_argument("-o", "--output", type=Path, required=True, metavar="TOML")
     exp.set_defaults(func=cmd_export)
     gen = ssub.add_parser("generate", help="write one generated scene of a task family",
                           description="Draw one scene of a task family from a seed (seeds 0-999 may train, seeds >= 1000 only "
                                       "evaluate), check it is possible and solvable, and write it with its step limit.")
     gen.add_argument("family", choices=FAMILIES)
-    gen.add_argument("--seed", type=_seed, default=0)
+    gen.add_argument("--seed", type=seed_arg, default=0)
     gen.add_argument("--bottles", type=int, default=None, metavar="K", help="bottles: number of bottles, 1-6 (default: drawn, 1-4)")
     gen.add_argument("--kinds", type=int, default=None, metavar="K", help="bottles: number of kinds (trays), 1-3 (default: drawn)")
     gen.add_argument("--blocks", type=int, default=None, metavar="K", help="blocks: number of blocks, 2-5 (default: drawn, 2-4)")

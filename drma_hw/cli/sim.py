@@ -9,18 +9,8 @@ import argparse
 import os
 from pathlib import Path
 
-from ._common import emit, robot_description, table
+from ._common import emit, robot_description, seed_arg, table
 from ._scenes import SCENE_HELP, SCENES, load_scene, scene_label, scene_ref  # SCENES = drma_sim.scenes.SCENE_NAMES (checked by the tests)
-
-
-def _seed(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"seed must be a non-negative integer, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"seed must be a non-negative integer, got {value}")
-    return value
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -28,13 +18,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     ssub = p.add_subparsers(dest="sim_command", metavar="ACTION", required=True)
 
     ls = ssub.add_parser("list", help="the task scenes and their layouts (objects, locations, reach, goal)")
-    ls.add_argument("--seed", type=_seed, default=0)
+    ls.add_argument("--seed", type=seed_arg, default=0)
     ls.set_defaults(func=cmd_list)
 
     show = ssub.add_parser("show", help="render a scene to a PNG")
     show.add_argument("name", nargs="?", default=None, metavar="SCENE", help=SCENE_HELP)
     show.add_argument("--scene", default=None, metavar="FILE", help="a scene file (instead of the positional name)")
-    show.add_argument("--seed", type=_seed, default=0, help="object placement seed (default 0)")
+    show.add_argument("--seed", type=seed_arg, default=0, help="object placement seed (default 0)")
     show.add_argument("-o", "--output", type=Path, required=True, metavar="PNG")
     show.add_argument("--camera", choices=("overview", "top"), default="overview")
     show.set_defaults(func=cmd_show)
@@ -42,14 +32,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     exp = ssub.add_parser("export", help="write a scene's MJCF")
     exp.add_argument("name", nargs="?", default=None, metavar="SCENE", help=SCENE_HELP)
     exp.add_argument("--scene", default=None, metavar="FILE", help="a scene file (instead of the positional name)")
-    exp.add_argument("--seed", type=_seed, default=0)
+    exp.add_argument("--seed", type=seed_arg, default=0)
     exp.add_argument("-o", "--output", type=Path, required=True, metavar="XML")
     exp.set_defaults(func=cmd_export)
 
     demo = ssub.add_parser("demo", help="scripted pick-and-place through the planner and the control loop, with video")
     demo.add_argument("name", nargs="?", default=None, metavar="SCENE", help=SCENE_HELP)
     demo.add_argument("--scene", default=None, metavar="FILE", help="a scene file (instead of the positional name)")
-    demo.add_argument("--seed", type=_seed, default=0)
+    demo.add_argument("--seed", type=seed_arg, default=0)
     demo.add_argument("-o", "--output", type=Path, default=None, metavar="MP4", help="video file (default: demo-<scene>.mp4)")
     demo.add_argument("--no-video", action="store_true", help="do not record a video")
     demo.add_argument("--realtime", action="store_true", help="pace the loop on the wall clock (default: as fast as possible)")
