@@ -166,3 +166,22 @@ def test_bad_scene_reference_is_one_clear_error(tmp_path, capsys):
     bad.write_text(GOOD.replace("version = 1", "version = 7"))
     assert main(["sim", "show", "--scene", str(bad), "-o", str(tmp_path / "x.png")]) == 2
     assert "version" in capsys.readouterr().err
+
+
+def test_a_full_tray_refuses_another_bottle_with_the_reason(desc, reach):
+    from drma_agents.skills import Action, Skill, StepPlan, apply_step, check_step
+    from drma_agents.world import initial_state
+
+    # bed_2_tray made long enough for two bottles, but its capacity stays 1
+    text = _edit("center = [0.38, -0.21]\nsize = [0.08, 0.08]", "center = [0.38, -0.21]\nsize = [0.08, 0.14]")
+    lay = scene_from_text(text, desc, solver=None, reach=reach).layout
+    wait = Action(Skill.WAIT)
+    state = initial_state(lay)
+    for act in (Action(Skill.GRASP, "bottle_c"), Action(Skill.MOVE_TO, "bed_2_tray"), Action(Skill.PLACE), Action(Skill.GRASP, "bottle_b"),
+                Action(Skill.MOVE_TO, "bed_2_tray")):
+        step = StepPlan(wait, act)
+        assert check_step(lay, state, step) == []
+        state = apply_step(lay, state, step)
+    # two free cells, but capacity 1 and bottle_c is in it
+    failures = check_step(lay, state, StepPlan(wait, Action(Skill.PLACE)))
+    assert [f.reason for f in failures] == ["bed_2_tray has no free space for bottle_b; right_arm must place it elsewhere."]
