@@ -15,13 +15,14 @@ and the dialogue goes on; an unreadable or plan-less last message is a format fa
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
 from drma_hw.scene import SceneLayout
 
 from . import prompts
-from .llm import LLMClient, Message, Reply
+from .llm import LLMClient, Message, Reply, writable
 from .parse import FormatError, parse_turn, turn_schema
 from .skills import Failure, candidate_actions, feasible_actions
 from .transcript import Transcript
@@ -80,6 +81,8 @@ def call_llm(
 ) -> Reply:
     """One recorded LLM call (prompt, reply, tokens, latency, seed, temperature)."""
     reply = client.complete(messages, schema, seed=seed, temperature=settings.temperature, max_tokens=settings.max_tokens)
+    if isinstance(reply.content, str):  # anything else is refused by parse_turn ("not text")
+        reply = dataclasses.replace(reply, content=writable(reply.content))
     stats.add(reply)
     transcript.write(
         "llm_call", agent=who, provider=client.name, messages=messages, schema=schema, reply=reply.content,

@@ -35,6 +35,17 @@ class Reply:
         return self.completion_tokens / self.latency_s if self.latency_s > 0 else 0.0
 
 
+def writable(text: str) -> str:
+    """``text`` with what UTF-8 cannot hold escaped: a lone UTF-16 surrogate (a JSON
+    ``\\udxxx`` escape an HTTP server may pass on) becomes the six characters ``\\udxxx``, so
+    the reply can be parsed, echoed in a prompt and written to the transcript."""
+    try:
+        text.encode("utf-8")
+        return text
+    except UnicodeEncodeError:
+        return text.encode("utf-8", "backslashreplace").decode("utf-8")
+
+
 class LLMClient(Protocol):
     """What an agent needs from a language model."""
 

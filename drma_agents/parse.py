@@ -20,11 +20,12 @@ import re
 from dataclasses import dataclass
 from typing import Any
 
+from .llm import writable
 from .skills import SKILL_SYNTAX, ActionSyntaxError, StepPlan, clip, parse_action
 
 MAX_REPLY_CHARS = 20_000  # longer replies are refused unread (a 1 MB reply is garbage or an attack)
 NEXT_WORDS = ("continue", "summarize")
-MAX_MESSAGE_CHARS = 300  # a dialogue message is a few sentences; the schema bounds it
+MAX_MESSAGE_CHARS = 300  # a dialogue message is a few sentences; longer ones are clipped
 
 
 class FormatError(ValueError):
@@ -137,8 +138,11 @@ def parse_turn(text: Any) -> Turn:
     nxt = _norm_key(fields.get("next", "continue"))
     nxt = "summarize" if nxt.startswith("summar") else "continue"
     message = fields.get("message", "")
-    message = message if isinstance(message, str) else json.dumps(message)[:500]
-    return Turn(message=message, next=nxt, plan={_norm_key(k): v for k, v in plan.items()} if plan else plan)
+    message = message if isinstance(message, str) else json.dumps(message)
+    message = message if len(message) <= MAX_MESSAGE_CHARS else message[: MAX_MESSAGE_CHARS - 1] + "…"
+    # JSON escapes can decode to lone surrogates; what is echoed or printed must be UTF-8.
+    plan = {_norm_key(k): writable(v) if isinstance(v, str) else v for k, v in plan.items()} if plan else plan
+    return Turn(message=writable(message), next=nxt, plan=plan)
 
 
 def parse_plan(plan: dict[str, Any] | None, round_no: int) -> StepPlan:
@@ -195,7 +199,9 @@ def turn_schema(round_no: int, final: bool, left: list[str] | None = None, right
         "properties": {"round": {"type": "integer", "enum": [round_no]}, "left_arm": action_schema(left), "right_arm": action_schema(right)},
         "required": ["round", "left_arm", "right_arm"],
     }
-    message = {"type": "string", "maxLength": MAX_MESSAGE_CHARS}
+    # No maxLength: llama.cpp expands it into one nested rule per character, deeper than its
+    # grammar parser accepts (0.3.38 refuses > 256 levels). parse_turn enforces the length.
+    message = {"type": "string"}
     props: dict[str, Any] = {"message": message, "next": {"type": "string", "enum": list(NEXT_WORDS)}}
     required = ["message", "next"]
     if final:  # the plan first: it is what the turn is for, and a long message cannot cut it off

@@ -102,8 +102,9 @@ def parse_action(text: str) -> Action:
     m = _SKILL_RE.match(text)
     if not m:
         raise ActionSyntaxError(f"'{clip(text)}' is not a skill; the skills are {SKILL_SYNTAX}")
-    word = re.sub(r"[\s_-]+", " ", m.group(1).lower())
-    skill = {"grasp": Skill.GRASP, "move to": Skill.MOVE_TO, "place": Skill.PLACE, "reset": Skill.RESET, "wait": Skill.WAIT}[word]
+    # The regex admits "MoveTo", "move_to", "Move  To": the key drops every separator.
+    word = re.sub(r"[\s_-]+", "", m.group(1).lower())
+    skill = {"grasp": Skill.GRASP, "moveto": Skill.MOVE_TO, "place": Skill.PLACE, "reset": Skill.RESET, "wait": Skill.WAIT}[word]
     target = m.group(2).strip().strip("\"'`<>[]().").strip()
     if skill.takes_target:
         if not target:

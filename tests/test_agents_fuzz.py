@@ -120,3 +120,58 @@ def test_without_feedback_hostile_replies_are_stopped_by_the_safety_layer() -> N
         assert check_step(LAYOUT, state, plan) == []
         state = apply_step(LAYOUT, state, plan)
     assert len(env.executed) + len(env.refused) <= result.steps
+
+
+# Replies a fuzz campaign found ending whole runs (issue 11): a skill spelled without its space,
+# and a lone UTF-16 surrogate (a JSON "\udxxx" escape an HTTP server may pass on).
+RUN_ENDERS = [
+    json.dumps({"plan": {"round": 1, "left_arm": "MoveTo left_tray", "right_arm": "Wait"}, "message": "ok"}),
+    json.dumps({"plan": {"round": 1, "left_arm": "move_to left_tray", "right_arm": "Wait"}, "message": "ok"}),
+    '{"message": "hi \\udd34", "next": "summarize"}',
+    json.dumps({"message": "hi \udd34 there", "next": "summarize"}, ensure_ascii=False),
+    json.dumps({"plan": {"round": 1, "left_arm": "Grasp bottle_\ud800", "right_arm": "Wait"}, "message": "\udfff"}, ensure_ascii=False),
+]
+
+
+@pytest.mark.parametrize("reply", RUN_ENDERS)
+@pytest.mark.parametrize("mode", ["drma", "single"])
+def test_replies_that_used_to_end_a_run_are_refused_or_accepted(reply: str, mode: str, tmp_path) -> None:
+    path = tmp_path / "transcript.jsonl"
+    script = ScriptReplies.of([reply] * 8)
+    script.strict_agent = False
+    validator, env = symbolic_world(DESC, LAYOUT)
+    if mode == "drma":
+        planner = DRMAPlanner(script.client("left_arm"), script.client("right_arm"), LLMSettings(), max_turns=2)
+    else:
+        planner = SingleAgentPlanner(script.client("central"), LLMSettings())
+    with Transcript(path) as transcript:
+        result = run_task(LAYOUT, planner, validator, env, RunConfig(max_replans=1, max_rounds=2), transcript)
+    assert result.plans >= 1  # the run went on to its end: every reply was refused or accepted
+    records = [json.loads(line) for line in path.read_text(encoding="utf-8").splitlines()]
+    assert records[-1]["type"] == "run_end"
+    replies = [r["reply"] for r in records if r["type"] == "llm_call"]
+    assert replies and all(isinstance(r, str) for r in replies)
+    "\n".join(replies).encode("utf-8")  # the transcript holds text any tool can read back
+
+
+skill_word = st.sampled_from(["Grasp", "grasp", "GRASP", "Move To", "MoveTo", "move_to", "Move-To", "moveto", "Move  To", "Place", "Reset", "Wait", "Mvoe To", "Graps"])
+spelled_action = st.builds(lambda w, sep, t: f"{w}{sep}{t}", skill_word, st.sampled_from(["", " ", "  ", "_"]), st.text(max_size=12))
+surrogate_text = st.text(alphabet=st.characters(categories=["Cs", "L", "N", "P", "Zs"]), max_size=40)
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.one_of(
+    spelled_action.map(lambda a: json.dumps({"plan": {"round": 1, "left_arm": a, "right_arm": "Wait"}, "message": "m"})),
+    surrogate_text,
+    st.builds(lambda m, a: json.dumps({"message": m, "plan": {"round": 1, "left_arm": a, "right_arm": m}}, ensure_ascii=False), surrogate_text, spelled_action),
+))
+def test_parser_raises_only_format_errors_on_spellings_and_surrogates(text: str) -> None:
+    try:
+        turn = parse_turn(text)
+    except FormatError:
+        return
+    turn.message.encode("utf-8")  # what is echoed to the other agent and printed is UTF-8
+    try:
+        parse_plan(turn.plan, 1)
+    except FormatError:
+        pass
