@@ -5,14 +5,18 @@ ships. It is found through the package's installed-file record (``importlib.meta
 not by importing the package: that package is a plugin of the ``llm`` tool and importing it
 would pull that tool in. Nothing is downloaded, ever.
 
-Structured output: the JSON schema becomes a llama.cpp grammar through
-``response_format={"type": "json_object", "schema": ...}``, so every reply is JSON of the
-schema's shape (the content of its strings is still the model's choice).
+Structured output: the JSON schema becomes a llama.cpp grammar (GBNF), so every reply is JSON
+of the schema's shape (the content of its strings is still the model's choice). The grammar is
+built here and compiled once against the model's vocabulary before it is used: llama.cpp
+returns no sampler for a grammar it cannot parse (0.3.38 refuses rules nested deeper than 256)
+and llama-cpp-python then crashes the process in sampling. A grammar that does not compile is
+a :class:`ProviderError` naming the cause; the sampler never sees it.
 """
 
 from __future__ import annotations
 
 import importlib.metadata
+import json
 import logging
 import time
 from pathlib import Path
@@ -53,6 +57,7 @@ class EmbeddedClient:
         self.name = f"embedded:{self.path.name}"
         self.load_s = 0.0
         self._llm: Any = None
+        self._grammars: dict[str, Any] = {}  # schema as JSON -> its compiled-and-checked grammar
 
     def _load(self) -> Any:
         if self._llm is None:
@@ -69,15 +74,46 @@ class EmbeddedClient:
             log.info("loaded %s in %.2f s", self.path.name, self.load_s)
         return self._llm
 
+    def grammar(self, schema: dict[str, Any]) -> Any:
+        """The llama.cpp grammar of ``schema``, checked to compile against the model's vocabulary
+        (cached per schema). Raises :class:`ProviderError` if llama.cpp cannot build it."""
+        key = json.dumps(schema)  # key order kept: the grammar writes properties in schema order
+        cached = self._grammars.get(key)
+        if cached is not None:
+            return cached
+        llm = self._load()
+        try:
+            from llama_cpp import llama_cpp as capi
+            from llama_cpp.llama_grammar import LlamaGrammar
+        except ImportError as exc:
+            raise ProviderError(f"llama-cpp-python is not importable ({exc}); pip install llama-cpp-python") from None
+        try:
+            grammar = LlamaGrammar.from_json_schema(key, verbose=False)
+        except (ValueError, RecursionError, KeyError, TypeError) as exc:
+            raise ProviderError(f"llama.cpp cannot turn the reply schema into a grammar: {exc}") from None
+        # The same call the sampler chain makes; a NULL sampler means the parser refused it.
+        sampler = capi.llama_sampler_init_grammar(llm._model.vocab, grammar._grammar.encode("utf-8"), grammar._root.encode("utf-8"))
+        if not sampler:
+            raise ProviderError(
+                f"llama.cpp refused the grammar of the reply schema ({len(grammar._grammar)} characters; "
+                "see its 'parse:' message on stderr, e.g. a recursion depth limit): no reply was sampled"
+            )
+        capi.llama_sampler_free(sampler)
+        self._grammars[key] = grammar
+        return grammar
+
     def complete(self, messages: list[Message], schema: dict[str, Any] | None = None, *, seed: int = 0, temperature: float = 0.0, max_tokens: int = 256) -> Reply:
         llm = self._load()
-        fmt = {"type": "json_object", "schema": schema} if schema is not None else None
+        grammar = self.grammar(schema) if schema is not None else None
         t0 = time.perf_counter()
         try:
-            out = llm.create_chat_completion(messages=messages, response_format=fmt, temperature=temperature, seed=seed, max_tokens=max_tokens)
-        except ValueError as exc:  # e.g. the prompt exceeds n_ctx
+            out = llm.create_chat_completion(messages=messages, grammar=grammar, temperature=temperature, seed=seed, max_tokens=max_tokens)
+        except (ValueError, RuntimeError) as exc:  # e.g. the prompt exceeds n_ctx, a decode failure
             raise ProviderError(f"llama.cpp could not complete: {exc} (context {self.n_ctx} tokens)") from None
         latency = time.perf_counter() - t0
-        usage = out.get("usage") or {}
-        content = out["choices"][0]["message"].get("content") or ""
+        try:
+            usage = out.get("usage") or {}
+            content = out["choices"][0]["message"].get("content") or ""
+        except (KeyError, IndexError, TypeError, AttributeError) as exc:
+            raise ProviderError(f"llama.cpp returned a completion without a message ({exc!r})") from None
         return Reply(content, int(usage.get("prompt_tokens", 0)), int(usage.get("completion_tokens", 0)), latency)
