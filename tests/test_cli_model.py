@@ -61,3 +61,36 @@ def test_unknown_format_is_refused_by_argparse(capsys):
     except SystemExit as exc:
         assert exc.code == 2
     assert "invalid choice" in capsys.readouterr().err
+
+
+def test_global_flags_work_after_the_command_as_before(capsys):
+    assert main(["motion", "attractor-1d", "--json"]) == 0
+    after = capsys.readouterr().out
+    assert main(["--json", "motion", "attractor-1d"]) == 0
+    before = capsys.readouterr().out
+    assert json.loads(after) == json.loads(before)
+
+
+def test_robot_flag_after_the_command_selects_the_file(tmp_path, capsys):
+    bad = tmp_path / "robot.toml"
+    bad.write_text("schema = 1\nname = 'x'\n")
+    assert main(["model", "show", "--robot", str(bad)]) == 2
+    after = capsys.readouterr().err
+    assert main(["--robot", str(bad), "model", "show"]) == 2
+    assert capsys.readouterr().err == after and str(bad) in after
+
+
+def test_debug_after_the_command_shows_the_traceback(tmp_path):
+    bad = tmp_path / "robot.toml"
+    bad.write_text("schema = 1\nname = 'x'\n")
+    proc = subprocess.run([sys.executable, "-m", "drma_hw.cli", "model", "show", "--robot", str(bad), "--debug"], capture_output=True, text=True)
+    assert proc.returncode != 0 and "Traceback" in proc.stderr
+
+
+def test_a_flag_left_out_after_the_command_keeps_the_one_given_before():
+    from drma_hw.cli import build_parser
+
+    args = build_parser().parse_args(["--json", "--robot", "r.toml", "run", "bottles-1", "--backend", "mujoco"])
+    assert args.json is True and args.robot == "r.toml" and args.debug is False
+    args = build_parser().parse_args(["run", "bottles-1", "--backend", "mujoco", "--json"])
+    assert args.json is True and args.robot is None

@@ -32,10 +32,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="DRMA dual-arm nursing robot controller: agents, motion, twin and CANopen drives.",
         allow_abbrev=False,
     )
-    parser.add_argument("--robot", metavar="FILE", default=None, help="robot description TOML (default: calibration/nursing_robot.toml)")
-    parser.add_argument("--json", action="store_true", help="machine-readable JSON on stdout")
-    parser.add_argument("--debug", action="store_true", help="show tracebacks and debug logging")
-    parser.add_argument("-v", "--verbose", action="store_true", help="info logging on stderr")
+    _add_global_flags(parser, top_level=True)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for info in sorted(pkgutil.iter_modules(__path__), key=lambda m: m.name):
         if info.name.startswith("_"):
@@ -44,7 +41,34 @@ def build_parser() -> argparse.ArgumentParser:
         register = getattr(module, "register", None)
         if register is not None:
             register(sub)
+    for command_parser in _subparsers(parser):
+        _add_global_flags(command_parser, top_level=False)
     return parser
+
+
+def _add_global_flags(parser: argparse.ArgumentParser, *, top_level: bool) -> None:
+    """The flags every command takes, before or after its name.
+
+    Below the top level the defaults are SUPPRESS: a flag given after the command sets the
+    value, one left out keeps what the top-level parser set (argparse would otherwise reset it
+    to the sub-parser's default)."""
+    off: object = False if top_level else argparse.SUPPRESS
+    robot: object = None if top_level else argparse.SUPPRESS
+    parser.add_argument("--robot", metavar="FILE", default=robot, help="robot description TOML (default: calibration/nursing_robot.toml)")
+    parser.add_argument("--json", action="store_true", default=off, help="machine-readable JSON on stdout")
+    parser.add_argument("--debug", action="store_true", default=off, help="show tracebacks and debug logging")
+    parser.add_argument("-v", "--verbose", action="store_true", default=off, help="info logging on stderr")
+
+
+def _subparsers(parser: argparse.ArgumentParser) -> list[argparse.ArgumentParser]:
+    """Every command and sub-command parser below ``parser``, depth first."""
+    out: list[argparse.ArgumentParser] = []
+    for action in parser._actions:  # argparse keeps its subparsers here; there is no public accessor
+        if isinstance(action, argparse._SubParsersAction):
+            for child in dict.fromkeys(action.choices.values()):  # aliases map to one parser
+                out.append(child)
+                out.extend(_subparsers(child))
+    return out
 
 
 def main(argv: Sequence[str] | None = None) -> int:
