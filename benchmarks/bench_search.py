@@ -3,7 +3,7 @@ each family (6 bottles of 3 kinds, 5 blocks), over held-out seeds.
 
     PYTHONPATH=$PWD python benchmarks/bench_search.py --seeds 1000-1019 [--heuristic tight] [--json out.json]
 
-Scenes are generated without their own solvability search (``solver=None``) so that only the
+Scenes are generated without their own solvability search (``solve=False``) so that only the
 search being measured runs; the search limit is the generators' (40 steps). Reports the
 median and the maximum wall time per family, N, the optimum lengths and states expanded.
 """
@@ -19,6 +19,7 @@ from statistics import median
 
 from drma_agents.search import HEURISTICS, fewest_steps
 from drma_hw.description import load_description
+from drma_sim.errors import SceneError
 from drma_sim.families import SEARCH_LIMIT, generate_scene
 from drma_sim.scene_spec import Reach
 
@@ -39,16 +40,22 @@ def main() -> None:
            "heuristic": args.heuristic, "seeds": args.seeds, "cases": {}}
     for case in args.cases.split(","):
         family, options = CASES[case]
-        times, steps, expanded = [], [], []
+        times, steps, expanded, skipped = [], [], [], []
         for seed in range(lo, hi + 1):
-            layout = generate_scene(family, seed, desc, solver=None, reach=reach, **options).layout
+            try:
+                layout = generate_scene(family, seed, desc, solve=False, reach=reach, **options).layout
+            except SceneError as exc:  # the generator found no draw for this seed: not a search case
+                skipped.append(seed)
+                print(f"{case} seed {seed}: not generated ({exc})", flush=True)
+                continue
             t0 = time.perf_counter()
             res = fewest_steps(layout, max_steps=SEARCH_LIMIT, heuristic=args.heuristic)
             times.append(time.perf_counter() - t0)
             steps.append(res.steps)
             expanded.append(res.expanded)
             print(f"{case} seed {seed}: optimum {res.steps} steps, {res.expanded} states expanded, {times[-1]:.2f} s", flush=True)
-        out["cases"][case] = {"n": len(times), "median_s": median(times), "max_s": max(times), "optimum_steps": steps, "expanded": expanded}
+        out["cases"][case] = {"n": len(times), "median_s": median(times), "max_s": max(times), "optimum_steps": steps, "expanded": expanded,
+                              "not_generated": skipped}
         print(f"== {case}: N {len(times)}, median {median(times):.2f} s, max {max(times):.2f} s, optimum {min(s or 0 for s in steps)}-{max(s or 0 for s in steps)} steps")
     print(out["machine"])
     if args.json:

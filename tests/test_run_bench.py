@@ -1,4 +1,5 @@
-"""``drma-hw bench``: seeded trials on several processes, the paper's table beside ours."""
+"""``drma-hw bench``: seeded trials on several processes (or Ray), groups with confidence
+intervals, the oracle beside every group, failures kept as failed trials."""
 
 from __future__ import annotations
 
@@ -6,35 +7,122 @@ import csv
 import json
 from pathlib import Path
 
+import pytest
+from hypothesis import given, strategies as st
+
+from drma_agents.benchmark import TrialLog, seed_ranges, summarise, wilson_interval
 from drma_hw.cli import main
+from drma_hw.cli.bench import FAMILIES
 
 SCRIPT = Path(__file__).parent / "data" / "bottles-1-drma-optimal.jsonl"
 
 
-def test_bench_grid_on_two_processes_writes_the_papers_table(tmp_path, capsys) -> None:
+def _bench(capsys, *argv: str) -> tuple[int, dict]:
+    code = main(["--json", "bench", *argv])
+    return code, json.loads(capsys.readouterr().out)
+
+
+def _rows(data: dict) -> dict[tuple, dict]:
+    return {(g["group"], g["llm"], g["mode"], g["feedback"]): g for g in data["groups"]}
+
+
+def test_bench_grid_on_two_processes_writes_the_table_with_the_oracle_and_the_paper(tmp_path, capsys) -> None:
     out = tmp_path / "bench"
-    code = main(["--json", "bench", "--tasks", "bottles-1", "--modes", "drma", "--feedback", "on,off", "--trials", "2",
-                 "--llm", f"script:{SCRIPT}", "--jobs", "2", "--out", str(out)])
+    code, data = _bench(capsys, "--tasks", "bottles-1", "--modes", "drma", "--feedback", "on,off", "--trials", "2",
+                        "--llm", f"script:{SCRIPT}", "--jobs", "2", "--out", str(out))
     assert code == 0
-    data = json.loads(capsys.readouterr().out)
-    groups = {(g["task"], g["mode"], g["feedback"]): g for g in data["groups"]}
-    on, off = groups[("bottles-1", "drma", "yes")], groups[("bottles-1", "drma", "no")]
-    # the scripted optimal plan: every trial succeeds in the optimum's 4 steps, one plan each
-    assert on["asr"] == off["asr"] == 1.0 and on["ans"] == 4.0 and on["anp"] == 4.0 and on["trials"] == 2
-    assert data["optimum"]["bottles-1"] == 4
-    assert (on["paper_asr"], on["paper_ans"], on["paper_anp"]) == (1.0, 5.0, 5.7) and off["paper_asr"] is None
+    rows = _rows(data)
+    on, off = rows[("bottles-1", f"script:{SCRIPT}", "drma", True)], rows[("bottles-1", f"script:{SCRIPT}", "drma", False)]
+    oracle = rows[("bottles-1", "search", "drma", True)]  # added to every group
+    # the scripted optimal plan and the oracle: every trial succeeds in the optimum's 4 steps, one plan each
+    for r in (on, off, oracle):
+        assert (r["asr"], r["ans"], r["anp"], r["trials"], r["optimum"], r["ans_over_optimum"]) == (1.0, 4.0, 4.0, 2, 4.0, 1.0)
+        assert r["asr_low"] == pytest.approx(wilson_interval(2, 2)[0]) and r["asr_high"] == 1.0
     md = (out / "bench.md").read_text()
-    assert "| bottles-1 | DRMA | yes | 2 | 100% | 4.0 | 4.0 |" in md and "157.46 s" in md
-    assert "drma-hw bench --tasks bottles-1 --modes drma --feedback on,off --trials 2" in md
-    rows = list(csv.DictReader((out / "trials.csv").open()))
-    assert sorted((r["feedback"], r["seed"]) for r in rows) == [("False", "0"), ("False", "1"), ("True", "0"), ("True", "1")]
-    assert all((Path(r["out"]) / "transcript.jsonl").is_file() for r in rows)  # each trial keeps its run folder
+    assert "| bottles-1 | 0-1 (training) | oracle (search) | DRMA | yes | 2 | 100% [34%, 100%] | 4.0 | 4.0 | 1.00 | 4.0 |" in md
+    assert "| bottles-1 | DRMA | yes | 100% | 5.0 | 5.7 | 157.46 s |" in md  # the paper's row for the same group
+    assert "drma-hw bench --tasks bottles-1 --trials 2 --modes drma --feedback on,off" in md
+    trials = list(csv.DictReader((out / "trials.csv").open()))
+    assert len(trials) == 6 == len(TrialLog(out / "trials.jsonl").read())
+    assert all((Path(r["out"]) / "transcript.jsonl").is_file() for r in trials)  # each trial keeps its run folder
     assert (out / "bench.png").stat().st_size > 0 and (out / "bench.csv").is_file()
 
 
+def test_a_generated_family_is_benchmarked_on_held_out_seeds_and_the_oracle_is_optimal(tmp_path, capsys) -> None:
+    out = tmp_path / "bench"
+    code, data = _bench(capsys, "--family", "bottles", "--seeds", "1000-1001", "--bottles", "2", "--llm", "search",
+                        "--modes", "drma", "--feedback", "on", "--out", str(out))
+    assert code == 0
+    (row,) = data["groups"]
+    assert (row["group"], row["seeds"], row["trials"], row["asr"], row["ans_over_optimum"]) == ("bottles bottles=2", "1000-1001 (evaluation)", 2, 1.0, 1.0)
+    assert row["ans"] == row["optimum"]
+    assert sorted(p.name for p in (out / "scenes").iterdir()) == ["bottles-1000.toml", "bottles-1001.toml"]  # each trial reruns on its file
+    records = TrialLog(out / "trials.jsonl").read()
+    assert all(r["argv"].startswith(f"drma-hw run {out / 'scenes'}") for r in records)
+
+
+def test_a_trial_that_raises_is_a_failed_trial_with_its_error(tmp_path, capsys) -> None:
+    empty = tmp_path / "empty.jsonl"
+    empty.write_text("")
+    out = tmp_path / "bench"
+    code, data = _bench(capsys, "--tasks", "bottles-1", "--trials", "1", "--modes", "single", "--feedback", "on",
+                        "--llm", f"script:{empty}", "--no-oracle", "--out", str(out))
+    assert code == 2  # the grid finished, with an error to look at
+    (row,) = data["groups"]
+    assert (row["trials"], row["asr"], row["errors"]) == (1, 0.0, 1)
+    (rec,) = TrialLog(out / "trials.jsonl").read()
+    assert not rec["success"] and "ran out of replies" in rec["error"]
+    assert "Trials that raised" in (out / "bench.md").read_text()
+
+
+def test_bench_refuses_two_scene_sources_and_a_family_without_seeds(tmp_path, capsys) -> None:
+    for argv, words in ((["--tasks", "rope", "--family", "rope", "--seeds", "1-2"], "one scene source"),
+                        (["--family", "rope"], "--family needs --seeds"), (["--scenes", str(tmp_path / "*.toml")], "matches no file")):
+        assert main(["bench", *argv, "--out", str(tmp_path / "b")]) != 0
+        assert words in capsys.readouterr().err
+
+
 def test_bench_rejects_an_unknown_task(capsys) -> None:
-    try:
+    with pytest.raises(SystemExit) as exc:
         main(["bench", "--tasks", "bottles-3"])
-    except SystemExit as exc:
-        assert exc.code == 2
+    assert exc.value.code == 2
     assert "choose from bottles-1, bottles-2, rope, blocks" in capsys.readouterr().err
+
+
+def test_the_bench_knows_every_task_family() -> None:
+    from drma_sim.families import FAMILIES as GENERATED
+
+    assert FAMILIES == GENERATED
+
+
+@given(n=st.integers(1, 500), data=st.data())
+def test_wilson_interval_holds_the_observed_rate_inside_zero_and_one(n: int, data) -> None:
+    k = data.draw(st.integers(0, n))
+    low, high = wilson_interval(k, n)
+    assert 0.0 <= low <= k / n <= high <= 1.0
+    assert wilson_interval(n - k, n) == pytest.approx((1 - high, 1 - low))  # symmetric in success and failure
+
+
+def test_wilson_interval_known_values() -> None:
+    assert wilson_interval(100, 100)[0] == pytest.approx(0.9630, abs=1e-4)  # 100/100: the rate is at least 96 % (95 % confidence)
+    assert wilson_interval(0, 10) == pytest.approx((0.0, 0.2775), abs=1e-4)
+
+
+def test_summary_counts_failed_trials_and_states_the_seed_split() -> None:
+    recs = [{"group": "g", "llm": "x", "mode": "drma", "feedback": True, "seed": s, "success": s % 2 == 0, "steps": 6 if s % 2 == 0 else 10,
+             "optimum": 5, "planning_iterations": 7, "execution_time_s": 1.0, "refusals": {"safety": 1}} for s in (998, 999, 1000, 1001)]
+    (row,) = summarise(recs)
+    assert (row.trials, row.successes, row.ans, row.ans_over_optimum, row.refused["safety"]) == (4, 2, 8.0, 1.2, 4)
+    assert row.seeds == "998-1001 (training and evaluation)"
+    assert seed_ranges([1000, 1001, 1005]) == "1000-1001, 1005 (evaluation)"
+
+
+def test_bench_on_a_local_ray_instance_gives_the_same_trials(tmp_path, capsys) -> None:
+    pytest.importorskip("ray")
+    argv = ["--tasks", "bottles-1", "--trials", "1", "--modes", "drma", "--feedback", "on", "--llm", "search", "--no-oracle"]
+    code_pool, pool = _bench(capsys, *argv, "--jobs", "1", "--out", str(tmp_path / "pool"))
+    code_ray, ray = _bench(capsys, *argv, "--ray", "local", "--out", str(tmp_path / "ray"))
+    assert code_pool == code_ray == 0
+    keep = ("group", "llm", "mode", "feedback", "trials", "successes", "ans", "optimum", "anp", "refused", "errors")
+    assert [{k: g[k] for k in keep} for g in ray["groups"]] == [{k: g[k] for k in keep} for g in pool["groups"]]
+    assert "Ray cluster local" in (tmp_path / "ray" / "bench.md").read_text()

@@ -1,34 +1,49 @@
-"""``drma-hw bench``: the paper's Tables 4 and 5 — ASR, ANS, ANP, AET per task × mode × feedback.
+"""``drma-hw bench``: ASR, ANS, ANP, AET per scene group × LLM × mode × feedback, with the oracle.
 
-Every trial is one ``drma-hw run`` (same code path, same run folder) with its own seed,
-independent of the others, so the grid runs on several processes
-(:class:`concurrent.futures.ProcessPoolExecutor`, ``--jobs``). The symbolic backend
-(default) measures planning alone; ``--backend mujoco`` executes every validated step on
-the twin and lets its physics decide success.
+Scenes come from one of three sources: the paper's built-in tasks (``--tasks``, seeds
+``--seed`` .. ``--seed + --trials - 1``), scene files (``--scenes GLOB``), or a task family
+generated on the fly (``--family NAME --seeds A-B``: each seed's scene is written to
+``<out>/scenes/`` first, so every trial can be rerun on its file). Seeds 0–999 may train,
+seeds ≥ 1000 only evaluate; the table says which were used.
 
-Writes into ``--out`` (default ``runs/bench-<time>``): ``bench.md`` (our figures beside the
-paper's and the search optimum, refusals by stage, the exact command), ``bench.csv`` (one
-row per group), ``trials.csv`` (one row per trial), ``bench.png`` and every trial's run folder.
+Every trial is one ``drma-hw run`` (same code path, same run folder), independent of the
+others, so the grid runs on a local process pool (``--jobs N``, the default) or on a Ray
+cluster (``--ray ADDRESS``, the optional ``[ray]`` extra), with the same outputs. A trial
+that raises is a failed trial with its error. Each finished trial is appended to
+``trials.jsonl`` and the tables are rewritten, so an interrupted grid keeps what it did.
+
+Besides the LLMs asked for (``--llm``, comma-separated), every group gets the oracle row
+(``--llm search``: the search optimum spoken through the same dialogue and validation), the
+upper bound; ``--no-oracle`` leaves it out.
+
+Writes into ``--out`` (default ``runs/bench-<time>``): ``bench.md`` (the table, the paper's
+figures for the built-in tasks, refusals by stage, the exact command), ``bench.csv`` (one
+row per group), ``trials.jsonl`` and ``trials.csv`` (one row per trial), ``bench.png`` and
+every trial's run folder.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import glob
 import json
 import os
 import platform
 import sys
 import time
+from collections.abc import Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass
 from pathlib import Path
-from statistics import mean
 from typing import Any
 
 from ..errors import DrmaError
-from ._common import emit, table
+from ._common import emit, robot_description, table
 
 TASKS = ("bottles-1", "bottles-2", "rope", "blocks")
+FAMILIES = ("bottles", "blocks", "rope")  # = drma_sim.families.FAMILIES (checked by the tests)
+ORACLE = "search"
 
 #: SPEC §9: the paper's Tables 4 and 5 (task, mode, feedback) -> (ASR, ANS, ANP, AET s).
 #: Bottle sorting was reported with feedback only.
@@ -40,7 +55,6 @@ PAPER: dict[tuple[str, str, bool], tuple[float, float, float, float | None]] = {
     ("bottles-1", "single", True): (1.00, 6.8, 7.8, 216.86), ("bottles-1", "drma", True): (1.00, 5.0, 5.7, 157.46),
     ("bottles-2", "single", True): (0.90, 7.3, 8.9, 228.61), ("bottles-2", "drma", True): (1.00, 5.0, 5.8, 162.32),
 }
-STAGES = ("format", "capability", "safety", "execution")
 
 
 def _csv_list(choices: tuple[str, ...]):
@@ -53,19 +67,39 @@ def _csv_list(choices: tuple[str, ...]):
     return parse
 
 
+def _seed_range(text: str) -> range:
+    lo, sep, hi = text.partition("-")
+    try:
+        a, b = int(lo), int(hi) if sep else int(lo)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected seeds as A-B (inclusive), e.g. 1000-1099") from None
+    if a < 0 or b < a:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected 0 <= A <= B")
+    return range(a, b + 1)
+
+
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("bench", help="the paper's Tables 4/5: N seeded trials per task × mode × feedback, Markdown + CSV + plot")
-    p.add_argument("--tasks", type=_csv_list(TASKS), default=list(TASKS), help="comma-separated (default: all four)")
+    p = sub.add_parser("bench", help="N seeded trials per scene group × LLM × mode × feedback, the oracle beside them; Markdown + CSV + plot")
+    src = p.add_argument_group("scenes (one source)")
+    src.add_argument("--tasks", type=_csv_list(TASKS), default=None, help="built-in tasks, comma-separated (default: all four)")
+    src.add_argument("--scenes", default=None, metavar="GLOB", help="scene files (quote the pattern, e.g. 'scenes/*.toml')")
+    src.add_argument("--family", choices=FAMILIES, default=None, help="a task family generated on the fly (with --seeds)")
+    src.add_argument("--seeds", type=_seed_range, default=None, metavar="A-B", help="--family: scene seeds (>= 1000: evaluation only)")
+    src.add_argument("--bottles", type=int, default=None, help="--family bottles: bottles per scene (1-6; default: drawn)")
+    src.add_argument("--kinds", type=int, default=None, help="--family bottles: kinds per scene (1-3; default: drawn)")
+    src.add_argument("--blocks", type=int, default=None, help="--family blocks: blocks per scene (2-5; default: drawn)")
     p.add_argument("--modes", type=_csv_list(("drma", "single")), default=["drma", "single"])
     p.add_argument("--feedback", type=_csv_list(("on", "off")), default=["on", "off"])
-    p.add_argument("--trials", type=int, default=3, help="trials per group (seeds 0..N-1 after --seed)")
-    p.add_argument("--seed", type=int, default=0, help="first seed (scene placement and LLM)")
-    p.add_argument("--llm", default=None, help="embedded (default), ollama:MODEL or script:FILE")
+    p.add_argument("--trials", type=int, default=3, help="--tasks: trials per group (seeds --seed .. --seed + N - 1)")
+    p.add_argument("--seed", type=int, default=0, help="--tasks: first seed (scene placement and LLM)")
+    p.add_argument("--llm", default=None, help="comma-separated: embedded (default), ollama:MODEL, script:FILE, search (the oracle)")
+    p.add_argument("--no-oracle", action="store_true", help="leave out the oracle row (--llm search, DRMA, feedback on)")
     p.add_argument("--host", default=None, help="Ollama server URL")
     p.add_argument("--backend", choices=("symbolic", "mujoco", "vcan"), default="symbolic",
                    help="symbolic: planning only (default); mujoco/vcan: every step executed on the twin")
-    p.add_argument("--jobs", type=int, default=1, help="worker processes (default 1)")
-    p.add_argument("--rounds", type=int, default=None, metavar="T", help="rounds per trial (default: the scene's 10-step limit)")
+    p.add_argument("--jobs", type=int, default=1, help="worker processes of the local pool (default 1)")
+    p.add_argument("--ray", default=None, metavar="ADDRESS", help="run the trials on a Ray cluster (ADDRESS, or 'local' to start one here)")
+    p.add_argument("--rounds", type=int, default=None, metavar="T", help="rounds per trial (default: the scene's step limit)")
     p.add_argument("--replans", type=int, default=5, metavar="K", help="planning attempts per round (default 5)")
     p.add_argument("--turns", type=int, default=4, help="dialogue messages per attempt (default 4)")
     p.add_argument("--max-tokens", type=int, default=160)
@@ -75,15 +109,106 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_bench)
 
 
-# --------------------------------------------------------------------------- trials
-def trial_argv(args: argparse.Namespace, task: str, mode: str, feedback: bool, seed: int, out: Path, threads: int) -> list[str]:
-    """The ``drma-hw run`` command line of one trial (recorded in trials.csv)."""
-    argv = ["run", task, "--backend", args.backend, "--mode", mode, "--feedback" if feedback else "--no-feedback",
-            "--seed", str(seed), "--out", str(out), "--replans", str(args.replans), "--turns", str(args.turns),
+# --------------------------------------------------------------------------- what to run
+@dataclass(frozen=True)
+class SceneCase:
+    """One scene of the grid: its group (row label), how ``drma-hw run`` names it, its seed and optimum."""
+
+    group: str
+    ref: str  # built-in task name or scene file path
+    seed: int
+    optimum: int | None
+
+
+@dataclass(frozen=True)
+class TrialSpec:
+    """One trial: a scene case, an LLM, a mode and feedback, and where its run folder goes."""
+
+    group: str
+    scene: str
+    seed: int
+    optimum: int | None
+    llm: str
+    mode: str
+    feedback: bool
+    out: str
+
+
+def _optimum(layout: Any) -> int | None:
+    from drma_agents.search import fewest_steps
+
+    return fewest_steps(layout, max_steps=max(layout.max_steps, 40)).steps
+
+
+def scene_cases(args: argparse.Namespace, out: Path, log: Any) -> list[SceneCase]:
+    """The scenes the arguments name (family scenes are generated and written first)."""
+    sources = [n for n, v in (("--tasks", args.tasks), ("--scenes", args.scenes), ("--family", args.family)) if v]
+    if len(sources) > 1:
+        raise DrmaError(f"give one scene source, not {' and '.join(sources)}")
+    if args.seeds is not None and not args.family:
+        raise DrmaError("--seeds goes with --family (built-in tasks take --seed and --trials)")
+    desc = robot_description(args)
+    if args.family:
+        if args.seeds is None:
+            raise DrmaError("--family needs --seeds A-B (e.g. --seeds 1000-1099; seeds >= 1000 are for evaluation)")
+        from drma_sim.families import generate_scene
+        from drma_sim.scene_file import save_scene_file
+        from drma_sim.scene_spec import Reach
+
+        options = {k: getattr(args, k) for k in ("bottles", "kinds", "blocks") if getattr(args, k) is not None}
+        group = args.family + "".join(f" {k}={v}" for k, v in options.items())
+        reach = Reach.of(desc)
+        (out / "scenes").mkdir(parents=True, exist_ok=True)
+        cases = []
+        for seed in args.seeds:
+            scene = generate_scene(args.family, seed, desc, reach=reach, **options)
+            path = save_scene_file(scene, out / "scenes" / f"{args.family}-{seed}.toml")
+            cases.append(SceneCase(group, str(path), seed, _optimum(scene.layout)))
+            log.write(f"scene {path.name}: {len(scene.layout.objects)} objects, optimum {cases[-1].optimum}, limit {scene.layout.max_steps}\n")
+            log.flush()
+        return cases
+    if args.scenes:
+        from drma_sim.scene_file import load_scene_file
+
+        paths = sorted(glob.glob(args.scenes, recursive=True))
+        if not paths:
+            raise DrmaError(f"--scenes {args.scenes!r} matches no file")
+        cases = []
+        for path in paths:
+            scene = load_scene_file(path, desc)  # a broken file stops the grid before it starts, naming the entry
+            source = (scene.spec.extra.get("source") or {}) if scene.spec is not None else {}
+            cases.append(SceneCase(str(source.get("family") or Path(path).stem), path, scene.layout.seed, _optimum(scene.layout)))
+        return cases
+    from drma_sim.scenes import build_scene
+
+    return [SceneCase(task, task, args.seed + k, _optimum(build_scene(task, desc, args.seed + k).layout))
+            for task in args.tasks or TASKS for k in range(args.trials)]
+
+
+def trial_specs(args: argparse.Namespace, cases: list[SceneCase], out: Path) -> list[TrialSpec]:
+    """The grid: every case × LLM × mode × feedback, then the oracle row per case."""
+    llms = [x.strip() for x in (args.llm or "embedded").split(",") if x.strip()]
+    specs = []
+    for llm in llms:
+        for mode in args.modes:
+            for fb in args.feedback:
+                specs += [TrialSpec(c.group, c.ref, c.seed, c.optimum, llm, mode, fb == "on", "") for c in cases]
+    if not args.no_oracle and ORACLE not in llms:
+        specs += [TrialSpec(c.group, c.ref, c.seed, c.optimum, ORACLE, "drma", True, "") for c in cases]
+    named = []
+    for s in specs:
+        label = Path(s.scene).stem if s.scene.endswith(".toml") else f"{s.scene}-{s.seed}"
+        llm = s.llm.partition(":")[0]
+        named.append(TrialSpec(**{**asdict(s), "out": str(out / "trials" / f"{label}-{llm}-{s.mode}-fb{'on' if s.feedback else 'off'}")}))
+    return named
+
+
+def trial_argv(args: argparse.Namespace, spec: TrialSpec, threads: int) -> list[str]:
+    """The ``drma-hw run`` command line of one trial (recorded with it)."""
+    argv = ["run", spec.scene, "--backend", args.backend, "--mode", spec.mode, "--feedback" if spec.feedback else "--no-feedback",
+            "--seed", str(spec.seed), "--out", spec.out, "--replans", str(args.replans), "--turns", str(args.turns),
             "--max-tokens", str(args.max_tokens), "--temperature", str(args.temperature), "--threads", str(threads),
-            "--quiet", "--no-video"]
-    if args.llm:
-        argv += ["--llm", args.llm]
+            "--quiet", "--no-video", "--llm", spec.llm]
     if args.host:
         argv += ["--host", args.host]
     if args.rounds is not None:
@@ -95,29 +220,34 @@ def trial_argv(args: argparse.Namespace, task: str, mode: str, feedback: bool, s
     return argv
 
 
-def _worker(robot: str | None, argv: list[str]) -> dict[str, Any]:
-    """One trial in a worker process: the ``run`` command's own code."""
+# --------------------------------------------------------------------------- one trial (in a worker)
+def run_one(robot: str | None, argv: list[str], spec: dict[str, Any]) -> dict[str, Any]:
+    """One trial in a worker (process or Ray task): the ``run`` command's own code. Returns
+    its record; a trial that raises is a failed trial carrying its error, never a lost one."""
+    from drma_agents.benchmark import failed_record
+
     from . import build_parser
     from .run import run_trial
 
-    args = build_parser().parse_args((["--robot", robot] if robot else []) + argv)
+    record = {**spec, "argv": "drma-hw " + " ".join(argv)}
     try:
-        return run_trial(args, None)
-    except DrmaError as exc:  # a provider that fails (server down) fails the trial loudly, not the grid silently
-        return {"error": str(exc), "argv": argv}
+        args = build_parser().parse_args((["--robot", robot] if robot else []) + argv)
+        metrics = run_trial(args, None)
+    except Exception as exc:  # noqa: BLE001 — any failure of one trial is recorded, the grid goes on
+        return failed_record(record, exc)
+    return {**metrics, **record, "refusals": refusals(Path(spec["out"]) / "transcript.jsonl", metrics.get("failures", {}))}
 
 
-def refusals(trial: dict[str, Any]) -> dict[str, int]:
+def refusals(transcript: Path, fallback: dict[str, int]) -> dict[str, int]:
     """Refusals of one trial by stage, from its transcript: failed verdicts, and steps that did
     not run (execution: refused by the safety layer, failed in motion, or — in the ablation —
     no readable plan at all, which the runner's own failure counts leave out)."""
     from drma_agents.transcript import read_transcript
 
-    path = Path(trial["out"]) / "transcript.jsonl"
-    if not path.is_file():
-        return dict(trial.get("failures", {}))
+    if not transcript.is_file():
+        return dict(fallback)
     out: dict[str, int] = {}
-    for r in read_transcript(path):
+    for r in read_transcript(transcript):
         if r["type"] == "verdict" and not r["ok"]:
             out[r["stage"]] = out.get(r["stage"], 0) + 1
         elif r["type"] == "step" and not r["ok"]:
@@ -125,72 +255,51 @@ def refusals(trial: dict[str, Any]) -> dict[str, int]:
     return out
 
 
-def group_rows(trials: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """ASR/ANS/ANP/AET per (task, mode, feedback), failed trials included in the averages."""
-    groups: dict[tuple[str, str, bool], list[dict[str, Any]]] = {}
-    for t in trials:
-        groups.setdefault((t["task"], t["mode"], t["feedback"]), []).append(t)
-    rows = []
-    for (task, mode, fb), ts in groups.items():
-        fails = {s: sum(refusals(t).get(s, 0) for t in ts) for s in STAGES}
-        paper = PAPER.get((task, mode, fb))
-        rows.append({
-            "task": task, "mode": mode, "feedback": "yes" if fb else "no", "trials": len(ts),
-            "asr": mean(1.0 if t["success"] else 0.0 for t in ts), "ans": mean(t["steps"] for t in ts),
-            "anp": mean(t["planning_iterations"] for t in ts), "aet_s": mean(t["execution_time_s"] for t in ts),
-            "motion_s": mean(t.get("motion_time_s", 0.0) for t in ts),
-            "safety_violations": sum(t.get("safety_violations", 0) for t in ts),
-            "llm_calls": mean(t["llm_calls"] for t in ts),
-            **{f"refused_{s}": fails[s] for s in STAGES},
-            "paper_asr": paper[0] if paper else None, "paper_ans": paper[1] if paper else None,
-            "paper_anp": paper[2] if paper else None, "paper_aet_s": paper[3] if paper else None,
-        })
-    order = {t: i for i, t in enumerate(TASKS)}
-    rows.sort(key=lambda r: (order.get(r["task"], 99), r["mode"] != "single", r["feedback"] != "yes"))
-    return rows
+# --------------------------------------------------------------------------- executors
+Call = tuple[str | None, list[str], dict[str, Any]]
 
 
-def _pattern(reason: str) -> str:
-    """A refusal reason with names and numbers blanked, cut at its first clause: a pattern to count."""
-    import re
+def local_results(calls: list[Call], jobs: int) -> Iterator[tuple[Call, dict[str, Any]]]:
+    """Trials on a local process pool, yielded as they finish."""
+    from drma_agents.benchmark import failed_record
 
-    text = re.sub(r"'[^']*'", "'…'", reason)
-    text = re.sub(r"\b(bottle|block|rope|left|right|central|platform|groove|tray)[\w-]*", "X", text)
-    text = re.sub(r"-?\d+(\.\d+)?", "N", text)
-    return re.split(r"[;.](\s|$)", text, maxsplit=1)[0][:100]
-
-
-def failure_reasons(trials: list[dict[str, Any]], top: int = 12) -> list[tuple[str, str, int]]:
-    """The most common refusals over all trials' transcripts: (stage, pattern, count)."""
-    from collections import Counter
-
-    from drma_agents.transcript import read_transcript
-
-    counts: Counter[tuple[str, str]] = Counter()
-    for t in trials:
-        path = Path(t["out"]) / "transcript.jsonl"
-        if not path.is_file():
-            continue
-        for r in read_transcript(path):
-            if r["type"] == "verdict" and not r["ok"]:
-                counts[(r["stage"], _pattern(r["reason"] or ""))] += 1
-            elif r["type"] == "step" and not r["ok"]:
-                counts[("execution", _pattern(r.get("reason") or ""))] += 1
-    return [(stage, pat, n) for (stage, pat), n in counts.most_common(top)]
+    with ProcessPoolExecutor(max_workers=jobs) as pool:
+        futures = {pool.submit(run_one, *c): c for c in calls}
+        for fut in as_completed(futures):
+            c = futures[fut]
+            try:
+                yield c, fut.result()
+            except Exception as exc:  # noqa: BLE001 — the worker process itself died (e.g. out of memory)
+                yield c, failed_record({**c[2], "argv": "drma-hw " + " ".join(c[1])}, exc)
 
 
-def optimum(robot: str | None, tasks: list[str], seed: int) -> dict[str, int | None]:
-    """Fewest steps per task (search over the skill model): the floor of ANS."""
-    from drma_agents.search import fewest_steps
-    from drma_hw.description import load_description
-    from drma_sim.scenes import build_scene
+def ray_results(calls: list[Call], address: str) -> Iterator[tuple[Call, dict[str, Any]]]:
+    """The same trials as Ray tasks (``address``: a cluster, or ``local`` for one started
+    here), yielded as they finish. The run folders are written where each task runs: give
+    ``--out`` on a filesystem the cluster shares to keep the transcripts together."""
+    from drma_agents.benchmark import failed_record
 
-    desc = load_description(robot)
-    out = {}
-    for task in tasks:
-        layout = build_scene(task, desc, seed).layout
-        out[task] = fewest_steps(layout, max_steps=max(layout.max_steps, 14)).steps
-    return out
+    try:
+        import ray
+    except ImportError:
+        raise DrmaError("--ray needs the ray package: pip install 'drma-hw[ray]'") from None
+    started = not ray.is_initialized()
+    if started:
+        ray.init(address=None if address == "local" else address, include_dashboard=False, log_to_driver=False)
+    try:
+        task = ray.remote(run_one)
+        pending = {task.remote(*c): c for c in calls}
+        while pending:
+            done, _ = ray.wait(list(pending), num_returns=1)
+            for ref in done:
+                c = pending.pop(ref)
+                try:
+                    yield c, ray.get(ref)
+                except Exception as exc:  # noqa: BLE001 — a lost worker or node fails its trial, not the grid
+                    yield c, failed_record({**c[2], "argv": "drma-hw " + " ".join(c[1])}, exc)
+    finally:
+        if started:
+            ray.shutdown()
 
 
 # --------------------------------------------------------------------------- outputs
@@ -202,53 +311,85 @@ def _num(x: float | None, fmt: str = "{:.1f}") -> str:
     return "" if x is None else fmt.format(x)
 
 
-def markdown(rows: list[dict[str, Any]], best: dict[str, int | None], command: str, machine: str, wall: float, errors: list[str],
-             reasons: list[tuple[str, str, int]] = ()) -> str:
-    head = ["task", "mode", "feedback", "N", "ASR", "ANS", "ANP", "AET", "paper ASR", "paper ANS", "paper ANP", "paper AET", "optimum steps",
-            "refused: format / capability / safety / execution"]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for r in rows:
-        lines.append("| " + " | ".join([
-            r["task"], "DRMA" if r["mode"] == "drma" else "single", r["feedback"], str(r["trials"]), _pct(r["asr"]), _num(r["ans"]),
-            _num(r["anp"]), _num(r["aet_s"], "{:.1f} s"), _pct(r["paper_asr"]), _num(r["paper_ans"]), _num(r["paper_anp"]),
-            _num(r["paper_aet_s"], "{:.2f} s"), str(best.get(r["task"], "")),
-            " / ".join(str(r[f"refused_{s}"]) for s in STAGES)]) + " |")
-    text = ["# Benchmark (paper Tables 4 and 5)", "", f"Command: `{command}`", "", f"Machine: {machine}; wall time {wall:.0f} s.", "",
-            *lines, "",
-            "ASR: success rate; ANS: executed steps; ANP: planning iterations (replans included); AET: wall time per trial "
-            "(dialogue + validation + execution). Averages include failed trials (which spend the whole round limit). "
-            "Refusals are counted over all trials of a group, by the validation stage that refused (execution: a step "
-            "the environment did not complete, that the safety layer refused in the no-feedback ablation, or an ablation step "
-            "with no readable plan at all)."]
-    if reasons:
-        text += ["", "Most common refusals (names and numbers blanked as X and N):", "", "| stage | reason | count |", "|---|---|---|",
-                 *[f"| {st} | {pat.replace('|', '/')} | {n} |" for st, pat, n in reasons]]
+def _llm_label(llm: str) -> str:
+    return "oracle (search)" if llm == ORACLE else llm
+
+
+HEADER = ["scenes", "seeds", "LLM", "mode", "feedback", "N", "ASR [95% CI]", "ANS", "optimum", "ANS/opt", "ANP", "AET",
+          "refused: format / capability / safety / execution", "errors"]
+
+
+def row_cells(r: Any) -> list[str]:
+    return [r.group, r.seeds, _llm_label(r.llm), "DRMA" if r.mode == "drma" else "single", "yes" if r.feedback else "no", str(r.trials),
+            f"{_pct(r.asr)} [{_pct(r.asr_low)}, {_pct(r.asr_high)}]", _num(r.ans), _num(r.optimum), _num(r.ans_over_optimum, "{:.2f}"),
+            _num(r.anp), _num(r.aet_s, "{:.1f} s"), " / ".join(str(r.refused[s]) for s in ("format", "capability", "safety", "execution")),
+            str(r.errors)]
+
+
+def markdown(rows: list[Any], command: str, machine: str, wall: float, done: int, total: int, errors: list[str]) -> str:
+    lines = ["| " + " | ".join(HEADER) + " |", "|" + "---|" * len(HEADER)]
+    lines += ["| " + " | ".join(row_cells(r)) + " |" for r in rows]
+    paper = [(r, PAPER[(r.group, r.mode, r.feedback)]) for r in rows if (r.group, r.mode, r.feedback) in PAPER and r.llm != ORACLE]
+    text = ["# Benchmark", "", f"Command: `{command}`", "", f"Machine: {machine}; {done} of {total} trials in {wall:.0f} s"
+            + ("" if done == total else " (incomplete: the rows hold the trials that finished)") + ".", "", *lines, "",
+            "ASR: success rate with its 95 % Wilson interval; ANS: executed steps; optimum: the search's fewest steps (mean over "
+            "the group's scenes); ANS/opt: steps / optimum, mean over the successful trials; ANP: planning iterations (replans "
+            "included); AET: wall time per trial (dialogue + validation + execution). Averages include failed trials (which spend "
+            "the whole round limit); a trial that raised counts as failed (errors). The oracle (`--llm search`) is the search "
+            "optimum spoken through the same dialogue and validation: the upper bound. Seeds 0-999 may be used for training, "
+            "seeds >= 1000 only for evaluation."]
+    if paper:
+        text += ["", "The paper's figures (SPEC §9) for the built-in tasks:", "", "| task | mode | feedback | ASR | ANS | ANP | AET |",
+                 "|---|---|---|---|---|---|---|"]
+        text += [f"| {r.group} | {'DRMA' if r.mode == 'drma' else 'single'} | {'yes' if r.feedback else 'no'} | {_pct(p[0])} | {p[1]:.1f} | "
+                 f"{p[2]:.1f} | {_num(p[3], '{:.2f} s')} |" for r, p in paper]
     if errors:
-        text += ["", "Trials that failed to run:", *[f"- {e}" for e in errors]]
+        text += ["", "Trials that raised:", *[f"- {e}" for e in errors]]
     return "\n".join(text) + "\n"
 
 
-def plot(rows: list[dict[str, Any]], path: Path, best: dict[str, int | None] | None = None) -> None:
+def write_tables(out: Path, rows: list[Any], records: list[dict[str, Any]], header_md: str) -> None:
+    (out / "bench.md").write_text(header_md, encoding="utf-8")
+    with (out / "bench.csv").open("w", newline="", encoding="utf-8") as f:
+        w = csv.writer(f)
+        w.writerow(["group", "seeds", "llm", "mode", "feedback", "trials", "successes", "asr", "asr_low", "asr_high", "ans", "optimum",
+                    "ans_over_optimum", "anp", "aet_s", *(f"refused_{s}" for s in ("format", "capability", "safety", "execution")), "errors"])
+        for r in rows:
+            w.writerow([r.group, r.seeds, r.llm, r.mode, r.feedback, r.trials, r.successes, r.asr, r.asr_low, r.asr_high, r.ans, r.optimum,
+                        r.ans_over_optimum, r.anp, r.aet_s, *r.refused.values(), r.errors])
+    keys = ["group", "scene", "seed", "llm", "mode", "feedback", "success", "steps", "optimum", "planning_iterations", "execution_time_s",
+            "motion_time_s", "safety_violations", "llm_calls", "refusals", "error", "out", "argv"]
+    with (out / "trials.csv").open("w", newline="", encoding="utf-8") as f:
+        w = csv.writer(f)
+        w.writerow(keys)
+        for t in records:
+            w.writerow([json.dumps(t.get(k)) if k == "refusals" else t.get(k) for k in keys])
+
+
+def plot(rows: list[Any], path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
 
-    labels = [f"{r['task']}\n{r['mode']} fb {r['feedback']}" for r in rows]
+    labels = [f"{r.group}\n{_llm_label(r.llm)} {r.mode} fb {'yes' if r.feedback else 'no'}" for r in rows]
     x = np.arange(len(rows))
-    fig, axes = plt.subplots(4, 1, figsize=(max(8, 0.9 * len(rows)), 11), sharex=True)
-    for ax, key, title in zip(axes, ("asr", "ans", "anp", "aet_s"), ("ASR", "ANS (steps)", "ANP (plans)", "AET (s)")):
-        ours = [r[key] for r in rows]
-        paper = [r[f"paper_{key}"] if r[f"paper_{key}"] is not None else np.nan for r in rows]
-        ax.bar(x - 0.2, ours, 0.4, label="this run")
-        ax.bar(x + 0.2, paper, 0.4, label="paper", alpha=0.6)
-        if key == "ans" and best:
-            ax.plot(x, [best.get(r["task"]) or np.nan for r in rows], "k_", ms=18, mew=2, label="optimum (search)")
-            ax.legend(fontsize=8)
-        ax.set_ylabel(title)
+    fig, axes = plt.subplots(4, 1, figsize=(max(8, 1.1 * len(rows)), 11), sharex=True)
+    asr = np.array([r.asr for r in rows])
+    axes[0].bar(x, asr, 0.6)
+    axes[0].errorbar(x, asr, yerr=[asr - [r.asr_low for r in rows], np.array([r.asr_high for r in rows]) - asr], fmt="none", ecolor="k", capsize=4)
+    axes[0].set_ylabel("ASR (95% CI)")
+    axes[1].bar(x, [r.ans for r in rows], 0.6, label="ANS")
+    axes[1].plot(x, [r.optimum if r.optimum is not None else np.nan for r in rows], "k_", ms=18, mew=2, label="optimum (search)")
+    axes[1].legend(fontsize=8)
+    axes[1].set_ylabel("steps")
+    axes[2].bar(x, [r.anp for r in rows], 0.6)
+    axes[2].set_ylabel("ANP (plans)")
+    axes[3].bar(x, [r.aet_s for r in rows], 0.6)
+    axes[3].set_ylabel("AET (s)")
+    for ax in axes:
         ax.grid(axis="y", lw=0.3)
-    axes[0].legend(fontsize=8)
     axes[-1].set_xticks(x, labels, fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
@@ -257,77 +398,64 @@ def plot(rows: list[dict[str, Any]], path: Path, best: dict[str, int | None] | N
 
 # --------------------------------------------------------------------------- command
 def cmd_bench(args: argparse.Namespace) -> int:
+    from drma_agents.benchmark import TrialLog, summarise
+
     if args.trials < 1 or args.jobs < 1:
         raise DrmaError("--trials and --jobs must be at least 1")
     out: Path = args.out or Path("runs") / f"bench-{time.strftime('%Y%m%d-%H%M%S')}"
     out.mkdir(parents=True, exist_ok=True)
-    threads = 1 if args.jobs > 1 else 2  # llama.cpp threads per trial: jobs × threads ≤ cores
-    jobs = []
-    for task in args.tasks:
-        for mode in args.modes:
-            for fb in args.feedback:
-                for k in range(args.trials):
-                    seed = args.seed + k
-                    name = f"{task}-{mode}-fb{fb}-{seed}"
-                    jobs.append(trial_argv(args, task, mode, fb == "on", seed, out / name, threads))
-    t0 = time.perf_counter()
-    trials: list[dict[str, Any]] = []
-    errors: list[str] = []
     log = sys.stderr if args.json else sys.stdout
-    with ProcessPoolExecutor(max_workers=args.jobs) as pool:
-        futures = {pool.submit(_worker, args.robot, argv): argv for argv in jobs}
-        for n, fut in enumerate(as_completed(futures), 1):
-            argv = futures[fut]
-            res = fut.result()
-            if "error" in res:
-                errors.append(f"`drma-hw {' '.join(argv)}`: {res['error']}")
-                log.write(f"[{n}/{len(jobs)}] ERROR {' '.join(argv[1:8])}: {res['error']}\n")
-            else:
-                res["argv"] = " ".join(argv)
-                trials.append(res)
-                log.write(f"[{n}/{len(jobs)}] {res['task']} {res['mode']} feedback {'on' if res['feedback'] else 'off'} seed {res['seed']}: "
-                          f"{'success' if res['success'] else 'failed'}, {res['steps']} steps, {res['planning_iterations']} plans, "
-                          f"{res['execution_time_s']:.1f} s\n")
-            log.flush()
-    wall = time.perf_counter() - t0
-    if not trials:
-        raise DrmaError("no trial ran: " + "; ".join(errors[:3]))
-    rows = group_rows(trials)
-    best = optimum(args.robot, args.tasks, args.seed)
-    machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, {args.jobs} job(s), load {os.getloadavg()[0]:.1f}"
+    cases = scene_cases(args, out, log)
+    specs = trial_specs(args, cases, out)
+    threads = 1 if (args.jobs > 1 or args.ray) else 2  # llama.cpp threads per trial: jobs × threads ≤ cores
+    calls: list[Call] = [(args.robot, trial_argv(args, s, threads), asdict(s)) for s in specs]
+    trials_log = TrialLog(out / "trials.jsonl")
+    trials_log.path.write_text("", encoding="utf-8")
+    machine = (f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
+               + (f"Ray cluster {args.ray}" if args.ray else f"{args.jobs} local job(s)") + f", load {os.getloadavg()[0]:.1f}")
     command = _command(args)
-    (out / "bench.md").write_text(markdown(rows, best, command, machine, wall, errors, failure_reasons(trials)), encoding="utf-8")
-    with (out / "bench.csv").open("w", newline="", encoding="utf-8") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]) + ["optimum_steps"])
-        w.writeheader()
-        for r in rows:
-            w.writerow({**r, "optimum_steps": best.get(r["task"])})
-    keys = ["task", "mode", "feedback", "seed", "backend", "success", "steps", "planning_iterations", "rounds", "execution_time_s",
-            "planning_time_s", "motion_time_s", "safety_violations", "llm_calls", "completion_tokens", "failures", "out", "argv"]
-    with (out / "trials.csv").open("w", newline="", encoding="utf-8") as f:
-        w = csv.writer(f)
-        w.writerow(keys)
-        for t in sorted(trials, key=lambda t: (t["task"], t["mode"], not t["feedback"], t["seed"])):
-            w.writerow([json.dumps(t.get(k)) if k == "failures" else t.get(k) for k in keys])
-    plot(rows, out / "bench.png", best)
-    text_rows = [[r["task"], r["mode"], r["feedback"], str(r["trials"]), _pct(r["asr"]), _num(r["ans"]), _num(r["anp"]), _num(r["aet_s"], "{:.1f} s"),
-                  _pct(r["paper_asr"]), _num(r["paper_ans"]), _num(r["paper_anp"]), str(best.get(r["task"]))] for r in rows]
-    text = (table(text_rows, ["task", "mode", "fb", "N", "ASR", "ANS", "ANP", "AET", "paper ASR", "paper ANS", "paper ANP", "optimum"])
-            + f"\n\n{len(trials)} trials in {wall:.0f} s; results in {out}/ (bench.md, bench.csv, trials.csv, bench.png)")
-    emit(args, {"groups": rows, "optimum": best, "out": str(out), "wall_s": wall, "errors": errors}, text)
+    records: list[dict[str, Any]] = []
+    errors: list[str] = []
+    t0 = time.perf_counter()
+    results = ray_results(calls, args.ray) if args.ray else local_results(calls, args.jobs)
+    for n, (call, rec) in enumerate(results, 1):
+        trials_log.append(rec)
+        records.append(rec)
+        if rec.get("error"):
+            errors.append(f"`{rec['argv']}`: {rec['error']}")
+        log.write(f"[{n}/{len(calls)}] {rec['group']} seed {rec['seed']} {_llm_label(rec['llm'])} {rec['mode']} feedback "
+                  f"{'on' if rec['feedback'] else 'off'}: " + (f"ERROR {rec['error']}" if rec.get("error") else
+                  f"{'success' if rec['success'] else 'failed'}, {rec['steps']} steps (optimum {rec['optimum']}), "
+                  f"{rec['planning_iterations']} plans, {rec['execution_time_s']:.1f} s") + "\n")
+        log.flush()
+        rows = summarise(records)
+        write_tables(out, rows, records, markdown(rows, command, machine, time.perf_counter() - t0, n, len(calls), errors))
+    wall = time.perf_counter() - t0
+    rows = summarise(records)
+    plot(rows, out / "bench.png")
+    text = (table([row_cells(r) for r in rows], HEADER)
+            + f"\n\n{len(records)} trials in {wall:.0f} s; results in {out}/ (bench.md, bench.csv, trials.jsonl, trials.csv, bench.png)")
+    emit(args, {"groups": [r.as_dict() for r in rows], "out": str(out), "wall_s": wall, "errors": errors}, text)
     return 0 if not errors else 2
 
 
 def _command(args: argparse.Namespace) -> str:
-    parts = ["drma-hw bench", "--tasks", ",".join(args.tasks), "--modes", ",".join(args.modes), "--feedback", ",".join(args.feedback),
-             "--trials", str(args.trials), "--backend", args.backend, "--jobs", str(args.jobs), "--replans", str(args.replans),
-             "--turns", str(args.turns), "--max-tokens", str(args.max_tokens)]
-    if args.llm:
-        parts += ["--llm", args.llm]
+    if args.family:
+        parts = ["drma-hw bench", "--family", args.family, "--seeds", f"{args.seeds.start}-{args.seeds.stop - 1}"]
+        parts += [f"--{k} {getattr(args, k)}" for k in ("bottles", "kinds", "blocks") if getattr(args, k) is not None]
+    elif args.scenes:
+        parts = ["drma-hw bench", "--scenes", f"'{args.scenes}'"]
+    else:
+        parts = ["drma-hw bench", "--tasks", ",".join(args.tasks or TASKS), "--trials", str(args.trials)]
+        if args.seed:
+            parts += ["--seed", str(args.seed)]
+    parts += ["--modes", ",".join(args.modes), "--feedback", ",".join(args.feedback), "--llm", args.llm or "embedded",
+              "--backend", args.backend, "--replans", str(args.replans), "--turns", str(args.turns), "--max-tokens", str(args.max_tokens)]
+    parts += ["--ray", args.ray] if args.ray else ["--jobs", str(args.jobs)]
+    if args.no_oracle:
+        parts.append("--no-oracle")
     if args.rounds is not None:
         parts += ["--rounds", str(args.rounds)]
-    if args.seed:
-        parts += ["--seed", str(args.seed)]
     if args.masked:
         parts.append("--masked")
     return " ".join(parts)

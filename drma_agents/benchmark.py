@@ -1,0 +1,132 @@
+"""Benchmark bookkeeping: one record per trial, groups summarised with confidence intervals.
+
+A trial record is a plain dict (what ``drma-hw run`` writes to ``metrics.json``, plus the
+group it belongs to and the scene's optimum). Records are appended to a JSON-lines file as
+trials finish (:class:`TrialLog`), so an interrupted grid keeps every trial it finished, and
+:func:`summarise` turns any set of them into rows of the paper's table:
+
+- ASR with its 95 % Wilson score interval (right at 0 % and 100 %, unlike the normal one);
+- ANS, ANP, AET over all trials (failed ones count the steps and time they spent);
+- ANS / optimum: the mean of steps / optimum over the *successful* trials (1.00: every
+  success took the fewest steps possible; undefined when none succeeded);
+- refusals by validation stage and the trials that raised (a raised trial is a failed trial).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from statistics import mean
+from typing import Any
+
+STAGES = ("format", "capability", "safety", "execution")
+GROUP_KEYS = ("group", "llm", "mode", "feedback")  # a row of the table
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """The Wilson score interval of a success rate (default 95 %): ``(low, high)`` in [0, 1]."""
+    if n <= 0:
+        raise ValueError("a rate needs at least one trial")
+    if not 0 <= successes <= n:
+        raise ValueError(f"successes must be between 0 and n={n}, got {successes}")
+    p = successes / n
+    z2 = z * z
+    centre = (p + z2 / (2 * n)) / (1 + z2 / n)
+    half = z / (1 + z2 / n) * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n))
+    # At 0 and n the bound is exactly 0 or 1 (rounding would leave it a hair inside).
+    low = 0.0 if successes == 0 else max(0.0, centre - half)
+    high = 1.0 if successes == n else min(1.0, centre + half)
+    return low, high
+
+
+@dataclass(frozen=True)
+class GroupRow:
+    """One row of the benchmark table."""
+
+    group: str  # task family, scene file stem or built-in task
+    llm: str
+    mode: str
+    feedback: bool
+    seeds: str  # e.g. "1000-1099 (evaluation)"
+    trials: int
+    successes: int
+    asr_low: float
+    asr_high: float
+    ans: float
+    optimum: float | None  # mean optimum of the group's scenes
+    ans_over_optimum: float | None
+    anp: float
+    aet_s: float
+    refused: dict[str, int]
+    errors: int
+
+    @property
+    def asr(self) -> float:
+        return self.successes / self.trials
+
+    def as_dict(self) -> dict[str, Any]:
+        return {**self.__dict__, "asr": self.asr}
+
+
+def seed_ranges(seeds: Iterable[int], eval_from: int = 1000) -> str:
+    """``"1000-1099 (evaluation)"``: the seeds as ranges, and whether they may train (< ``eval_from``) or only evaluate."""
+    ss = sorted(set(seeds))
+    if not ss:
+        return ""
+    parts, start, prev = [], ss[0], ss[0]
+    for s in ss[1:] + [None]:  # type: ignore[list-item]
+        if s is not None and s == prev + 1:
+            prev = s
+            continue
+        parts.append(str(start) if start == prev else f"{start}-{prev}")
+        if s is not None:
+            start = prev = s
+    split = "evaluation" if ss[0] >= eval_from else ("training" if ss[-1] < eval_from else "training and evaluation")
+    return f"{', '.join(parts)} ({split})"
+
+
+def summarise(records: Iterable[dict[str, Any]]) -> list[GroupRow]:
+    """Rows per (group, llm, mode, feedback), in first-seen order."""
+    groups: dict[tuple, list[dict[str, Any]]] = {}
+    for r in records:
+        groups.setdefault(tuple(r[k] for k in GROUP_KEYS), []).append(r)
+    rows = []
+    for (group, llm, mode, feedback), ts in groups.items():
+        ok = [t for t in ts if t.get("success")]
+        low, high = wilson_interval(len(ok), len(ts))
+        optima = [t["optimum"] for t in ts if t.get("optimum")]
+        ratios = [t["steps"] / t["optimum"] for t in ok if t.get("optimum")]
+        refused = {s: sum(int(t.get("refusals", {}).get(s, 0)) for t in ts) for s in STAGES}
+        rows.append(GroupRow(
+            group, llm, mode, bool(feedback), seed_ranges(t["seed"] for t in ts), len(ts), len(ok), low, high,
+            ans=mean(t.get("steps", 0) for t in ts), optimum=mean(optima) if optima else None,
+            ans_over_optimum=mean(ratios) if ratios else None, anp=mean(t.get("planning_iterations", 0) for t in ts),
+            aet_s=mean(t.get("execution_time_s", 0.0) for t in ts), refused=refused, errors=sum(1 for t in ts if t.get("error")),
+        ))
+    return rows
+
+
+def failed_record(spec: dict[str, Any], error: BaseException | str) -> dict[str, Any]:
+    """The record of a trial that raised: a failed trial that spent nothing, with its error."""
+    text = error if isinstance(error, str) else f"{type(error).__name__}: {error}"
+    return {**spec, "success": False, "steps": 0, "planning_iterations": 0, "execution_time_s": 0.0, "llm_calls": 0,
+            "refusals": {}, "error": text}
+
+
+@dataclass
+class TrialLog:
+    """Trial records appended to a JSON-lines file, one line per finished trial."""
+
+    path: Path
+
+    def append(self, record: dict[str, Any]) -> None:
+        with self.path.open("a", encoding="utf-8") as f:
+            f.write(json.dumps(record, default=str) + "\n")
+
+    def read(self) -> list[dict[str, Any]]:
+        if not self.path.is_file():
+            return []
+        return [json.loads(line) for line in self.path.read_text(encoding="utf-8").splitlines() if line.strip()]
