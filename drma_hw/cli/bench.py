@@ -28,6 +28,7 @@ import argparse
 import csv
 import glob
 import json
+import multiprocessing
 import os
 import platform
 import sys
@@ -263,7 +264,9 @@ def local_results(calls: list[Call], jobs: int) -> Iterator[tuple[Call, dict[str
     """Trials on a local process pool, yielded as they finish."""
     from drma_agents.benchmark import failed_record
 
-    with ProcessPoolExecutor(max_workers=jobs) as pool:
+    # Fresh interpreters, not forks: a fork of a process that has started BLAS/OpenMP threads
+    # (numpy, pinocchio) can crash llama.cpp in the child.
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
         futures = {pool.submit(run_one, *c): c for c in calls}
         for fut in as_completed(futures):
             c = futures[fut]
