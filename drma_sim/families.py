@@ -7,8 +7,9 @@ other scene. What varies, and in which ranges, is stated per family below and in
 
 Every generated scene is checked twice: physically (:func:`drma_sim.scenes.realise`: nothing
 overlaps, everything on the table and in reach of an arm allowed to handle it, every tray cell
-reachable by the arms the tray is reachable by) and for solvability (``solver``, by default the
-fewest-steps search over the skill model). Its step limit is the paper's 10 where the
+reachable by the arms the tray is reachable by) and for solvability (``solver``, by default
+:class:`drma_sim.solvable.ValidatedSearch`: the fewest-steps search over the skill model, its
+optimal plan passed step by step through the agents' validator). Its step limit is the paper's 10 where the
 optimum fits, else the optimum plus :data:`STEP_MARGIN`, and is written in the scene.
 A draw that fails a check is thrown away and the generator draws again from the same stream,
 so a seed still gives one scene.
@@ -42,7 +43,7 @@ FAMILIES: tuple[str, ...] = ("bottles", "blocks", "rope")
 PAPER_STEP_LIMIT = 10  # paper: 10 steps per task
 STEP_MARGIN = 3  # steps added to the optimum when it exceeds the paper's limit
 SEARCH_LIMIT = 40  # deepest optimum the generators look for
-ATTEMPTS = 60  # draws per seed before giving up (never reached in seeds 0-199, see tests)
+ATTEMPTS = 60  # draws per seed before giving up (seeds 0-199 need at most 25, docs/scenes.md)
 DEFAULT_MAX_BOTTLES = 4  # bottles drawn 1-4 unless --bottles asks for 5 or 6 (their optimum takes the search long)
 DEFAULT_MAX_BLOCKS = 4  # blocks drawn 2-4 unless --blocks 5
 TRAIN_SEEDS = range(0, 1000)  # may be used to train or tune planners
