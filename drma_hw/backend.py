@@ -24,12 +24,18 @@ thread; they must not block longer than a fraction of the period.
 from __future__ import annotations
 
 import enum
+import logging
+import threading
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from .description import RobotDescription
+from .description import SIDES, RobotDescription
+from .errors import BackendError
+
+log = logging.getLogger(__name__)
 
 
 class Lifecycle(enum.Enum):
@@ -56,71 +62,207 @@ class RobotState:
     timestamp: float  # when this reading was assembled
     q: np.ndarray  # (nq,) measured joint positions, rad
     dq: np.ndarray  # (nq,) measured joint velocities, rad/s
-    joint_stamps: np.ndarray  # (nq,) monotonic time of the newest feedback per joint
+    joint_stamps: np.ndarray  # (nq,) monotonic time of the newest feedback per joint (CAN: the SYNC it answers)
     suction_command: dict[str, bool]  # what the valves were last told
     vacuum_ok: dict[str, bool]  # pressure switches: a part is held
     faults: tuple[Fault, ...] = ()
     lifecycle: Lifecycle = Lifecycle.INACTIVE
     extra: dict = field(default_factory=dict)  # backend-specific diagnostics (torques, statuswords, ...)
+    # (nq,) SYNC cycles each joint's newest feedback is behind the newest cycle whose answers
+    # are due (0: up to date). Backends that count cycles (CAN) set it; staleness is then
+    # judged in cycles, which a late loop tick cannot fake. None: judged by joint_stamps' age.
+    missed_cycles: np.ndarray | None = None
 
 
 class Backend(ABC):
-    """Base class of every backend. Subclasses implement the abstract methods; the base
-    gives the context manager and a safe, idempotent ``close()``."""
+    """Base class of every backend: the lifecycle policy lives here, once.
+
+    The public methods check the lifecycle, the setpoint and serialise access; subclasses
+    implement the underscored hooks and never repeat those checks. The rules:
+
+    - ``connect()``: only from UNCONFIGURED; a failed connect releases everything it opened.
+    - ``enable()``: from INACTIVE; a no-op when ACTIVE; refused from ERROR (``reset()``) and
+      UNCONFIGURED (``connect()``).
+    - ``disable()``: ACTIVE → INACTIVE; a no-op in any other state (powering down is
+      always allowed and never an error).
+    - ``read()``/``sync()``: any connected state. ``write()``: ACTIVE only, the setpoint
+      ``(nq,)`` finite and the suction cups known — checked here for every backend.
+    - ``estop()``: any state; never raises; ERROR afterwards (latched).
+    - ``reset()``: from ERROR or INACTIVE (clears drive faults found at connect); refused
+      while ACTIVE or UNCONFIGURED.
+    - ``close()``: stops an idle hold, disables if ACTIVE, releases; safe to call twice.
+
+    Every public call holds one re-entrant lock, so a hold running in another thread
+    between motions (:meth:`drma_hw.loop.ControlLoop.hold`) and the owner's ``read()``
+    never interleave inside a backend.
+    """
 
     name: str = "backend"
+    #: exception type of this backend's refusals (a subclass of BackendError)
+    error: type[BackendError] = BackendError
+    #: the devices' time runs on the wall clock whether or not ``sync()`` is called (real or
+    #: emulated drives on a bus): enabled idle time needs a hold loop. The twin's time only
+    #: advances in ``sync()``, so idle time does not exist for it.
+    wall_clock: bool = True
 
     def __init__(self, description: RobotDescription) -> None:
         self.description = description
         self.lifecycle = Lifecycle.UNCONFIGURED
+        self.lock = threading.RLock()
+        self._closed = False
+        self._idle_stop: Callable[[], None] | None = None  # stops the hold running between motions
 
-    @abstractmethod
+    # ------------------------------------------------------------------ policy
     def connect(self) -> None:
         """UNCONFIGURED → INACTIVE: open the bus / load the model, check every device answers."""
+        with self.lock:
+            if self.lifecycle != Lifecycle.UNCONFIGURED or self._closed:
+                raise self.error(f"{self.name}: connect() needs an unconfigured backend, this one is "
+                                 f"{'closed' if self._closed else self.lifecycle.value}")
+            try:
+                self._connect()
+            except BaseException:
+                self.close()  # nothing left open behind a failed connect (buses, threads, emulator)
+                raise
+            self.lifecycle = Lifecycle.INACTIVE
 
-    @abstractmethod
     def enable(self) -> None:
         """INACTIVE → ACTIVE: power the drives with setpoints seeded from measured positions."""
+        with self.lock:
+            if self.lifecycle == Lifecycle.ACTIVE:
+                return
+            if self.lifecycle != Lifecycle.INACTIVE:
+                raise self.error(f"{self.name}: cannot enable from {self.lifecycle.value}: "
+                                 + ("connect first" if self.lifecycle == Lifecycle.UNCONFIGURED else "reset() after the fault first"))
+            self._enable()
+            self.lifecycle = Lifecycle.ACTIVE
 
-    @abstractmethod
     def disable(self) -> None:
         """ACTIVE → INACTIVE: controlled power-down (the loop has already ramped to rest)."""
+        self.stop_idle()
+        with self.lock:
+            if self.lifecycle != Lifecycle.ACTIVE:
+                return
+            self._disable()
+            self.lifecycle = Lifecycle.INACTIVE
 
-    @abstractmethod
     def read(self) -> RobotState:
         """Latest joint, suction and fault state. Never blocks for new data."""
+        with self.lock:
+            if self.lifecycle == Lifecycle.UNCONFIGURED:
+                raise self.error(f"{self.name}: not connected: call connect() first")
+            return self._read()
 
-    @abstractmethod
     def write(self, q: np.ndarray, suction: dict[str, bool] | None = None) -> None:
         """Send one joint position setpoint (rad, already checked by the supervisor) and,
         if given, suction commands. Only valid in ACTIVE."""
-
-    @abstractmethod
-    def estop(self) -> None:
-        """Immediate quick stop of every drive and vacuum kept as is; enters ERROR (latched)."""
-
-    def reset(self) -> None:
-        """Clear a latched ERROR into INACTIVE once the cause is gone (drive fault reset)."""
-        self.lifecycle = Lifecycle.INACTIVE
+        with self.lock:
+            if self.lifecycle != Lifecycle.ACTIVE:
+                raise self.error(f"{self.name}: write() needs an active backend, this one is {self.lifecycle.value}")
+            q = np.asarray(q, dtype=float)
+            n = self.description.n_joints
+            if q.shape != (n,) or not np.all(np.isfinite(q)):
+                raise self.error(f"{self.name}: joint setpoint must be {n} finite numbers, got shape {q.shape}")
+            if suction is not None:
+                unknown = set(suction) - set(SIDES)
+                if unknown:
+                    raise self.error(f"{self.name}: unknown suction cup(s) {sorted(unknown)}; cups are {', '.join(SIDES)}")
+            self._write(q, suction)
 
     def sync(self) -> None:
         """Called by the loop once per tick after write(): advance simulated time, send a
-        CANopen SYNC, … Default: nothing."""
+        CANopen SYNC, …"""
+        with self.lock:
+            if self.lifecycle == Lifecycle.UNCONFIGURED:
+                raise self.error(f"{self.name}: not connected: call connect() first")
+            self._sync()
 
-    def _shutdown(self) -> None:
-        """Release resources (bus, threads, renderer). Called once by close()."""
+    def estop(self) -> None:
+        """Immediate quick stop of every drive, vacuum kept as is; enters ERROR (latched).
+        Never raises: whatever could not be sent is logged."""
+        with self.lock:
+            try:
+                if self.lifecycle != Lifecycle.UNCONFIGURED:
+                    self._estop()
+            except Exception:
+                log.exception("%s: e-stop could not be carried out completely", self.name)
+            finally:
+                self.lifecycle = Lifecycle.ERROR
+
+    def reset(self) -> None:
+        """Clear a latched ERROR (and drive faults) into INACTIVE once the cause is gone."""
+        self.stop_idle()
+        with self.lock:
+            if self.lifecycle in (Lifecycle.UNCONFIGURED, Lifecycle.ACTIVE):
+                raise self.error(f"{self.name}: reset() needs a connected, powered-down backend, this one is {self.lifecycle.value}")
+            try:
+                self._reset()
+            except BaseException:
+                self.lifecycle = Lifecycle.ERROR
+                raise
+            self.lifecycle = Lifecycle.INACTIVE
 
     def close(self) -> None:
         """Disable if active and release everything. Safe to call twice."""
-        if getattr(self, "_closed", False):
+        if self._closed:
             return
         self._closed = True
         try:
-            if self.lifecycle == Lifecycle.ACTIVE:
-                self.disable()
+            self.stop_idle()
+            with self.lock:
+                if self.lifecycle == Lifecycle.ACTIVE:
+                    self._disable()
         finally:
-            self._shutdown()
-            self.lifecycle = Lifecycle.UNCONFIGURED
+            with self.lock:
+                self._shutdown()
+                self.lifecycle = Lifecycle.UNCONFIGURED
+
+    # ------------------------------------------------------------------ idle hold
+    def attach_idle(self, stop: Callable[[], None]) -> None:
+        """Register the hold running between motions; ``stop()`` ends it (called before
+        disable, reset, close and by the next motion). One hold at a time: a hold already
+        running is stopped first."""
+        self.stop_idle()
+        self._idle_stop = stop
+
+    def stop_idle(self) -> None:
+        stop, self._idle_stop = self._idle_stop, None
+        if stop is not None:
+            stop()
+
+    # ------------------------------------------------------------------ hooks
+    @abstractmethod
+    def _connect(self) -> None:
+        """Open the bus / load the model and check every device answers."""
+
+    @abstractmethod
+    def _enable(self) -> None:
+        """Power the drives with setpoints seeded from measured positions (enabling never moves)."""
+
+    @abstractmethod
+    def _disable(self) -> None:
+        """Controlled power-down."""
+
+    @abstractmethod
+    def _read(self) -> RobotState:
+        """The latest state (connected)."""
+
+    @abstractmethod
+    def _write(self, q: np.ndarray, suction: dict[str, bool] | None) -> None:
+        """Send a checked setpoint (ACTIVE, ``(nq,)`` finite, known cups)."""
+
+    @abstractmethod
+    def _estop(self) -> None:
+        """Quick stop every drive now."""
+
+    def _reset(self) -> None:
+        """Clear faults; raise if they persist. Default: nothing to clear."""
+
+    def _sync(self) -> None:
+        """Advance time / send SYNC. Default: nothing."""
+
+    def _shutdown(self) -> None:
+        """Release resources (bus, threads, renderer). Called once by close()."""
 
     def __enter__(self) -> "Backend":
         if self.lifecycle == Lifecycle.UNCONFIGURED:

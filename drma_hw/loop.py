@@ -1,8 +1,8 @@
 """The shared control loop: one fixed-period loop for every backend.
 
 Each tick: ``backend.read()`` → supervisor feedback check → next trajectory sample →
-supervisor setpoint filter → ``backend.write()`` → ``backend.sync()``. The loop is the same
-for the MuJoCo twin, emulated drives on a virtual bus and the real robot.
+supervisor setpoint filter → ``backend.write()`` → ``backend.sync()`` → ``on_tick``. The
+loop is the same for the MuJoCo twin, emulated drives on a virtual bus and the real robot.
 
 Timing: deadlines are absolute on ``time.monotonic()`` (``t0 + k·period``), so sleeping
 late on one tick never shifts the next (no drift). A tick that starts more than one whole
@@ -15,15 +15,31 @@ during it, and given a young-generation pass only in ticks with slack to spare.
 ``realtime=False`` runs ticks back to back without sleeping, for backends whose ``sync()``
 advances simulated time (the twin) and for tests.
 
-Faults: a fault in the feedback (drive fault, EMCY, heartbeat, stale or implausible
-feedback, bus-off) → ``backend.estop()`` at once, no further setpoint. A setpoint the
-supervisor refuses, an ``request_stop()`` or SIGINT/SIGTERM → controlled stop: ramp to
-zero velocity at the acceleration limits, then ``backend.disable()`` (quick stop and power
-down in the driver). A second signal during the ramp → e-stop.
+Every way a tick can end badly leaves through one exit, :meth:`ControlLoop._fault_exit`,
+before anything else happens:
+
+- feedback that cannot be trusted (drive fault, EMCY, heartbeat, stale or implausible
+  feedback, bus-off, ``read()``/``write()``/``sync()`` raising) → ``backend.estop()`` at once,
+  no further setpoint (``FAULTED``);
+- a setpoint the supervisor refuses, ``request_stop()``, SIGINT/SIGTERM, or any exception
+  raised after a good reading (``on_tick``, a trajectory, a bug) → controlled stop: ramp to
+  zero velocity at the acceleration limits with the feedback still checked every tick, then
+  ``backend.disable()`` (quick stop and power down in the driver) (``STOPPED``). A second
+  signal, or any failure during the ramp → e-stop.
+
+An exception is re-raised after the stop, with a note naming the reaction. The first stop
+setpoint goes out on the tick the cause is detected (e-stop, refusal) or the next one (an
+exception raised after that tick's setpoint).
+
+Between motions, :meth:`ControlLoop.hold` keeps enabled drives supervised: a thread runs the
+same tick with the last setpoint as the target (SYNC, feedback checks, following error) until
+the next :meth:`~ControlLoop.execute` takes over, and the backend's ``disable()``/``close()``
+end it. Only for backends whose devices run on the wall clock (``Backend.wall_clock``).
 """
 
 from __future__ import annotations
 
+import enum
 import gc
 import logging
 import math
@@ -44,10 +60,25 @@ from .trajectory import JointTrajectory
 
 log = logging.getLogger(__name__)
 
-# Statuses of an execution.
-COMPLETED = "completed"  # trajectory played and the joints settled on its end
-STOPPED = "stopped"  # controlled stop (signal, request_stop, refused setpoint), drives disabled
-FAULTED = "faulted"  # feedback fault → e-stop (latched, needs reset)
+
+class Status(enum.StrEnum):
+    """How an execution ended."""
+
+    COMPLETED = "completed"  # trajectory played and the joints settled on its end
+    UNSETTLED = "unsettled"  # trajectory played, the joints did not settle in time: a failure, drives still holding
+    STOPPED = "stopped"  # controlled stop (signal, request_stop, refused setpoint, raising tick), drives disabled
+    FAULTED = "faulted"  # untrustworthy feedback → e-stop (latched, needs reset)
+
+
+COMPLETED, UNSETTLED, STOPPED, FAULTED = Status.COMPLETED, Status.UNSETTLED, Status.STOPPED, Status.FAULTED
+
+
+class Reaction(enum.StrEnum):
+    """What the loop did about a cause."""
+
+    NONE = "none"
+    CONTROLLED_STOP = "controlled_stop"  # ramp to rest, then disable
+    ESTOP = "estop"  # quick stop now
 
 
 @dataclass
@@ -90,16 +121,19 @@ class LoopStats:
 class ExecutionResult:
     """How an execution ended."""
 
-    status: str  # COMPLETED | STOPPED | FAULTED
+    status: Status
     fault: Fault | None  # the fault that ended it (None when completed or stopped by request)
     stats: LoopStats
     samples_played: int  # trajectory samples sent (the controlled stop ramp not included)
-    fault_tick: int | None = None  # tick at which the fault was detected
+    fault_tick: int | None = None  # tick at which the cause was detected
     final_state: RobotState | None = None
     final_error: float = math.nan  # max |measured − final sample| (rad) at the end
     clamped_ticks: int = 0
     clamp_notes: tuple[str, ...] = ()
     stop_reason: str = ""
+    reaction: Reaction = Reaction.NONE
+    stop_tick: int | None = None  # tick whose setpoint was the first of the stop (quick stop or ramp)
+    error: BaseException | None = None  # the exception that ended it (re-raised by execute)
 
     @property
     def ok(self) -> bool:
@@ -107,9 +141,10 @@ class ExecutionResult:
 
     def summary(self) -> dict:
         d = {
-            "status": self.status, "samples_played": self.samples_played, "fault_tick": self.fault_tick,
+            "status": str(self.status), "samples_played": self.samples_played, "fault_tick": self.fault_tick,
             "final_error_rad": self.final_error, "clamped_ticks": self.clamped_ticks,
             "clamp_notes": list(self.clamp_notes), "stop_reason": self.stop_reason,
+            "reaction": str(self.reaction), "stop_tick": self.stop_tick,
             "fault": None if self.fault is None else {"source": self.fault.source, "code": self.fault.code, "message": self.fault.message},
         }
         d["loop"] = self.stats.summary()
@@ -117,6 +152,25 @@ class ExecutionResult:
 
 
 TickCallback = Callable[[int, RobotState, Verdict], None]
+
+
+@dataclass
+class _Run:
+    """Mutable state of one execution (or one hold)."""
+
+    traj: JointTrajectory | None  # None: hold the supervisor's last setpoint
+    on_tick: TickCallback | None
+    stats: LoopStats
+    settle_ticks: int
+    i: int = 0  # next trajectory sample
+    held: int = 0  # ticks spent holding the end sample
+    tick: int = 0
+    deadline: float = 0.0
+    state: RobotState | None = None
+    realtime: bool = True
+    phase: str = ""  # where in the tick: read, feedback, plan, write, callback
+    cause_tick: int | None = None
+    ending: ExecutionResult | None = None
 
 
 class ControlLoop:
@@ -139,6 +193,7 @@ class ControlLoop:
         late_fraction: float = 0.1,
         handle_signals: bool = True,
         rt_priority: int | None = None,
+        hold_when_idle: bool = True,
     ) -> None:
         if not (period > 0 and math.isfinite(period)):
             raise ValueError(f"loop period must be a positive number of seconds, got {period}")
@@ -160,6 +215,13 @@ class ControlLoop:
         self._stop = threading.Event()
         self._stop_reason = ""
         self._signals = 0
+        self.last_result: ExecutionResult | None = None  # also set when execute() re-raised
+        # the hold between motions
+        self._hold_thread: threading.Thread | None = None
+        self._hold_quit = threading.Event()
+        # Hold after each motion while the backend stays enabled (wall-clock backends only).
+        self._holding = hold_when_idle
+        self.idle_result: ExecutionResult | None = None  # how a hold ended, if it ended on its own
 
     # ------------------------------------------------------------------ control
     def request_stop(self, reason: str = "stop requested") -> None:
@@ -171,13 +233,83 @@ class ControlLoop:
         self._signals += 1
         self.request_stop(f"{signal.Signals(signum).name} received")
 
+    # ------------------------------------------------------------------ hold between motions
+    def hold(self) -> None:
+        """Supervise the enabled drives until the next :meth:`execute` (and after each one):
+        a thread runs ticks holding the last setpoint — SYNC, feedback checks, following
+        error — and ends in the same safe state as a motion on any fault. A no-op for
+        backends whose time only passes in ``sync()`` (the twin)."""
+        self._holding = True
+        self._start_hold()
+
+    def release(self) -> None:
+        """Stop holding (the drives stay enabled, unsupervised: disable them next)."""
+        self._holding = False
+        self._stop_hold()
+
+    def _start_hold(self) -> None:
+        be = self.backend
+        if not be.wall_clock or be.lifecycle != Lifecycle.ACTIVE or self._hold_thread is not None:
+            return
+        self._hold_quit.clear()
+        self.idle_result = None
+        t = threading.Thread(target=self._hold_worker, name="control-loop-hold", daemon=True)
+        self._hold_thread = t
+        be.attach_idle(self._stop_hold)
+        t.start()
+
+    def _stop_hold(self) -> None:
+        t = self._hold_thread
+        if t is None:
+            return
+        self._hold_quit.set()
+        if t is not threading.current_thread():
+            t.join()
+            self._hold_thread = None
+
+    def _hold_worker(self) -> None:
+        be, sup = self.backend, self.supervisor
+        stats = LoopStats(self.period, True, late_threshold=self.late_fraction * self.period)
+        run = _Run(None, None, stats, 0, realtime=True)
+        try:
+            with be.lock:
+                if be.lifecycle != Lifecycle.ACTIVE:
+                    return
+                if not sup.seeded or sup.fault is not None:
+                    state = be.read()
+                    if sup.fault is None:
+                        sup.seed(state.q)
+            run.deadline = time.monotonic()
+            while not self._hold_quit.is_set():
+                self._wait(run, realtime=True)
+                with be.lock:
+                    if self._hold_quit.is_set() or be.lifecycle != Lifecycle.ACTIVE:
+                        break
+                    if self._guarded_tick(run):
+                        break
+        except BaseException as exc:  # noqa: BLE001 — the hold's start failed: nothing streams, e-stop
+            log.exception("hold between motions could not start: e-stop")
+            self._safe_estop(Fault("loop", "hold_failed", f"{type(exc).__name__}: {exc}", time.monotonic()))
+        if run.ending is not None:
+            self.idle_result = run.ending
+            log.error("hold between motions ended %s: %s", run.ending.status, run.ending.stop_reason)
+
     # ------------------------------------------------------------------ run
     def execute(self, trajectory: JointTrajectory, *, on_tick: TickCallback | None = None) -> ExecutionResult:
         """Play ``trajectory`` one sample per tick, then hold its last sample until the joints
-        settle (or ``settle_timeout``). Returns how it ended; never raises for a fault that
-        happened during the motion (it is in the result, named)."""
+        settle (or ``settle_timeout``: ``UNSETTLED``). Returns how it ended; a fault during
+        the motion is in the result, named. An exception raised inside a tick is re-raised
+        after the drives are in a safe state (``last_result`` says which)."""
         if abs(trajectory.dt - self.period) > 1e-9:
             raise ValueError(f"trajectory dt {trajectory.dt} s differs from the loop period {self.period} s; resample it")
+        self.backend.stop_idle()  # whichever loop holds it: one thread streams at a time
+        self._stop_hold()
+        idle = self.idle_result
+        if idle is not None and idle.status != COMPLETED:
+            self.idle_result = None
+            f = idle.fault
+            raise SafetyError(f"the drives were stopped while holding between motions ({idle.status}: "
+                              + (f"{f.code} from {f.source}: {f.message}" if f else idle.stop_reason) + ")")
         if self.backend.lifecycle != Lifecycle.ACTIVE:
             raise BackendError(f"backend {self.backend.name} is {self.backend.lifecycle.value}, enable it before executing a motion")
         nq = self.backend.description.n_joints
@@ -189,10 +321,15 @@ class ControlLoop:
         gc_was_enabled = gc.isenabled()
         gc.collect()  # before the first read: the collection must not age the feedback
         try:
-            return self._checked_run(trajectory, on_tick)
+            result = self._checked_run(trajectory, on_tick)
         finally:
             if gc_was_enabled:
                 gc.enable()
+            if self._holding:
+                self._start_hold()
+        if result.error is not None:
+            raise result.error
+        return result
 
     def _checked_run(self, trajectory: JointTrajectory, on_tick: TickCallback | None) -> ExecutionResult:
         sup = self.supervisor
@@ -200,7 +337,7 @@ class ControlLoop:
         state = self.backend.read()
         pre = sup.check_feedback(state)
         if pre is not None:
-            self.backend.estop()
+            self._safe_estop(pre)
             raise SafetyError(f"{pre.source}: {pre.message} ({pre.code}); motion not started")
         gap = np.abs(trajectory.q[0] - state.q)
         if np.any(gap > self.start_tolerance):
@@ -239,139 +376,216 @@ class ControlLoop:
             return None
 
     def _run(self, traj: JointTrajectory, on_tick: TickCallback | None) -> ExecutionResult:
-        be, sup, period = self.backend, self.supervisor, self.period
-        stats = LoopStats(period, self.realtime, late_threshold=self.late_fraction * period)
-        n = len(traj)
-        settle_ticks = max(1, int(math.ceil(self.settle_timeout / period)))
-        q_end = traj.q[-1]
-        i = 0  # next trajectory sample
-        held = 0  # ticks spent holding the end sample
-        status, fault, fault_tick, stop_reason = COMPLETED, None, None, ""
-        state: RobotState | None = None
-        clock, cpu_clock, sleep = time.monotonic, time.thread_time, time.sleep
-        t_start = clock()
-        deadline = t_start
-        tick = 0
+        stats = LoopStats(self.period, self.realtime, late_threshold=self.late_fraction * self.period)
+        run = _Run(traj, on_tick, stats, max(1, int(math.ceil(self.settle_timeout / self.period))), realtime=self.realtime)
+        t_start = run.deadline = time.monotonic()
         while True:
-            if self.realtime:
-                now = clock()
-                if now < deadline:
-                    sleep(deadline - now)
-                    now = clock()
-                late = now - deadline
-                if late > period:
-                    missed = int(late // period)
-                    stats.skipped += missed
-                    deadline += missed * period
-                    late = now - deadline
-            else:
-                now = clock()
-                late = 0.0
-            c0 = cpu_clock()
-            stats.lateness.append(late)
-            if late > stats.late_threshold:
-                stats.late_ticks += 1
-
-            state = be.read()
-            f = sup.check_feedback(state, now)
-            if f is not None:
-                # Feedback fault: quick stop right here, no further setpoint.
-                status, fault, fault_tick = FAULTED, f, tick
-                self._safe_estop(f)
-                stats.cpu.append(cpu_clock() - c0)
-                stats.work.append(clock() - now)
-                tick += 1
+            self._wait(run, run.realtime)
+            if self._guarded_tick(run):
                 break
-            if self._stop.is_set() and not sup.stopping:
-                if self._signals > 1:
-                    f = sup.estop(f"{self._stop_reason} twice: e-stop")
-                    status, fault, fault_tick = FAULTED, f, tick
-                    self._safe_estop(f)
-                    tick += 1
-                    break
-                stop_reason = self._stop_reason
-                log.warning("controlled stop: %s", stop_reason)
-                sup.request_stop()
-            if self._signals > 1 and sup.stopping:
-                f = sup.estop("second stop signal during the controlled stop: e-stop")
-                status, fault, fault_tick = FAULTED, f, tick
-                self._safe_estop(f)
-                tick += 1
-                break
-
-            if sup.stopping:
-                verdict = sup.filter(None)
-                suction = None
-            elif i < n:
-                verdict = sup.filter(traj.q[i])
-                suction = traj.suction_at(i)
-                if verdict.fault is None:
-                    i += 1
-                else:
-                    fault, fault_tick, stop_reason = verdict.fault, tick, verdict.fault.message
-                    log.error("setpoint refused, controlled stop: %s", verdict.fault.message)
-            else:
-                verdict = sup.filter(q_end)
-                suction = None
-                held += 1
-            try:
-                if verdict.q is not None:
-                    be.write(verdict.q, suction)
-                be.sync()
-            except BackendError as exc:
-                f = sup.latch(Fault("bus", "write_failed", str(exc), clock()))
-                status, fault, fault_tick = FAULTED, f, tick
-                self._safe_estop(f)
-                tick += 1
-                break
-            if on_tick is not None:
-                on_tick(tick, state, verdict)
-            stats.cpu.append(cpu_clock() - c0)
-            stats.work.append(clock() - now)
-            tick += 1
-            deadline += period
-
-            if sup.stopping and verdict.at_rest:
-                status = STOPPED
-                try:
-                    be.disable()
-                except BackendError as exc:
-                    log.error("disable after the controlled stop failed: %s", exc)
-                    be.estop()
-                break
-            if i >= n and not sup.stopping:
-                err = float(np.max(np.abs(state.q - q_end)))
-                if err <= self.settle_tolerance and held > 0:
-                    break
-                if held >= settle_ticks:
-                    log.warning("joints did not settle within %.2f s: max error %.4f rad", self.settle_timeout, err)
-                    break
-            if self.realtime and clock() - deadline < -0.5 * period:
+            if self.realtime and time.monotonic() - run.deadline < -0.5 * self.period:
                 # Slack to spare: let the young generation go (a few tens of µs at most).
                 gc.collect(0)
-
-        stats.ticks = tick
-        stats.wall_time = clock() - t_start
-        final = state
-        try:
-            final = be.read()
-        except BackendError:
-            pass
-        if fault is not None and status == COMPLETED:
-            status = STOPPED
-        final_err = float(np.max(np.abs(final.q - q_end))) if final is not None else math.nan
-        rep = sup.report
-        result = ExecutionResult(status, fault, stats, i, fault_tick, final, final_err,
-                                 rep.clamped_ticks, tuple(rep.notes), stop_reason)
-        log.info("execution %s after %d ticks: %s", status, tick, stats.summary())
+        stats.wall_time = time.monotonic() - t_start
+        result = run.ending
+        assert result is not None
+        self.last_result = result
+        log.info("execution %s after %d ticks: %s", result.status, stats.ticks, stats.summary())
         return result
 
-    def _safe_estop(self, fault: Fault) -> None:
-        log.error("e-stop on %s from %s", fault.code, fault.source)
+    def _wait(self, run: _Run, realtime: bool) -> None:
+        """Sleep to this tick's deadline; count lateness and skipped deadlines."""
+        stats, period = run.stats, self.period
+        now = time.monotonic()
+        late = 0.0
+        if realtime:
+            if now < run.deadline:
+                time.sleep(run.deadline - now)
+                now = time.monotonic()
+            late = now - run.deadline
+            if late > period:
+                missed = int(late // period)
+                stats.skipped += missed
+                run.deadline += missed * period
+                late = now - run.deadline
+        stats.lateness.append(late)
+        if late > stats.late_threshold:
+            stats.late_ticks += 1
+
+    def _guarded_tick(self, run: _Run) -> bool:
+        """One tick; True when the run has ended (``run.ending`` set). The only place a tick's
+        failure is turned into a safe state."""
+        now, c0 = time.monotonic(), time.thread_time()
         try:
-            self.backend.estop()
-        except Exception:  # the e-stop path must not raise out of the loop
-            log.exception("backend e-stop failed")
+            done = self._tick(run, now)
+        except BaseException as exc:  # noqa: BLE001 — every failure ends in a safe state, then re-raises
+            done = self._fault_exit(run, exc=exc)
+        run.stats.cpu.append(time.thread_time() - c0)
+        run.stats.work.append(time.monotonic() - now)
+        run.tick += 1
+        run.stats.ticks = run.tick
+        run.deadline += self.period
+        return done
+
+    def _tick(self, run: _Run, now: float) -> bool:
+        be, sup = self.backend, self.supervisor
+        run.phase = "read"
+        run.state = state = be.read()
+        run.phase = "feedback"
+        f = sup.check_feedback(state, now)
+        if f is not None:
+            return self._fault_exit(run, fault=f)
+        run.phase = "plan"
+        if self._stop.is_set() and self._signals > 1:
+            return self._fault_exit(run, fault=sup.estop(f"{self._stop_reason} twice: e-stop"))
+        if self._stop.is_set() and not sup.stopping:
+            log.warning("controlled stop: %s", self._stop_reason)
+            sup.request_stop()
+            run.cause_tick = run.tick
+            if run.ending is None:
+                run.ending = self._result(run, STOPPED, None, self._stop_reason, Reaction.CONTROLLED_STOP)
+        traj = run.traj
+        suction = None
+        if sup.stopping:
+            verdict = sup.filter(None)
+        elif traj is None:  # holding between motions
+            verdict = sup.filter(sup.setpoint)
+        elif run.i < len(traj):
+            verdict = sup.filter(traj.q[run.i])
+            suction = traj.suction_at(run.i)
+            if verdict.fault is None:
+                run.i += 1
+        else:
+            verdict = sup.filter(traj.q[-1])
+            run.held += 1
+        if verdict.fault is not None and run.ending is None:
+            log.error("setpoint refused, controlled stop: %s", verdict.fault.message)
+            run.cause_tick = run.tick
+            run.ending = self._result(run, STOPPED, verdict.fault, verdict.fault.message, Reaction.CONTROLLED_STOP)
+        if verdict.stopping and run.ending is not None and run.ending.stop_tick is None:
+            run.ending.stop_tick = run.tick
+        run.phase = "write"
+        if verdict.q is not None:
+            be.write(verdict.q, suction)
+        be.sync()
+        run.phase = "callback"
+        if run.on_tick is not None:
+            run.on_tick(run.tick, state, verdict)
+        run.phase = "plan"
+        if sup.stopping and verdict.at_rest:
+            run.phase = "write"
+            be.disable()
+            return self._finish(run)
+        if traj is not None and run.i >= len(traj) and not sup.stopping:
+            err = np.abs(state.q - traj.q[-1])
+            if float(err.max()) <= self.settle_tolerance and run.held > 0:
+                run.ending = self._result(run, COMPLETED, None, "", Reaction.NONE)
+                return self._finish(run)
+            if run.held >= run.settle_ticks:
+                j = int(np.argmax(err))
+                name = be.description.joint_names[j]
+                msg = (f"{name} is {err[j]:.4f} rad from the end of the trajectory after holding it "
+                       f"{self.settle_timeout:.2f} s (settle tolerance {self.settle_tolerance} rad)")
+                log.warning("joints did not settle: %s", msg)
+                run.ending = self._result(run, UNSETTLED, Fault(name, "not_settled", msg, time.monotonic()), msg, Reaction.NONE)
+                return self._finish(run)
+        return False
+
+    def _fault_exit(self, run: _Run, *, fault: Fault | None = None, exc: BaseException | None = None) -> bool:
+        """The one exit for a tick that went wrong. ``fault``: untrustworthy feedback → e-stop.
+        ``exc``: an exception anywhere in the tick → controlled stop if this tick's reading was
+        good and the backend can still stream, e-stop otherwise; re-raised by ``execute``."""
+        sup = self.supervisor
+        if exc is not None:
+            where = f"tick {run.tick}: {type(exc).__name__}: {exc}"
+            if fault is None and isinstance(exc, BackendError):
+                # The backend's own refusal: a named fault in the result, not an exception.
+                code = "read_failed" if run.phase == "read" else "write_failed"
+                fault = sup.latch(Fault("bus", code, str(exc), time.monotonic()))
+                exc = None
+        if run.cause_tick is None or run.ending is None:
+            run.cause_tick = run.tick
+        # Feedback is trusted when this tick's reading passed the checks and the failure came
+        # after it, outside the backend (the trajectory, on_tick, a bug in between).
+        trusted = (exc is not None and fault is None and run.phase in ("plan", "callback") and not sup.stopping
+                   and self.backend.lifecycle == Lifecycle.ACTIVE)
+        if trusted:
+            log.error("%s — controlled stop: ramp to rest, then disable", where)
+            stop_fault = sup.latch(Fault("loop", "tick_raised", where, time.monotonic()), controlled=True)
+            run.ending = self._result(run, STOPPED, stop_fault, where, Reaction.CONTROLLED_STOP, error=exc)
+            exc.add_note(f"drma: the control loop stopped the robot under control (ramp to rest, drives disabled) at tick {run.tick}")
+            self._ramp_after_exception(run)
+            return self._finish(run)
+        if fault is None:  # an exception we cannot trust the feedback after
+            fault = sup.latch(Fault("loop", "tick_raised", where, time.monotonic()))
+        else:
+            fault = sup.latch(fault)
+        reason = where if exc is not None else fault.message
+        self._safe_estop(fault)
+        prev = run.ending
+        run.ending = self._result(run, FAULTED, fault, reason, Reaction.ESTOP, error=exc or (prev.error if prev else None))
+        run.ending.stop_tick = run.tick
+        if exc is not None:
+            exc.add_note(f"drma: the control loop e-stopped the robot at tick {run.tick} ({fault.code} from {fault.source})")
+        return self._finish(run)
+
+    def _ramp_after_exception(self, run: _Run) -> None:
+        """Controlled stop after a tick raised: the ramp on the following ticks, feedback still
+        checked; any failure on the way → e-stop."""
+        be, sup = self.backend, self.supervisor
+        sup.request_stop()
+        ending = run.ending
+        for _ in range(100_000):
+            run.tick += 1
+            run.deadline += self.period
+            self._wait(run, run.realtime)
+            try:
+                state = run.state = be.read()
+                f = sup.check_feedback(state)
+                if f is not None:
+                    raise SafetyError(f"{f.source}: {f.message} ({f.code})")
+                verdict = sup.filter(None)
+                if ending.stop_tick is None:
+                    ending.stop_tick = run.tick
+                if verdict.q is not None:
+                    be.write(verdict.q, None)
+                be.sync()
+                if verdict.at_rest:
+                    be.disable()
+                    return
+            except BaseException as exc2:  # noqa: BLE001
+                log.error("controlled stop failed at tick %d (%s): e-stop", run.tick, exc2)
+                self._safe_estop(ending.fault)
+                ending.status, ending.reaction = FAULTED, Reaction.ESTOP
+                return
+
+    def _result(self, run: _Run, status: Status, fault: Fault | None, reason: str, reaction: Reaction,
+                error: BaseException | None = None) -> ExecutionResult:
+        return ExecutionResult(status, fault, run.stats, run.i, run.cause_tick, None, math.nan, 0, (), reason, reaction,
+                               None, error)
+
+    def _finish(self, run: _Run) -> bool:
+        """Fill in the end state of ``run.ending``."""
+        res = run.ending
+        assert res is not None
+        run.stats.ticks = run.tick + 1
+        res.samples_played = run.i
+        final = run.state
+        try:
+            final = self.backend.read()
+        except Exception:  # the reading of a dead bus: keep the last one
+            pass
+        res.final_state = final
+        if run.traj is not None and final is not None:
+            res.final_error = float(np.max(np.abs(final.q - run.traj.q[-1])))
+        rep = self.supervisor.report
+        res.clamped_ticks, res.clamp_notes = rep.clamped_ticks, tuple(rep.notes)
+        return True
+
+    def _safe_estop(self, fault: Fault | None) -> None:
+        if fault is not None:
+            log.error("e-stop on %s from %s: %s", fault.code, fault.source, fault.message)
+        self.backend.estop()  # never raises (Backend.estop)
 
     # ------------------------------------------------------------------ signals
     def _install_signals(self) -> dict:

@@ -10,7 +10,9 @@ named fault. Guarantees, whatever it is fed (NaN, inf, jumps, out-of-range value
   when braking in front of a position limit needs more (only hostile input gets there);
 - it starts from the measured position (``seed``), so enabling never jumps;
 - a fault or e-stop latches: nothing but ``hold``/controlled-stop setpoints come out until
-  an explicit ``reset()``.
+  an explicit ``reset()``. A refused setpoint latches as a *controlled* fault: it is not a
+  feedback fault, the feedback stays checked during the ramp, and a feedback fault found
+  then takes its place (the loop e-stops).
 
 Feedback checks: backend faults (drive fault, EMCY, heartbeat loss, bus-off), stale joint
 feedback, following error, measured position outside the limits. Everything it clamps or
@@ -57,6 +59,8 @@ class SafetyLimits:
     max_deviation: float
     # Measured positions may sit this far outside the limits (encoder noise, settling).
     position_tolerance: float = 0.01
+    # With feedback counted in SYNC cycles (CAN): this many missed answers in a row is stale.
+    stale_cycles: int = 2
 
     @classmethod
     def from_description(
@@ -85,6 +89,7 @@ class SafetyLimits:
             following_error=np.full(n, float(following_error)),
             stale_after=max(stale_ticks * period, 0.005),
             max_deviation=max_deviation,
+            stale_cycles=int(stale_ticks),
         )
 
 
@@ -125,6 +130,10 @@ class SafetySupervisor:
         self._q = None  # last setpoint sent (rad); None until seeded
         self._v = np.zeros(n)  # last setpoint velocity (rad/s)
         self._fault: Fault | None = None  # latched
+        # The latched fault asks for a controlled stop (a refused setpoint, a raising tick):
+        # the feedback is still good, so it keeps being checked during the ramp, and a real
+        # feedback fault found then takes over (→ e-stop).
+        self._controlled = False
         self._stopping = False
         self.report = SupervisorReport()
 
@@ -163,10 +172,13 @@ class SafetySupervisor:
         self._stopping = False
         self.report = SupervisorReport(faults=list(self.report.faults))  # clamp counts are per motion
 
-    def latch(self, fault: Fault) -> Fault:
-        """Latch ``fault`` (an e-stop, a drive fault, ...). Only :meth:`reset` clears it."""
-        if self._fault is None:
+    def latch(self, fault: Fault, *, controlled: bool = False) -> Fault:
+        """Latch ``fault`` (an e-stop, a drive fault, ...). Only :meth:`reset` clears it.
+        ``controlled``: the fault calls for a controlled stop, the feedback stays trusted; a
+        later uncontrolled fault replaces it."""
+        if self._fault is None or (self._controlled and not controlled):
             self._fault = fault
+            self._controlled = controlled
             self.report.faults.append(fault)
             log.error("fault %s from %s: %s", fault.code, fault.source, fault.message)
         return self._fault
@@ -182,6 +194,7 @@ class SafetySupervisor:
             f = state.faults[0]
             raise SafetyFault(Fault(f.source, f.code, f"cannot reset: {f.message} is still active", f.timestamp))
         self._fault = None
+        self._controlled = False
         self._q = None
         self._v[:] = 0.0
         self._stopping = False
@@ -197,7 +210,7 @@ class SafetySupervisor:
     # ------------------------------------------------------------------ feedback
     def check_feedback(self, state: RobotState, now: float | None = None) -> Fault | None:
         """Check one reading; a problem is latched and returned."""
-        if self._fault is not None:
+        if self._fault is not None and not self._controlled:
             return self._fault
         now = time.monotonic() if now is None else now
         lim = self.limits
@@ -207,8 +220,17 @@ class SafetySupervisor:
         if not np.all(np.isfinite(q)):
             j = int(np.flatnonzero(~np.isfinite(q))[0])
             return self.latch(Fault(lim.names[j], "invalid_feedback", f"measured position of {lim.names[j]} is {q[j]}", now))
+        if state.missed_cycles is not None:
+            # Counted in SYNC cycles by the backend: exact whatever the loop's lateness; the
+            # joint has missed this many answers in a row.
+            missed = np.asarray(state.missed_cycles)
+            if np.any(missed >= lim.stale_cycles):
+                j = int(np.argmax(missed))
+                return self.latch(Fault(lim.names[j], "stale_feedback",
+                                        f"no feedback from {lim.names[j]} for {int(missed[j])} SYNC cycles "
+                                        f"(limit {lim.stale_cycles})", now))
         age = now - np.asarray(state.joint_stamps, dtype=float)
-        if np.any(age > lim.stale_after):
+        if state.missed_cycles is None and np.any(age > lim.stale_after):
             j = int(np.argmax(age))
             return self.latch(Fault(lim.names[j], "stale_feedback",
                                     f"no feedback from {lim.names[j]} for {age[j] * 1e3:.1f} ms (limit {lim.stale_after * 1e3:.1f} ms)", now))
@@ -237,12 +259,13 @@ class SafetySupervisor:
         lim, dt = self.limits, self.period
         wanted = np.asarray(q_wanted, dtype=float)
         if wanted.shape != self._q.shape:
-            self.latch(Fault("supervisor", "invalid_setpoint", f"setpoint has shape {wanted.shape}, expected {self._q.shape}", time.monotonic()))
+            self.latch(Fault("supervisor", "invalid_setpoint", f"setpoint has shape {wanted.shape}, expected {self._q.shape}", time.monotonic()),
+                       controlled=True)
             return self._ramp_down()
         finite = np.isfinite(wanted)
         if not np.all(finite):
             j = int(np.flatnonzero(~finite)[0])
-            self.latch(Fault(lim.names[j], "invalid_setpoint", f"setpoint of {lim.names[j]} is {wanted[j]}", time.monotonic()))
+            self.latch(Fault(lim.names[j], "invalid_setpoint", f"setpoint of {lim.names[j]} is {wanted[j]}", time.monotonic()), controlled=True)
             return self._ramp_down()
         q_next, v_next = self._limited_step(wanted)
         self.report.ticks += 1
@@ -256,7 +279,8 @@ class SafetySupervisor:
             j = int(np.argmax(dev))
             fault = self.latch(Fault(lim.names[j], "setpoint_rejected",
                                      f"wanted {lim.names[j]} at {wanted[j]:+.4f} rad, the limits allow {q_next[j]:+.4f} rad "
-                                     f"this tick ({dev[j]:.4f} rad apart, tolerance {lim.max_deviation} rad): trajectory refused", time.monotonic()))
+                                     f"this tick ({dev[j]:.4f} rad apart, tolerance {lim.max_deviation} rad): trajectory refused", time.monotonic()),
+                               controlled=True)
             # The step just computed is limit-safe and continues the ramp; go on decelerating from here.
             verdict = self._ramp_down()
             return Verdict(verdict.q, fault, notes, True, verdict.at_rest)

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from drma_hw.backend import Backend, Fault, Lifecycle, RobotState
-from drma_hw.description import SIDES, RobotDescription
+from drma_hw.description import RobotDescription
 from drma_hw.motion import DEFAULT_PERIOD  # the control period the planner samples at
 
 from .errors import TwinError
@@ -43,6 +43,8 @@ class MujocoBackend(Backend):
     ``seed``); ``period`` is the control loop's period, a whole number of twin timesteps."""
 
     name = "mujoco"
+    error = TwinError
+    wall_clock = False  # the twin's time only advances in sync(): idle time does not exist for it
 
     def __init__(self, description: RobotDescription, scene: Scene | str = "bottles-1", *, seed: int = 0,
                  period: float = DEFAULT_PERIOD) -> None:
@@ -60,49 +62,35 @@ class MujocoBackend(Backend):
         self._faults: list[Fault] = []
         self._observers: list[Callable[[Any], None]] = []
 
-    # -- lifecycle ------------------------------------------------------------------
-    def connect(self) -> None:
-        if self.lifecycle != Lifecycle.UNCONFIGURED:
-            raise TwinError(f"connect() needs an unconfigured backend, this one is {self.lifecycle.value}")
+    # -- lifecycle (the policy is in drma_hw.backend.Backend; these are its hooks) -------
+    def _connect(self) -> None:
         self.twin = Twin(self.scene)
         self._hold = self.twin.q
-        self.lifecycle = Lifecycle.INACTIVE
         log.info("twin connected: scene %s seed %d, period %.4f s (%d physics steps)", self.scene.name, self.scene.seed,
                  self.period, round(self.period / self.twin.timestep))
 
-    def enable(self) -> None:
-        if self.lifecycle != Lifecycle.INACTIVE:
-            raise TwinError(f"enable() needs an inactive backend, this one is {self.lifecycle.value}")
-        tw = self._twin()
-        self._setpoint = tw.q  # seeded from the measured position: enabling never moves a joint
+    def _enable(self) -> None:
+        self._setpoint = self._twin().q  # seeded from the measured position: enabling never moves a joint
         self._hold = None
-        self.lifecycle = Lifecycle.ACTIVE
 
-    def disable(self) -> None:
-        if self.lifecycle != Lifecycle.ACTIVE:
-            raise TwinError(f"disable() needs an active backend, this one is {self.lifecycle.value}")
+    def _disable(self) -> None:
         self._brake()
-        self.lifecycle = Lifecycle.INACTIVE
 
-    def estop(self) -> None:
+    def _estop(self) -> None:
         if self.twin is not None:
             self._brake()
-        self.lifecycle = Lifecycle.ERROR
 
-    def reset(self) -> None:
-        if self.lifecycle != Lifecycle.ERROR:
-            return
+    def _reset(self) -> None:
         if self.twin is not None and not self.twin.stable():
             raise TwinError("the twin's physics diverged; reconnect to rebuild the scene")
         self._faults.clear()
-        self.lifecycle = Lifecycle.INACTIVE
 
     def _shutdown(self) -> None:
         self._observers.clear()
         self.twin = None
 
     # -- cyclic ---------------------------------------------------------------------
-    def read(self) -> RobotState:
+    def _read(self) -> RobotState:
         tw = self._twin()
         now = time.monotonic()
         n = self.description.n_joints
@@ -116,20 +104,12 @@ class MujocoBackend(Backend):
             extra={"sim_time": tw.time, "held": tw.suction.held(), "setpoint": tw.target},
         )
 
-    def write(self, q: np.ndarray, suction: dict[str, bool] | None = None) -> None:
-        if self.lifecycle != Lifecycle.ACTIVE:
-            raise TwinError(f"write() needs an active backend, this one is {self.lifecycle.value}")
-        q = np.asarray(q, dtype=float)
-        if q.shape != (self.description.n_joints,) or not np.all(np.isfinite(q)):
-            raise TwinError(f"joint setpoint must be {self.description.n_joints} finite numbers, got shape {q.shape}")
+    def _write(self, q: np.ndarray, suction: dict[str, bool] | None = None) -> None:
         self._setpoint = q.copy()
         if suction is not None:
-            unknown = set(suction) - set(SIDES)
-            if unknown:
-                raise TwinError(f"unknown suction cup(s) {sorted(unknown)}; cups are {', '.join(SIDES)}")
             self._twin().set_suction(suction)
 
-    def sync(self) -> None:
+    def _sync(self) -> None:
         """Advance the physics by one control period."""
         tw = self._twin()
         target = self._setpoint if self.lifecycle == Lifecycle.ACTIVE else self._hold

@@ -48,7 +48,7 @@ class Spy:
 @pytest.fixture
 def rig(desc):
     q0 = desc.home - 0.05
-    be = virtual_backend(desc, DriverConfig.for_robot(desc, PERIOD, wait_for_feedback=PERIOD), q0=q0)
+    be = virtual_backend(desc, DriverConfig.for_robot(desc, PERIOD, wait_for_feedback=4 * PERIOD), q0=q0)
     spy = Spy(be.virtual_channels["can0"])
     be.connect()
     be.enable()
@@ -57,7 +57,7 @@ def rig(desc):
     spy.close()
 
 
-def _run(be, desc, inject, *, stale_ticks=3):
+def _run(be, desc, inject, *, stale_ticks=None):
     sup = SafetySupervisor.for_robot(desc, PERIOD, stale_ticks=stale_ticks)
     loop = ControlLoop(be, sup, PERIOD, realtime=True, handle_signals=False)
     q0 = be.read().q

@@ -24,6 +24,7 @@ class PlantBackend(Backend):
     (what the twin does): lets the loop run without sleeping."""
 
     name = "plant"
+    wall_clock = False  # simulated time: no hold between motions
 
     def __init__(self, desc, q0, period=PERIOD):
         super().__init__(desc)
@@ -37,31 +38,29 @@ class PlantBackend(Backend):
         self.estopped = False
         self.q, self.dq = self.plant.q.copy(), self.plant.dq.copy()
 
-    def connect(self):
-        self.lifecycle = Lifecycle.INACTIVE
+    def _connect(self):
+        pass
 
-    def enable(self):
+    def _enable(self):
         self.target = self.q.copy()
-        self.lifecycle = Lifecycle.ACTIVE
 
-    def disable(self):
-        self.lifecycle = Lifecycle.INACTIVE
+    def _disable(self):
+        pass
 
-    def read(self):
+    def _read(self):
         now = time.monotonic()
         return RobotState(now, self.q.copy(), self.dq.copy(), np.full(len(self.q), now), {}, {},
                           tuple(self.faults), self.lifecycle)
 
-    def write(self, q, suction=None):
+    def _write(self, q, suction=None):
         assert self.lifecycle == Lifecycle.ACTIVE
         self.writes.append(np.asarray(q).copy())
         self.target = np.asarray(q).copy()
 
-    def estop(self):
+    def _estop(self):
         self.estopped = True
-        self.lifecycle = Lifecycle.ERROR
 
-    def sync(self):
+    def _sync(self):
         self.q, self.dq, _ = self.plant.step(self.target, {}, self.period)
         self.t += self.period
 

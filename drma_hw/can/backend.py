@@ -65,31 +65,20 @@ class CanBackend(Backend):
         self._cycled = False  # sync() called since the last read()
 
     # ------------------------------------------------------------------ lifecycle
-    def connect(self) -> None:
-        if self.lifecycle != Lifecycle.UNCONFIGURED:
-            return
-        try:
-            self.loads = check_budget(self.description, self.config.period, self.config.layout, self.max_load)
-            for ld in self.loads:
-                log.info("bus budget %s", ld.describe())
-            m = self.master
-            m.start()
-            m.boot()
-            m.configure()
-            m.start_heartbeat()
-            m.operational()
-            m.refresh()
-        except BaseException:
-            self.close()  # nothing left open behind a failed connect (buses, threads, emulator)
-            raise
-        self.lifecycle = Lifecycle.INACTIVE
+    def _connect(self) -> None:
+        self.loads = check_budget(self.description, self.config.period, self.config.layout, self.max_load)
+        for ld in self.loads:
+            log.info("bus budget %s", ld.describe())
+        m = self.master
+        m.start()
+        m.boot()
+        m.configure()
+        m.start_heartbeat()
+        m.operational()
+        m.refresh()
         log.info("%s: %d nodes configured, period %.4g ms", self.name, len(m.nodes), self.config.period * 1e3)
 
-    def enable(self) -> None:
-        if self.lifecycle == Lifecycle.ACTIVE:
-            return
-        if self.lifecycle != Lifecycle.INACTIVE:
-            raise BackendError(f"cannot enable from {self.lifecycle.value}: connect first, or reset() after a fault")
+    def _enable(self) -> None:
         m = self.master
         faults = m.faults()
         if faults:
@@ -109,26 +98,29 @@ class CanBackend(Backend):
             m.controlword = int(Command.SHUTDOWN)
             raise BackendError(f"drives left Operation Enabled right after enabling: {', '.join(not_on)}")
         self._prev_q = None
-        self.lifecycle = Lifecycle.ACTIVE
 
-    def disable(self) -> None:
-        if self.lifecycle != Lifecycle.ACTIVE:
-            return
+    def _disable(self) -> None:
         m = self.master
         m.controlword = int(Command.SHUTDOWN)
+        # Out of Operation Enabled at once through the cyclic channel (transition 8): the SDO
+        # walk below takes tens of ms, during which no SYNC flows and a drive still streaming
+        # would see SYNC loss.
+        try:
+            m.send_rpdos()
+            m.send_sync()
+        except BackendError as exc:
+            log.warning("shutdown over RPDO not sent (%s); continuing over SDO", exc)
         m.drive_to(State.SWITCH_ON_DISABLED)
-        self.lifecycle = Lifecycle.INACTIVE
 
-    def estop(self) -> None:
-        """Quick stop to every drive in one burst of RPDOs + SYNC; ERROR (latched)."""
+    def _estop(self) -> None:
+        """Quick stop to every drive in one burst of RPDOs + SYNC."""
         try:
             self.master.quick_stop()
         except BackendError as exc:
             log.error("quick stop could not be sent: %s", exc)
-        self.lifecycle = Lifecycle.ERROR
 
-    def reset(self) -> None:
-        """Fault reset of the drives and clear the latched faults; INACTIVE afterwards."""
+    def _reset(self) -> None:
+        """Fault reset of the drives and clear the latched faults."""
         m = self.master
         m.controlword = int(Command.SHUTDOWN)
         m.clear_faults()
@@ -137,14 +129,14 @@ class CanBackend(Backend):
         m.check_heartbeats(time.monotonic())
         still = m.faults()
         if still:
-            self.lifecycle = Lifecycle.ERROR
             raise BackendError(f"faults persist after reset: {'; '.join(f.message for f in still)}")
-        self.lifecycle = Lifecycle.INACTIVE
 
     def _shutdown(self) -> None:
-        self.master.close()
-        if self.emulator is not None:
-            self.emulator.stop()
+        try:
+            self.master.close()
+        finally:
+            if self.emulator is not None:
+                self.emulator.stop()
 
     # ------------------------------------------------------------------ cyclic
     def counts_to_rad(self, counts: np.ndarray) -> np.ndarray:
@@ -153,7 +145,7 @@ class CanBackend(Backend):
     def rad_to_counts(self, q: np.ndarray) -> np.ndarray:
         return np.round(self._zero + self._scale * np.asarray(q, dtype=float)).astype(np.int64)
 
-    def read(self) -> RobotState:
+    def _read(self) -> RobotState:
         m = self.master
         now = time.monotonic()
         if not self._cycled and self.lifecycle != Lifecycle.UNCONFIGURED and now - m.last_sync > self.config.period:
@@ -184,11 +176,10 @@ class CanBackend(Backend):
                     code = "drive_fault" if s in (State.FAULT, State.FAULT_REACTION_ACTIVE) else "drive_disabled"
                     faults.append(Fault(name, code, f"{name} left Operation Enabled: now {s.name} (statusword 0x{int(sw):04X})", now))
         return RobotState(now, q, dq, stamps, dict(self._suction_cmd), vacuum_inputs(self.description, inputs),
-                          tuple(faults), self.lifecycle, {"statuswords": sws, "sync_count": m.sync_count, "frames_sent": m.frames_sent})
+                          tuple(faults), self.lifecycle, {"statuswords": sws, "sync_count": m.sync_count, "frames_sent": m.frames_sent},
+                          missed_cycles=m.missed_cycles(now) if m.sync_count else None)
 
-    def write(self, q: np.ndarray, suction: dict[str, bool] | None = None) -> None:
-        if self.lifecycle != Lifecycle.ACTIVE:
-            raise BackendError(f"{self.name}: write() while {self.lifecycle.value}; setpoints are only accepted when active")
+    def _write(self, q: np.ndarray, suction: dict[str, bool] | None = None) -> None:
         m = self.master
         m.targets[:] = self.rad_to_counts(q)
         m.send_rpdos()
@@ -197,7 +188,7 @@ class CanBackend(Backend):
             m.outputs = suction_outputs(self.description, suction, m.outputs)
         m.send_outputs()
 
-    def sync(self) -> None:
+    def _sync(self) -> None:
         self.master.send_sync()
         self._cycled = True
 
@@ -260,7 +251,12 @@ def hardware_backend(desc: RobotDescription, channel: str, config: DriverConfig,
         for b in buses.values():
             b.shutdown()
         raise
-    return CanBackend(desc, buses, config, trace=trace, max_load=max_load, name=channel)
+    try:
+        return CanBackend(desc, buses, config, trace=trace, max_load=max_load, name=channel)
+    except BaseException:
+        for b in buses.values():
+            b.shutdown()
+        raise
 
 
 def virtual_backend(desc: RobotDescription, config: DriverConfig, *, plant=None, q0: np.ndarray | None = None,
@@ -274,7 +270,15 @@ def virtual_backend(desc: RobotDescription, config: DriverConfig, *, plant=None,
     os_names = {ch: f"{run}-{ch}" for ch in names}
     emu_buses = {ch: can.Bus(interface="virtual", channel=os_names[ch]) for ch in names}
     emulator = DriveEmulator(emu_buses, desc, plant=plant, q0=q0, owns_buses=True).start()
-    buses = {ch: can.Bus(interface="virtual", channel=os_names[ch]) for ch in names}
-    backend = CanBackend(desc, buses, config, trace=trace, max_load=max_load, name="vcan", emulator=emulator)
+    buses: dict[str, can.BusABC] = {}
+    try:
+        buses = {ch: can.Bus(interface="virtual", channel=os_names[ch]) for ch in names}
+        backend = CanBackend(desc, buses, config, trace=trace, max_load=max_load, name="vcan", emulator=emulator)
+    except BaseException:
+        # e.g. a trace file suffix no logger knows: nothing may keep running behind the error
+        for b in buses.values():
+            b.shutdown()
+        emulator.stop()
+        raise
     backend.virtual_channels = os_names
     return backend

@@ -37,6 +37,7 @@ from .trace import BusTrace
 log = logging.getLogger(__name__)
 
 MASTER_NODE_ID = 0x7F  # node id of the master's heartbeat (drives consume it)
+SYNC_HISTORY = 1024  # SYNC send times kept, by cycle number modulo this (covers the heartbeat timeout)
 _TPDO1 = struct.Struct("<Hi")  # statusword, position actual
 _RPDO1 = struct.Struct("<Hi")  # controlword, target position
 _VEL = struct.Struct("<i")
@@ -127,9 +128,16 @@ class CanopenMaster:
         self.inputs = 0
         self.inputs_stamp = 0.0
         self._faults: list[Fault] = []
+        # SYNC cycles: cycle c (1, 2, ...) was sent at _sync_times[c % SYNC_HISTORY]; each
+        # drive's newest TPDO1 answers reply_cycle[j] (0: none yet). A drive answers every
+        # SYNC once and a node's frames stay in order on CAN, so a TPDO1 answers the oldest
+        # SYNC the drive has not answered yet — a late frame of an earlier cycle is never
+        # taken for this cycle's answer, and its stamp is the time of the SYNC it answers.
+        self.reply_cycle = np.zeros(n, dtype=np.int64)
+        self._sync_times = np.zeros(SYNC_HISTORY)
+        self._wait_cycle = 0  # lockstep: the cycle whose answers sync() waits for
         self._replies = 0
         self._expect = 0
-        self._answered = np.zeros(n, dtype=bool)
         # Command side, written by the owner's thread.
         self.targets = np.zeros(n, dtype=np.int64)
         self.controlword = int(Command.SHUTDOWN)
@@ -244,15 +252,41 @@ class CanopenMaster:
                 return
             sw, pos = _TPDO1.unpack(data)
             with self._lock:
+                c = self._answered_cycle(j, now)
                 self.statuswords[j] = sw
                 self.counts[j] = pos
-                self.stamps[j] = now
-                if not self._answered[j]:  # count each drive once per cycle
-                    self._answered[j] = True
+                self.stamps[j] = self._sync_times[c % SYNC_HISTORY] if c else now
+                self.reply_cycle[j] = c
+                if c and c == self._wait_cycle:
                     self._replies += 1
                     if self._replies >= self._expect:
                         self._fed.notify_all()
         return cb
+
+    def _answered_cycle(self, j: int, now: float) -> int:
+        """The SYNC cycle a TPDO1 of drive ``j`` received at ``now`` answers (lock held): the
+        oldest one it has not answered — except SYNCs older than the heartbeat timeout, whose
+        answers are taken as lost (a dropped frame must not age every later one for ever)."""
+        newest = self.sync_count
+        c = int(self.reply_cycle[j]) + 1
+        if c > newest:
+            return newest
+        c = max(c, newest - SYNC_HISTORY + 1)
+        lost_before = now - self.config.heartbeat_timeout
+        while c < newest and self._sync_times[c % SYNC_HISTORY] < lost_before:
+            c += 1
+        return c
+
+    def missed_cycles(self, now: float) -> np.ndarray:
+        """Per joint: SYNC cycles whose answer is due but has not come, counted from the newest
+        due cycle back to the drive's newest answer. Due: every SYNC in lockstep (sync()
+        waited for it); otherwise a SYNC sent at least half a period ago."""
+        with self._lock:
+            due = self.sync_count
+            if not self.config.wait_for_feedback:
+                while due > 0 and self._sync_times[due % SYNC_HISTORY] > now - 0.5 * self.config.period:
+                    due -= 1
+            return np.maximum(due - self.reply_cycle, 0)
 
     def _cb_tpdo2(self, j: int, nid: int):
         def cb(can_id: int, data: bytearray, timestamp: float) -> None:
@@ -260,7 +294,8 @@ class CanopenMaster:
                 self._raise_fault(Fault(self.desc.joints[j].name, "malformed_pdo",
                                         f"{self.desc.joints[j].name} (node {nid}) sent TPDO2 with {len(data)} bytes, 4 expected", time.monotonic()))
                 return
-            self.vel_counts[j] = _VEL.unpack(data)[0]
+            with self._lock:
+                self.vel_counts[j] = _VEL.unpack(data)[0]
         return cb
 
     def _cb_inputs(self, nid: int):
@@ -280,14 +315,16 @@ class CanopenMaster:
             if not data:
                 return
             state = data[0] & 0x7F
-            info.last_heartbeat = time.monotonic()
             try:
-                info.nmt_state = od.NmtState(state).name.lower()
+                name = od.NmtState(state).name.lower()
             except ValueError:
-                info.nmt_state = f"0x{state:02X}"
-            if state == od.NmtState.BOOTUP:
-                with self._lock:
+                name = f"0x{state:02X}"
+            with self._lock:  # read by check_heartbeats() in the owner's thread
+                info.last_heartbeat = time.monotonic()
+                info.nmt_state = name
+                if state == od.NmtState.BOOTUP:
                     self._bootups.add((ch, nid))
+            if state == od.NmtState.BOOTUP:
                 if self._started and self.controlword == Command.ENABLE_OPERATION:
                     self._raise_fault(Fault(info.role, "node_reset", f"{info.role} (node {nid}) rebooted while enabled", time.monotonic()))
         return cb
@@ -302,7 +339,8 @@ class CanopenMaster:
             except ValueError as exc:
                 self._raise_fault(Fault(info.role, "malformed_emcy", f"{info.role} (node {nid}): {exc}", now))
                 return
-            info.error_code = e.code
+            with self._lock:
+                info.error_code = e.code
             if e.is_reset:
                 log.info("%s (node %d): EMCY error reset", info.role, nid)
                 return
@@ -333,11 +371,13 @@ class CanopenMaster:
 
     def check_heartbeats(self, now: float) -> None:
         """Raise heartbeat_lost for every node silent longer than the consumer time."""
-        for info in self.nodes.values():
-            if info.last_heartbeat and now - info.last_heartbeat > self.config.heartbeat_timeout:
+        with self._lock:
+            seen = [(info, info.last_heartbeat) for info in self.nodes.values()]
+        for info, last in seen:
+            if last and now - last > self.config.heartbeat_timeout:
                 self._raise_fault(Fault(info.role, "heartbeat_lost",
                                         f"no heartbeat from {info.role} (node {info.node_id} on {info.channel}) for "
-                                        f"{(now - info.last_heartbeat) * 1e3:.0f} ms (limit {self.config.heartbeat_timeout * 1e3:.0f} ms)", now))
+                                        f"{(now - last) * 1e3:.0f} ms (limit {self.config.heartbeat_timeout * 1e3:.0f} ms)", now))
 
     # ------------------------------------------------------------------ sending
     def _send(self, channel: str, msg: can.Message) -> None:
@@ -387,6 +427,7 @@ class CanopenMaster:
                 self._send(self.joint_channel[j], msg)
             except BackendError as exc:
                 errors.append(str(exc))
+        self._next_cycle()
         for ch in self.buses:
             try:
                 self._send(ch, self._sync_msg)
@@ -407,20 +448,26 @@ class CanopenMaster:
         for _ in range(cycles):
             self._sync_and_wait(timeout)
 
+    def _next_cycle(self, wait: bool = False) -> int:
+        """Number and time the SYNC about to be sent — before it goes out, so an answer that
+        comes back at once is already attributed to it."""
+        with self._lock:
+            self.sync_count += 1
+            c = self.sync_count
+            self.last_sync = self._sync_times[c % SYNC_HISTORY] = time.monotonic()
+            self._wait_cycle = c if wait else 0
+            self._replies = 0
+            self._expect = len(self._rpdo_msgs)
+        return c
+
     def _sync_and_wait(self, wait: float | None) -> None:
         """One SYNC on every channel; if ``wait`` (s), block until every drive's TPDO of this
         cycle arrived or the wait is over."""
-        if wait:
-            with self._lock:
-                self._replies = 0
-                self._answered[:] = False
-                self._expect = len(self._rpdo_msgs)
+        cycle = self._next_cycle(wait=bool(wait))
         for ch in self.buses:
             self._send(ch, self._sync_msg)
-        self.sync_count += 1
-        self.last_sync = time.monotonic()
         if wait:
-            deadline = self.last_sync + wait
+            deadline = self._sync_times[cycle % SYNC_HISTORY] + wait
             with self._fed:
                 while self._replies < self._expect:
                     left = deadline - time.monotonic()
@@ -493,6 +540,7 @@ class CanopenMaster:
                 w(od.INTERPOLATION_PERIOD, 1, U8, value)
                 w(od.INTERPOLATION_PERIOD, 2, I8, exp)
                 w(od.COMM_CYCLE_PERIOD, 0, U32, int(round(cfg.period * 1e6)))
+                w(od.SYNC_WINDOW, 0, U32, int(round(cfg.period * 1e6)))  # synchronous PDOs within one cycle of their SYNC
                 lo, hi = sorted((spec.can.rad_to_counts(spec.lower), spec.can.rad_to_counts(spec.upper)))
                 w(od.SOFTWARE_POSITION_LIMIT, 1, I32, lo)
                 w(od.SOFTWARE_POSITION_LIMIT, 2, I32, hi)

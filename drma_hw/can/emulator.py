@@ -104,6 +104,7 @@ class DriveEmulator:
         self.nodes[io_ch][self.io.node_id] = self.io
         self._primary = io_ch
         self._delayed = {ch: _DelayedFrames() for ch in buses}
+        self._count_lock = threading.Lock()  # the counters below are bumped by every worker
         self.sync_count = 0
         self.frames_out = 0
         self.frames_in = 0
@@ -177,9 +178,10 @@ class DriveEmulator:
             try:
                 if msg is not None and not msg.is_error_frame and not msg.is_remote_frame:
                     if not self.inject.is_bus_off(channel):
-                        self.frames_in += 1
+                        with self._count_lock:
+                            self.frames_in += 1
                         self._dispatch(channel, bus, nodes, msg)
-                self._timers(channel, bus, nodes)
+                self._timers(channel, bus, nodes, _bus_time(msg))
             except Exception:  # one bad frame must not take the emulated bus down
                 log.exception("emulator %s: frame %s not handled", channel, msg)
 
@@ -191,7 +193,7 @@ class DriveEmulator:
     def _dispatch(self, channel: str, bus: can.BusABC, nodes: dict[int, EmulatedNode], msg: can.Message) -> None:
         cob, data = msg.arbitration_id, bytes(msg.data)
         if cob == od.SYNC:
-            self._on_sync(channel, bus, nodes)
+            self._on_sync(channel, bus, nodes, _bus_time(msg))
             return
         if cob == od.NMT:
             if len(data) >= 2:
@@ -202,7 +204,7 @@ class DriveEmulator:
                                 self._send(bus, channel, n, BOOTUP, od.HEARTBEAT + n.node_id, b"\x00")
             return
         if cob == od.HEARTBEAT + MASTER_NODE_ID:
-            t = time.monotonic()
+            t = _bus_time(msg)  # the consumer runs on bus time, like the SYNC supervision
             for n in nodes.values():
                 n.master_seen = t
             return
@@ -229,17 +231,25 @@ class DriveEmulator:
         out = int(self.io.get(od.DIGITAL_OUTPUTS, 1))
         self.vacuum_cmd = {s: bool(out >> self.desc.suction.cups[s].output_bit & 1) for s in SIDES}
 
-    def _on_sync(self, channel: str, bus: can.BusABC, nodes: dict[int, EmulatedNode]) -> None:
+    def _on_sync(self, channel: str, bus: can.BusABC, nodes: dict[int, EmulatedNode], received: float) -> None:
         with self._lock:
+            for n in nodes.values():
+                if isinstance(n, EmulatedDrive):
+                    n.on_sync(received)
             if channel == self._primary:
-                self.sync_count += 1
+                with self._count_lock:
+                    self.sync_count += 1
                 self._step_plant()
             frames: list[tuple[EmulatedNode, int, bytes]] = []
+            for n in nodes.values():  # a drive that faulted in this step says so first (EMCY outranks TPDOs)
+                if isinstance(n, EmulatedDrive) and n.emcy_pending:
+                    frames.extend((n, od.EMCY_BASE + n.node_id, e) for e in n.emcy_pending)
+                    n.emcy_pending.clear()
             for n in nodes.values():
                 for cob, payload in n.tpdos_on_sync():
                     frames.append((n, cob, payload))
         for n, cob, payload in frames:
-            self._send(bus, channel, n, TPDO, cob, payload)
+            self._send(bus, channel, n, EMCY if cob & 0x780 == od.EMCY_BASE else TPDO, cob, payload)
 
     def _step_plant(self) -> None:
         """Advance the plant one interpolation period (caller holds the lock)."""
@@ -260,7 +270,7 @@ class DriveEmulator:
         self.vacuum = dict(vac)
         self.io.set(od.DIGITAL_INPUTS, 1, inputs)
 
-    def _timers(self, channel: str, bus: can.BusABC, nodes: dict[int, EmulatedNode]) -> None:
+    def _timers(self, channel: str, bus: can.BusABC, nodes: dict[int, EmulatedNode], bus_time: float) -> None:
         now = time.monotonic()
         for cob, data in self._delayed[channel].due(now):
             self._raw_send(bus, cob, data)
@@ -279,8 +289,10 @@ class DriveEmulator:
                     sends.append((n, HEARTBEAT, od.HEARTBEAT + n.node_id, bytes([int(n.nmt)])))
                 ct = n.consumer_timeout()
                 if (ct > 0 and isinstance(n, EmulatedDrive) and n.state == State.OPERATION_ENABLED
-                        and n.master_seen and now - n.master_seen > ct):
+                        and n.master_seen and bus_time - n.master_seen > ct):
                     n.fault(0x8130)
+                if isinstance(n, EmulatedDrive):
+                    n.supervise_sync(bus_time)
                 for cob, payload in n.tpdos_on_event(now):
                     sends.append((n, TPDO, cob, payload))
                 if isinstance(n, EmulatedDrive) and n.emcy_pending:
@@ -310,9 +322,19 @@ class DriveEmulator:
     def _raw_send(self, bus: can.BusABC, cob: int, data: bytes) -> None:
         try:
             bus.send(can.Message(arbitration_id=cob, data=data, is_extended_id=False))
-            self.frames_out += 1
+            with self._count_lock:
+                self.frames_out += 1
         except can.CanError as exc:
             log.debug("emulator send 0x%03X failed: %s", cob, exc)
+
+
+def _bus_time(msg: can.Message | None) -> float:
+    """When a frame was on the bus (its receive timestamp, wall clock), or now when the bus
+    is quiet. SYNC supervision runs on this clock: a worker that fell behind its queue must
+    not take the SYNCs still waiting in it for lost ones."""
+    if msg is not None and msg.timestamp:
+        return float(msg.timestamp)
+    return time.time()
 
 
 def emulate_drives(bus: can.BusABC | dict[str, can.BusABC], robot: RobotDescription | str | None = None, *,

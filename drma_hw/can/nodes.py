@@ -90,6 +90,7 @@ class EmulatedNode:
         self.add(od.DEVICE_TYPE, 0, T.UNSIGNED32, self.device_type, RO, name="device type")
         self.add(od.ERROR_REGISTER, 0, T.UNSIGNED8, 0, RO, pdo=True, name="error register")
         self.add(od.COMM_CYCLE_PERIOD, 0, T.UNSIGNED32, 0, name="communication cycle period")
+        self.add(od.SYNC_WINDOW, 0, T.UNSIGNED32, 0, name="synchronous window length")
         self.add(od.DEVICE_NAME, 0, T.VISIBLE_STRING, self.name, RO, name="device name")
         self.add(od.HW_VERSION, 0, T.VISIBLE_STRING, "emu-1", RO, name="hardware version")
         self.add(od.SW_VERSION, 0, T.VISIBLE_STRING, "drma-emulator 1.0", RO, name="software version")
@@ -347,6 +348,14 @@ class EmulatedNode:
     def heartbeat_period(self) -> float:
         return int(self.get(od.PRODUCER_HEARTBEAT, 0)) / 1e3
 
+    def cycle_period(self) -> float:
+        """0x1006 communication cycle period in s (0: SYNC not supervised)."""
+        return int(self.get(od.COMM_CYCLE_PERIOD, 0)) / 1e6
+
+    def sync_window(self) -> float:
+        """0x1007 synchronous window length in s (0: no window)."""
+        return int(self.get(od.SYNC_WINDOW, 0)) / 1e6
+
     def consumer_timeout(self) -> float:
         v = int(self.get(od.CONSUMER_HEARTBEAT, 1))
         return (v & 0xFFFF) / 1e3 if (v >> 16) & 0xFF == MASTER_NODE_ID else 0.0
@@ -361,6 +370,12 @@ class EmulatedDrive(EmulatedNode):
     default_rpdo = (((od.CONTROLWORD, 0), (od.TARGET_POSITION, 0)),)
     default_tpdo = (((od.STATUSWORD, 0), (od.POSITION_ACTUAL, 0)), ((od.VELOCITY_ACTUAL, 0),))
     QUICK_STOP_DECEL_FACTOR = 2.0  # quick stop ramp: twice the joint's acceleration limit
+    # SYNC loss: no SYNC for this many communication cycle periods (0x1006) while in
+    # Operation Enabled and streaming → FAULT, EMCY 0x8700. Armed by the first cyclic target
+    # (RPDO) after enabling: until then the drive holds its position on its own. Real CSP drives are about this strict or
+    # stricter (a few cycles); 20 (100 ms at 5 ms) leaves room for a loaded test host's late
+    # ticks (load 11 on 2 cores seen while testing).
+    SYNC_LOSS_CYCLES = 20
 
     def __init__(self, node_id: int, channel: str, joint_index: int, desc: RobotDescription) -> None:
         self.joint_index = joint_index
@@ -371,6 +386,8 @@ class EmulatedDrive(EmulatedNode):
         self.q_target = 0.0  # rad, what the plant is told
         self.qs_velocity = 0.0  # quick stop ramp velocity (rad/s)
         self.emcy_pending: list[bytes] = []
+        self.sync_seen = 0.0  # last SYNC while streaming in Operation Enabled (0: supervision not armed)
+        self.streaming = False  # a cyclic target arrived since entering Operation Enabled
         super().__init__(node_id, channel)
 
     def add_application_objects(self) -> None:
@@ -402,6 +419,8 @@ class EmulatedDrive(EmulatedNode):
             self._controlword(int(value))
         elif index == od.MODES_OF_OPERATION:
             self.set(od.MODES_DISPLAY, 0, int(value))
+        elif index == od.TARGET_POSITION and self.state == State.OPERATION_ENABLED:
+            self.streaming = True
 
     def write_value(self, index: int, sub: int, value: int | str) -> None:
         if index == od.MODES_OF_OPERATION and int(value) not in (0, 1, od.MODE_CSP):
@@ -422,9 +441,25 @@ class EmulatedDrive(EmulatedNode):
             self.emcy_pending.append(encode_emcy(0x0000, 0))
         if new == State.QUICK_STOP_ACTIVE:
             self.qs_velocity = float("nan")  # taken from the plant at the next step
+        if new == State.OPERATION_ENABLED:
+            self.sync_seen = 0.0
+            self.streaming = False
         log.debug("node %d: %s → %s (transition %d)", self.node_id, self.state.name, new.name, number)
         self.state = new
         self._update_statusword(0.0, False)
+
+    def on_sync(self, now: float) -> None:
+        """A SYNC arrived (``now``: its bus time, wall clock)."""
+        if self.state == State.OPERATION_ENABLED and self.streaming:
+            self.sync_seen = now
+
+    def supervise_sync(self, now: float) -> None:
+        """SYNC consumer supervision: the master stopped cycling while the drive is powered."""
+        period = self.cycle_period()
+        if (self.state == State.OPERATION_ENABLED and period > 0 and self.sync_seen
+                and now - self.sync_seen > self.SYNC_LOSS_CYCLES * period):
+            log.info("node %d (%s): no SYNC for %.0f ms", self.node_id, self.spec.name, (now - self.sync_seen) * 1e3)
+            self.fault(0x8700)
 
     def fault(self, code: int) -> None:
         """Enter FAULT with an EMCY (brake holds the joint)."""

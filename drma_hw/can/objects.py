@@ -43,6 +43,7 @@ class NmtState(enum.IntEnum):
 DEVICE_TYPE = 0x1000
 ERROR_REGISTER = 0x1001
 COMM_CYCLE_PERIOD = 0x1006  # µs
+SYNC_WINDOW = 0x1007  # µs: synchronous PDOs are sent within this time after SYNC, or not at all
 DEVICE_NAME = 0x1008
 HW_VERSION = 0x1009
 SW_VERSION = 0x100A

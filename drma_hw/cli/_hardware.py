@@ -23,6 +23,10 @@ from ..errors import BackendError, DrmaError
 log = logging.getLogger("drma_hw.cli")
 
 FAULT_KINDS = ("drop", "delay", "drive-fault", "silence", "bus-off", "corrupt")
+# vcan lockstep: a SYNC waits up to this many periods for the emulated drives' answers. They
+# share the CPU with the loop; on a loaded host (load 8 on 2 cores measured) one period is
+# not always enough, and a missing answer now counts as a missed cycle.
+LOCKSTEP_PERIODS = 4
 
 
 def add_backend_arguments(p: argparse.ArgumentParser, *, mujoco: bool = True) -> None:
@@ -95,7 +99,7 @@ def open_backend(args: argparse.Namespace, desc: RobotDescription, period: float
     from ..can.driver import DriverConfig
 
     cfg = DriverConfig.for_robot(desc, period, velocity_feedback=args.velocity_feedback,
-                       wait_for_feedback=period if wait_for_feedback else None)
+                       wait_for_feedback=LOCKSTEP_PERIODS * period if wait_for_feedback else None)
     max_load = args.max_bus_load or DEFAULT_MAX_LOAD
     if args.trace is not None and not args.trace.parent.exists():
         raise BackendError(f"cannot write trace {args.trace}: directory {args.trace.parent} does not exist")
