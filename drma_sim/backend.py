@@ -35,7 +35,7 @@ from .twin import Twin
 
 log = logging.getLogger(__name__)
 
-__all__ = ["DEFAULT_PERIOD", "MujocoBackend"]
+__all__ = ["DEFAULT_PERIOD", "MujocoBackend", "backend_from_spec"]
 
 
 class MujocoBackend(Backend):
@@ -138,3 +138,8 @@ class MujocoBackend(Backend):
         if self.twin is None:
             raise TwinError("the twin backend is not connected: call connect() first")
         return self.twin
+
+
+def backend_from_spec(description: RobotDescription, spec) -> MujocoBackend:
+    """The ``mujoco`` backend of a :class:`drma_hw.backend_spec.BackendSpec`."""
+    return MujocoBackend(description, spec.scene or "bottles-1", seed=spec.seed or 0, period=spec.period)

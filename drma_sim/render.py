@@ -101,6 +101,8 @@ class VideoRecorder:
                  size: tuple[int, int] = VIDEO_SIZE, fast: bool = True) -> None:
         import imageio.v2 as imageio
 
+        if not (isinstance(fps, (int, float)) and fps > 0 and np.isfinite(fps)):
+            raise TwinError(f"video frame rate must be a positive number of frames per second, got {fps!r}")
         self.path = Path(path)
         if not self.path.parent.exists():
             raise TwinError(f"cannot write {self.path}: directory {self.path.parent} does not exist")

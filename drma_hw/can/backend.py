@@ -259,6 +259,25 @@ def hardware_backend(desc: RobotDescription, channel: str, config: DriverConfig,
         raise
 
 
+def backend_from_spec(desc: RobotDescription, spec) -> CanBackend:
+    """The ``vcan`` or ``can`` backend of a :class:`drma_hw.backend_spec.BackendSpec` (the
+    spec has already refused options that do not apply)."""
+    cfg = DriverConfig.for_robot(desc, spec.period, velocity_feedback=bool(spec.velocity_feedback),
+                                 wait_for_feedback=spec.wait_for_feedback)
+    max_load = spec.max_load or DEFAULT_MAX_LOAD
+    if spec.kind == "can":
+        return hardware_backend(desc, spec.channel, cfg, interface=spec.interface, trace=spec.trace, max_load=max_load)
+    plant = None
+    if spec.plant == "twin":
+        # by name, as the spec's table does: drma_hw does not import drma_sim at module level
+        import importlib
+
+        twin_plant = importlib.import_module("drma_sim.plant").TwinPlant
+        build_scene = importlib.import_module("drma_sim.scenes").build_scene
+        plant = twin_plant(build_scene(spec.scene or "bottles-1", desc, spec.seed or 0))
+    return virtual_backend(desc, cfg, plant=plant, q0=spec.q0, trace=spec.trace, max_load=max_load)
+
+
 def virtual_backend(desc: RobotDescription, config: DriverConfig, *, plant=None, q0: np.ndarray | None = None,
                     trace: str | Path | None = None, max_load: float = DEFAULT_MAX_LOAD) -> CanBackend:
     """Emulated drives + I/O node on python-can ``virtual`` channels (one per channel of the

@@ -17,15 +17,21 @@ from ..errors import BackendError
 SUFFIXES = (".log", ".asc", ".blf", ".csv", ".trc", ".txt")
 
 
+def check_trace_path(path: str | Path) -> Path:
+    """``path`` as a trace file python-can can write, or a BackendError saying why not."""
+    path = Path(path)
+    if path.suffix.lower() not in SUFFIXES:
+        raise BackendError(f"trace file {path} must end in one of {', '.join(SUFFIXES)} (candump .log, .asc, .blf, ...)")
+    if not path.parent.exists():
+        raise BackendError(f"cannot write trace {path}: directory {path.parent} does not exist")
+    return path
+
+
 class BusTrace(can.Listener):
     """One trace file for one or more channels; thread-safe."""
 
     def __init__(self, path: str | Path) -> None:
-        self.path = Path(path)
-        if self.path.suffix.lower() not in SUFFIXES:
-            raise BackendError(f"trace file {self.path} must end in one of {', '.join(SUFFIXES)} (candump .log, .asc, .blf, ...)")
-        if not self.path.parent.exists():
-            raise BackendError(f"cannot write trace {self.path}: directory {self.path.parent} does not exist")
+        self.path = check_trace_path(path)
         self._lock = threading.Lock()
         self._writer = can.Logger(str(self.path))
         self.frames = 0

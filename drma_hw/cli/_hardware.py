@@ -17,8 +17,9 @@ from pathlib import Path
 import numpy as np
 
 from ..backend import Backend
+from ..backend_spec import BackendSpec, make_backend
 from ..description import RobotDescription
-from ..errors import BackendError, DrmaError
+from ..errors import DrmaError
 
 log = logging.getLogger("drma_hw.cli")
 
@@ -27,6 +28,12 @@ FAULT_KINDS = ("drop", "delay", "drive-fault", "silence", "bus-off", "corrupt")
 # share the CPU with the loop; on a loaded host (load 8 on 2 cores measured) one period is
 # not always enough, and a missing answer now counts as a missed cycle.
 LOCKSTEP_PERIODS = 4
+EMULATOR_OFFSET = 0.15  # rad: the emulated joints power up this far from home
+
+# BackendSpec field → the option the user typed, so a refusal names it.
+OPTION_NAMES = (("velocity_feedback", "--velocity-feedback"), ("max_load", "--max-bus-load"), ("trace", "--trace"),
+                ("plant", "--plant"), ("scene", "--scene"), ("seed", "--seed"), ("q0", "--emulator-offset"),
+                ("interface", "--can-interface"), ("simulated_time", "--realtime-off"), ("fault_injection", "--inject"))
 
 
 def add_backend_arguments(p: argparse.ArgumentParser, *, mujoco: bool = True) -> None:
@@ -39,15 +46,16 @@ def add_backend_arguments(p: argparse.ArgumentParser, *, mujoco: bool = True) ->
                         "python-can's config file and environment variables apply when omitted")
     g.add_argument("--period", type=_millis, default=None, metavar="MS",
                    help="control period in ms (default: the shortest the bus budget allows)")
-    g.add_argument("--velocity-feedback", action="store_true", help="map velocity actual 0x606C into a second TPDO")
+    g.add_argument("--velocity-feedback", action="store_true", default=None, help="map velocity actual 0x606C into a second TPDO")
     g.add_argument("--max-bus-load", type=float, default=None, metavar="FRACTION", help="bus budget (default 0.75)")
     g.add_argument("--trace", type=Path, default=None, metavar="FILE", help="record the bus to a candump .log / .asc / .blf file")
-    g.add_argument("--plant", choices=("motor", "twin"), default="motor", help="vcan: what the emulated drives move (default: motor model)")
-    g.add_argument("--scene", default="bottles-1", help="twin scene for --backend mujoco or --plant twin (default: bottles-1)")
-    g.add_argument("--seed", type=int, default=0, help="twin scene seed (default 0)")
-    g.add_argument("--emulator-offset", type=float, default=0.15, metavar="RAD",
-                   help="vcan: the emulated joints power up this far from home (default 0.15 rad)")
-    g.add_argument("--realtime-off", action="store_true", help="run the loop as fast as possible (simulated backends, tests)")
+    g.add_argument("--plant", choices=("motor", "twin"), default=None, help="vcan: what the emulated drives move (default: motor model)")
+    g.add_argument("--scene", default=None, help="twin scene for --backend mujoco or --plant twin (default: bottles-1)")
+    g.add_argument("--seed", type=int, default=None, help="twin scene seed (default 0)")
+    g.add_argument("--emulator-offset", type=float, default=None, metavar="RAD",
+                   help=f"vcan: the emulated joints power up this far from home (default {EMULATOR_OFFSET} rad)")
+    g.add_argument("--realtime-off", action="store_true", default=None,
+                   help="run the loop as fast as possible (simulated backends, tests; refused on a real bus)")
     g.add_argument("--rt-priority", type=int, default=None, metavar="N",
                    help="run the control loop's thread with SCHED_FIFO priority N (1-99; needs CAP_SYS_NICE)")
 
@@ -84,35 +92,36 @@ def emulator_start(desc: RobotDescription, offset: float) -> np.ndarray:
     return np.clip(desc.home + offset, desc.lower + 1e-3, desc.upper - 1e-3)
 
 
-def open_backend(args: argparse.Namespace, desc: RobotDescription, period: float, *, wait_for_feedback: bool | None = None) -> Backend:
-    """The backend the arguments select, not yet connected. ``wait_for_feedback`` (default:
-    on for vcan, off for real channels): each SYNC waits up to one period for the drives'
-    TPDOs — on the virtual bus the emulated drives share the CPU with the loop."""
+def backend_spec(args: argparse.Namespace, desc: RobotDescription, period: float, *, inject: bool = False,
+                 wait_for_feedback: bool | None = None, **overrides: object) -> BackendSpec:
+    """The arguments as a :class:`BackendSpec` — checked here, before any bus is opened:
+    options that do not apply to the chosen backend, or are unsafe on a real bus
+    (``--realtime-off``, ``--inject``), are refused naming the option. ``wait_for_feedback``
+    (default: on for vcan, off for real channels): each SYNC waits for the drives' TPDOs —
+    on the virtual bus the emulated drives share the CPU with the loop. ``overrides``: spec
+    fields a command sets itself (``run`` puts the task's scene behind the backend)."""
+    kind = args.backend if args.backend in ("mujoco", "vcan") else "can"
     if wait_for_feedback is None:
-        wait_for_feedback = args.backend == "vcan"
-    if args.backend == "mujoco":
-        from drma_sim.backend import MujocoBackend
+        wait_for_feedback = kind == "vcan"
+    offset = args.emulator_offset
+    if kind == "vcan":
+        q0 = emulator_start(desc, EMULATOR_OFFSET if offset is None else offset)
+    else:
+        q0 = None if offset is None else np.asarray([offset])  # given where it does not apply: refused
+    fields: dict = dict(
+        channel=args.backend if kind == "can" else None, interface=args.can_interface,
+        velocity_feedback=args.velocity_feedback, max_load=args.max_bus_load, trace=args.trace, plant=args.plant,
+        scene=args.scene, seed=args.seed, q0=q0,
+        wait_for_feedback=LOCKSTEP_PERIODS * period if wait_for_feedback and kind != "mujoco" else None,
+        simulated_time=True if getattr(args, "realtime_off", None) else None, fault_injection=True if inject else None)
+    fields.update(overrides)
+    return BackendSpec(kind, period, option_names=OPTION_NAMES, **fields)
 
-        return MujocoBackend(desc, args.scene, seed=args.seed, period=period)
-    from ..can.backend import hardware_backend, virtual_backend
-    from ..can.budget import DEFAULT_MAX_LOAD
-    from ..can.driver import DriverConfig
 
-    cfg = DriverConfig.for_robot(desc, period, velocity_feedback=args.velocity_feedback,
-                       wait_for_feedback=LOCKSTEP_PERIODS * period if wait_for_feedback else None)
-    max_load = args.max_bus_load or DEFAULT_MAX_LOAD
-    if args.trace is not None and not args.trace.parent.exists():
-        raise BackendError(f"cannot write trace {args.trace}: directory {args.trace.parent} does not exist")
-    if args.backend == "vcan":
-        plant = None
-        if args.plant == "twin":
-            from drma_sim.plant import TwinPlant
-            from drma_sim.scenes import build_scene
-
-            plant = TwinPlant(build_scene(args.scene, desc, args.seed))
-        return virtual_backend(desc, cfg, plant=plant, q0=emulator_start(desc, args.emulator_offset),
-                               trace=args.trace, max_load=max_load)
-    return hardware_backend(desc, args.backend, cfg, interface=args.can_interface, trace=args.trace, max_load=max_load)
+def open_backend(args: argparse.Namespace, desc: RobotDescription, period: float, *, inject: bool = False,
+                 wait_for_feedback: bool | None = None, **overrides: object) -> Backend:
+    """The backend the arguments select, not yet connected (see :func:`backend_spec`)."""
+    return make_backend(backend_spec(args, desc, period, inject=inject, wait_for_feedback=wait_for_feedback, **overrides), desc)
 
 
 def parse_injection(text: str, desc: RobotDescription) -> tuple[str, int | None, float]:

@@ -206,7 +206,7 @@ def _run_motion(args: argparse.Namespace, desc, make_trajectory, what: str) -> i
 
     period = control_period(args, desc)
     injections = [parse_injection(t, desc) for t in args.inject]
-    with open_backend(args, desc, period) as be:
+    with open_backend(args, desc, period, inject=bool(injections)) as be:  # --inject off vcan: refused before the bus opens
         be.enable()
         state = be.read()
         enabled = [r["role"] for r in _node_rows(be) if r["state"] == "operation_enabled"]

@@ -189,6 +189,7 @@ def run_trial(args: argparse.Namespace, stream: TextIO | None = None) -> dict[st
     from ._hardware import control_period, open_backend
 
     desc = robot_description(args)
+    args.seed = 0 if args.seed is None else args.seed
     args.scene = args.task  # the backend's twin is the task's scene
     out: Path = args.out or default_out(args.task)
     out.mkdir(parents=True, exist_ok=True)
@@ -222,7 +223,7 @@ def run_trial(args: argparse.Namespace, stream: TextIO | None = None) -> dict[st
     period = control_period(args, desc)
     validator = Validator(layout, SceneKinematics(desc, layout, motion_check=attractor_motion_check))
     safety = Validator(layout, SceneKinematics(desc, layout, motion_check=attractor_motion_check))
-    backend = open_backend(args, desc, period)
+    backend = open_backend(args, desc, period, **_twin_options(args))
     recorder = None
     env = None
     try:
@@ -237,6 +238,7 @@ def run_trial(args: argparse.Namespace, stream: TextIO | None = None) -> dict[st
             backend.enable()
             loop = ControlLoop(backend, SafetySupervisor.for_robot(desc, period), period, realtime=not args.realtime_off,
                                handle_signals=True, rt_priority=args.rt_priority)
+            loop.hold()  # supervised from the moment the drives are powered, through every pause of the dialogue
             observe_scene = success_check = None
             if twin is not None:
                 observe_scene, success_check = _twin_callables(twin)
@@ -267,6 +269,28 @@ def run_trial(args: argparse.Namespace, stream: TextIO | None = None) -> dict[st
             _plot_joints(desc, env, out)
     (out / "metrics.json").write_text(to_json(metrics) + "\n", encoding="utf-8")
     return metrics
+
+
+def _twin_options(args: argparse.Namespace) -> dict[str, Any]:
+    """The task's scene behind the backend: the twin itself (mujoco), the emulated drives'
+    plant (vcan, ``--plant twin`` by default); nothing on a real bus."""
+    if args.backend == "mujoco":
+        return {"plant": None, "scene": args.task, "seed": args.seed}
+    if args.backend == "vcan":
+        return {"plant": args.plant, "scene": args.task, "seed": args.seed}
+    return {"plant": None, "scene": None, "seed": None}
+
+
+def check_run_arguments(args: argparse.Namespace) -> None:
+    """Everything ``run`` can refuse from its arguments alone, before anything runs."""
+    if args.backend not in SIMULATED and args.realtime_off:
+        raise DrmaError("--realtime-off is only for simulated backends (mujoco, vcan, symbolic), not a real bus")
+    if args.video_fps is not None and args.video_fps <= 0:
+        raise DrmaError(f"--video-fps must be a positive number of frames per second, got {args.video_fps}")
+    for name in ("rounds", "replans", "turns", "max_tokens"):
+        v = getattr(args, name)
+        if v is not None and v < 1:
+            raise DrmaError(f"--{name.replace('_', '-')} must be at least 1, got {v}")
 
 
 def _twin_of(backend: Any):
@@ -355,8 +379,7 @@ def _plot_joints(desc: Any, env: Any, out: Path) -> None:
 
 # --------------------------------------------------------------------------- command
 def cmd_run(args: argparse.Namespace) -> int:
-    if args.backend not in SIMULATED and args.realtime_off:
-        raise DrmaError("--realtime-off is only for simulated backends (mujoco, vcan, symbolic), not a real bus")
+    check_run_arguments(args)
     m = run_trial(args, sys.stdout if not args.json else sys.stderr)
     out = Path(m["out"])
     files = [p.name for p in sorted(out.iterdir())]
