@@ -222,6 +222,7 @@ class ControlLoop:
         # Hold after each motion while the backend stays enabled (wall-clock backends only).
         self._holding = hold_when_idle
         self.idle_result: ExecutionResult | None = None  # how a hold ended, if it ended on its own
+        self.hold_run: _Run | None = None  # the running (or last) hold, for diagnostics and tests
 
     # ------------------------------------------------------------------ control
     def request_stop(self, reason: str = "stop requested") -> None:
@@ -270,7 +271,7 @@ class ControlLoop:
     def _hold_worker(self) -> None:
         be, sup = self.backend, self.supervisor
         stats = LoopStats(self.period, True, late_threshold=self.late_fraction * self.period)
-        run = _Run(None, None, stats, 0, realtime=True)
+        run = self.hold_run = _Run(None, None, stats, 0, realtime=True)
         try:
             with be.lock:
                 if be.lifecycle != Lifecycle.ACTIVE:
@@ -319,7 +320,11 @@ class ControlLoop:
         if sup.fault is not None:
             raise SafetyError(f"latched fault {sup.fault.code} ({sup.fault.message}): reset before moving")
         gc_was_enabled = gc.isenabled()
-        gc.collect()  # before the first read: the collection must not age the feedback
+        # Before the first read, so the collection does not age the feedback. Young and middle
+        # generations only: a full collection of a big process holds the GIL for hundreds of
+        # ms (measured in the test session), long enough for every thread that keeps the bus
+        # alive (heartbeat task, hold, emulator) to miss its deadline.
+        gc.collect(1)
         try:
             result = self._checked_run(trajectory, on_tick)
         finally:

@@ -14,7 +14,7 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 from drma_hw.backend import Lifecycle
 from drma_hw.can.backend import virtual_backend
 from drma_hw.can.cia402 import State
-from drma_hw.can.driver import DriverConfig
+from drma_hw.can.driver import LOCKSTEP_PERIODS, DriverConfig
 from drma_hw.can.trace import read_trace
 from drma_hw.errors import BackendError, BackendTimeoutError
 from drma_hw.loop import COMPLETED, ControlLoop
@@ -57,7 +57,7 @@ def _loop(be, desc, realtime=True):
 
 def test_home_brings_every_drive_up_and_arrives_within_tolerance(desc):
     q0 = np.clip(desc.home + 0.15, desc.lower, desc.upper)
-    be = virtual_backend(desc, DriverConfig.for_robot(desc, PERIOD, wait_for_feedback=4 * PERIOD), q0=q0)
+    be = virtual_backend(desc, DriverConfig.for_robot(desc, PERIOD, wait_for_feedback=LOCKSTEP_PERIODS * PERIOD), q0=q0)
     spy = _spy(be)
     try:
         be.connect()
@@ -87,7 +87,7 @@ def test_home_brings_every_drive_up_and_arrives_within_tolerance(desc):
 
 
 def test_suction_valves_and_vacuum_switches_go_through_the_io_node(desc):
-    be = virtual_backend(desc, DriverConfig.for_robot(desc, PERIOD, wait_for_feedback=4 * PERIOD))
+    be = virtual_backend(desc, DriverConfig.for_robot(desc, PERIOD, wait_for_feedback=LOCKSTEP_PERIODS * PERIOD))
     with be:
         be.enable()
         q = be.read().q
@@ -104,7 +104,7 @@ def test_suction_valves_and_vacuum_switches_go_through_the_io_node(desc):
 def test_trace_records_both_directions_in_candump_and_asc(desc, tmp_path):
     for suffix in (".log", ".asc"):
         path = tmp_path / f"run{suffix}"
-        be = virtual_backend(desc, DriverConfig.for_robot(desc, PERIOD, wait_for_feedback=4 * PERIOD), trace=path)
+        be = virtual_backend(desc, DriverConfig.for_robot(desc, PERIOD, wait_for_feedback=LOCKSTEP_PERIODS * PERIOD), trace=path)
         with be:
             be.enable()
             res = _loop(be, desc, realtime=False).execute(JointTrajectory.hold(be.read().q, PERIOD, 0.05))
@@ -120,7 +120,7 @@ def test_trace_records_both_directions_in_candump_and_asc(desc, tmp_path):
 def test_two_channels_carry_250_hz(desc):
     d2 = two_bus_description()
     P = 0.004
-    be = virtual_backend(d2, DriverConfig.for_robot(d2, P, wait_for_feedback=4 * P), q0=d2.home - 0.05)
+    be = virtual_backend(d2, DriverConfig.for_robot(d2, P, wait_for_feedback=LOCKSTEP_PERIODS * P), q0=d2.home - 0.05)
     assert set(be.virtual_channels) == {"can0", "can1"}
     with be:
         assert {ld.channel for ld in be.loads} == {"can0", "can1"}
@@ -165,7 +165,7 @@ def rig():
     from drma_hw.description import load_description
 
     d = load_description()
-    be = virtual_backend(d, DriverConfig.for_robot(d, PERIOD, wait_for_feedback=4 * PERIOD))
+    be = virtual_backend(d, DriverConfig.for_robot(d, PERIOD, wait_for_feedback=LOCKSTEP_PERIODS * PERIOD))
     be.connect()
     spy = _spy(be)
     yield d, be, spy
@@ -235,7 +235,7 @@ def test_disable_leaves_a_faulted_drive_faulted(desc):
 
 
 def test_velocity_feedback_from_the_second_tpdo(desc):
-    cfg = DriverConfig.for_robot(desc, 0.008, velocity_feedback=True, wait_for_feedback=4 * 0.008)
+    cfg = DriverConfig.for_robot(desc, 0.008, velocity_feedback=True, wait_for_feedback=LOCKSTEP_PERIODS * 0.008)
     be = virtual_backend(desc, cfg, q0=desc.home - 0.1)
     speeds = []
     with be:

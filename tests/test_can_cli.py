@@ -101,3 +101,58 @@ def test_channel_backend_honours_python_can_environment_and_names_silent_nodes(c
 def test_bus_emulate_serves_the_robot_for_a_while(capsys):
     assert main(["bus", "emulate", "--channel", "drma-test-emulate", "--can-interface", "virtual", "--seconds", "0.1"]) == 0
     assert "emulated 15 drives + I/O node" in capsys.readouterr().out
+
+
+# ---------------------------------------------------------------- refused before any bus is opened
+@pytest.fixture
+def no_bus(monkeypatch):
+    """Any attempt to open a CAN channel fails the test."""
+    import drma_hw.can.backend as cb
+
+    def opened(*a, **k):
+        raise AssertionError("a CAN bus was opened")
+
+    monkeypatch.setattr(cb, "open_bus", opened)
+    monkeypatch.setattr(cb, "virtual_backend", opened)
+
+
+@pytest.mark.parametrize("argv, option", [
+    (["jog", "left_1", "0.01", "--backend", "can0", "--realtime-off"], "--realtime-off"),
+    (["jog", "left_1", "0.01", "--backend", "can0", "--inject", "drop@0.5"], "--inject"),
+    (["home", "--backend", "can0", "--realtime-off"], "--realtime-off"),
+    (["move", "--to", "home", "--backend", "can0", "--realtime-off"], "--realtime-off"),
+    (["enable", "--hold", "1", "--backend", "can0", "--realtime-off"], "--realtime-off"),
+    (["jog", "left_1", "0.01", "--backend", "can0", "--plant", "twin"], "--plant"),
+    (["jog", "left_1", "0.01", "--backend", "can0", "--emulator-offset", "0.1"], "--emulator-offset"),
+    (["home", "--backend", "mujoco", "--inject", "drive-fault@0.1"], "--inject"),
+    (["home", "--backend", "mujoco", "--can-interface", "pcan"], "--can-interface"),
+])
+def test_options_that_do_not_apply_are_refused_before_a_bus_opens(capsys, no_bus, argv, option):
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert option in err and "cannot be used with the" in err
+    assert len(err.splitlines()) == 1
+
+
+def test_run_with_video_fps_zero_is_a_one_line_error(capsys, no_bus):
+    rc = main(["run", "bottles-1", "--backend", "mujoco", "--llm", "script:tests/data/bottles-1-drma-optimal.jsonl",
+               "--video-fps", "0", "--out", "/nonexistent/never-written"])
+    assert rc == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "--video-fps" in err and "positive" in err
+
+
+def test_failed_vcan_construction_leaves_no_emulator_running(desc, tmp_path):
+    import threading
+
+    from drma_hw.can.backend import virtual_backend
+    from drma_hw.can.driver import DriverConfig
+    from drma_hw.errors import BackendError
+
+    def emulators():
+        return [t for t in threading.enumerate() if t.name.startswith("drive-emulator")]
+
+    before = len(emulators())
+    with pytest.raises(BackendError, match="must end in one of"):
+        virtual_backend(desc, DriverConfig.for_robot(desc, 0.005), trace=tmp_path / "bus.bad")
+    assert len(emulators()) == before

@@ -18,7 +18,7 @@ import pytest
 
 from drma_hw.can.backend import virtual_backend
 from drma_hw.can.cia402 import State, decode_statusword
-from drma_hw.can.driver import DriverConfig
+from drma_hw.can.driver import LOCKSTEP_PERIODS, DriverConfig
 from drma_hw.loop import COMPLETED, FAULTED, ControlLoop
 from drma_hw.motion import plan_joint_move
 from drma_hw.safety import SafetySupervisor
@@ -48,7 +48,7 @@ class Spy:
 @pytest.fixture
 def rig(desc):
     q0 = desc.home - 0.05
-    be = virtual_backend(desc, DriverConfig.for_robot(desc, PERIOD, wait_for_feedback=4 * PERIOD), q0=q0)
+    be = virtual_backend(desc, DriverConfig.for_robot(desc, PERIOD, wait_for_feedback=LOCKSTEP_PERIODS * PERIOD), q0=q0)
     spy = Spy(be.virtual_channels["can0"])
     be.connect()
     be.enable()
@@ -136,7 +136,7 @@ def test_dropped_feedback_frames_mid_motion(rig, desc):
 def test_delayed_feedback_frames_mid_motion(rig, desc):
     be, spy = rig
     node = desc.joint("torso").can.node_id
-    res = _run(be, desc, lambda inj: inj.delay(node, 0.05))
+    res = _run(be, desc, lambda inj: inj.delay(node, 0.2))  # longer than two lockstep waits
     _check_safe_end(res, be, spy, desc, "stale_feedback")
     assert res.fault.source == "torso"
 
@@ -209,3 +209,97 @@ def test_bus_that_goes_away_mid_motion_is_a_named_fault(rig, desc):
     assert res.fault.code in ("write_failed", "bus_receive_failed")
     assert "can0" in res.fault.message or "closed" in res.fault.message
     assert res.fault_tick - INJECT_AT <= FAULT_BOUND_TICKS
+
+
+# ---------------------------------------------------------------- SYNC supervision and the hold between motions
+def _short_motion(be, desc, **kw):
+    loop = ControlLoop(be, SafetySupervisor.for_robot(desc, PERIOD), PERIOD, realtime=True, handle_signals=False, **kw)
+    res = loop.execute(plan_joint_move(desc, be.read().q, desc.home, PERIOD))
+    assert res.status == COMPLETED, res.summary()
+    return loop
+
+
+def test_drives_fault_on_sync_loss_when_nobody_cycles_after_a_motion(rig, desc):
+    be, spy = rig
+    _short_motion(be, desc, hold_when_idle=False)
+    time.sleep(0.4)  # SYNC loss after 20 cycles = 100 ms
+    faults = {f.code for f in be.master.faults()}
+    assert "emcy_sync_lost" in faults
+    assert all(d.state == State.FAULT for d in be.emulator.drives)
+
+
+def test_the_hold_between_motions_keeps_sync_and_supervision_running(rig, desc):
+    be, spy = rig
+    loop = _short_motion(be, desc)
+    n0 = be.master.sync_count
+    time.sleep(0.4)
+    assert be.master.faults() == () and be.lifecycle.value == "active"
+    assert be.master.sync_count - n0 >= 0.4 / PERIOD / 4  # SYNC kept flowing (loaded host: a quarter of the rate at least)
+    # a fault while idle is caught by the hold: e-stop, named, and the next motion is refused naming it
+    be.emulator.inject.drive_fault(desc.joint("right_4").can.node_id)
+    deadline = time.monotonic() + 2.0
+    while loop.idle_result is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    res = loop.idle_result
+    assert res is not None and res.status == FAULTED and res.fault.source == "right_4"
+    assert be.lifecycle.value == "error"
+    from drma_hw.errors import SafetyError
+
+    with pytest.raises(SafetyError, match="while holding between motions.*right_4"):
+        loop.execute(plan_joint_move(desc, be.read().q, desc.home, PERIOD))
+
+
+def test_disabling_stops_the_hold_without_a_fault(rig, desc):
+    be, spy = rig
+    _short_motion(be, desc)
+    time.sleep(0.05)
+    be.disable()
+    time.sleep(0.3)
+    assert be.master.faults() == ()
+    assert all(d.state == State.SWITCH_ON_DISABLED for d in be.emulator.drives)
+
+
+# ---------------------------------------------------------------- replies belong to their SYNC cycle
+def test_late_reply_of_an_earlier_cycle_keeps_its_age(desc):
+    """A TPDO1 answering cycle 1 that arrives after the SYNC of cycle 2 is cycle 1's answer:
+    stamped with cycle 1's SYNC time, one cycle missed — not this cycle's fresh feedback."""
+    import os
+
+    from drma_hw.can.driver import CanopenMaster
+
+    ch = f"late-reply-{os.getpid()}"
+    bus, drive = can.Bus(interface="virtual", channel=ch), can.Bus(interface="virtual", channel=ch)
+    m = CanopenMaster(desc, {"can0": bus}, DriverConfig.for_robot(desc, PERIOD, wait_for_feedback=PERIOD))
+    try:
+        m.start()
+        nid = desc.joints[0].can.node_id
+        m.send_sync()  # cycle 1: no answer within the wait
+        t1 = m.last_sync
+        m.send_sync()  # cycle 2
+        t2 = m.last_sync
+        drive.send(can.Message(arbitration_id=0x180 + nid, data=struct.pack("<Hi", 0x0237, 1234), is_extended_id=False))
+        deadline = time.monotonic() + 1.0
+        while m.snapshot()[0][0] != 1234 and time.monotonic() < deadline:
+            time.sleep(0.001)
+        counts, stamps, *_ = m.snapshot()
+        assert counts[0] == 1234
+        assert stamps[0] == pytest.approx(t1) and stamps[0] < t2  # the age of the cycle it answers, not of its arrival
+        assert m.missed_cycles(time.monotonic())[0] == 1
+    finally:
+        m.close()
+        drive.shutdown()
+
+
+def test_feedback_late_by_more_than_a_cycle_is_stale_not_fresh(desc):
+    """Every TPDO of one drive 2.5 periods late, no lockstep (the real-bus setting): stamped by
+    arrival it looked fresh for ever; by its SYNC cycle it is two cycles behind → stale."""
+    be = virtual_backend(desc, DriverConfig.for_robot(desc, PERIOD), q0=desc.home - 0.05)
+    try:
+        be.connect()
+        be.enable()
+        node = desc.joint("left_4").can.node_id
+        res = _run(be, desc, lambda inj: inj.delay(node, 2.5 * PERIOD))
+        assert res.status == FAULTED and res.fault.code == "stale_feedback", res.summary()
+        assert res.fault.source == "left_4"
+    finally:
+        be.close()

@@ -226,3 +226,137 @@ def test_rt_priority_is_restored_after_the_run(desc):
     res = loop.execute(JointTrajectory.hold(q0, PERIOD, 0.02))
     assert res.status == COMPLETED  # with or without the privilege (a warning if refused)
     assert os.sched_getscheduler(0) == before
+
+
+# ---------------------------------------------------------------- every failure ends in a safe state
+from drma_hw.loop import UNSETTLED, Reaction  # noqa: E402
+
+
+def _ramp_checks(desc, writes):
+    w = np.array(writes)
+    v = np.diff(w, axis=0) / PERIOD
+    a = np.diff(v, axis=0) / PERIOD
+    assert np.all(np.abs(v) <= desc.velocity_limit + 1e-9)
+    assert np.all(np.abs(a) <= desc.acceleration_limit + 1e-6)
+    assert np.allclose(w[-1], w[-2])  # at rest before the drives were disabled
+
+
+def test_on_tick_raising_mid_motion_stops_under_control_then_reraises(desc):
+    q0 = desc.home.copy()
+    be = PlantBackend(desc, q0)
+    loop, sup = _loop(be, desc)
+
+    def boom(tick, state, verdict):
+        if tick == 60:
+            raise BrokenPipeError("progress output closed")
+
+    with pytest.raises(BrokenPipeError) as info:
+        loop.execute(_move(desc, q0, q0 + 0.3), on_tick=boom)
+    res = loop.last_result
+    # not left enabled and moving: ramped to rest, then disabled; no e-stop needed
+    assert be.lifecycle == Lifecycle.INACTIVE and not be.estopped
+    assert res.status == STOPPED and res.reaction == Reaction.CONTROLLED_STOP
+    assert res.fault.code == "tick_raised" and "BrokenPipeError" in res.fault.message
+    assert res.fault_tick == 60 and res.stop_tick - res.fault_tick <= 2
+    assert any("stopped the robot under control" in n for n in info.value.__notes__)
+    _ramp_checks(desc, be.writes)
+    assert np.any(np.abs(np.array(be.writes[60]) - be.writes[59]) > 1e-6)  # it was moving when it raised
+
+
+def test_read_raising_mid_motion_estops_then_reraises(desc):
+    q0 = desc.home.copy()
+    be = PlantBackend(desc, q0)
+    loop, sup = _loop(be, desc)
+    real_read = be._read
+    calls = {"n": 0}
+
+    def flaky_read():
+        calls["n"] += 1
+        if calls["n"] == 41:  # 1 start check + 40 ticks
+            raise OSError("adapter unplugged")
+        return real_read()
+
+    be._read = flaky_read
+    with pytest.raises(OSError, match="adapter unplugged"):
+        loop.execute(_move(desc, q0, q0 + 0.3))
+    res = loop.last_result
+    assert be.estopped and be.lifecycle == Lifecycle.ERROR  # no feedback to trust: e-stop at once
+    assert res.status == FAULTED and res.reaction == Reaction.ESTOP and res.stop_tick == res.fault_tick == 39
+    assert len(be.writes) == 39  # nothing written after the failed read
+
+
+def test_refused_setpoint_while_moving_is_a_controlled_stop_not_an_estop(desc):
+    q0 = desc.home.copy()
+    traj = _move(desc, q0, q0 + 0.2, T=1.2)
+    q = traj.q.copy()
+    mid = len(q) // 2  # cruising: the joints are moving fast here
+    q[mid:, 3] += 0.5
+    be = PlantBackend(desc, q0)
+    loop, sup = _loop(be, desc)
+    res = loop.execute(JointTrajectory(PERIOD, q))
+    assert res.status == STOPPED and res.fault.code == "setpoint_rejected" and res.reaction == Reaction.CONTROLLED_STOP
+    assert not be.estopped and be.lifecycle == Lifecycle.INACTIVE
+    assert res.fault_tick == mid and res.stop_tick == mid
+    v_at_refusal = np.abs(np.array(be.writes[mid - 1]) - be.writes[mid - 2]) / PERIOD
+    assert v_at_refusal.max() > 0.15  # the stop really happened mid-motion
+    _ramp_checks(desc, be.writes)
+
+
+def test_feedback_fault_during_the_controlled_stop_escalates_to_an_estop(desc):
+    q0 = desc.home.copy()
+    be = PlantBackend(desc, q0)
+    loop, sup = _loop(be, desc)
+
+    def on_tick(tick, state, verdict):
+        if tick == 50:
+            loop.request_stop("operator stop")
+        if tick == 53:
+            be.faults.append(Fault("left_2", "emcy_overcurrent", "left_2: over current", time.monotonic()))
+
+    res = loop.execute(_move(desc, q0, q0 + 0.3), on_tick=on_tick)
+    assert res.status == FAULTED and res.fault.code == "emcy_overcurrent" and be.estopped
+    assert res.stop_tick == 54
+
+
+class StuckJointBackend(PlantBackend):
+    """left_3's drive holds back 0.05 rad from every target (a brake that does not release)."""
+
+    def _sync(self):
+        target = self.target.copy()
+        j = self.description.index("left_3")
+        target[j] -= 0.05
+        self.q, self.dq, _ = self.plant.step(target, {}, self.period)
+
+
+def test_motion_whose_joints_never_settle_is_a_failure_naming_the_joint(desc):
+    q0 = desc.home.copy()
+    be = StuckJointBackend(desc, q0)
+    loop, _ = _loop(be, desc, settle_timeout=0.2)
+    res = loop.execute(JointTrajectory.hold(q0, PERIOD, 0.1))
+    assert res.status == UNSETTLED and not res.ok
+    assert res.fault.code == "not_settled" and res.fault.source == "left_3"
+    assert "left_3 is 0.05" in res.stop_reason
+    assert be.lifecycle == Lifecycle.ACTIVE  # not a stop: the drives still hold the end of the trajectory
+
+
+def test_backend_write_refuses_bad_setpoints_for_every_backend(desc):
+    from drma_hw.errors import BackendError
+
+    be = PlantBackend(desc, desc.home)
+    be.connect()
+    with pytest.raises(BackendError, match="needs an active backend"):
+        be.write(desc.home)
+    be.enable()
+    with pytest.raises(BackendError, match="15 finite numbers"):
+        be.write(np.full(15, np.nan))
+    with pytest.raises(BackendError, match="15 finite numbers"):
+        be.write(desc.home[:3])
+    with pytest.raises(BackendError, match="unknown suction cup"):
+        be.write(desc.home, {"middle": True})
+    assert be.writes == []
+    be.estop()
+    with pytest.raises(BackendError, match="cannot enable from error"):
+        be.enable()
+    be.reset()
+    be.enable()
+    assert be.lifecycle == Lifecycle.ACTIVE

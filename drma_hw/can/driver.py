@@ -37,6 +37,10 @@ from .trace import BusTrace
 log = logging.getLogger(__name__)
 
 MASTER_NODE_ID = 0x7F  # node id of the master's heartbeat (drives consume it)
+# vcan lockstep: a SYNC waits up to this many periods for the emulated drives' answers. They
+# share the CPU with the loop; on a loaded host (load 11 on 2 cores seen) one period is not
+# always enough, and a missing answer counts as a missed cycle (two in a row: stale).
+LOCKSTEP_PERIODS = 10
 SYNC_HISTORY = 1024  # SYNC send times kept, by cycle number modulo this (covers the heartbeat timeout)
 _TPDO1 = struct.Struct("<Hi")  # statusword, position actual
 _RPDO1 = struct.Struct("<Hi")  # controlword, target position

@@ -193,7 +193,8 @@ class DriveEmulator:
     def _dispatch(self, channel: str, bus: can.BusABC, nodes: dict[int, EmulatedNode], msg: can.Message) -> None:
         cob, data = msg.arbitration_id, bytes(msg.data)
         if cob == od.SYNC:
-            self._on_sync(channel, bus, nodes, _bus_time(msg))
+            if not self.inject.is_sync_lost(channel):
+                self._on_sync(channel, bus, nodes, _bus_time(msg))
             return
         if cob == od.NMT:
             if len(data) >= 2:

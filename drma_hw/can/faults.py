@@ -38,6 +38,7 @@ class FaultInjector:
         self._drive_faults: dict[int, int] = {}  # node → EMCY code still to raise
         self._bus_off: set[str] = set()  # channels
         self._bus_off_pending: set[str] = set()
+        self._sync_lost: set[str] = set()  # channels whose SYNC no longer reaches the drives
         self.log: list[tuple[str, int | str, str]] = []  # (what, node/channel, detail) for reports
 
     # ------------------------------------------------------------------ switches
@@ -76,9 +77,17 @@ class FaultInjector:
             self._bus_off_pending.add(channel)
             self.log.append(("bus_off", channel, "controller bus-off"))
 
+    def lose_sync(self, channel: str) -> None:
+        """The drives on ``channel`` stop receiving SYNC (a broken SYNC producer or a cut
+        bus segment): no plant step, no TPDOs; after 0x1006 × SYNC_LOSS_CYCLES they fault."""
+        with self._lock:
+            self._sync_lost.add(channel)
+            self.log.append(("sync_lost", channel, "SYNC no longer received"))
+
     def clear(self) -> None:
         """Back to a healthy bus (drive faults stay until the master resets them)."""
         with self._lock:
+            self._sync_lost.clear()
             self._rules.clear()
             self._silent.clear()
             self._bus_off.clear()
@@ -90,6 +99,9 @@ class FaultInjector:
 
     def is_bus_off(self, channel: str) -> bool:
         return channel in self._bus_off
+
+    def is_sync_lost(self, channel: str) -> bool:
+        return channel in self._sync_lost
 
     def take_bus_off(self, channel: str) -> bool:
         """True once after ``bus_off(channel)``: the emulator sends the error frame."""

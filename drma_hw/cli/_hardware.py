@@ -18,16 +18,13 @@ import numpy as np
 
 from ..backend import Backend
 from ..backend_spec import BackendSpec, make_backend
+from ..can.driver import LOCKSTEP_PERIODS
 from ..description import RobotDescription
 from ..errors import DrmaError
 
 log = logging.getLogger("drma_hw.cli")
 
-FAULT_KINDS = ("drop", "delay", "drive-fault", "silence", "bus-off", "corrupt")
-# vcan lockstep: a SYNC waits up to this many periods for the emulated drives' answers. They
-# share the CPU with the loop; on a loaded host (load 8 on 2 cores measured) one period is
-# not always enough, and a missing answer now counts as a missed cycle.
-LOCKSTEP_PERIODS = 4
+FAULT_KINDS = ("drop", "delay", "drive-fault", "silence", "bus-off", "corrupt", "sync-loss")
 EMULATOR_OFFSET = 0.15  # rad: the emulated joints power up this far from home
 
 # BackendSpec field → the option the user typed, so a refusal names it.
@@ -135,7 +132,7 @@ def parse_injection(text: str, desc: RobotDescription) -> tuple[str, int | None,
     if kind not in FAULT_KINDS:
         raise DrmaError(f"--inject {text!r}: unknown fault {kind!r}; one of {', '.join(FAULT_KINDS)}")
     node = None
-    if kind != "bus-off":
+    if kind not in ("bus-off", "sync-loss"):
         joint = joint or desc.joint_names[3]
         try:
             node = desc.joint(joint).can.node_id
@@ -160,6 +157,8 @@ def apply_injection(backend: Backend, kind: str, node: int | None) -> None:
         inj.silence(node)
     elif kind == "corrupt":
         inj.corrupt(node)
+    elif kind == "sync-loss":
+        inj.lose_sync(next(iter(emu.buses)))
     elif kind == "bus-off":
         inj.bus_off(next(iter(emu.buses)))
 

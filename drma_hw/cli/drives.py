@@ -51,7 +51,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _motion_args(p: argparse.ArgumentParser) -> None:
     add_backend_arguments(p)
     p.add_argument("--inject", action="append", default=[], metavar="KIND[:JOINT]@S",
-                   help="vcan: switch on a fault S seconds into the motion (drop, delay, drive-fault, silence, bus-off, corrupt)")
+                   help="vcan: switch on a fault S seconds into the motion (drop, delay, drive-fault, silence, bus-off, corrupt, sync-loss)")
     p.add_argument("--tolerance", type=float, default=0.005, metavar="RAD", help="goal tolerance of the measured positions (default 0.005)")
     p.add_argument("--run-log", type=Path, default=None, metavar="FILE", help="append a JSON line with the run's statistics")
 

@@ -241,7 +241,7 @@ def run_trial(args: argparse.Namespace, stream: TextIO | None = None) -> dict[st
             loop.hold()  # supervised from the moment the drives are powered, through every pause of the dialogue
             observe_scene = success_check = None
             if twin is not None:
-                observe_scene, success_check = _twin_callables(twin)
+                observe_scene, success_check = _twin_callables(twin, backend.lock)
             env = PhysicalEnvironment(layout, desc, backend, loop, safety, observe_scene, success_check,
                                       ExecutionSettings(dwell_s=DWELL), progress.event)
             try:
@@ -250,6 +250,9 @@ def run_trial(args: argparse.Namespace, stream: TextIO | None = None) -> dict[st
                     result = run_task(layout, planner, validator, env, config, tr, meta={**meta, "period_s": period})
             finally:
                 (out / "motions.json").write_text(to_json([m.summary() for m in env.motions]) + "\n", encoding="utf-8")
+            # The run is over: power down (ends the hold) before looking at the twin, which the
+            # emulated drives would otherwise keep stepping while it is rendered.
+            backend.disable()
             report = None
             if twin is not None:
                 from drma_sim.render import snapshot
@@ -300,16 +303,23 @@ def _twin_of(backend: Any):
     return getattr(plant, "twin", None)
 
 
-def _twin_callables(twin: Any):
+def _twin_callables(twin: Any, lock: Any):
+    """Observation and success check of the twin, each under the backend's lock: between
+    motions the hold keeps the emulated drives (and the twin behind them) stepping."""
     from drma_agents.world import Observation
     from drma_sim.observe import observe
     from drma_sim.success import check_success
 
     def observe_scene() -> Observation:
-        o = observe(twin)
+        with lock:
+            o = observe(twin)
         return Observation(objects=o.positions, holding=o.held)
 
-    return observe_scene, (lambda: check_success(twin).success)
+    def success() -> bool:
+        with lock:
+            return check_success(twin).success
+
+    return observe_scene, success
 
 
 def _metrics(args: argparse.Namespace, result: Any, wall: float, env: Any, out: Path, report: Any = None, period: float | None = None) -> dict[str, Any]:
