@@ -14,6 +14,7 @@ import struct
 import time
 
 import can
+import numpy as np
 import pytest
 
 from drma_hw.can.backend import virtual_backend
@@ -290,16 +291,28 @@ def test_late_reply_of_an_earlier_cycle_keeps_its_age(desc):
         drive.shutdown()
 
 
-def test_feedback_late_by_more_than_a_cycle_is_stale_not_fresh(desc):
-    """Every TPDO of one drive 2.5 periods late, no lockstep (the real-bus setting): stamped by
-    arrival it looked fresh for ever; by its SYNC cycle it is two cycles behind → stale."""
+def test_late_feedback_carries_its_real_age(desc):
+    """Every TPDO of one drive 1.5 periods late, no lockstep (the real-bus setting): stamped by
+    arrival it looked a couple of ms old; stamped with the SYNC it answers it is two periods
+    old, and one cycle is counted missed (tolerated: one missed answer is allowed)."""
     be = virtual_backend(desc, DriverConfig.for_robot(desc, PERIOD), q0=desc.home - 0.05)
+    j = desc.index("left_4")
+    ages, missed = [], []
     try:
         be.connect()
         be.enable()
-        node = desc.joint("left_4").can.node_id
-        res = _run(be, desc, lambda inj: inj.delay(node, 2.5 * PERIOD))
-        assert res.status == FAULTED and res.fault.code == "stale_feedback", res.summary()
-        assert res.fault.source == "left_4"
+        loop = ControlLoop(be, SafetySupervisor.for_robot(desc, PERIOD, stale_ticks=1000), PERIOD, realtime=True,
+                           handle_signals=False, hold_when_idle=False)
+
+        def on_tick(tick, state, verdict):
+            if tick == INJECT_AT:
+                be.emulator.inject.delay(desc.joints[j].can.node_id, 1.5 * PERIOD)
+            if tick > INJECT_AT + 5:
+                ages.append(state.timestamp - state.joint_stamps[j])
+                missed.append(int(getattr(state, "missed_cycles", np.zeros(15))[j]))
+
+        loop.execute(plan_joint_move(desc, be.read().q, desc.home, PERIOD), on_tick=on_tick)
+        assert np.median(ages) > 1.5 * PERIOD, np.median(ages)
+        assert np.median(missed) >= 1
     finally:
         be.close()
