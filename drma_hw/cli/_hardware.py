@@ -150,7 +150,9 @@ def apply_injection(backend: Backend, kind: str, node: int | None) -> None:
     if kind == "drop":
         inj.drop(node)
     elif kind == "delay":
-        inj.delay(node, 0.05)
+        # longer than two lockstep waits (LOCKSTEP_PERIODS each at 5 ms): a shorter delay only
+        # makes ticks late, or leaves the feedback one cycle behind (tolerated)
+        inj.delay(node, 0.2)
     elif kind == "drive-fault":
         inj.drive_fault(node)
     elif kind == "silence":
