@@ -14,11 +14,12 @@ import struct
 import time
 
 import can
+import numpy as np
 import pytest
 
 from drma_hw.can.backend import virtual_backend
 from drma_hw.can.cia402 import State, decode_statusword
-from drma_hw.can.driver import DriverConfig
+from drma_hw.can.driver import LOCKSTEP_PERIODS, DriverConfig
 from drma_hw.loop import COMPLETED, FAULTED, ControlLoop
 from drma_hw.motion import plan_joint_move
 from drma_hw.safety import SafetySupervisor
@@ -48,7 +49,7 @@ class Spy:
 @pytest.fixture
 def rig(desc):
     q0 = desc.home - 0.05
-    be = virtual_backend(desc, DriverConfig.for_robot(desc, PERIOD, wait_for_feedback=PERIOD), q0=q0)
+    be = virtual_backend(desc, DriverConfig.for_robot(desc, PERIOD, wait_for_feedback=LOCKSTEP_PERIODS * PERIOD), q0=q0)
     spy = Spy(be.virtual_channels["can0"])
     be.connect()
     be.enable()
@@ -57,7 +58,7 @@ def rig(desc):
     spy.close()
 
 
-def _run(be, desc, inject, *, stale_ticks=3):
+def _run(be, desc, inject, *, stale_ticks=None):
     sup = SafetySupervisor.for_robot(desc, PERIOD, stale_ticks=stale_ticks)
     loop = ControlLoop(be, sup, PERIOD, realtime=True, handle_signals=False)
     q0 = be.read().q
@@ -136,7 +137,7 @@ def test_dropped_feedback_frames_mid_motion(rig, desc):
 def test_delayed_feedback_frames_mid_motion(rig, desc):
     be, spy = rig
     node = desc.joint("torso").can.node_id
-    res = _run(be, desc, lambda inj: inj.delay(node, 0.05))
+    res = _run(be, desc, lambda inj: inj.delay(node, 0.2))  # longer than two lockstep waits
     _check_safe_end(res, be, spy, desc, "stale_feedback")
     assert res.fault.source == "torso"
 
@@ -209,3 +210,109 @@ def test_bus_that_goes_away_mid_motion_is_a_named_fault(rig, desc):
     assert res.fault.code in ("write_failed", "bus_receive_failed")
     assert "can0" in res.fault.message or "closed" in res.fault.message
     assert res.fault_tick - INJECT_AT <= FAULT_BOUND_TICKS
+
+
+# ---------------------------------------------------------------- SYNC supervision and the hold between motions
+def _short_motion(be, desc, **kw):
+    loop = ControlLoop(be, SafetySupervisor.for_robot(desc, PERIOD), PERIOD, realtime=True, handle_signals=False, **kw)
+    res = loop.execute(plan_joint_move(desc, be.read().q, desc.home, PERIOD))
+    assert res.status == COMPLETED, res.summary()
+    return loop
+
+
+def test_drives_fault_on_sync_loss_when_nobody_cycles_after_a_motion(rig, desc):
+    be, spy = rig
+    _short_motion(be, desc, hold_when_idle=False)
+    time.sleep(0.4)  # SYNC loss after 20 cycles = 100 ms
+    faults = {f.code for f in be.master.faults()}
+    assert "emcy_sync_lost" in faults
+    assert all(d.state == State.FAULT for d in be.emulator.drives)
+
+
+def test_the_hold_between_motions_keeps_sync_and_supervision_running(rig, desc):
+    be, spy = rig
+    loop = _short_motion(be, desc)
+    n0 = be.master.sync_count
+    time.sleep(0.4)
+    assert be.master.faults() == () and be.lifecycle.value == "active"
+    assert be.master.sync_count - n0 >= 0.4 / PERIOD / 4  # SYNC kept flowing (loaded host: a quarter of the rate at least)
+    # a fault while idle is caught by the hold: e-stop, named, and the next motion is refused naming it
+    be.emulator.inject.drive_fault(desc.joint("right_4").can.node_id)
+    deadline = time.monotonic() + 2.0
+    while loop.idle_result is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    res = loop.idle_result
+    assert res is not None and res.status == FAULTED and res.fault.source == "right_4"
+    assert be.lifecycle.value == "error"
+    from drma_hw.errors import SafetyError
+
+    with pytest.raises(SafetyError, match="while holding between motions.*right_4"):
+        loop.execute(plan_joint_move(desc, be.read().q, desc.home, PERIOD))
+
+
+def test_disabling_stops_the_hold_without_a_fault(rig, desc):
+    be, spy = rig
+    _short_motion(be, desc)
+    time.sleep(0.05)
+    be.disable()
+    time.sleep(0.3)
+    assert be.master.faults() == ()
+    assert all(d.state == State.SWITCH_ON_DISABLED for d in be.emulator.drives)
+
+
+# ---------------------------------------------------------------- replies belong to their SYNC cycle
+def test_late_reply_of_an_earlier_cycle_keeps_its_age(desc):
+    """A TPDO1 answering cycle 1 that arrives after the SYNC of cycle 2 is cycle 1's answer:
+    stamped with cycle 1's SYNC time, one cycle missed — not this cycle's fresh feedback."""
+    import os
+
+    from drma_hw.can.driver import CanopenMaster
+
+    ch = f"late-reply-{os.getpid()}"
+    bus, drive = can.Bus(interface="virtual", channel=ch), can.Bus(interface="virtual", channel=ch)
+    m = CanopenMaster(desc, {"can0": bus}, DriverConfig.for_robot(desc, PERIOD, wait_for_feedback=PERIOD))
+    try:
+        m.start()
+        nid = desc.joints[0].can.node_id
+        m.send_sync()  # cycle 1: no answer within the wait
+        t1 = m.last_sync
+        m.send_sync()  # cycle 2
+        t2 = m.last_sync
+        drive.send(can.Message(arbitration_id=0x180 + nid, data=struct.pack("<Hi", 0x0237, 1234), is_extended_id=False))
+        deadline = time.monotonic() + 1.0
+        while m.snapshot()[0][0] != 1234 and time.monotonic() < deadline:
+            time.sleep(0.001)
+        counts, stamps, *_ = m.snapshot()
+        assert counts[0] == 1234
+        assert stamps[0] == pytest.approx(t1) and stamps[0] < t2  # the age of the cycle it answers, not of its arrival
+        assert m.missed_cycles(time.monotonic())[0] == 1
+    finally:
+        m.close()
+        drive.shutdown()
+
+
+def test_late_feedback_carries_its_real_age(desc):
+    """Every TPDO of one drive 1.5 periods late, no lockstep (the real-bus setting): stamped by
+    arrival it looked a couple of ms old; stamped with the SYNC it answers it is two periods
+    old, and one cycle is counted missed (tolerated: one missed answer is allowed)."""
+    be = virtual_backend(desc, DriverConfig.for_robot(desc, PERIOD), q0=desc.home - 0.05)
+    j = desc.index("left_4")
+    ages, missed = [], []
+    try:
+        be.connect()
+        be.enable()
+        loop = ControlLoop(be, SafetySupervisor.for_robot(desc, PERIOD, stale_ticks=1000), PERIOD, realtime=True,
+                           handle_signals=False, hold_when_idle=False)
+
+        def on_tick(tick, state, verdict):
+            if tick == INJECT_AT:
+                be.emulator.inject.delay(desc.joints[j].can.node_id, 1.5 * PERIOD)
+            if tick > INJECT_AT + 5:
+                ages.append(state.timestamp - state.joint_stamps[j])
+                missed.append(int(getattr(state, "missed_cycles", np.zeros(15))[j]))
+
+        loop.execute(plan_joint_move(desc, be.read().q, desc.home, PERIOD), on_tick=on_tick)
+        assert np.median(ages) > 1.5 * PERIOD, np.median(ages)
+        assert np.median(missed) >= 1
+    finally:
+        be.close()

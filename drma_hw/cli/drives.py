@@ -51,7 +51,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _motion_args(p: argparse.ArgumentParser) -> None:
     add_backend_arguments(p)
     p.add_argument("--inject", action="append", default=[], metavar="KIND[:JOINT]@S",
-                   help="vcan: switch on a fault S seconds into the motion (drop, delay, drive-fault, silence, bus-off, corrupt)")
+                   help="vcan: switch on a fault S seconds into the motion (drop, delay, drive-fault, silence, bus-off, corrupt, sync-loss)")
     p.add_argument("--tolerance", type=float, default=0.005, metavar="RAD", help="goal tolerance of the measured positions (default 0.005)")
     p.add_argument("--run-log", type=Path, default=None, metavar="FILE", help="append a JSON line with the run's statistics")
 
@@ -206,7 +206,7 @@ def _run_motion(args: argparse.Namespace, desc, make_trajectory, what: str) -> i
 
     period = control_period(args, desc)
     injections = [parse_injection(t, desc) for t in args.inject]
-    with open_backend(args, desc, period) as be:
+    with open_backend(args, desc, period, inject=bool(injections)) as be:  # --inject off vcan: refused before the bus opens
         be.enable()
         state = be.read()
         enabled = [r["role"] for r in _node_rows(be) if r["state"] == "operation_enabled"]
