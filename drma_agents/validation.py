@@ -7,13 +7,20 @@
    then an inverse-kinematics solution inside the joint limits for every key pose of the skill
    (above the object, at grasp height, above the target, at place height), suction cup
    pointing down, torso held still.
-3. **Safety** — arm–arm and arm–object (and table, torso, self) collisions at every key
-   configuration of both arms (phases run in parallel) and along the motion between them
-   (one injected :data:`MotionCheck`; the default samples the straight joint-space segment,
-   the motion layer's own planner can be plugged in instead).
+3. **Safety** — arm–arm and arm–object (and table, torso, self) collisions along the motion
+   of both arms (phases run in parallel). With :func:`attractor_motion_check` (what the
+   sessions and ``drma-hw run`` use) the step's phases are turned into the very setpoint
+   stream the executor plays (:func:`drma_hw.motion.step.build_step`: same start, same merge
+   of the arms and the torso, same :class:`~drma_hw.motion.step.MotionTiming`), and that
+   stream is checked densely (:func:`drma_hw.motion.clearance.first_collision`: no checked
+   pair closes by more than ``margin − start_allowance`` between two checked samples). Any
+   other injected :data:`MotionCheck` (e.g. :func:`straight_joint_motion`, a stand-in for
+   fast symbolic runs) checks the key configurations and the segments between them and
+   produces no executable trajectory.
 
 The first stage that fails gives the verdict; its sentence is prompt element 5. A plan that
-passes comes with its :class:`Keyframes` — the only thing the motion layer is given.
+passes comes with its :class:`Keyframes` — the only thing the motion layer is given — and,
+with the trajectory check, its :class:`CheckedMotion`: the executor streams exactly that.
 """
 
 from __future__ import annotations
@@ -28,6 +35,8 @@ import numpy as np
 from drma_hw.collision import CollisionChecker, CollisionReport, Obstacle
 from drma_hw.description import SIDES, RobotDescription
 from drma_hw.kinematics import RobotModel, build_model, solve_ik, tool_poses
+from drma_hw.motion.clearance import SweptDistance, first_collision
+from drma_hw.motion.step import MotionTiming, PhasePlanningError, PhaseSpec, StepTrajectory, build_step
 from drma_hw.scene import SceneLayout
 
 from .parse import FormatError, parse_plan
@@ -60,46 +69,55 @@ def straight_joint_motion(samples: int = 8) -> MotionCheck:
     return check
 
 
-def attractor_motion_check(robot: RobotModel, params: Any = None, stride: int = 20) -> MotionCheck:
-    """Motion check along the path the executor will take: Algorithm 2 (improved attractor,
-    :func:`drma_hw.motion.plan_cartesian`) from one key configuration to the tool poses of the
-    next for an arm going to a pose, and the straight joint-space line for an arm going home
-    (the executor's ``plan_joint_move``), merged joint by joint as the executor merges them.
-    Every ``stride``-th sample and the last are checked; a path that does not converge fails."""
-    from drma_hw.motion import plan_cartesian
+@dataclass(frozen=True)
+class StepTrajectoryCheck:
+    """The motion check of the executed path: the step is built by
+    :func:`drma_hw.motion.step.build_step` with ``timing`` and its stream checked densely
+    (see the module docstring). Not a per-segment :data:`MotionCheck`: the validator
+    recognises it and checks the whole step."""
 
-    data = robot.create_data()
-    desc = robot.description
-    torso = desc.index(desc.torso_joint)
+    robot: RobotModel
+    timing: MotionTiming = field(default_factory=MotionTiming)
 
-    def check(q_from: np.ndarray, q_to: np.ndarray, collides: Callable[[np.ndarray], CollisionReport]) -> str | None:
-        moving = [s for s in SIDES if not np.allclose(q_from[desc.arm_indices(s)], q_to[desc.arm_indices(s)], atol=1e-6)]
-        if not moving:
-            return None
-        homing = [s for s in moving if np.allclose(q_to[desc.arm_indices(s)], desc.home[desc.arm_indices(s)], atol=1e-9)]
-        cartesian = [s for s in moving if s not in homing]
-        path = q_from[None, :]
-        if cartesian:
-            poses = tool_poses(robot, data, q_to)
-            plan = plan_cartesian(robot, q_from, {s: poses[s] for s in cartesian}, params, orientation="axis")
-            if not plan.success:
-                return f"the motion planner finds no motion that gets there ({plan.reason})"
-            path = plan.q
-        if homing:
-            n = max(len(path), 2 * stride)
-            u = np.linspace(0.0, 1.0, n)
-            path = path[np.round(u * (len(path) - 1)).astype(int)].copy()
-            joints = [j for s in homing for j in desc.arm_indices(s)]
-            if not cartesian:  # nothing else moves the torso: it goes straight to its target too
-                joints.append(torso)
-            path[:, joints] = (1 - u)[:, None] * q_from[joints] + u[:, None] * q_to[joints]
-        for q in list(path[::stride]) + [path[-1]]:
-            report = collides(q)
-            if report.colliding:
-                return f"the robot would be in {_pairs(report)}"
-        return None
+    def __call__(self, q_from: np.ndarray, q_to: np.ndarray, collides: Callable[[np.ndarray], CollisionReport]) -> str | None:
+        raise TypeError("StepTrajectoryCheck checks whole steps (SceneKinematics.keyframes), not single segments")
 
-    return check
+
+def attractor_motion_check(robot: RobotModel, timing: MotionTiming | None = None) -> StepTrajectoryCheck:
+    """Motion check along the path the executor will take: the step's setpoint stream from
+    the one builder both use (:func:`drma_hw.motion.step.build_step`), checked densely.
+    ``timing``: how motions are timed (default the paper's attractor at 4 ms); the executor
+    plays what was built with it."""
+    return StepTrajectoryCheck(robot, timing or MotionTiming())
+
+
+def with_timing(timing: MotionTiming) -> MotionCheckFactory:
+    """:func:`attractor_motion_check` with ``timing`` (e.g. the run's control period and dwell)."""
+    return lambda robot: attractor_motion_check(robot, timing)
+
+
+@dataclass
+class CheckedMotion:
+    """A step's trajectory as the validator checked it, and how to check another one.
+
+    ``allowance`` (m): how much closer any checked pair may be in the executed stream than in
+    the checked one — the executor may blend a start that differs from ``trajectory.q_start``
+    by at most that much (bounded with the same lever arms as the check); a larger gap must be
+    re-planned and re-checked (:meth:`replan`)."""
+
+    trajectory: StepTrajectory
+    allowance: float
+    sweep: SweptDistance = field(repr=False)
+    _recheck: Callable[[np.ndarray, int], "tuple[CheckedMotion | None, Failure | None]"] = field(repr=False)
+
+    def gap(self, q_planned: np.ndarray, q_measured: np.ndarray) -> float:
+        """Bound (m) on how much closer a pair can be at ``q_measured`` than at ``q_planned``."""
+        return float(self.sweep.between(np.stack([np.asarray(q_planned, float), np.asarray(q_measured, float)]))[0])
+
+    def replan(self, q_measured: np.ndarray, from_phase: int) -> "tuple[CheckedMotion | None, Failure | None]":
+        """The rest of the step from phase ``from_phase`` on, built from ``q_measured`` and
+        checked the same way; or the failure."""
+        return self._recheck(np.asarray(q_measured, dtype=float), from_phase)
 
 
 @dataclass
@@ -121,13 +139,20 @@ class Keyframes:
     configs: list[np.ndarray]
     labels: list[str]
     waypoints: dict[str, list[Waypoint]] = field(default_factory=dict)
+    motion: CheckedMotion | None = None  # the checked setpoint stream (trajectory check only)
 
     @property
     def q_final(self) -> np.ndarray:
+        """Where the robot ends: the checked trajectory's last sample, else the last key configuration."""
+        if self.motion is not None:
+            return self.motion.trajectory.q_final
         return self.configs[-1] if self.configs else self.q_start
 
     def as_dict(self) -> dict[str, Any]:
-        return {"labels": self.labels, "configs": [c.round(5).tolist() for c in self.configs]}
+        d: dict[str, Any] = {"labels": self.labels, "configs": [c.round(5).tolist() for c in self.configs]}
+        if self.motion is not None:
+            d["trajectory"] = self.motion.trajectory.summary()
+        return d
 
 
 @dataclass
@@ -158,9 +183,12 @@ class SceneKinematics:
         *,
         approach: float = APPROACH,
         margin: float = 0.005,
+        start_allowance: float = 0.001,
         ik_seeds: int = 6,
         motion_check: MotionCheckFactory | None = None,
     ) -> None:
+        if not 0 <= start_allowance < margin:
+            raise ValueError(f"start_allowance must lie in [0, margin = {margin}) m, got {start_allowance}")
         self.desc = desc
         self.layout = layout
         self.approach = approach
@@ -170,6 +198,11 @@ class SceneKinematics:
         obstacles = [Obstacle(o.name, o.shape, o.size, _pose(o.position)) for o in layout.objects]
         self.checker = CollisionChecker(self.robot, obstacles, margin=margin)
         self.motion_check = motion_check(self.robot) if motion_check is not None else straight_joint_motion()
+        # Dense check: pairs may close by `spacing` between checked samples and by
+        # `start_allowance` more in the executed stream (a blended start), and still stay apart.
+        self.start_allowance = start_allowance
+        self.spacing = margin - start_allowance
+        self.sweep = SweptDistance(self.robot)
 
     # ------------------------------------------------------------------ key poses
     def waypoints(self, layout: SceneLayout, state: WorldState, plan: StepPlan) -> dict[str, list[Waypoint]]:
@@ -279,7 +312,12 @@ class SceneKinematics:
                 return None, fail
             per_side[side] = configs
         n = max(1, max(len(c) for c in per_side.values()))
+        whole_step = isinstance(self.motion_check, StepTrajectoryCheck)
         combined, labels = [], []
+        phases: list[PhaseSpec] = []
+        checks: list[Callable[[np.ndarray], CollisionReport]] = []
+        at_home = {a.side for a in state.arms if a.at == HOME}
+        suction = {s: state.arm(s).holding is not None for s in SIDES}  # a held part stays under vacuum
         prev_wp: dict[str, Waypoint | None] = {s: None for s in SIDES}
         placed: dict[str, tuple[float, float, float]] = {}  # released in this step: where it now rests
         q_prev = q
@@ -299,12 +337,16 @@ class SceneKinematics:
                 words.append(f"{AGENT_OF[side]} {wp.label}")
             label = " while ".join(words)
             collides = self._collides_factory(state, phase_wp, prev_wp, placed)
-            report = collides(qk)
-            if report.colliding:
-                return None, Failure("safety", f"unsafe plan: with {label}, the robot would be in {_pairs(report)}.")
-            reason = self.motion_check(q_prev, qk, collides)
-            if reason:
-                return None, Failure("safety", f"unsafe plan: on the way to {label}, {reason}.")
+            if whole_step:
+                phases.append(self._phase_spec(q_prev, qk, phase_wp, label, at_home, suction))
+                checks.append(collides)
+            else:
+                report = collides(qk)
+                if report.colliding:
+                    return None, Failure("safety", f"unsafe plan: with {label}, the robot would be in {_pairs(report)}.")
+                reason = self.motion_check(q_prev, qk, collides)
+                if reason:
+                    return None, Failure("safety", f"unsafe plan: on the way to {label}, {reason}.")
             combined.append(qk)
             labels.append(label)
             for wp in phase_wp.values():
@@ -315,7 +357,67 @@ class SceneKinematics:
                     placed[wp.contact] = (wp.xyz[0], wp.xyz[1], wp.xyz[2] - h / 2)
             prev_wp = phase_wp
             q_prev = qk
-        return Keyframes(q, combined, labels, wps), None
+        frames = Keyframes(q, combined, labels, wps)
+        if whole_step:
+            frames.motion, fail = self._checked_motion(phases, checks, q, 0)
+            if fail:
+                return None, fail
+        return frames, None
+
+    # ------------------------------------------------------------------ the executed path
+    def _phase_spec(self, q_prev: np.ndarray, q_to: np.ndarray, phase: dict[str, Waypoint | None], label: str,
+                    at_home: set[str], suction: dict[str, bool]) -> PhaseSpec:
+        """How one phase moves (skills → motion; ``at_home`` and ``suction`` are updated).
+
+        Arms with a Cartesian goal follow the attractor to the tool poses of the key
+        configuration; an arm going home follows the straight joint line; an arm at home with
+        nothing to do keeps its joints (the attractor would hold its *tool pose* and let its
+        joints drift while the shared torso turns, so it would no longer be at home). When
+        every moving arm goes home the torso goes home too. The cup switches on for the
+        descent to a grasp; a touch pose is followed by a dwell (seal, or release at a place)."""
+        desc = self.desc
+        moving = [s for s in SIDES if not np.allclose(q_prev[desc.arm_indices(s)], q_to[desc.arm_indices(s)], atol=1e-6)]
+        homing = [s for s in moving if phase[s] is not None and phase[s].xyz is None]
+        cartesian = [s for s in moving if s not in homing]
+        resting = [s for s in SIDES if s not in moving and s in at_home and (phase[s] is None or phase[s].xyz is None)]
+        at_home.difference_update(cartesian)
+        at_home.update(homing)
+        poses = tool_poses(self.robot, self.data, q_to) if cartesian else {}
+        joints = {int(j): float(q_to[j]) for s in homing for j in desc.arm_indices(s)}
+        if homing and not cartesian:
+            torso = desc.index(desc.torso_joint)
+            joints[torso] = float(desc.home[torso])
+        for s in SIDES:
+            wp = phase[s]
+            if wp is not None and wp.contact and not wp.attached:
+                suction[s] = True
+        during = tuple(suction[s] for s in SIDES)
+        dwell = None
+        if any(wp is not None and wp.contact for wp in phase.values()):
+            for s in SIDES:
+                wp = phase[s]
+                if wp is not None and wp.contact and wp.attached == wp.contact:
+                    suction[s] = False
+            dwell = tuple(suction[s] for s in SIDES)
+        return PhaseSpec(label, {s: poses[s].copy() for s in cartesian}, joints, tuple(resting) if cartesian else (), during, dwell)  # type: ignore[arg-type]
+
+    def _checked_motion(self, phases: list[PhaseSpec], checks: list[Callable[[np.ndarray], CollisionReport]], q_start: np.ndarray,
+                        first_phase: int) -> tuple[CheckedMotion | None, Failure | None]:
+        """Build the step from ``q_start`` (from phase ``first_phase`` on) and check every
+        segment densely against its phase's scene; the checked motion or the failure."""
+        timing = self.motion_check.timing  # type: ignore[union-attr]
+        try:
+            step = build_step(self.robot, q_start, phases, timing, first_phase=first_phase)
+        except PhasePlanningError as exc:
+            return None, Failure("safety", f"unsafe plan: on the way to {exc.label}, the motion planner finds no motion that gets there "
+                                           f"({exc.reason}).")
+        for seg in step.segments:
+            hit = first_collision(seg.trajectory.q, checks[seg.phase], self.sweep, self.spacing)
+            if not hit.free:
+                where = "with" if np.allclose(hit.q, seg.trajectory.q[-1], atol=1e-9) else "on the way to"
+                return None, Failure("safety", f"unsafe plan: {where} {phases[seg.phase].label}, the robot would be in {_pairs(hit.report)}.")
+        motion = CheckedMotion(step, self.start_allowance, self.sweep, lambda qm, k: self._checked_motion(phases, checks, qm, k))
+        return motion, None
 
 
 def _pose(xyz: tuple[float, float, float]) -> np.ndarray:
@@ -361,5 +463,5 @@ class Validator:
         return Verdict(True, plan, None, keyframes, elapsed_s=time.perf_counter() - t0)
 
 
-__all__ = ["Validator", "Verdict", "Keyframes", "SceneKinematics", "MotionCheck", "MotionCheckFactory", "straight_joint_motion",
-           "attractor_motion_check", "HOME"]
+__all__ = ["Validator", "Verdict", "Keyframes", "CheckedMotion", "SceneKinematics", "MotionCheck", "MotionCheckFactory",
+           "StepTrajectoryCheck", "straight_joint_motion", "attractor_motion_check", "with_timing", "HOME"]

@@ -48,6 +48,15 @@ log = logging.getLogger(__name__)
 SegmentKind = Literal["move", "dwell"]
 
 
+class PhasePlanningError(PlanningError):
+    """A phase of a step has no motion (the attractor did not converge); ``phase`` is its
+    index, ``reason`` the planner's words."""
+
+    def __init__(self, phase: int, label: str, reason: str) -> None:
+        self.phase, self.label, self.reason = phase, label, reason
+        super().__init__(f"the motion planner finds no motion to {label} ({reason})")
+
+
 @dataclass(frozen=True)
 class MotionTiming:
     """How a step's motions are timed: the seam where time scaling of the attractor plugs in.
@@ -146,10 +155,10 @@ def _merge(main: JointTrajectory, other: JointTrajectory, idx: np.ndarray, label
     return JointTrajectory(main.dt, q, dq, None, label)
 
 
-def phase_motion(robot: RobotModel, q0: np.ndarray, phase: PhaseSpec, timing: MotionTiming) -> JointTrajectory:
+def phase_motion(robot: RobotModel, q0: np.ndarray, phase: PhaseSpec, timing: MotionTiming, index: int = 0) -> JointTrajectory:
     """The move of one phase from rest at ``q0`` (no suction, no dwell, no settle).
 
-    Raises :class:`PlanningError` naming the phase when the attractor does not converge."""
+    Raises :class:`PhasePlanningError` when the attractor does not converge."""
     desc = robot.description
     period = timing.period
     q0 = np.asarray(q0, dtype=float)
@@ -161,7 +170,7 @@ def phase_motion(robot: RobotModel, q0: np.ndarray, phase: PhaseSpec, timing: Mo
     if phase.poses:
         plan = plan_cartesian(robot, q0, dict(phase.poses), timing.attractor, orientation="axis")
         if not plan.success:
-            raise PlanningError(f"the motion planner finds no motion to {phase.label} ({plan.reason})")
+            raise PhasePlanningError(index, phase.label, plan.reason)
         parts["cartesian"] = plan.trajectory(period, label=phase.label)
     if len(joint_idx):
         goal = q0.copy()
@@ -190,7 +199,7 @@ def build_step(robot: RobotModel, q_start: np.ndarray, phases: list[PhaseSpec] |
     executor re-planning the rest of a step from where the robot is); segment ``phase``
     indices stay those of ``phases``.
 
-    Raises :class:`PlanningError` (naming the phase) when a phase cannot be planned."""
+    Raises :class:`PhasePlanningError` when a phase cannot be planned."""
     import time
 
     timing = timing or MotionTiming()
@@ -201,7 +210,7 @@ def build_step(robot: RobotModel, q_start: np.ndarray, phases: list[PhaseSpec] |
     last = len(phases) - 1
     for k in range(first_phase, len(phases)):
         phase = phases[k]
-        traj = phase_motion(robot, q, phase, timing)
+        traj = phase_motion(robot, q, phase, timing, k)
         if k == last and timing.settle_s > 0:
             hold = JointTrajectory.hold(traj.q[-1], traj.dt, timing.settle_s, label="settle")
             traj = JointTrajectory.concatenate([traj, hold], label=phase.label)
@@ -213,4 +222,4 @@ def build_step(robot: RobotModel, q_start: np.ndarray, phases: list[PhaseSpec] |
     return StepTrajectory(np.array(q_start, dtype=float), tuple(segments), tuple(phases), timing, time.perf_counter() - t0)
 
 
-__all__ = ["MotionTiming", "PhaseSpec", "Segment", "StepTrajectory", "build_step", "phase_motion"]
+__all__ = ["MotionTiming", "PhasePlanningError", "PhaseSpec", "Segment", "StepTrajectory", "build_step", "phase_motion"]
