@@ -1,21 +1,27 @@
 """Executing validated steps on a physical backend: the twin, emulated drives or the robot.
 
 :class:`PhysicalEnvironment` implements the runner's :class:`~drma_agents.environment.Environment`
-protocol on a :class:`drma_hw.backend.Backend` behind the shared control loop. A step's
-:class:`~drma_agents.validation.Keyframes` become motions exactly as the validator checked
-them: each phase is planned with the improved attractor (:func:`drma_hw.motion.plan_cartesian`,
-``orientation="axis"``) from the *measured* configuration to the tool poses of the phase's
-key configuration, timed by the ruckig limit stage and streamed by the loop through the
-safety supervisor; an arm going home (``Reset``) moves by :func:`drma_hw.motion.plan_joint_move`.
-Suction rides on the trajectory: on during the descent to a grasp pose (``contact`` without
-``attached``) and a dwell to seal, off at a place pose (``contact == attached``) with a dwell
-to let the part settle.
+protocol on a :class:`drma_hw.backend.Backend` behind the shared control loop. A step runs
+the trajectory the validator checked: :attr:`Keyframes.motion
+<drma_agents.validation.Keyframes.motion>` holds the setpoint stream built by
+:func:`drma_hw.motion.step.build_step` (the improved attractor for Cartesian goals, the
+straight joint line home, suction and dwells on the samples) and checked densely; the
+executor streams its segments one by one through the loop and the safety supervisor,
+sample for sample. Before each segment the measured configuration is compared with the
+segment's planned start: a gap within the validator's ``allowance`` (metres, bounded with the
+same lever arms as the check) is blended out over the first 0.5 s; a larger one is re-planned
+from the measured configuration *and re-checked* (:meth:`CheckedMotion.replan
+<drma_agents.validation.CheckedMotion.replan>`) — never run unchecked. The motion planners
+run at validation, not here.
 
-A phase the planner cannot plan at execution, or a motion the loop does not complete
-(refused setpoint, drive fault, Ctrl-C), ends the step as failed with the reason — never a
+Between segments the cups' vacuum switches are read: a grasp whose cup did not seal fails
+the step before the lift; during a carry the switch is monitored every tick, and a part
+lost on the way fails the step (after the segment, a checked motion that ends at rest) with
+the valve closed and the reason given to the agents. A motion the loop does not complete
+(refused setpoint, drive fault, Ctrl-C) ends the step as failed with the reason — never a
 silent fallback. Without validation (the no-feedback ablation, ``keyframes is None``) the
-environment's own safety layer (a second :class:`Validator`) decides first, as the
-symbolic environment does.
+environment's own safety layer (a second :class:`Validator`) decides first and provides the
+checked trajectory, as the symbolic environment does.
 
 This module imports ``drma_hw`` only (dependency direction ``drma_agents → drma_hw ←
 drma_sim``): what the scene looks like and whether the task is done come in as injected
@@ -36,15 +42,16 @@ import numpy as np
 
 from drma_hw.backend import Backend, Lifecycle
 from drma_hw.description import SIDES, RobotDescription
-from drma_hw.errors import DrmaError
+from drma_hw.errors import DrmaError, PlanningError
 from drma_hw.kinematics import build_model, tool_poses
 from drma_hw.loop import ControlLoop, ExecutionResult
+from drma_hw.motion.step import Segment
 from drma_hw.scene import SceneLayout
 from drma_hw.trajectory import JointTrajectory
 
 from .environment import StepOutcome
 from .skills import StepPlan, apply_step
-from .validation import Keyframes, Validator, Waypoint
+from .validation import CheckedMotion, Keyframes, Validator, Waypoint, _pose
 from .world import HOME, Observation, WorldState, goal_reached, initial_state, locate, state_from_observation
 
 log = logging.getLogger(__name__)
@@ -58,13 +65,16 @@ ProgressSink = Callable[[str, dict[str, Any]], None]
 
 @dataclass(frozen=True)
 class ExecutionSettings:
-    """How validated steps become motions."""
+    """How validated steps are played. (How they are *timed* is the validator's
+    :class:`~drma_hw.motion.step.MotionTiming`: the executor plays what was checked.)"""
 
-    params: Any = None  # drma_hw.motion.AttractorParams; None: the paper's defaults
-    dwell_s: float = 0.3  # s held at a touch pose after sealing / releasing
     progress_every_s: float = 5.0  # s of motion between two ``motion`` progress events
     home_tolerance: float = 0.02  # rad: an arm this close to home counts as home
-    settle_s: float = 0.5  # s holding the end of a step's last motion (see _run_keyframes)
+    # s holding home after the homing before a run: the emulated drives power up 0.15 rad off
+    # home and the torso (lowest acceleration limit, whole upper body on it) takes longest to rest
+    home_settle_s: float = 2.0
+    drop_debounce_s: float = 0.02  # s a vacuum switch must read "lost" during a carry to count as a drop
+    replans_per_segment: int = 2  # measured start too far off the checked one: re-plan and re-check at most this often
 
 
 @dataclass
@@ -116,6 +126,8 @@ class PhysicalEnvironment:
     refused: list[tuple[StepPlan, str]] = field(default_factory=list)
     round: int = 0  # the runner's round, set by the caller (labels the motion records)
     samples: list[tuple[float, np.ndarray, np.ndarray]] = field(default_factory=list, repr=False)  # (t, q measured, q setpoint) per tick
+    replans: int = 0  # segments re-planned (and re-checked) because the robot was off their checked start
+    checked: list[CheckedMotion] = field(default_factory=list, repr=False)  # every checked motion this environment played from
 
     def __post_init__(self) -> None:
         self.robot = build_model(self.desc)
@@ -164,9 +176,20 @@ class PhysicalEnvironment:
                     self._emit("step", ok=False, reason=f"refused by the safety layer: {reason}")
                     return StepOutcome(False, f"refused by the safety layer: {reason}", time.perf_counter() - t0)
                 keyframes = verdict.keyframes
+            if keyframes.motion is None:
+                # Validated by a stand-in check without an executable stream: the safety layer
+                # builds and checks the one that will run.
+                verdict = self.safety.validate_plan(plan, before, self.backend.read().q.copy())
+                if not verdict.ok or verdict.keyframes is None or verdict.keyframes.motion is None:
+                    reason = str(verdict.failure) if verdict.failure else "the safety layer checks no executable trajectory"
+                    self.refused.append((plan, reason))
+                    self._emit("step", ok=False, reason=f"refused by the safety layer: {reason}")
+                    return StepOutcome(False, f"refused by the safety layer: {reason}", time.perf_counter() - t0)
+                keyframes = verdict.keyframes
             motion0 = self.motion_time_s
+            self.checked.append(keyframes.motion)  # type: ignore[arg-type]
             try:
-                self._run_keyframes(keyframes, {a.side for a in before.arms if a.at == HOME})
+                self._run_checked(keyframes, keyframes.motion, before)  # type: ignore[arg-type]
             except StepFailed as exc:
                 self._track_after_failure(before)
                 self._emit("step", ok=False, reason=str(exc))
@@ -179,18 +202,27 @@ class PhysicalEnvironment:
 
     # ------------------------------------------------------------------ motions
     def go_home(self, label: str = "homing") -> None:
-        """Joint move from the measured configuration to home, cups off (before a run)."""
+        """Collision-checked joint move from the measured configuration to home, cups off
+        (before a run): the straight line if it is clear of the table, the torso, the other
+        arm and the scene's objects, else around them (RRT-Connect), else refused with the
+        colliding pair named (:func:`drma_hw.motion.operator.checked_joint_move`)."""
+        from drma_hw.motion.operator import checked_joint_move
+
         q = self._measured()
         if np.all(np.abs(q - self.desc.home) <= 1e-4):
             return
-        from drma_hw.motion import plan_joint_move
-
         t0 = time.perf_counter()
-        traj = plan_joint_move(self.desc, q, self.desc.home, self.loop.period, label=label)
-        if self.settings.settle_s > 0:
-            # 4× the step settle: the emulated drives power up 0.15 rad off home and the torso
-            # (lowest acceleration limit, whole upper body on it) takes longest to come to rest
-            hold = JointTrajectory.hold(traj.q[-1], traj.dt, 4 * self.settings.settle_s, label="settle")
+        checker = None
+        if self.safety.kinematics is not None:
+            checker = self.safety.kinematics.checker
+            for o in self.state_now().objects:
+                checker.set_object_pose(o.name, _pose(o.position))
+        try:
+            traj = checked_joint_move(self.robot, q, self.desc.home, checker, self.loop.period, label=label)
+        except PlanningError as exc:
+            raise ExecutionAborted(f"not homing before the run: {exc}") from None
+        if self.settings.home_settle_s > 0:
+            hold = JointTrajectory.hold(traj.q[-1], traj.dt, self.settings.home_settle_s, label="settle")
             traj = JointTrajectory.concatenate([traj, hold], label=label)
         traj = self._with_suction(traj, {s: False for s in SIDES})
         self._emit("homing", duration_s=traj.duration)
@@ -200,80 +232,107 @@ class PhysicalEnvironment:
         """The symbolic state the current observation implies (arms' ``at`` from the record)."""
         return state_from_observation(self.layout, self.observe(), self.state)
 
-    def _run_keyframes(self, kf: Keyframes, at_home: set[str]) -> None:
-        at_home = set(at_home)
-        q_prev_cfg = kf.q_start
-        for k, (q_to, label) in enumerate(zip(kf.configs, kf.labels)):
+    def _run_checked(self, kf: Keyframes, motion: CheckedMotion, before: WorldState) -> None:
+        """Play the checked step segment by segment (see the module docstring)."""
+        if abs(motion.trajectory.timing.period - self.loop.period) > 1e-12:
+            raise StepFailed(f"the step was planned at {motion.trajectory.timing.period * 1e3:g} ms, the loop runs at "
+                             f"{self.loop.period * 1e3:g} ms: validate with the loop's period")
+        held = {s: before.arm(s).holding for s in SIDES}
+        segments = list(motion.trajectory.segments)
+        planning = motion.trajectory.planning_s  # charged to the first segment played
+        shown: set[int] = set()
+        replans: dict[tuple[int, str], int] = {}
+        i = 0
+        while i < len(segments):
+            seg = segments[i]
+            q_now = self._measured()
+            gap = motion.gap(seg.trajectory.q[0], q_now)
+            # A dwell holds its checked end sample whatever the gap: the cup is pressed on the
+            # part it touches (that pair is the one the check ignores), so the drives sit off
+            # the setpoint by the contact's compliance; re-planning would press again.
+            if gap > motion.allowance and seg.kind != "dwell":
+                key = (seg.phase, seg.kind)
+                replans[key] = replans.get(key, 0) + 1
+                if replans[key] > self.settings.replans_per_segment:
+                    raise StepFailed(f"the robot stays {gap * 1000:.1f} mm (pair closing bound) off the checked start of {seg.label}")
+                log.info("%s: measured start %.2f mm off the checked one (allowance %.2f mm): re-planning and re-checking",
+                         seg.label, gap * 1e3, motion.allowance * 1e3)
+                new, fail = motion.replan(q_now, seg.phase)
+                if fail is not None or new is None:
+                    raise StepFailed(f"the robot is {gap * 1000:.1f} mm off the checked start of {seg.label}, and the motion re-planned "
+                                     f"from where it is does not pass the check: {fail.reason if fail else 'no motion'}")
+                motion, segments, i = new, list(new.trajectory.segments), 0
+                planning += new.trajectory.planning_s
+                self.replans += 1
+                self.checked.append(new)
+                continue
             wps = {s: (kf.waypoints.get(s) or []) for s in SIDES}
-            phase = {s: (wps[s][min(k, len(wps[s]) - 1)] if wps[s] else None) for s in SIDES}
-            moving = [s for s in SIDES if not np.allclose(q_prev_cfg[self.desc.arm_indices(s)], q_to[self.desc.arm_indices(s)], atol=1e-6)]
-            self._emit("phase", index=k + 1, phases=len(kf.configs), label=label)
-            t0 = time.perf_counter()
-            traj = self._phase_trajectory(q_to, moving, phase, label, at_home)
-            if k == len(kf.configs) - 1 and self.settings.settle_s > 0:
-                # Hold the last sample a while inside the same stream (no re-seeding of the
-                # supervisor on a still-moving arm): the loop stops streaming once the joints
-                # are within its settle tolerance, still creeping; a scene's "arms home" and
-                # "object at rest" predicates want them still.
-                hold = JointTrajectory.hold(traj.q[-1], traj.dt, self.settings.settle_s, traj.suction_at(len(traj) - 1), "settle")
-                traj = JointTrajectory.concatenate([traj, hold], label=label)
-            self._play(traj, label, time.perf_counter() - t0)
-            self._touch(phase, label)
-            q_prev_cfg = q_to
+            phase = {s: (wps[s][min(seg.phase, len(wps[s]) - 1)] if wps[s] else None) for s in SIDES}
+            if seg.phase not in shown:
+                shown.add(seg.phase)
+                self._emit("phase", index=seg.phase + 1, phases=len(kf.configs), label=kf.labels[seg.phase] if kf.labels else seg.label)
+            self._play_segment(seg, held, planning)
+            planning = 0.0
+            if seg.kind == "dwell":
+                self._after_touch(phase, held, seg.trajectory.duration)
+            i += 1
 
-    def _phase_trajectory(self, q_to: np.ndarray, moving: list[str], phase: dict[str, Waypoint | None], label: str,
-                          at_home: set[str]) -> JointTrajectory:
-        """One phase as a trajectory from the measured configuration.
+    def _play_segment(self, seg: Segment, held: dict[str, str | None], planning_s: float) -> None:
+        """Stream one checked segment; during a carry watch the vacuum switches and fail the
+        step when a part is lost (after the segment: it ends at rest)."""
+        traj = seg.trajectory
+        vac = self.backend.read().vacuum_ok
+        watched = [k for k, s in enumerate(SIDES) if held[s] is not None and vac.get(s, False)
+                   and traj.suction is not None and bool(traj.suction[:, k].all())]
+        lost: dict[str, int] = {}
+        if watched:
+            need = max(1, int(round(self.settings.drop_debounce_s / traj.dt)))
+            run = {SIDES[k]: 0 for k in watched}
 
-        Arms with a Cartesian goal follow the attractor plan; an arm going home follows a joint
-        move; an arm at home that has nothing to do keeps its joints where they are — the
-        attractor would hold its *tool pose* and let the joints drift when the shared torso
-        turns under it, so it would no longer be at home. When every arm is (going) home the
-        torso goes home too. ``at_home`` is updated."""
-        from drma_hw.motion import plan_cartesian, plan_joint_move
-
-        period = self.loop.period
-        q0 = self._measured()
-        homing = [s for s in moving if phase[s] is not None and phase[s].xyz is None]
-        cartesian = [s for s in moving if s not in homing]
-        resting = [s for s in SIDES if s not in moving and s in at_home and (phase[s] is None or phase[s].xyz is None)]
-        at_home.difference_update(cartesian)
-        at_home.update(homing)
-        parts: dict[str, JointTrajectory] = {}
-        if cartesian:
-            poses = tool_poses(self.robot, self._data, q_to)
-            plan = plan_cartesian(self.robot, q0, {s: poses[s] for s in cartesian}, self.settings.params, orientation="axis")
-            if not plan.success:
-                raise StepFailed(f"the motion planner found no motion to {label} from the measured configuration ({plan.reason})")
-            parts["cartesian"] = plan.trajectory(period, label=label)
-        if homing:
-            goal = q0.copy()
-            for s in homing:
-                goal[self.desc.arm_indices(s)] = q_to[self.desc.arm_indices(s)]
-            if not cartesian:
-                torso = self.desc.index(self.desc.torso_joint)
-                goal[torso] = self.desc.home[torso]
-            parts["home"] = plan_joint_move(self.desc, q0, goal, period, label=label)
-        if not parts:  # nothing moves in this phase: hold (suction may still change)
-            traj = JointTrajectory.hold(q0, period, 0.0, label=label)
-        elif len(parts) == 1:
-            traj = next(iter(parts.values()))
+            def watch(tick: int, state) -> None:
+                for side in run:
+                    run[side] = 0 if state.vacuum_ok.get(side, False) else run[side] + 1
+                    if run[side] >= need and side not in lost:
+                        lost[side] = tick - need + 1
         else:
-            traj = _merge(parts["cartesian"], parts["home"], np.concatenate([self.desc.arm_indices(s) for s in homing]), label)
-        if cartesian and resting:
-            q, dq = traj.q.copy(), (traj.dq.copy() if traj.dq is not None else np.zeros_like(traj.q))
-            for s in resting:
-                idx = self.desc.arm_indices(s)
-                q[:, idx] = q0[idx]
-                dq[:, idx] = 0.0
-            traj = JointTrajectory(traj.dt, q, dq, None, label)
-        # Suction during the move into this phase's pose: on when descending to a grasp (the cup
-        # seals at contact), as before otherwise.
+            watch = None
+        self._play(traj, seg.label, planning_s, watch)
+        if lost:
+            for side in lost:
+                self._suction[side] = False
+            self._valves_now(seg.label)
+            text = " and ".join(f"the {side} suction cup lost {held[side]} during {seg.label} (vacuum gone {t * traj.dt:.2f} s into it)"
+                                for side, t in lost.items())
+            for side in lost:
+                held[side] = None
+            raise StepFailed(text)
+
+    def _after_touch(self, phase: dict[str, Waypoint | None], held: dict[str, str | None], dwell_s: float) -> None:
+        """After the dwell at a touch pose: a grasp whose cup did not seal fails the step
+        before the lift (the vacuum switch is the only word on whether the part is held)."""
+        vac = self.backend.read().vacuum_ok
+        missed = []
         for s in SIDES:
             wp = phase[s]
-            if wp is not None and wp.contact and not wp.attached:
-                self._suction[s] = True
-        return self._with_suction(traj, self._suction)
+            if wp is None or not wp.contact:
+                continue
+            if wp.attached == wp.contact:
+                held[s] = None
+            elif vac.get(s, False):
+                held[s] = wp.contact
+            else:
+                missed.append((s, wp.contact))
+        if missed:
+            for s, _ in missed:
+                self._suction[s] = False
+            self._valves_now("grasp")
+            raise StepFailed(" and ".join(f"the {s} suction cup did not seal on {name} (no vacuum after a {dwell_s:.1f} s dwell)"
+                                          for s, name in missed))
+
+    def _valves_now(self, label: str) -> None:
+        """Close valves now (through the loop, one sample at the measured position), not
+        whenever the next motion starts."""
+        self._play(JointTrajectory.hold(self._measured(), self.loop.period, 0.0, dict(self._suction), "vacuum off"), f"{label}: vacuum off", 0.0)
 
     def _measured(self) -> np.ndarray:
         """The measured configuration once the previous motion's last feedback is in: on a bus
@@ -283,40 +342,13 @@ class PhysicalEnvironment:
         time.sleep(2 * self.loop.period)
         return self.backend.read().q.copy()
 
-    def _touch(self, phase: dict[str, Waypoint | None], label: str) -> None:
-        """At grasp poses dwell with vacuum on (seal); at place poses switch it off and dwell."""
-        grasps = []
-        dwell = False
-        for s in SIDES:
-            wp = phase[s]
-            if wp is None or not wp.contact:
-                continue
-            if wp.attached == wp.contact:
-                self._suction[s] = False
-            else:
-                grasps.append((s, wp.contact))
-            dwell = True
-        if dwell:
-            q = self._measured()
-            hold = JointTrajectory.hold(q, self.loop.period, self.settings.dwell_s, dict(self._suction), "seal/release")
-            self._play(hold, f"{label}: dwell", 0.0)
-        # The vacuum switch is the only word on whether the part is held: a cup that did not
-        # seal must not lift and carry "nothing" as if the grasp had worked.
-        vac = self.backend.read().vacuum_ok
-        missed = [(s, name) for s, name in grasps if not vac.get(s, False)]
-        if missed:
-            for s, _ in missed:
-                self._suction[s] = False
-            # valves off now (through the loop, one sample), not whenever the next motion starts
-            self._play(JointTrajectory.hold(self._measured(), self.loop.period, 0.0, dict(self._suction), "vacuum off"), f"{label}: vacuum off", 0.0)
-            raise StepFailed(" and ".join(f"the {s} suction cup did not seal on {name} (no vacuum after {self.settings.dwell_s:.1f} s)"
-                                          for s, name in missed))
-
     def _with_suction(self, traj: JointTrajectory, suction: dict[str, bool]) -> JointTrajectory:
         s = np.repeat(np.array([[bool(suction[side]) for side in SIDES]]), len(traj), axis=0)
         return JointTrajectory(traj.dt, traj.q, traj.dq, s, traj.label, traj.meta)
 
-    def _play(self, traj: JointTrajectory, label: str, planning_s: float) -> None:
+    def _play(self, traj: JointTrajectory, label: str, planning_s: float, watch: Callable[[int, Any], None] | None = None) -> None:
+        """Stream ``traj`` through the loop (its start blended onto the measured position);
+        ``watch(tick, state)`` sees every tick's feedback."""
         self.planning_wall_s += planning_s
         t_start = self.motion_time_s
         every = max(1, int(round(self.settings.progress_every_s / traj.dt)))
@@ -326,13 +358,17 @@ class PhysicalEnvironment:
 
         def on_tick(tick: int, state, verdict) -> None:
             samples.append((t_start + tick * dt, state.q.copy(), verdict.q.copy() if verdict.q is not None else state.q.copy()))
+            if watch is not None:
+                watch(tick, state)
             if tick % every == 0 and tick:
                 self._emit("motion", label=label, t_s=min(tick, n - 1) * dt, duration_s=traj.duration)
 
-        traj = _rebase(traj, self.backend.read().q)
-        result = self.loop.execute(traj, on_tick=on_tick)
+        played = _rebase(traj, self.backend.read().q)
+        result = self.loop.execute(played, on_tick=on_tick)
         self.motion_time_s += result.stats.ticks * dt
         self.motions.append(MotionRecord(self.round, label, traj, result, planning_s, t_start))
+        if traj.suction is not None:
+            self._suction = dict(zip(SIDES, (bool(v) for v in traj.suction[-1])))
         if not result.ok:
             why = result.stop_reason or (f"{result.fault.code}: {result.fault.message}" if result.fault else result.status)
             if self.backend.lifecycle != Lifecycle.ACTIVE:
@@ -370,18 +406,19 @@ class PhysicalEnvironment:
 
 
 REBASE_S = 0.5  # s over which a trajectory's start is blended onto the measured position
-REBASE_MAX = 0.005  # rad: larger gaps are not blended (the loop refuses a start 0.02 rad off)
 
 
 def _rebase(traj: JointTrajectory, q_now: np.ndarray) -> JointTrajectory:
-    """Blend the start of ``traj`` onto ``q_now`` when they differ by a hair.
+    """Blend the start of ``traj`` onto ``q_now`` (callers pass only gaps within the
+    validator's allowance: :meth:`CheckedMotion.gap`).
 
-    A motion is planned from a reading taken before it is streamed; meanwhile the drives
+    A motion is checked from a reading taken before it is streamed; meanwhile the drives
     settle a little further (1e-4 rad on the torso on the emulated bus), and the supervisor,
     seeded from the newer reading, would have to clamp the first setpoints. The offset fades
-    out with a smoothstep over ``REBASE_S`` (acceleration ~ 6·gap/REBASE_S², negligible)."""
+    out with a smoothstep over ``REBASE_S`` (acceleration ~ 6·gap/REBASE_S², negligible), so
+    the stream is never further from the checked one than the gap."""
     gap = np.asarray(q_now, dtype=float) - traj.q[0]
-    if not np.any(np.abs(gap) > 1e-9) or np.any(np.abs(gap) > REBASE_MAX):
+    if not np.any(np.abs(gap) > 1e-9):
         return traj
     n = min(len(traj), max(2, int(round(REBASE_S / traj.dt))))
     s = np.linspace(0.0, 1.0, n)
@@ -390,21 +427,3 @@ def _rebase(traj: JointTrajectory, q_now: np.ndarray) -> JointTrajectory:
     w[n:] = 0.0
     q = traj.q + w[:, None] * gap[None, :]
     return JointTrajectory(traj.dt, q, traj.dq, traj.suction, traj.label, traj.meta)
-
-
-def _merge(main: JointTrajectory, other: JointTrajectory, idx: np.ndarray, label: str) -> JointTrajectory:
-    """``main`` with the joints ``idx`` taken from ``other``; the shorter one holds its last
-    sample (both end at rest, so the pad is at rest and inside every limit)."""
-    n = max(len(main), len(other))
-    q = _pad(main.q, n)
-    dq = _pad(main.dq if main.dq is not None else np.zeros_like(main.q), n, rest=True)
-    q[:, idx] = _pad(other.q, n)[:, idx]
-    dq[:, idx] = _pad(other.dq if other.dq is not None else np.zeros_like(other.q), n, rest=True)[:, idx]
-    return JointTrajectory(main.dt, q, dq, None, label)
-
-
-def _pad(a: np.ndarray, n: int, rest: bool = False) -> np.ndarray:
-    if len(a) >= n:
-        return a.copy()
-    tail = np.zeros((n - len(a), a.shape[1])) if rest else np.repeat(a[-1:], n - len(a), axis=0)
-    return np.concatenate([a, tail])

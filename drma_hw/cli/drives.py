@@ -126,7 +126,7 @@ def cmd_jog(args: argparse.Namespace) -> int:
         if not spec.lower <= q1[j] <= spec.upper:
             raise PlanningError(f"jogging {spec.name} by {delta:+.4f} rad from {q0[j]:+.4f} ends at {q1[j]:+.4f} rad, "
                                 f"outside its limits [{spec.lower:+.4f}, {spec.upper:+.4f}]")
-        return _joint_move(desc, q0, q1, period, f"jog {spec.name} {delta:+.4f}")
+        return _joint_move(desc, q0, q1, period, f"jog {spec.name} {delta:+.4f}", around=False)
 
     return _run_motion(args, desc, goal, f"jog {args.joint}")
 
@@ -171,10 +171,13 @@ def _parse_pose_goals(text: str) -> dict[str, tuple[np.ndarray, np.ndarray | Non
     return goals
 
 
-def _joint_move(desc, q0: np.ndarray, q1: np.ndarray, period: float, label: str):
-    from ..motion import plan_joint_move
+def _joint_move(desc, q0: np.ndarray, q1: np.ndarray, period: float, label: str, around: bool = True):
+    """Collision-checked joint move (around an obstacle by RRT-Connect unless ``around`` is
+    False, as for a jog, which must move only its joint); refused naming the pair otherwise."""
+    from ..kinematics import build_model
+    from ..motion.operator import checked_joint_move
 
-    return plan_joint_move(desc, np.clip(q0, desc.lower, desc.upper), q1, period, label=label)
+    return checked_joint_move(build_model(desc), np.clip(q0, desc.lower, desc.upper), q1, None, period, label=label, around=around)
 
 
 def _cartesian_move(desc, q0: np.ndarray, goals: dict, period: float):
@@ -197,7 +200,12 @@ def _cartesian_move(desc, q0: np.ndarray, goals: dict, period: float):
     plan = plan_cartesian(robot, np.clip(q0, desc.lower, desc.upper), targets, orientation="full" if full else "axis")
     if not plan.success:
         raise PlanningError(f"the planner did not reach the goal: {plan.reason}; nothing was moved")
-    return plan.trajectory(period)
+    from ..collision import CollisionChecker
+    from ..motion.operator import OPERATOR_MARGIN, check_motion
+
+    traj = plan.trajectory(period, label="move")
+    check_motion(robot, traj, CollisionChecker(robot, margin=OPERATOR_MARGIN), what="move")
+    return traj
 
 
 def _run_motion(args: argparse.Namespace, desc, make_trajectory, what: str) -> int:

@@ -213,15 +213,18 @@ def run_trial(args: argparse.Namespace, stream: TextIO | None = None) -> dict[st
         return metrics
 
     from drma_agents.execution import ExecutionSettings, PhysicalEnvironment
-    from drma_agents.validation import SceneKinematics, Validator, attractor_motion_check
+    from drma_agents.validation import SceneKinematics, Validator, with_timing
     from drma_sim.demo import DWELL
 
     from ..loop import ControlLoop
+    from ..motion.step import MotionTiming
     from ..safety import SafetySupervisor
 
     period = control_period(args, desc)
-    validator = Validator(layout, SceneKinematics(desc, layout, motion_check=attractor_motion_check))
-    safety = Validator(layout, SceneKinematics(desc, layout, motion_check=attractor_motion_check))
+    # The validator builds the stream the executor plays: it must time it for this loop.
+    timing = with_timing(MotionTiming(period=period, dwell_s=DWELL))
+    validator = Validator(layout, SceneKinematics(desc, layout, motion_check=timing))
+    safety = Validator(layout, SceneKinematics(desc, layout, motion_check=timing))
     backend = open_backend(args, desc, period)
     recorder = None
     env = None
@@ -241,7 +244,7 @@ def run_trial(args: argparse.Namespace, stream: TextIO | None = None) -> dict[st
             if twin is not None:
                 observe_scene, success_check = _twin_callables(twin)
             env = PhysicalEnvironment(layout, desc, backend, loop, safety, observe_scene, success_check,
-                                      ExecutionSettings(dwell_s=DWELL), progress.event)
+                                      ExecutionSettings(), progress.event)
             try:
                 env.go_home()
                 with _progress_transcript(out / "transcript.jsonl", progress, env) as tr:
