@@ -51,7 +51,7 @@ from drma_hw.trajectory import JointTrajectory
 
 from .environment import StepOutcome
 from .skills import StepPlan, apply_step
-from .validation import CheckedMotion, Keyframes, Validator, Waypoint, _pose
+from .validation import CheckedMotion, Keyframes, Validator, Waypoint
 from .world import HOME, Observation, WorldState, goal_reached, initial_state, locate, state_from_observation
 
 log = logging.getLogger(__name__)
@@ -168,17 +168,9 @@ class PhysicalEnvironment:
         t0 = time.perf_counter()
         try:
             before = self.state_now()
-            if keyframes is None:  # unvalidated (no-feedback ablation): the safety layer decides
-                verdict = self.safety.validate_plan(plan, before, self.backend.read().q.copy())
-                if not verdict.ok:
-                    reason = str(verdict.failure)
-                    self.refused.append((plan, reason))
-                    self._emit("step", ok=False, reason=f"refused by the safety layer: {reason}")
-                    return StepOutcome(False, f"refused by the safety layer: {reason}", time.perf_counter() - t0)
-                keyframes = verdict.keyframes
-            if keyframes.motion is None:
-                # Validated by a stand-in check without an executable stream: the safety layer
-                # builds and checks the one that will run.
+            # Unvalidated (the no-feedback ablation), or validated by a stand-in check that gives
+            # no executable stream: the safety layer decides and builds the stream that will run.
+            if keyframes is None or keyframes.motion is None:
                 verdict = self.safety.validate_plan(plan, before, self.backend.read().q.copy())
                 if not verdict.ok or verdict.keyframes is None or verdict.keyframes.motion is None:
                     reason = str(verdict.failure) if verdict.failure else "the safety layer checks no executable trajectory"
@@ -216,7 +208,9 @@ class PhysicalEnvironment:
         if self.safety.kinematics is not None:
             checker = self.safety.kinematics.checker
             for o in self.state_now().objects:
-                checker.set_object_pose(o.name, _pose(o.position))
+                pose = np.eye(4)
+                pose[:3, 3] = o.position
+                checker.set_object_pose(o.name, pose)
         try:
             traj = checked_joint_move(self.robot, q, self.desc.home, checker, self.loop.period, label=label)
         except PlanningError as exc:

@@ -1,4 +1,5 @@
-"""Shared fixtures: the robot description and its pinocchio model, built once per session."""
+"""Shared fixtures: the robot description and its pinocchio model, built once per session;
+the bottles-1 twin behind a PhysicalEnvironment (``twin_env``)."""
 
 from __future__ import annotations
 
@@ -24,3 +25,35 @@ def desc() -> RobotDescription:
 @pytest.fixture(scope="session")
 def robot(desc: RobotDescription) -> RobotModel:
     return build_model(desc)
+
+
+@pytest.fixture
+def twin_env(desc: RobotDescription):
+    """``(env, backend, events)``: a PhysicalEnvironment on the bottles-1 twin (4 ms, not real
+    time), its safety layer checking the executable stream; ``events`` collects progress."""
+    from drma_agents.execution import PhysicalEnvironment
+    from drma_agents.validation import SceneKinematics, Validator, attractor_motion_check
+    from drma_agents.world import Observation
+    from drma_hw.loop import ControlLoop
+    from drma_hw.safety import SafetySupervisor
+    from drma_sim.backend import MujocoBackend
+    from drma_sim.observe import observe
+    from drma_sim.scenes import build_scene
+    from drma_sim.success import check_success
+
+    period = 0.004
+    scene = build_scene("bottles-1", desc, 0)
+    layout = scene.layout
+    events: list[tuple[str, dict]] = []
+    with MujocoBackend(desc, scene, period=period) as be:
+        be.enable()
+        loop = ControlLoop(be, SafetySupervisor.for_robot(desc, period), period, realtime=False, handle_signals=False)
+        safety = Validator(layout, SceneKinematics(desc, layout, motion_check=attractor_motion_check))
+
+        def observe_scene() -> Observation:
+            o = observe(be.twin)
+            return Observation(objects=o.positions, holding=o.held)
+
+        env = PhysicalEnvironment(layout, desc, be, loop, safety, observe_scene, lambda: check_success(be.twin).success,
+                                  progress=lambda kind, f: events.append((kind, f)))
+        yield env, be, events

@@ -1,41 +1,13 @@
-"""PhysicalEnvironment on the twin: unvalidated steps meet the safety layer, faults end the run."""
+"""PhysicalEnvironment on the twin (``twin_env`` in conftest): unvalidated steps meet the
+safety layer, faults end the run."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from drma_agents.execution import ExecutionAborted, PhysicalEnvironment
+from drma_agents.execution import ExecutionAborted
 from drma_agents.skills import Action, Skill, StepPlan
-from drma_agents.validation import SceneKinematics, Validator, attractor_motion_check
-from drma_agents.world import Observation
-from drma_hw.loop import ControlLoop
-from drma_hw.safety import SafetySupervisor
-from drma_sim.backend import MujocoBackend
-from drma_sim.observe import observe
-from drma_sim.scenes import build_scene
-from drma_sim.success import check_success
-
-PERIOD = 0.004
-
-
-@pytest.fixture
-def twin_env(desc):
-    scene = build_scene("bottles-1", desc, 0)
-    layout = scene.layout
-    events: list[tuple[str, dict]] = []
-    with MujocoBackend(desc, scene, period=PERIOD) as be:
-        be.enable()
-        loop = ControlLoop(be, SafetySupervisor.for_robot(desc, PERIOD), PERIOD, realtime=False, handle_signals=False)
-        safety = Validator(layout, SceneKinematics(desc, layout, motion_check=attractor_motion_check))
-
-        def observe_scene() -> Observation:
-            o = observe(be.twin)
-            return Observation(objects=o.positions, holding=o.held)
-
-        env = PhysicalEnvironment(layout, desc, be, loop, safety, observe_scene, lambda: check_success(be.twin).success,
-                                  progress=lambda kind, f: events.append((kind, f)))
-        yield env, be, events
 
 
 def test_unvalidated_step_the_safety_layer_refuses_moves_nothing(twin_env) -> None:

@@ -1,6 +1,6 @@
 """What is checked is what runs: one builder makes a step's stream, the validator checks it
 densely, the executor streams it sample for sample; operator motions are collision-checked;
-a part lost during a carry fails the step."""
+a part lost during a carry fails the step. (``twin_env``: tests/conftest.py.)"""
 
 from __future__ import annotations
 
@@ -9,43 +9,16 @@ import pinocchio as pin
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from drma_agents.execution import REBASE_S, PhysicalEnvironment
+from drma_agents.execution import REBASE_S
 from drma_agents.skills import Action, Skill, StepPlan
-from drma_agents.validation import SceneKinematics, Validator, attractor_motion_check
-from drma_agents.world import Observation
+from drma_agents.validation import SceneKinematics, attractor_motion_check
 from drma_hw.collision import CollisionChecker, CollisionReport
-from drma_hw.loop import ControlLoop
 from drma_hw.motion.clearance import SweptDistance, first_collision
 from drma_hw.motion.operator import CollisionError, checked_joint_move
-from drma_hw.safety import SafetySupervisor
 
 PERIOD = 0.004
 # Found by search: the straight joint line from here to home sweeps left_link_4 through the table.
 THROUGH_TABLE = [-0.609, 2.357, 0.917, 0.458, 0.835, 1.64, -1.698]
-
-
-@pytest.fixture
-def twin_env(desc):
-    from drma_sim.backend import MujocoBackend
-    from drma_sim.observe import observe
-    from drma_sim.scenes import build_scene
-    from drma_sim.success import check_success
-
-    scene = build_scene("bottles-1", desc, 0)
-    layout = scene.layout
-    events: list[tuple[str, dict]] = []
-    with MujocoBackend(desc, scene, period=PERIOD) as be:
-        be.enable()
-        loop = ControlLoop(be, SafetySupervisor.for_robot(desc, PERIOD), PERIOD, realtime=False, handle_signals=False)
-        safety = Validator(layout, SceneKinematics(desc, layout, motion_check=attractor_motion_check))
-
-        def observe_scene() -> Observation:
-            o = observe(be.twin)
-            return Observation(objects=o.positions, holding=o.held)
-
-        env = PhysicalEnvironment(layout, desc, be, loop, safety, observe_scene, lambda: check_success(be.twin).success,
-                                  progress=lambda kind, f: events.append((kind, f)))
-        yield env, be, events
 
 
 def _validated(env, be, plan):
@@ -131,11 +104,7 @@ def test_the_way_home_is_checked_along_the_executed_joint_line(desc, robot) -> N
 
 @settings(max_examples=60, deadline=None)
 @given(st.integers(0, 10_000))
-def test_the_lever_arm_bound_covers_every_body_point(seed: int) -> None:
-    from drma_hw.description import DEFAULT_DESCRIPTION, load_description
-    from drma_hw.kinematics import build_model
-
-    robot = _ROBOT.setdefault("robot", build_model(load_description(DEFAULT_DESCRIPTION)))
+def test_the_lever_arm_bound_covers_every_body_point(robot, seed: int) -> None:
     desc = robot.description
     rng = np.random.default_rng(seed)
     q0 = rng.uniform(desc.lower, desc.upper)
@@ -156,9 +125,6 @@ def test_the_lever_arm_bound_covers_every_body_point(seed: int) -> None:
     for a, b in pts.values():
         moved = max(moved, float(np.linalg.norm(b - a)))
     assert moved <= bound + 1e-12
-
-
-_ROBOT: dict = {}
 
 
 def test_first_collision_checks_inside_a_tick_that_moves_further_than_the_spacing(robot) -> None:
