@@ -255,6 +255,16 @@ class SceneKinematics:
                 rng = np.random.default_rng(zlib.crc32(f"{side}|{k}|{wp.xyz[0]:.4f}|{wp.xyz[1]:.4f}|{wp.xyz[2]:.4f}".encode()))
                 res = solve_ik(self.robot, self.data, side, T, q, orientation="axis", lock_torso=True, seeds=self.ik_seeds, rng=rng)
                 if not res.success:
+                    # A step starts where the previous one's attractor motion ended, not at an IK
+                    # solution; from there the local solver can miss a pose it reaches from the
+                    # arm's home posture (seen: a block grasp 3 mm short). Try that seed too.
+                    seed = q.copy()
+                    seed[idx] = self.desc.home[idx]
+                    alt = solve_ik(self.robot, self.data, side, T, seed, orientation="axis", lock_torso=True, seeds=self.ik_seeds,
+                                   rng=np.random.default_rng(rng.integers(2**32)))
+                    if alt.success or alt.position_error < res.position_error:
+                        res = alt
+                if not res.success:
                     x, y, z = wp.xyz
                     return configs, Failure(
                         "capability",
