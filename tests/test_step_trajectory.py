@@ -190,3 +190,26 @@ def test_a_part_dropped_during_the_carry_fails_the_step_with_the_reason(twin_env
     assert not out.ok and "left suction cup lost bottle_1 during left_arm above left_tray" in out.reason
     assert be.read().suction_command["left"] is False  # valve closed
     assert env.observe().holding["left"] is None
+
+
+def test_a_start_off_the_checked_one_is_re_planned_and_re_checked_not_run_unchecked(twin_env) -> None:
+    from drma_hw.motion import plan_joint_move
+
+    env, be, _ = twin_env
+    plan = StepPlan(Action(Skill.GRASP, "bottle_1"), Action(Skill.WAIT))
+    kf = _validated(env, be, plan)
+    # after validation someone nudges the torso 0.02 rad: ~30 mm at the hands, far over the allowance
+    q0 = be.read().q.copy()
+    q1 = q0.copy()
+    q1[0] += 0.02
+    assert env.loop.execute(plan_joint_move(env.desc, q0, q1, PERIOD)).ok
+    assert kf.motion.gap(kf.motion.trajectory.q_start, be.read().q) > kf.motion.allowance
+    calls = []
+    original = kf.motion._recheck
+    kf.motion._recheck = lambda q, k: (calls.append((q.copy(), k)), original(q, k))[1]
+    assert env.execute(plan, kf).ok
+    assert calls and calls[0][1] == 0  # the whole step, from phase 0
+    assert abs(calls[0][0][0] - q1[0]) < 5e-3  # re-planned from where the torso was measured (it settles near q1)
+    first = env.motions[0]  # (the nudge ran on the loop directly, not through the environment)
+    assert first.trajectory is env.checked[1].trajectory.segments[0].trajectory  # the re-checked stream ran
+    assert env.replans >= 1
