@@ -213,6 +213,19 @@ class SafetySpec:
 
 
 @dataclass(frozen=True)
+class MotionSpec:
+    """How planned paths are timed (see :mod:`drma_hw.motion.timescale`)."""
+
+    timing: str  # "limits": time-scaled to `speed` × the joint limits; "paper": the paper's gains and timing
+    speed: float  # fraction of the velocity and acceleration limits the tightest joint reaches, (0, 0.85]
+    jerk_ratio: float  # the jerk limit's fraction is speed × jerk_ratio, (0, 1]: a lower jerk is a smoother start and stop
+
+
+MOTION_TIMINGS = ("limits", "paper")
+MAX_MOTION_SPEED = 0.85  # the ruckig limit stage keeps the remaining 15 % as headroom
+
+
+@dataclass(frozen=True)
 class RobotDescription:
     """The whole robot, validated. Build models from it; never edit it in place."""
 
@@ -231,6 +244,7 @@ class RobotDescription:
     buses: dict[str, int]  # channel -> bitrate (bit/s)
     twin: TwinSpec
     safety: SafetySpec
+    motion: MotionSpec = MotionSpec("limits", 0.85, 0.3)
 
     # -- joint bookkeeping -------------------------------------------------------------
     @property
@@ -574,6 +588,17 @@ def parse_description(raw: dict[str, Any], path: str | Path = "<memory>") -> Rob
         raise safety_t.error("drive_following_error", "the drives' window must not be tighter than the supervisor's following_error")
     safety_t.done()
 
+    motion_t = top.table("motion")
+    motion = MotionSpec(timing=motion_t.string("timing"), speed=motion_t.number("speed", positive=True),
+                        jerk_ratio=motion_t.number("jerk_ratio", positive=True))
+    if motion.timing not in MOTION_TIMINGS:
+        raise motion_t.error("timing", f"must be one of {', '.join(MOTION_TIMINGS)}, got {motion.timing!r}")
+    if motion.speed > MAX_MOTION_SPEED:
+        raise motion_t.error("speed", f"must be at most {MAX_MOTION_SPEED} (the limit stage keeps the rest as headroom), got {motion.speed}")
+    if motion.jerk_ratio > 1.0:
+        raise motion_t.error("jerk_ratio", f"must be at most 1 (the jerk fraction is speed × jerk_ratio), got {motion.jerk_ratio}")
+    motion_t.done()
+
     home_t = top.table("home")
     n_arm = len(arms["left"].dh)
     home = np.concatenate([[home_t.number("torso")], home_t.vector("left", n_arm), home_t.vector("right", n_arm)])
@@ -599,6 +624,7 @@ def parse_description(raw: dict[str, Any], path: str | Path = "<memory>") -> Rob
         buses=buses,
         twin=twin,
         safety=safety,
+        motion=motion,
     )
 
 

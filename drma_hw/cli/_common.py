@@ -11,11 +11,36 @@ from typing import Any
 import numpy as np
 
 from ..description import RobotDescription, load_description
+from ..errors import DrmaError
 
 
 def robot_description(args: argparse.Namespace) -> RobotDescription:
-    """The description selected by ``--robot`` (validated)."""
-    return load_description(args.robot)
+    """The description selected by ``--robot`` (validated), its ``[motion]`` timing replaced
+    by ``--timing`` / ``--speed`` where the command has them and they are given."""
+    desc = load_description(args.robot)
+    timing, speed = getattr(args, "timing", None), getattr(args, "speed", None)
+    if timing is None and speed is None:
+        return desc
+    from dataclasses import replace
+
+    from ..motion.timescale import MotionTiming
+
+    motion = replace(desc.motion, **({"timing": timing} if timing else {}), **({"speed": speed} if speed is not None else {}))
+    try:
+        MotionTiming(motion.timing, motion.speed, motion.jerk_ratio).validate()  # type: ignore[arg-type]
+    except DrmaError as exc:
+        raise ValueError(f"--speed/--timing: {exc}") from None
+    return replace(desc, motion=motion)
+
+
+def add_timing_arguments(p: argparse.ArgumentParser) -> None:
+    """``--timing`` and ``--speed``: how planned paths are timed, for this run only."""
+    p.add_argument("--timing", choices=("limits", "paper"), default=None,
+                   help="limits: the planned path time-scaled to --speed × the joint limits; paper: the paper's gains and "
+                        "timing (default: [motion] of the calibration file)")
+    p.add_argument("--speed", type=float, default=None, metavar="F",
+                   help="fraction of the joint velocity/acceleration limits the tightest joint reaches, in (0, 0.85] "
+                        "(default: [motion] of the calibration file)")
 
 
 def _jsonable(value: Any) -> Any:

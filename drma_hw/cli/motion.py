@@ -6,7 +6,7 @@ import argparse
 import math
 from pathlib import Path
 
-from ._common import emit, robot_description, table
+from ._common import add_timing_arguments, emit, robot_description, table
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -31,6 +31,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     cmp_.add_argument("--orientation", choices=("full", "axis", "none"), default="full", help="orientation matching (default full)")
     cmp_.add_argument("--period", type=float, default=0.004, help="control period of the limited trajectories [s] (default 0.004)")
     cmp_.add_argument("--seed", type=int, default=0, help="RRT seed (default 0)")
+    add_timing_arguments(cmp_)
+    cmp_.add_argument("--bound", action="store_true",
+                      help="also the time-optimal duration of each attractor path under the velocity and acceleration limits (TOPP-RA; "
+                           "needs the optional toppra: pip install 'drma[bench]')")
     cmp_.add_argument("-o", "--output", type=Path, metavar="DIR", help="write the PNG figures (Fig. 10-13 style) into DIR")
     cmp_.set_defaults(func=cmd_compare)
 
@@ -79,8 +83,19 @@ def cmd_compare(args: argparse.Namespace) -> int:
     robot = build_model(desc)
     sides = ("left", "right") if args.arms == "both" else (args.arms,)
     goals = grasp_goals(robot, desc.home, forward=args.forward, down=args.down, sides=sides)
-    runs = compare_planners(robot, desc.home, goals, orientation=args.orientation, period=args.period, seed=args.seed)
+    from ..motion.timescale import MotionTiming, time_optimal_duration
+
+    timing = MotionTiming.of(desc)
+    runs = compare_planners(robot, desc.home, goals, orientation=args.orientation, period=args.period, seed=args.seed, timing=timing)
     data = {name: run.as_dict() for name, run in runs.items()}
+    for name, run in runs.items():
+        if name != "rrt" and run.trajectory is not None:
+            data[name]["timing"] = run.trajectory.meta.get("timing")
+            data[name]["speed"] = run.trajectory.meta.get("speed")
+            if args.bound:
+                bound = time_optimal_duration(desc, run.plan.q, run.plan.dt)  # type: ignore[union-attr]
+                data[name]["time_optimal_bound"] = bound
+                data[name]["duration_over_bound"] = run.trajectory.duration / bound
     figures = []
     if args.output:
         from ..motion import plots
@@ -109,10 +124,17 @@ def cmd_compare(args: argparse.Namespace) -> int:
                      " / ".join(_fmt(v, ".3f") for v in d["tool_path_length"].values())])
     header = ["model", "plan [ms]", "RTF", "duration [s]", "converge [s]", "peak q̇ [rad/s]", "RMS jerk [rad/s³]", "SPARC",
               "joint path [rad]", "tool path L/R [m]"]
-    text = [f"grasp from home: {args.forward:g} m forward, {args.down:g} m down, arms: {args.arms}, orientation: {args.orientation}", "",
+    timed = (f"timing: limits, speed {timing.speed:g} (jerk {timing.jerk:.3g})" if timing.mode == "limits"
+             else "timing: paper (the paper's gains)")
+    text = [f"grasp from home: {args.forward:g} m forward, {args.down:g} m down, arms: {args.arms}, orientation: {args.orientation}; "
+            f"attractors' {timed}", "",
             table(rows, header), "",
             "duration, speeds and jerk are of the streamed trajectories (after the ruckig limit stage, "
             f"{1 / args.period:.0f} Hz); RTF = planned motion time / planning time"]
+    if args.bound:
+        text += [f"{name}: duration / time-optimal bound (TOPP-RA, same path, velocity + acceleration limits) = "
+                 f"{d['duration']:.3f} / {d['time_optimal_bound']:.3f} s = {d['duration_over_bound']:.2f}"
+                 for name, d in data.items() if isinstance(d, dict) and "time_optimal_bound" in d]
     text += [f"{name} failed: {d['reason']}" for name, d in data.items() if name != "figures" and not d["success"]]
     text += [f"wrote {f}" for f in figures]
     emit(args, data, "\n".join(text))

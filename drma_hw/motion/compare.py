@@ -17,10 +17,11 @@ from ..description import SIDES
 from ..errors import PlanningError
 from ..kinematics import RobotModel, tool_poses
 from ..trajectory import JointTrajectory
-from .limits import DEFAULT_PERIOD, limit_trajectory
+from .limits import DEFAULT_PERIOD
 from .metrics import MotionMetrics, trajectory_metrics
 from .planner import AttractorParams, CartesianPlan, Orientation, plan_cartesian
 from .rrt import RRTPlan, plan_rrt
+from .timescale import MotionTiming, timed_trajectory
 
 MODELS = ("improved", "attractor", "rrt")
 
@@ -76,12 +77,12 @@ def _finite_or_none(value):  # noqa: ANN001, ANN202 - JSON has no inf/nan: they 
 
 
 def _attractor_run(name: str, robot: RobotModel, q0: np.ndarray, goals: dict[str, np.ndarray], params: AttractorParams,
-                   orientation: Orientation, period: float) -> ModelRun:
+                   orientation: Orientation, period: float, timing: MotionTiming | None) -> ModelRun:
     plan = plan_cartesian(robot, q0, goals, params, orientation=orientation)
     if not plan.success:
         return ModelRun(name, False, plan.reason, None, plan.planning_time, 0.0, None, plan)
     t = time.perf_counter()
-    traj = limit_trajectory(robot.description, plan.q, plan.dt, period, label=name)
+    traj = timed_trajectory(robot.description, plan.q, plan.dt, timing, period, label=name)
     limit_time = time.perf_counter() - t
     m = trajectory_metrics(traj, robot, goals, planning_time=plan.planning_time, position_tolerance=params.position_tolerance,
                            rotation_tolerance=params.rotation_tolerance, orientation=orientation)
@@ -99,15 +100,20 @@ def compare_planners(
     checker: CollisionChecker | None = None,
     seed: int = 0,
     models: tuple[str, ...] = MODELS,
+    timing: MotionTiming | None = None,
 ) -> dict[str, ModelRun]:
-    """Plan ``q0`` → ``goals`` with each model; results keyed ``improved``, ``attractor``, ``rrt``."""
+    """Plan ``q0`` → ``goals`` with each model; results keyed ``improved``, ``attractor``, ``rrt``.
+
+    Both attractors are timed by ``timing`` (None: the calibration file's ``[motion]``); RRT's
+    straight segments are always timed at the full limits (``plan_joint_move``): the
+    limit-timed reference."""
     params = params or AttractorParams()
     runs: dict[str, ModelRun] = {}
     if "improved" in models:
-        runs["improved"] = _attractor_run("improved", robot, q0, goals, params, orientation, period)
+        runs["improved"] = _attractor_run("improved", robot, q0, goals, params, orientation, period, timing)
     if "attractor" in models:
         plain = replace(params, constraint="none")
-        runs["attractor"] = _attractor_run("attractor", robot, q0, goals, plain, orientation, period)
+        runs["attractor"] = _attractor_run("attractor", robot, q0, goals, plain, orientation, period, timing)
     if "rrt" in models:
         t = time.perf_counter()
         try:

@@ -41,7 +41,7 @@ import logging
 import math
 import time
 from dataclasses import dataclass, field, replace
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 from scipy.linalg.lapack import dposv
@@ -50,7 +50,10 @@ from ..description import SIDES, RobotDescription
 from ..errors import PlanningError
 from ..kinematics import RobotModel, kinematic_state
 from ..trajectory import JointTrajectory
-from .limits import DEFAULT_PERIOD, limit_trajectory
+from .limits import DEFAULT_PERIOD
+
+if TYPE_CHECKING:
+    from .timescale import MotionTiming
 
 log = logging.getLogger(__name__)
 
@@ -137,8 +140,10 @@ class CartesianPlan:
     def q_final(self) -> np.ndarray:
         return self.q[-1]
 
-    def trajectory(self, period: float = DEFAULT_PERIOD, label: str = "") -> JointTrajectory:
-        """The plan through the ruckig limit stage, sampled at the control period.
+    def trajectory(self, period: float = DEFAULT_PERIOD, label: str = "", timing: "MotionTiming | None" = None) -> JointTrajectory:
+        """The plan timed by ``timing`` (None: the calibration file's ``[motion]``; see
+        :mod:`drma_hw.motion.timescale`) and through the ruckig limit stage, sampled at the
+        control period.
 
         Raises :class:`PlanningError` if the plan did not converge (use
         :func:`limit_trajectory` on ``q`` directly to stream a partial plan on purpose).
@@ -147,7 +152,9 @@ class CartesianPlan:
             raise PlanningError(f"refusing to time a plan that did not reach its goals: {self.reason}")
         if self.description is None:
             raise PlanningError("this plan carries no robot description to time it with")
-        return limit_trajectory(self.description, self.q, self.dt, period, label=label)
+        from .timescale import timed_trajectory  # timescale imports limits, as this module does
+
+        return timed_trajectory(self.description, self.q, self.dt, timing, period, label=label)
 
 
 # --------------------------------------------------------------------------- pieces

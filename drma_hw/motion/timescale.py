@@ -1,0 +1,270 @@
+"""Time scaling of a planned joint path: the same path, timed so the robot moves as fast as
+a chosen fraction of its limits allows.
+
+The improved attractor with the paper's gains (α = 4, β = 0.25) is strongly over-damped: its
+tools reach most of the way in a few seconds, then creep towards the goal on the slow pole
+(0.27 s⁻¹) for another fifteen; the paper grasp takes 21.9 s with the fastest joint at
+0.16 rad/s, 13 % of its velocity limit. Scaling time uniformly keeps that profile exactly
+but cannot shorten the creep by much before the start (an acceleration step) breaks the
+acceleration limit (measured: 12.3 s for the grasp, 9× the time-optimal bound).
+
+So :func:`time_scale_path` keeps the *path* (every output sample lies on the planned joint
+path, to interpolation error) and replaces the *time law* along it: the path parameter (arc
+length with each joint divided by its velocity limit) follows a jerk-limited rest-to-rest
+profile from ruckig — a smooth rise, a bounded peak, a smooth fall, no sudden changes, which
+is what the paper's constraint term is for — and the profile is then stretched uniformly in
+time (velocity ∝ 1/k, acceleration ∝ 1/k², jerk ∝ 1/k³) by exactly the factor at which the
+tightest joint reaches ``speed`` × its velocity, acceleration or jerk limit, whichever comes
+first. The result is meant for the limit stage (:func:`~drma_hw.motion.limits.limit_trajectory`),
+which then only tracks it (``speed`` ≤ its 0.85 headroom: no further stretching).
+
+Why hand-written: ruckig times a path's *parameter*, not a multi-joint path; TOPP-RA (toppra)
+does the latter time-optimally but without a jerk limit, and its bang-bang acceleration is
+exactly what a nursing robot should not do. It is used as the reference bound instead
+(:func:`time_optimal_duration`).
+
+``MotionTiming`` is what callers pass around: ``"limits"`` (this module) or ``"paper"`` (the
+planner's own time, the paper's gains: the reference of the paper's comparison).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from ruckig import InputParameter, Result, Ruckig, RuckigError, Trajectory
+from scipy.interpolate import CubicSpline, PchipInterpolator
+
+from ..description import RobotDescription
+from ..errors import PlanningError
+from ..trajectory import JointTrajectory
+from .limits import DEFAULT_PERIOD, SCALE_HEADROOM, limit_trajectory
+
+TimingMode = Literal["limits", "paper"]
+TIMING_MODES: tuple[str, ...] = ("limits", "paper")
+MAX_SPEED = SCALE_HEADROOM  # above this the limit stage would stretch the path again
+_KNOTS = 400  # resampled knots of the path curve (the planner's samples cluster at the goal)
+_ITERATIONS = 4  # fixed-point passes adjusting the 1-D limits to the path (then one exact stretch)
+
+
+@dataclass(frozen=True)
+class MotionTiming:
+    """How planned paths are timed.
+
+    ``mode``: ``"limits"`` — the time scaling of this module, the tightest joint at ``speed``
+    × its velocity/acceleration/jerk limit; ``"paper"`` — the planner's own timing (the
+    paper's gains), only slowed where it would exceed the limits.
+    ``speed``: fraction of the velocity and acceleration limits, 0 < speed ≤ 0.85 (the limit
+    stage keeps the rest as headroom for ruckig). ``jerk_ratio``: the jerk limit's fraction is
+    ``speed × jerk_ratio``, 0 < jerk_ratio ≤ 1. Why not the same fraction: a jerk-limited
+    profile that is time-optimal spends most of its rise and fall at the jerk limit (RMS jerk
+    of the paper grasp 37 rad/s³ at 1, 24 at 0.3, for 13 % more time).
+    """
+
+    mode: TimingMode = "limits"
+    speed: float = 0.85
+    jerk_ratio: float = 0.3
+
+    def validate(self) -> "MotionTiming":
+        """Return self, or raise :class:`PlanningError` naming the bad field."""
+        if self.mode not in TIMING_MODES:
+            raise PlanningError(f"timing must be one of {', '.join(TIMING_MODES)}, got {self.mode!r}")
+        if not (isinstance(self.speed, (int, float)) and math.isfinite(self.speed) and 0 < self.speed <= MAX_SPEED):
+            raise PlanningError(f"speed must be a fraction of the joint limits in (0, {MAX_SPEED}], got {self.speed!r}")
+        if not (isinstance(self.jerk_ratio, (int, float)) and math.isfinite(self.jerk_ratio) and 0 < self.jerk_ratio <= 1):
+            raise PlanningError(f"jerk_ratio must be in (0, 1], got {self.jerk_ratio!r}")
+        return self
+
+    @property
+    def jerk(self) -> float:
+        """Fraction of the jerk limit the tightest joint reaches."""
+        return self.speed * self.jerk_ratio
+
+    @staticmethod
+    def of(desc: RobotDescription) -> "MotionTiming":
+        """The timing the calibration file's ``[motion]`` table asks for."""
+        return MotionTiming(desc.motion.timing, desc.motion.speed, desc.motion.jerk_ratio).validate()  # type: ignore[arg-type]
+
+
+@dataclass(frozen=True)
+class TimeScaled:
+    """A path retimed at the control period: ``q`` (M×nq) and, per output tick, the time of
+    the planned path it shows (``source_time``, s, non-decreasing) — to time another path
+    planned on the same clock the same way (:func:`warp_path`)."""
+
+    period: float
+    q: np.ndarray
+    source_time: np.ndarray
+    stretch: float  # the final uniform stretch of the 1-D profile (1: the profile was exact)
+
+    @property
+    def duration(self) -> float:
+        return (len(self.q) - 1) * self.period
+
+
+def _path_curve(desc: RobotDescription, q: np.ndarray, dt_in: float) -> tuple[CubicSpline, np.ndarray, PchipInterpolator | None, float]:
+    """A C² curve q(s) through the path over its normalised arc length s (Δs = ‖Δq / v_max‖),
+    resampled at evenly spaced knots, and the planned time at each knot.
+
+    Why resample: the planner's samples crowd near the goal (it creeps), where a spline through
+    every one of them would turn float noise into curvature."""
+    t = np.arange(len(q)) * dt_in
+    ds = np.linalg.norm(np.diff(q, axis=0) / desc.velocity_limit, axis=1)
+    s = np.concatenate([[0.0], np.cumsum(ds)])
+    length = float(s[-1])
+    keep = np.concatenate([[True], ds > 1e-12 * max(length, 1e-300)])
+    s, qk, tk = s[keep], q[keep], t[keep]
+    tk[-1] = t[-1]
+    n_knots = int(min(len(s), _KNOTS))
+    grid = np.linspace(0.0, length, max(n_knots, 2))
+    q_grid = np.stack([np.interp(grid, s, qk[:, j]) for j in range(q.shape[1])], axis=1)
+    q_grid[0], q_grid[-1] = q[0], q[-1]
+    # Planned time over s: PCHIP through the kept samples (monotone, C¹), for warp_path.
+    clock = PchipInterpolator(s, tk) if len(s) > 1 else None
+    return CubicSpline(grid, q_grid, axis=0), grid, clock, length
+
+
+def _profile(length: float, limits: tuple[float, float, float]) -> Trajectory:
+    """Ruckig's time-optimal jerk-limited rest-to-rest profile of s from 0 to ``length``."""
+    inp = InputParameter(1)
+    inp.current_position, inp.target_position = [0.0], [length]
+    inp.current_velocity = inp.current_acceleration = inp.target_velocity = inp.target_acceleration = [0.0]
+    traj = Trajectory(1)
+    # As in plan_joint_move: an input exactly on a boundary between two profile shapes can
+    # make ruckig raise; slightly lower limits move it off and are always safe.
+    for scale in (1.0, 0.999, 0.99):
+        inp.max_velocity, inp.max_acceleration, inp.max_jerk = [limits[0] * scale], [limits[1] * scale], [limits[2] * scale]
+        try:
+            if Ruckig(1).calculate(inp, traj) in (Result.Working, Result.Finished):
+                return traj
+        except RuckigError:
+            continue
+    raise PlanningError(f"ruckig could not time a path of normalised length {length:.4g} with limits {limits}")
+
+
+def _sample(traj: Trajectory, stretch: float, period: float) -> np.ndarray:
+    """s at every tick of the profile stretched by ``stretch`` (ends exactly at its end)."""
+    duration = traj.duration * stretch
+    m = max(1, int(math.ceil(duration / period - 1e-9)))
+    return np.array([traj.at_time(min(i * period, duration) / stretch)[0][0] for i in range(m + 1)])
+
+
+def _peak_ratios(desc: RobotDescription, q: np.ndarray, period: float) -> np.ndarray:
+    """Largest |q̇|/v_max, |q̈|/a_max, |q⃛|/j_max over joints and ticks (finite differences of
+    the samples held at rest at both ends — what the limit stage measures)."""
+    padded = np.concatenate([q[:1], q[:1], q[:1], q, q[-1:], q[-1:], q[-1:]])
+    out = np.empty(3)
+    for k, limit in enumerate((desc.velocity_limit, desc.acceleration_limit, desc.jerk_limit)):
+        out[k] = float(np.max(np.abs(np.diff(padded, n=k + 1, axis=0)) / period ** (k + 1) / limit))
+    return out
+
+
+def time_scale_path(desc: RobotDescription, q_path: np.ndarray, dt_in: float, speed: float,
+                    period: float = DEFAULT_PERIOD, *, jerk: float | None = None) -> TimeScaled:
+    """Retime the planned joint path ``q_path`` (N×nq, one sample per ``dt_in`` s) along the
+    same path: rest to rest, sampled every ``period`` s, the tightest joint at exactly
+    ``speed`` × its velocity or acceleration limit or ``jerk`` × its jerk limit (default
+    ``speed``), as finite differences of the samples measure them; none above.
+
+    The first and last samples are ``q_path[0]`` and ``q_path[-1]``. Raises
+    :class:`PlanningError` for a bad ``speed``, ``dt_in`` or ``period``.
+    """
+    MotionTiming("limits", speed, 1.0 if jerk is None else jerk / speed).validate()
+    fractions = np.array([speed, speed, speed if jerk is None else jerk])
+    for name, value in (("input sample time", dt_in), ("control period", period)):
+        if not (value > 0 and math.isfinite(value)):
+            raise PlanningError(f"{name} must be a positive number of seconds, got {value}")
+    q = np.asarray(q_path, dtype=float)
+    if q.ndim != 2 or q.shape[1] != desc.n_joints or not np.all(np.isfinite(q)):
+        raise PlanningError(f"joint path must be a finite N×{desc.n_joints} array, got shape {q.shape}")
+    t_end = (len(q) - 1) * dt_in
+    if len(q) < 2 or float(np.max(np.abs(q[-1] - q[0]) + np.max(np.abs(np.diff(q, axis=0)), axis=0))) < 1e-12:
+        return TimeScaled(period, q[:1].copy(), np.zeros(1), 1.0)
+    curve, grid, clock, length = _path_curve(desc, q, dt_in)
+    # First guess of the 1-D limits from the path's direction alone (|q'_j| ≤ v_max_j by the
+    # normalisation); the passes below correct them for what the curve really does.
+    d1 = np.abs(curve(grid, 1))
+    limits = np.array([f / float(np.max(d1 / lim)) for f, lim in zip(fractions, (desc.velocity_limit, desc.acceleration_limit, desc.jerk_limit))])
+    for _ in range(_ITERATIONS):
+        profile = _profile(length, tuple(limits))
+        ratios = _peak_ratios(desc, curve(_sample(profile, 1.0, period)), period)
+        limits *= fractions / np.maximum(ratios, 1e-12)
+    profile = _profile(length, tuple(limits))
+    ratios = _peak_ratios(desc, curve(_sample(profile, 1.0, period)), period) / fractions
+    # The continuous profile scales exactly (v ∝ 1/k, a ∝ 1/k², j ∝ 1/k³); sampling moves the
+    # finite differences a little, so measure again after each stretch, and finish on the safe side.
+    stretch = 1.0
+    for _ in range(6):
+        k = max(ratios[0], math.sqrt(ratios[1]), math.cbrt(ratios[2]))
+        if abs(k - 1.0) < 1e-3:
+            break
+        stretch *= k
+        ratios = _peak_ratios(desc, curve(_sample(profile, stretch, period)), period) / fractions
+    while np.max(ratios) > 1.0:
+        stretch *= 1.0 + 2.0 * float(np.max(ratios) - 1.0)
+        ratios = _peak_ratios(desc, curve(_sample(profile, stretch, period)), period) / fractions
+    s = _sample(profile, stretch, period)
+    x = curve(s)
+    x[0], x[-1] = q[0], q[-1]
+    x = np.clip(x, np.minimum(desc.lower, q.min(axis=0)), np.maximum(desc.upper, q.max(axis=0)))
+    return TimeScaled(period, x, np.clip(clock(s), 0.0, t_end), stretch)
+
+
+def warp_path(q_path: np.ndarray, dt_in: float, source_time: np.ndarray) -> np.ndarray:
+    """Another path planned on the same clock, shown at ``source_time`` (from a
+    :class:`TimeScaled`): the plain attractor on the improved one's time law, so the two
+    models are compared at the same timing. Past its own end the path holds its last sample;
+    if it is longer than the clock, the rest follows at its own planned speed."""
+    q = np.asarray(q_path, dtype=float)
+    t = np.arange(len(q)) * dt_in
+    period = float(source_time[1] - source_time[0]) if len(source_time) > 1 else dt_in
+    tail = np.arange(source_time[-1], t[-1], max(period, 1e-9))[1:] if t[-1] > source_time[-1] else np.empty(0)
+    ts = np.concatenate([source_time, tail, [t[-1]] if tail.size or t[-1] > source_time[-1] else []])
+    ts = np.minimum(ts, t[-1])
+    return CubicSpline(t, q, axis=0)(ts) if len(q) > 1 else np.repeat(q[:1], len(ts), axis=0)
+
+
+def timed_trajectory(desc: RobotDescription, q_path: np.ndarray, dt_in: float, timing: MotionTiming | None = None,
+                     period: float = DEFAULT_PERIOD, *, label: str = "") -> JointTrajectory:
+    """A planned joint path as the stream the loop plays: timed by ``timing`` (None: the
+    calibration file's ``[motion]``), then through the ruckig limit stage. ``meta`` records the
+    timing (``timing``, ``speed``) next to the limit stage's entries."""
+    timing = (timing or MotionTiming.of(desc)).validate()
+    if timing.mode == "paper":
+        traj = limit_trajectory(desc, q_path, dt_in, period, label=label)
+    else:
+        scaled = time_scale_path(desc, q_path, dt_in, timing.speed, period, jerk=timing.jerk)
+        traj = limit_trajectory(desc, scaled.q, period, period, label=label)
+        traj.meta["retime_stretch"] = scaled.stretch
+    limits = timing.mode == "limits"
+    traj.meta.update(timing=timing.mode, speed=timing.speed if limits else None, jerk_fraction=timing.jerk if limits else None)
+    return traj
+
+
+def time_optimal_duration(desc: RobotDescription, q_path: np.ndarray, dt_in: float) -> float:
+    """Duration of the time-optimal rest-to-rest motion along the same path (the curve
+    :func:`time_scale_path` follows) under the joint velocity and acceleration limits —
+    TOPP-RA (``toppra``, optional: ``pip install drma[bench]``). No jerk limit: a lower bound
+    for every jerk-limited timing of the path."""
+    try:
+        import toppra
+        import toppra.algorithm
+        import toppra.constraint
+    except ImportError as exc:  # optional dependency of the benchmarks and tests
+        raise PlanningError("the time-optimal bound needs toppra: pip install 'drma[bench]'") from exc
+    logging.getLogger("toppra").setLevel(logging.WARNING)
+    q = np.asarray(q_path, dtype=float)
+    curve, grid, _, length = _path_curve(desc, q, dt_in)
+    path = toppra.SplineInterpolator(grid, curve(grid))
+    vlim = np.stack([-desc.velocity_limit, desc.velocity_limit], axis=1)
+    alim = np.stack([-desc.acceleration_limit, desc.acceleration_limit], axis=1)
+    constraints = [toppra.constraint.JointVelocityConstraint(vlim), toppra.constraint.JointAccelerationConstraint(alim)]
+    gridpoints = np.linspace(0.0, length, 2001)
+    instance = toppra.algorithm.TOPPRA(constraints, path, gridpoints=gridpoints, parametrizer="ParametrizeConstAccel")
+    traj = instance.compute_trajectory(0.0, 0.0)
+    if traj is None:
+        raise PlanningError("TOPP-RA found no feasible parameterisation of the path")
+    return float(traj.duration)

@@ -1,0 +1,121 @@
+"""Time scaling of planned paths: same path, the tightest joint at the chosen fraction of its
+limits, never above; the paper's timing still available; the calibration's [motion] checked."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings, strategies as st
+from scipy.spatial import cKDTree
+
+from drma_hw.description import DescriptionError, parse_description
+from drma_hw.errors import PlanningError
+from drma_hw.kinematics import tool_poses
+from drma_hw.motion import plan_cartesian
+from drma_hw.motion.compare import grasp_goals
+from drma_hw.motion.timescale import MotionTiming, _peak_ratios, time_scale_path, timed_trajectory
+
+from test_motion_limits import assert_within_limits
+
+PERIOD = 0.004
+
+
+@pytest.fixture(scope="module")
+def grasp(robot, desc):  # noqa: ANN001, ANN201
+    return plan_cartesian(robot, desc.home, grasp_goals(robot, desc.home))
+
+
+def _distance_to_path(q_path: np.ndarray, q: np.ndarray) -> float:
+    """Largest distance (rad, joint space) of a sample of ``q`` from the planned polyline's samples."""
+    return float(cKDTree(q_path).query(q)[0].max())
+
+
+def test_grasp_is_timed_to_the_chosen_fraction_on_the_same_path(robot, desc, grasp) -> None:  # noqa: ANN001
+    scaled = time_scale_path(desc, grasp.q, grasp.dt, 0.6, PERIOD, jerk=0.3)
+    ratios = _peak_ratios(desc, scaled.q, PERIOD)
+    # The tightest joint reaches the fraction of one limit (here velocity, acceleration or
+    # jerk), no joint any more of any limit.
+    assert np.all(ratios <= np.array([0.6, 0.6, 0.3]) * (1 + 1e-9))
+    assert np.max(ratios / [0.6, 0.6, 0.3]) > 0.99
+    np.testing.assert_array_equal(scaled.q[0], grasp.q[0])
+    np.testing.assert_array_equal(scaled.q[-1], grasp.q[-1])
+    # On the planned path: within 2 mrad of a planned sample (planned samples are up to ~1.6 mrad apart).
+    assert _distance_to_path(grasp.q, scaled.q) < 2e-3
+    assert np.all(np.diff(scaled.source_time) >= 0) and scaled.source_time[-1] == pytest.approx(grasp.duration)
+
+
+def test_faster_fraction_means_a_shorter_motion_and_paper_timing_is_the_planners(desc, grasp) -> None:  # noqa: ANN001
+    slow = timed_trajectory(desc, grasp.q, grasp.dt, MotionTiming("limits", 0.3), PERIOD)
+    fast = timed_trajectory(desc, grasp.q, grasp.dt, MotionTiming("limits", 0.85), PERIOD)
+    paper = timed_trajectory(desc, grasp.q, grasp.dt, MotionTiming("paper"), PERIOD)
+    assert fast.duration < slow.duration < paper.duration
+    assert paper.duration == pytest.approx(grasp.duration, rel=0.02)  # the paper's clock, ≈ 21.9 s
+    assert fast.duration < 2.5  # ≈ 1.5 s: robot time, not the attractor's creep
+    for traj in (slow, fast, paper):
+        assert_within_limits(desc, traj)
+        np.testing.assert_allclose(traj.q[-1], grasp.q_final)
+    assert fast.meta["timing"] == "limits" and paper.meta["timing"] == "paper"
+
+
+def test_plan_trajectory_follows_the_calibration_files_motion_table(robot, desc, grasp) -> None:  # noqa: ANN001
+    paper_desc = dataclasses.replace(desc, motion=dataclasses.replace(desc.motion, timing="paper"))
+    plan_paper = dataclasses.replace(grasp, description=paper_desc)
+    assert grasp.trajectory(PERIOD).duration < 0.2 * plan_paper.trajectory(PERIOD).duration
+    # The timed stream still ends where the planner's path ends: on the goals.
+    final = tool_poses(robot, robot.create_data(), grasp.trajectory(PERIOD).q[-1])
+    for side, G in grasp.goals.items():
+        assert np.linalg.norm(final[side][:3, 3] - G[:3, 3]) <= 1e-3
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(seed=st.integers(0, 10_000), speed=st.floats(0.05, 0.85), jerk_ratio=st.floats(0.05, 1.0))
+def test_random_paths_stay_inside_the_fraction_and_the_limits(desc, seed, speed, jerk_ratio) -> None:  # noqa: ANN001
+    rng = np.random.default_rng(seed)
+    # A smooth random path: a few waypoints in the joint ranges, cubic between them.
+    centre = (desc.lower + desc.upper) / 2
+    half = (desc.upper - desc.lower) / 2
+    pts = centre + rng.uniform(-0.5, 0.5, (4, desc.n_joints)) * half
+    u = np.linspace(0.0, 3.0, 301)
+    from scipy.interpolate import CubicSpline
+
+    q = np.clip(CubicSpline(np.arange(4), pts, axis=0)(u), desc.lower, desc.upper)
+    timing = MotionTiming("limits", speed, jerk_ratio)
+    scaled = time_scale_path(desc, q, 0.01, speed, PERIOD, jerk=timing.jerk)
+    assert np.all(_peak_ratios(desc, scaled.q, PERIOD) <= np.array([speed, speed, timing.jerk]) * (1 + 1e-9))
+    assert np.all(scaled.q >= desc.lower) and np.all(scaled.q <= desc.upper)
+    assert_within_limits(desc, timed_trajectory(desc, q, 0.01, timing, PERIOD))
+
+
+def test_a_path_that_does_not_move_is_one_sample(desc) -> None:  # noqa: ANN001
+    q = np.repeat(desc.home[None, :], 5, axis=0)
+    assert len(time_scale_path(desc, q, 0.01, 0.5, PERIOD).q) == 1
+
+
+@pytest.mark.parametrize(("timing", "match"), [(MotionTiming("fast"), "timing must be"), (MotionTiming("limits", 0.0), "speed"),  # type: ignore[arg-type]
+                                               (MotionTiming("limits", 0.9), "speed"), (MotionTiming("limits", 0.5, 1.5), "jerk_ratio")])
+def test_bad_timing_is_refused(desc, grasp, timing, match) -> None:  # noqa: ANN001
+    with pytest.raises(PlanningError, match=match):
+        timed_trajectory(desc, grasp.q, grasp.dt, timing, PERIOD)
+
+
+def _raw_with_motion(desc, **motion):  # noqa: ANN001, ANN003, ANN202
+    import tomllib
+
+    raw = tomllib.loads(desc.path.read_text(encoding="utf-8"))
+    raw["motion"].update(motion)
+    return raw
+
+
+@pytest.mark.parametrize(("motion", "match"), [({"timing": "quick"}, "motion.timing"), ({"speed": 0.95}, "motion.speed"),
+                                               ({"speed": -1.0}, "motion.speed"), ({"jerk_ratio": 2.0}, "motion.jerk_ratio")])
+def test_calibration_motion_table_is_validated(desc, motion, match) -> None:  # noqa: ANN001
+    with pytest.raises(DescriptionError, match=match):
+        parse_description(_raw_with_motion(desc, **motion), desc.path)
+
+
+def test_calibration_motion_table_is_read(desc) -> None:  # noqa: ANN001
+    assert desc.motion.timing == "limits" and 0 < desc.motion.speed <= 0.85
+    other = parse_description(_raw_with_motion(desc, timing="paper", speed=0.5), desc.path)
+    assert MotionTiming.of(other) == MotionTiming("paper", 0.5, desc.motion.jerk_ratio)
