@@ -15,7 +15,7 @@ from drma_hw.errors import PlanningError
 from drma_hw.kinematics import tool_poses
 from drma_hw.motion import plan_cartesian
 from drma_hw.motion.compare import grasp_goals
-from drma_hw.motion.timescale import MotionTiming, _peak_ratios, time_scale_path, timed_trajectory
+from drma_hw.motion.timescale import TimeScaling, _peak_ratios, time_scale_path, timed_trajectory
 
 from test_motion_limits import assert_within_limits
 
@@ -47,9 +47,9 @@ def test_grasp_is_timed_to_the_chosen_fraction_on_the_same_path(robot, desc, gra
 
 
 def test_faster_fraction_means_a_shorter_motion_and_paper_timing_is_the_planners(desc, grasp) -> None:  # noqa: ANN001
-    slow = timed_trajectory(desc, grasp.q, grasp.dt, MotionTiming("limits", 0.3), PERIOD)
-    fast = timed_trajectory(desc, grasp.q, grasp.dt, MotionTiming("limits", 0.85), PERIOD)
-    paper = timed_trajectory(desc, grasp.q, grasp.dt, MotionTiming("paper"), PERIOD)
+    slow = timed_trajectory(desc, grasp.q, grasp.dt, TimeScaling("limits", 0.3), PERIOD)
+    fast = timed_trajectory(desc, grasp.q, grasp.dt, TimeScaling("limits", 0.85), PERIOD)
+    paper = timed_trajectory(desc, grasp.q, grasp.dt, TimeScaling("paper"), PERIOD)
     assert fast.duration < slow.duration < paper.duration
     assert paper.duration == pytest.approx(grasp.duration, rel=0.02)  # the paper's clock, ≈ 21.9 s
     assert fast.duration < 2.5  # ≈ 1.5 s: robot time, not the attractor's creep
@@ -81,7 +81,7 @@ def test_random_paths_stay_inside_the_fraction_and_the_limits(desc, seed, speed,
     from scipy.interpolate import CubicSpline
 
     q = np.clip(CubicSpline(np.arange(4), pts, axis=0)(u), desc.lower, desc.upper)
-    timing = MotionTiming("limits", speed, jerk_ratio)
+    timing = TimeScaling("limits", speed, jerk_ratio)
     scaled = time_scale_path(desc, q, 0.01, speed, PERIOD, jerk=timing.jerk)
     assert np.all(_peak_ratios(desc, scaled.q, PERIOD) <= np.array([speed, speed, timing.jerk]) * (1 + 1e-9))
     assert np.all(scaled.q >= desc.lower) and np.all(scaled.q <= desc.upper)
@@ -93,8 +93,8 @@ def test_a_path_that_does_not_move_is_one_sample(desc) -> None:  # noqa: ANN001
     assert len(time_scale_path(desc, q, 0.01, 0.5, PERIOD).q) == 1
 
 
-@pytest.mark.parametrize(("timing", "match"), [(MotionTiming("fast"), "timing must be"), (MotionTiming("limits", 0.0), "speed"),  # type: ignore[arg-type]
-                                               (MotionTiming("limits", 0.9), "speed"), (MotionTiming("limits", 0.5, 1.5), "jerk_ratio")])
+@pytest.mark.parametrize(("timing", "match"), [(TimeScaling("fast"), "timing must be"), (TimeScaling("limits", 0.0), "speed"),  # type: ignore[arg-type]
+                                               (TimeScaling("limits", 0.9), "speed"), (TimeScaling("limits", 0.5, 1.5), "jerk_ratio")])
 def test_bad_timing_is_refused(desc, grasp, timing, match) -> None:  # noqa: ANN001
     with pytest.raises(PlanningError, match=match):
         timed_trajectory(desc, grasp.q, grasp.dt, timing, PERIOD)
@@ -118,4 +118,4 @@ def test_calibration_motion_table_is_validated(desc, motion, match) -> None:  # 
 def test_calibration_motion_table_is_read(desc) -> None:  # noqa: ANN001
     assert desc.motion.timing == "limits" and 0 < desc.motion.speed <= 0.85
     other = parse_description(_raw_with_motion(desc, timing="paper", speed=0.5), desc.path)
-    assert MotionTiming.of(other) == MotionTiming("paper", 0.5, desc.motion.jerk_ratio)
+    assert TimeScaling.of(other) == TimeScaling("paper", 0.5, desc.motion.jerk_ratio)

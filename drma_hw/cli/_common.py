@@ -23,11 +23,11 @@ def robot_description(args: argparse.Namespace) -> RobotDescription:
         return desc
     from dataclasses import replace
 
-    from ..motion.timescale import MotionTiming
+    from ..motion.timescale import TimeScaling
 
     motion = replace(desc.motion, **({"timing": timing} if timing else {}), **({"speed": speed} if speed is not None else {}))
     try:
-        MotionTiming(motion.timing, motion.speed, motion.jerk_ratio).validate()  # type: ignore[arg-type]
+        TimeScaling(motion.timing, motion.speed, motion.jerk_ratio).validate()  # type: ignore[arg-type]
     except DrmaError as exc:
         raise ValueError(f"--speed/--timing: {exc}") from None
     return replace(desc, motion=motion)

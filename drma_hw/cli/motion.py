@@ -83,9 +83,9 @@ def cmd_compare(args: argparse.Namespace) -> int:
     robot = build_model(desc)
     sides = ("left", "right") if args.arms == "both" else (args.arms,)
     goals = grasp_goals(robot, desc.home, forward=args.forward, down=args.down, sides=sides)
-    from ..motion.timescale import MotionTiming, time_optimal_duration
+    from ..motion.timescale import TimeScaling, time_optimal_duration
 
-    timing = MotionTiming.of(desc)
+    timing = TimeScaling.of(desc)
     runs = compare_planners(robot, desc.home, goals, orientation=args.orientation, period=args.period, seed=args.seed, timing=timing)
     data = {name: run.as_dict() for name, run in runs.items()}
     for name, run in runs.items():

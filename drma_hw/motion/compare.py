@@ -21,7 +21,7 @@ from .limits import DEFAULT_PERIOD
 from .metrics import MotionMetrics, trajectory_metrics
 from .planner import AttractorParams, CartesianPlan, Orientation, plan_cartesian
 from .rrt import RRTPlan, plan_rrt
-from .timescale import MotionTiming, timed_trajectory
+from .timescale import TimeScaling, timed_trajectory
 
 MODELS = ("improved", "attractor", "rrt")
 
@@ -77,7 +77,7 @@ def _finite_or_none(value):  # noqa: ANN001, ANN202 - JSON has no inf/nan: they 
 
 
 def _attractor_run(name: str, robot: RobotModel, q0: np.ndarray, goals: dict[str, np.ndarray], params: AttractorParams,
-                   orientation: Orientation, period: float, timing: MotionTiming | None) -> ModelRun:
+                   orientation: Orientation, period: float, timing: TimeScaling | None) -> ModelRun:
     plan = plan_cartesian(robot, q0, goals, params, orientation=orientation)
     if not plan.success:
         return ModelRun(name, False, plan.reason, None, plan.planning_time, 0.0, None, plan)
@@ -100,7 +100,7 @@ def compare_planners(
     checker: CollisionChecker | None = None,
     seed: int = 0,
     models: tuple[str, ...] = MODELS,
-    timing: MotionTiming | None = None,
+    timing: TimeScaling | None = None,
 ) -> dict[str, ModelRun]:
     """Plan ``q0`` → ``goals`` with each model; results keyed ``improved``, ``attractor``, ``rrt``.
 

@@ -53,7 +53,7 @@ from ..trajectory import JointTrajectory
 from .limits import DEFAULT_PERIOD
 
 if TYPE_CHECKING:
-    from .timescale import MotionTiming
+    from .timescale import TimeScaling
 
 log = logging.getLogger(__name__)
 
@@ -140,7 +140,7 @@ class CartesianPlan:
     def q_final(self) -> np.ndarray:
         return self.q[-1]
 
-    def trajectory(self, period: float = DEFAULT_PERIOD, label: str = "", timing: "MotionTiming | None" = None) -> JointTrajectory:
+    def trajectory(self, period: float = DEFAULT_PERIOD, label: str = "", timing: "TimeScaling | None" = None) -> JointTrajectory:
         """The plan timed by ``timing`` (None: the calibration file's ``[motion]``; see
         :mod:`drma_hw.motion.timescale`) and through the ruckig limit stage, sampled at the
         control period.

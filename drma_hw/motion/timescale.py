@@ -23,7 +23,7 @@ does the latter time-optimally but without a jerk limit, and its bang-bang accel
 exactly what a nursing robot should not do. It is used as the reference bound instead
 (:func:`time_optimal_duration`).
 
-``MotionTiming`` is what callers pass around: ``"limits"`` (this module) or ``"paper"`` (the
+``TimeScaling`` is what callers pass around: ``"limits"`` (this module) or ``"paper"`` (the
 planner's own time, the paper's gains: the reference of the paper's comparison).
 """
 
@@ -51,7 +51,7 @@ _ITERATIONS = 4  # fixed-point passes adjusting the 1-D limits to the path (then
 
 
 @dataclass(frozen=True)
-class MotionTiming:
+class TimeScaling:
     """How planned paths are timed.
 
     ``mode``: ``"limits"`` — the time scaling of this module, the tightest joint at ``speed``
@@ -68,7 +68,7 @@ class MotionTiming:
     speed: float = 0.85
     jerk_ratio: float = 0.3
 
-    def validate(self) -> "MotionTiming":
+    def validate(self) -> "TimeScaling":
         """Return self, or raise :class:`PlanningError` naming the bad field."""
         if self.mode not in TIMING_MODES:
             raise PlanningError(f"timing must be one of {', '.join(TIMING_MODES)}, got {self.mode!r}")
@@ -84,9 +84,9 @@ class MotionTiming:
         return self.speed * self.jerk_ratio
 
     @staticmethod
-    def of(desc: RobotDescription) -> "MotionTiming":
+    def of(desc: RobotDescription) -> "TimeScaling":
         """The timing the calibration file's ``[motion]`` table asks for."""
-        return MotionTiming(desc.motion.timing, desc.motion.speed, desc.motion.jerk_ratio).validate()  # type: ignore[arg-type]
+        return TimeScaling(desc.motion.timing, desc.motion.speed, desc.motion.jerk_ratio).validate()  # type: ignore[arg-type]
 
 
 @dataclass(frozen=True)
@@ -172,7 +172,7 @@ def time_scale_path(desc: RobotDescription, q_path: np.ndarray, dt_in: float, sp
     The first and last samples are ``q_path[0]`` and ``q_path[-1]``. Raises
     :class:`PlanningError` for a bad ``speed``, ``dt_in`` or ``period``.
     """
-    MotionTiming("limits", speed, 1.0 if jerk is None else jerk / speed).validate()
+    TimeScaling("limits", speed, 1.0 if jerk is None else jerk / speed).validate()
     fractions = np.array([speed, speed, speed if jerk is None else jerk])
     for name, value in (("input sample time", dt_in), ("control period", period)):
         if not (value > 0 and math.isfinite(value)):
@@ -227,12 +227,12 @@ def warp_path(q_path: np.ndarray, dt_in: float, source_time: np.ndarray) -> np.n
     return CubicSpline(t, q, axis=0)(ts) if len(q) > 1 else np.repeat(q[:1], len(ts), axis=0)
 
 
-def timed_trajectory(desc: RobotDescription, q_path: np.ndarray, dt_in: float, timing: MotionTiming | None = None,
+def timed_trajectory(desc: RobotDescription, q_path: np.ndarray, dt_in: float, timing: TimeScaling | None = None,
                      period: float = DEFAULT_PERIOD, *, label: str = "") -> JointTrajectory:
     """A planned joint path as the stream the loop plays: timed by ``timing`` (None: the
     calibration file's ``[motion]``), then through the ruckig limit stage. ``meta`` records the
     timing (``timing``, ``speed``) next to the limit stage's entries."""
-    timing = (timing or MotionTiming.of(desc)).validate()
+    timing = (timing or TimeScaling.of(desc)).validate()
     if timing.mode == "paper":
         traj = limit_trajectory(desc, q_path, dt_in, period, label=label)
     else:
