@@ -8,7 +8,6 @@ import dataclasses
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
-from scipy.spatial import cKDTree
 
 from drma_hw.description import DescriptionError, parse_description
 from drma_hw.errors import PlanningError
@@ -28,8 +27,11 @@ def grasp(robot, desc):  # noqa: ANN001, ANN201
 
 
 def _distance_to_path(q_path: np.ndarray, q: np.ndarray) -> float:
-    """Largest distance (rad, joint space) of a sample of ``q`` from the planned polyline's samples."""
-    return float(cKDTree(q_path).query(q)[0].max())
+    """Largest distance (rad, joint space) of a sample of ``q`` from the planned polyline."""
+    a, b = q_path[:-1], q_path[1:]
+    d = b - a
+    t = np.clip(np.einsum("mij,ij->mi", q[:, None, :] - a[None], d) / np.maximum(np.einsum("ij,ij->i", d, d), 1e-300), 0.0, 1.0)
+    return float(np.linalg.norm(a[None] + t[..., None] * d[None] - q[:, None, :], axis=2).min(axis=1).max())
 
 
 def test_grasp_is_timed_to_the_chosen_fraction_on_the_same_path(robot, desc, grasp) -> None:  # noqa: ANN001
@@ -41,8 +43,8 @@ def test_grasp_is_timed_to_the_chosen_fraction_on_the_same_path(robot, desc, gra
     assert np.max(ratios / [0.6, 0.6, 0.3]) > 0.99
     np.testing.assert_array_equal(scaled.q[0], grasp.q[0])
     np.testing.assert_array_equal(scaled.q[-1], grasp.q[-1])
-    # On the planned path: within 2 mrad of a planned sample (planned samples are up to ~1.6 mrad apart).
-    assert _distance_to_path(grasp.q, scaled.q) < 2e-3
+    # On the planned path: within 0.1 mrad of the polyline through the planned samples.
+    assert _distance_to_path(grasp.q, scaled.q) < 1e-4
     assert np.all(np.diff(scaled.source_time) >= 0) and scaled.source_time[-1] == pytest.approx(grasp.duration)
 
 

@@ -39,6 +39,7 @@ DEFAULT_PERIOD = 0.004  # s; 250 Hz control loop
 SCALE_HEADROOM = 0.85
 POSITION_TOLERANCE = 1e-9  # rad; float noise at a position limit, clamped away; more is refused
 LIMIT_CLEARANCE = 1e-4  # rad; the limited reference keeps this far from the position limits
+SETTLED_GAP = 1e-9  # rad, rad/s, rad/s²: a tracking residue this small is float noise, not motion
 
 
 def _check_path(desc: RobotDescription, q_path: np.ndarray, what: str) -> np.ndarray:
@@ -251,6 +252,11 @@ def limit_trajectory(
     # exactly on the last planned sample, which may sit on a limit the reference keeps off.
     rest = [0.0] * n
     for target in (x[-1], q[-1]) if np.any(x[-1] != q[-1]) else (q[-1],):
+        gap = max(abs(a - b) for a, b in zip(state[0], target))
+        if gap < SETTLED_GAP and max(abs(v) for v in state[1]) < SETTLED_GAP and max(abs(a) for a in state[2]) < SETTLED_GAP:
+            # Already there up to float noise: ruckig's synchronisation can fail on a
+            # femtometre-scale problem (seen after a time-scaled input, which ends at rest).
+            continue
         follow((target.tolist(), rest, rest), None, None)
     qs, dqs = np.array(pos), np.array(vel)
     qs[-1], dqs[-1] = q[-1], 0.0  # remove float noise from the final state

@@ -44,11 +44,12 @@ from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Literal
 
 import numpy as np
-from scipy.linalg.lapack import dposv
+import pinocchio as pin
+from scipy.linalg.lapack import dposv, dsyevr
 
 from ..description import SIDES, RobotDescription
 from ..errors import PlanningError
-from ..kinematics import RobotModel, kinematic_state
+from ..kinematics import WORLD, RobotModel, kinematic_state
 from ..trajectory import JointTrajectory
 from .limits import DEFAULT_PERIOD
 
@@ -72,7 +73,7 @@ class AttractorParams:
     mu: float = 0.5  # constraint strength μ [m/s² | rad/s²]
     c: float = 1.0  # constraint velocity scale c [s/m | s/rad]; saturates above ẏ ≈ 1/c
     constraint: Constraint = "tanh"  # "none" is the plain attractor baseline
-    dt: float = 0.01  # integration step [s]
+    dt: float = 0.04  # integration step [s]; the path (what is executed) is within 1.3 mrad of dt = 0.01 s
     time_limit: float = 60.0  # give up after this much planned motion [s]
     position_tolerance: float = 1e-3  # ε, position [m]
     rotation_tolerance: float = 1e-2  # ε, orientation [rad]
@@ -194,6 +195,13 @@ def _check_goals(goals: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     return out
 
 
+def _homogeneous(R: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """N×4×4 poses from N×3×3 rotations and N×3 positions."""
+    T = np.zeros((len(R), 4, 4))
+    T[:, :3, :3], T[:, :3, 3], T[:, 3, 3] = R, p, 1.0
+    return T
+
+
 # --------------------------------------------------------------------------- planner
 def plan_cartesian(
     robot: RobotModel,
@@ -232,6 +240,8 @@ def plan_cartesian(
     goals = _check_goals(goals)
 
     data = robot.create_data()
+    model = robot.model
+    fids = [robot.tool_frame_ids[s] for s in SIDES]
     v = np.zeros(nq)
     ks = kinematic_state(robot, data, q, v)
     goal = {s: goals.get(s, ks.poses[s].copy()) for s in SIDES}
@@ -251,73 +261,100 @@ def plan_cartesian(
     n_max = int(math.ceil(p.time_limit / dt)) + 1
     Q = np.empty((n_max, nq))
     DQ = np.empty((n_max, nq))
-    poses = {s: np.empty((n_max, 4, 4)) for s in SIDES}
+    # Tool poses are stored as rotation and position (the 4×4 is assembled once at the end).
+    rot = {s: np.empty((n_max, 3, 3)) for s in SIDES}
+    pos = {s: np.empty((n_max, 3)) for s in SIDES}
     errs = {s: np.empty((n_max, 2)) for s in SIDES}
     goal_R = {s: goal[s][:3, :3] for s in SIDES}
     goal_p = {s: goal[s][:3, 3] for s in SIDES}
+    goal_cols = {s: goal[s][:3, :3].T.tolist() for s in SIDES}
+    goal_z = {s: tuple(goal_cols[s][2]) for s in SIDES}
     inv_vmax = 1.0 / vmax
     two_amax = 2.0 * amax
     alpha, beta, mu, c, kind = p.alpha, p.beta, p.mu, p.c, p.constraint
     inv_eps_p, inv_eps_r = 1.0 / p.position_tolerance, 1.0 / p.rotation_tolerance
-    refresh = 5  # steps between singular-value updates (50 ms at the default dt; they change slowly)
+    # The planner's hot loop runs thousands of times per plan on 12×15 matrices: its cost is
+    # numpy's per-call overhead, not arithmetic, so it works in preallocated arrays and skips
+    # the limit checks whenever no joint is close enough to a limit for them to act.
+    stop_zone = float(np.max(vmax**2 / two_amax))  # farther from every limit: the stopping bound cannot bind
+    step_zone = float(np.max(vmax)) * dt  # farther from every limit: one step cannot cross it
+    e = np.empty(k)
+    J = np.empty((k, nq))
+    jdq = np.empty(k)
+    eye_k = np.eye(k)
+    refresh = 5  # steps between singular-value updates far from a singularity (they change slowly)
     lam2 = 1e-10
+    s2 = math.inf
+    lamI = lam2 * eye_k
 
     stall_steps = max(1, int(round(p.stall_window / dt)))
     window_error = math.inf
     success, reason = False, ""
     n = 0
+    R = {s: ks.poses[s][:3, :3] for s in SIDES}
+    P = {s: ks.poses[s][:3, 3] for s in SIDES}
+    Js = ks.jacobians
+    Jd = ks.jdot_qdot
     while True:
         # --- pose deviation of each tool, task Jacobian rows (world axes; axis mode: tool x, y)
         score = 0.0  # worst error relative to its tolerance, for convergence and stall checks
-        parts_e, parts_J, parts_jd = [], [], []
-        for side in SIDES:
-            T = ks.poses[side]
-            R = T[:3, :3]
-            Js, jd = ks.jacobians[side], ks.jdot_qdot[side]
-            Rg = goal_R[side]
+        for i, side in enumerate(SIDES):
+            Rs, Rg = R[side], goal_R[side]
+            r0 = i * rows
             # R_p X_c^p: the goal position relative to the current pose, back in world axes.
-            dp = goal_p[side] - T[:3, 3]
-            parts_e.append(dp)
+            dp = goal_p[side] - P[side]
+            e[r0 : r0 + 3] = dp
             if orientation == "full":
-                Rc = R.T @ Rg  # R_c^p: goal orientation relative to the current one
-                W = (  # ZYX angles of R_c^p as the paper extracts them, paired with x, y, z
-                    math.atan2(Rc[2, 1], Rc[2, 2]),
-                    -math.asin(max(-1.0, min(1.0, Rc[2, 0]))),
-                    math.atan2(Rc[1, 0], Rc[0, 0]),
-                )
-                parts_e.append(R @ W)
-                parts_J.append(Js)
-                parts_jd.append(jd)
-                rot_err = math.acos(max(-1.0, min(1.0, 0.5 * (Rc[0, 0] + Rc[1, 1] + Rc[2, 2] - 1.0))))
+                # R_c^p = Rᵀ R_goal, the goal orientation relative to the current one; only the
+                # entries the angles need, in Python floats (3×3 numpy products cost more in overhead).
+                r = Rs.tolist()
+                (u0, u1, u2), (v0, v1, v2), (w0, w1, w2) = goal_cols[side]  # goal columns 0, 1, 2
+                c00 = r[0][0] * u0 + r[1][0] * u1 + r[2][0] * u2
+                c10 = r[0][1] * u0 + r[1][1] * u1 + r[2][1] * u2
+                c20 = r[0][2] * u0 + r[1][2] * u1 + r[2][2] * u2
+                c11 = r[0][1] * v0 + r[1][1] * v1 + r[2][1] * v2
+                c21 = r[0][2] * v0 + r[1][2] * v1 + r[2][2] * v2
+                c22 = r[0][2] * w0 + r[1][2] * w1 + r[2][2] * w2
+                # ZYX angles of R_c^p as the paper extracts them, paired with x, y, z
+                wg = math.atan2(c21, c22)
+                wb = -math.asin(max(-1.0, min(1.0, c20)))
+                wa = math.atan2(c10, c00)
+                e[r0 + 3] = r[0][0] * wg + r[0][1] * wb + r[0][2] * wa  # R_p W: back in world axes
+                e[r0 + 4] = r[1][0] * wg + r[1][1] * wb + r[1][2] * wa
+                e[r0 + 5] = r[2][0] * wg + r[2][1] * wb + r[2][2] * wa
+                J[r0 : r0 + 6] = Js[side]
+                jdq[r0 : r0 + 6] = Jd[side]
+                rot_err = math.acos(max(-1.0, min(1.0, 0.5 * (c00 + c11 + (r[0][2] * w0 + r[1][2] * w1 + r[2][2] * w2) - 1.0))))
             elif orientation == "axis":
                 # Not in the paper: only the tilt of the cup axis. Its error is the rotation that
                 # carries the tool z axis onto the goal's (ZYX angles would mix a large yaw into
                 # the tilt), in tool x, y; rotation about the tool's own z axis is free.
-                z, zg = R[:, 2], Rg[:, 2]
-                axis = np.cross(z, zg)
-                sin_t, cos_t = math.sqrt(float(axis @ axis)), float(z @ zg)
+                # In Python floats: numpy's cross and dot of 3-vectors cost more in overhead here.
+                (x0, y0, z0), (x1, y1, z1), (x2, y2, z2) = Rs.tolist()  # rows; tool z axis = (z0, z1, z2)
+                g0, g1, g2 = goal_z[side]
+                a0, a1, a2 = z1 * g2 - z2 * g1, z2 * g0 - z0 * g2, z0 * g1 - z1 * g0  # z × z_goal
+                sin_t, cos_t = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2), z0 * g0 + z1 * g1 + z2 * g2
                 rot_err = math.atan2(sin_t, cos_t)
-                if sin_t > 1e-12:
-                    w_tool = (R.T @ axis) * (rot_err / sin_t)
+                if sin_t > 1e-12:  # the axis in tool x, y (first two rows of Rᵀ axis), scaled to the angle
+                    scale = rot_err / sin_t
+                    e[r0 + 3] = (x0 * a0 + x1 * a1 + x2 * a2) * scale
+                    e[r0 + 4] = (y0 * a0 + y1 * a1 + y2 * a2) * scale
                 else:  # aligned, or exactly opposite: then tilt about the tool x axis
-                    w_tool = np.array([rot_err, 0.0, 0.0])
-                Rt = R[:, :2].T
-                parts_e.append(w_tool[:2])
-                parts_J.append(Js[:3])
-                parts_J.append(Rt @ Js[3:])
-                parts_jd.append(jd[:3])
-                parts_jd.append(Rt @ jd[3:])
+                    e[r0 + 3], e[r0 + 4] = rot_err, 0.0
+                Rt = Rs[:, :2].T
+                J[r0 : r0 + 3] = Js[side][:3]
+                J[r0 + 3 : r0 + 5] = Rt @ Js[side][3:]
+                jdq[r0 : r0 + 3] = Jd[side][:3]
+                jdq[r0 + 3 : r0 + 5] = Rt @ Jd[side][3:]
             else:
-                parts_J.append(Js[:3])
-                parts_jd.append(jd[:3])
+                J[r0 : r0 + 3] = Js[side][:3]
+                jdq[r0 : r0 + 3] = Jd[side][:3]
                 rot_err = 0.0
             pos_err = math.sqrt(dp[0] * dp[0] + dp[1] * dp[1] + dp[2] * dp[2])
-            poses[side][n] = T
+            rot[side][n] = Rs
+            pos[side][n] = P[side]
             errs[side][n] = (pos_err, rot_err)
             score = max(score, pos_err * inv_eps_p, rot_err * inv_eps_r)
-        e = np.concatenate(parts_e)
-        J = np.concatenate(parts_J)
-        jdq = np.concatenate(parts_jd)
         Q[n], DQ[n] = q, v
         if score <= 1.0:
             success, reason = True, f"converged in {n * dt:.2f} s"
@@ -340,8 +377,9 @@ def plan_cartesian(
 
         # --- joint limits: weights and null-space push, only where a joint is in its margin
         d_lo, d_hi = q - lower, upper - q
-        near = (d_lo < margin) | (d_hi < margin)
-        if near.any():
+        d_min = float(np.minimum(d_lo, d_hi).min())
+        near = d_min < margin
+        if near:
             w = np.ones(nq)
             toward_hi, toward_lo = (v > 0) & (d_hi < margin), (v < 0) & (d_lo < margin)
             w[toward_hi] = np.maximum((d_hi[toward_hi] / margin) ** 2, 1e-3)
@@ -355,10 +393,12 @@ def plan_cartesian(
 
         # --- damped weighted pseudo-inverse: q̈ = q̈0 + J⁺(p̈ − J̇q̇ − J q̈0), J⁺ = W Jᵀ(J W Jᵀ + λ²I)⁻¹
         A = JW @ J.T
-        if n % refresh == 0 or near.any():
-            s2 = float(np.linalg.eigvalsh(A)[0])  # σ_min² of J√W
+        if n % refresh == 0 or near or s2 < 4.0 * thr2:  # every step near a singularity or a limit
+            w_min, _, _, _, info_ev = dsyevr(A, compute_v=0, range="I", il=1, iu=1)  # only the smallest eigenvalue
+            s2 = float(w_min[0]) if info_ev == 0 else float(np.linalg.eigvalsh(A)[0])  # σ_min² of J√W
             lam2 = 1e-10 if s2 >= thr2 else lam2_max * (1.0 - max(s2, 0.0) / thr2) + 1e-10
-        A.flat[:: k + 1] += lam2
+            lamI = lam2 * eye_k
+        A += lamI
         # Cholesky solve straight through LAPACK: A is symmetric positive definite, and
         # numpy's general solver costs more in argument checks than in arithmetic here.
         _, X, info = dposv(A, JW)  # k×nq; J⁺ = Xᵀ
@@ -366,25 +406,35 @@ def plan_cartesian(
             A.flat[:: k + 1] += lam2_max
             X = np.linalg.lstsq(A, JW, rcond=None)[0]
         qdd = qdd0 + (pdd - jdq - J @ qdd0) @ X
-        if not math.isfinite(float(qdd.sum())):
-            reason = f"numerical failure at t = {n * dt:.2f} s (non-finite joint acceleration); plan cut there"
-            break
 
         # --- semi-implicit Euler, then the limits: speed, stopping distance, position
         v = v + qdd * dt
         ratio = float((np.abs(v) * inv_vmax).max())
+        if not math.isfinite(ratio):  # NaN and inf propagate into the largest ratio
+            reason = f"numerical failure at t = {n * dt:.2f} s (non-finite joint acceleration); plan cut there"
+            break
         if ratio > 1.0:
             v /= ratio  # keep the direction, so the tools stay on their way
-        # No faster towards a limit than the acceleration limit can still stop before it.
-        v = np.minimum(np.maximum(v, -np.sqrt(two_amax * d_lo)), np.sqrt(two_amax * d_hi))
+        if d_min < stop_zone:
+            # No faster towards a limit than the acceleration limit can still stop before it.
+            v = np.minimum(np.maximum(v, -np.sqrt(two_amax * d_lo)), np.sqrt(two_amax * d_hi))
         q_new = q + v * dt
-        hit = (q_new < lower) | (q_new > upper)
-        if hit.any():
-            q_new = np.minimum(np.maximum(q_new, lower), upper)
-            v[hit] = 0.0
+        if d_min < step_zone:
+            hit = (q_new < lower) | (q_new > upper)
+            if hit.any():
+                q_new = np.minimum(np.maximum(q_new, lower), upper)
+                v[hit] = 0.0
         q = q_new
         n += 1
-        ks = kinematic_state(robot, data, q, v)
+        # One pinocchio pass: FK, both tool Jacobians and J̇q̇ (kinematics.kinematic_state, inlined
+        # to skip its per-call dictionaries).
+        pin.computeJointJacobiansTimeVariation(model, data, q, v)
+        pin.updateFramePlacements(model, data)
+        for side, fid in zip(SIDES, fids):
+            M = data.oMf[fid]
+            R[side], P[side] = M.rotation, M.translation
+            Js[side] = pin.getFrameJacobian(model, data, fid, WORLD)
+            Jd[side] = pin.getFrameJacobianTimeVariation(model, data, fid, WORLD) @ v
 
     N = n + 1
     pos_final = {s: float(errs[s][n, 0]) for s in SIDES}
@@ -403,7 +453,7 @@ def plan_cartesian(
         rotation_error=rot_final,
         planning_time=time.perf_counter() - t_start,
         goals=goal,
-        tool_poses={s: poses[s][:N].copy() for s in SIDES},
+        tool_poses={s: _homogeneous(rot[s][:N], pos[s][:N]) for s in SIDES},
         errors={s: errs[s][:N].copy() for s in SIDES},
         params=p,
         orientation=orientation,

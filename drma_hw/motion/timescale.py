@@ -6,7 +6,8 @@ tools reach most of the way in a few seconds, then creep towards the goal on the
 (0.27 s⁻¹) for another fifteen; the paper grasp takes 21.9 s with the fastest joint at
 0.16 rad/s, 13 % of its velocity limit. Scaling time uniformly keeps that profile exactly
 but cannot shorten the creep by much before the start (an acceleration step) breaks the
-acceleration limit (measured: 12.3 s for the grasp, 9× the time-optimal bound).
+acceleration limit (measured: the grasp 1.41× faster at most, 15.5 s, 14.7× the time-optimal
+bound).
 
 So :func:`time_scale_path` keeps the *path* (every output sample lies on the planned joint
 path, to interpolation error) and replaces the *time law* along it: the path parameter (arc
@@ -107,24 +108,28 @@ class TimeScaled:
 
 def _path_curve(desc: RobotDescription, q: np.ndarray, dt_in: float) -> tuple[CubicSpline, np.ndarray, PchipInterpolator | None, float]:
     """A C² curve q(s) through the path over its normalised arc length s (Δs = ‖Δq / v_max‖),
-    resampled at evenly spaced knots, and the planned time at each knot.
+    through a subset of the planned samples at least length/_KNOTS apart, and the planned
+    time at each knot.
 
-    Why resample: the planner's samples crowd near the goal (it creeps), where a spline through
-    every one of them would turn float noise into curvature."""
+    Why a subset: the planner's samples crowd near the goal (it creeps), where a spline through
+    every one of them would turn float noise into curvature; interpolating between samples
+    instead would put kinks into the curve (jerk spikes once it is timed fast)."""
     t = np.arange(len(q)) * dt_in
     ds = np.linalg.norm(np.diff(q, axis=0) / desc.velocity_limit, axis=1)
     s = np.concatenate([[0.0], np.cumsum(ds)])
     length = float(s[-1])
-    keep = np.concatenate([[True], ds > 1e-12 * max(length, 1e-300)])
-    s, qk, tk = s[keep], q[keep], t[keep]
-    tk[-1] = t[-1]
-    n_knots = int(min(len(s), _KNOTS))
-    grid = np.linspace(0.0, length, max(n_knots, 2))
-    q_grid = np.stack([np.interp(grid, s, qk[:, j]) for j in range(q.shape[1])], axis=1)
-    q_grid[0], q_grid[-1] = q[0], q[-1]
-    # Planned time over s: PCHIP through the kept samples (monotone, C¹), for warp_path.
-    clock = PchipInterpolator(s, tk) if len(s) > 1 else None
-    return CubicSpline(grid, q_grid, axis=0), grid, clock, length
+    spacing = length / _KNOTS
+    keep = [0]
+    for i in range(1, len(s) - 1):
+        if s[i] - s[keep[-1]] >= spacing:
+            keep.append(i)
+    if s[-1] - s[keep[-1]] < 0.5 * spacing and len(keep) > 1:
+        keep.pop()  # the last knot is the path's end; keep the one before it a full spacing away
+    keep.append(len(s) - 1)
+    idx = np.array(keep)
+    grid, q_grid, tk = s[idx], q[idx], t[idx]
+    # Planned time over s: PCHIP through the knots (monotone, C¹), for warp_path.
+    return CubicSpline(grid, q_grid, axis=0), grid, PchipInterpolator(grid, tk), length
 
 
 def _profile(length: float, limits: tuple[float, float, float]) -> Trajectory:
