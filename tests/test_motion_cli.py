@@ -38,9 +38,23 @@ def test_compare_writes_metrics_and_figures(capsys, tmp_path) -> None:  # noqa: 
         assert data[name]["success"], data[name]["reason"]
         for key in ("peak_joint_speed", "rms_jerk", "sparc", "time_to_converge", "joint_path_length", "planning_time"):
             assert isinstance(data[name][key], float)
-    assert data["improved"]["peak_joint_speed"] < data["attractor"]["peak_joint_speed"]
+    # The constraint term lowers the peak speed on the models' own clock (the paper's point);
+    # timed to the limits the improved grasp takes under 2× RRT's limit-timed straight line,
+    # with a far smaller jerk.
+    assert data["improved"]["planned_peak_joint_speed"] < data["attractor"]["planned_peak_joint_speed"]
+    assert data["improved"]["timing"] == "limits"
+    assert data["improved"]["duration"] < 2 * data["rrt"]["duration"]
+    assert data["improved"]["rms_jerk"] < 0.6 * data["rrt"]["rms_jerk"]
     for fig in ("fig10_joint_velocities.png", "fig11_joint_positions.png", "fig12_tool_pose.png", "fig13_workspace.png"):
         assert (tmp_path / fig).stat().st_size > 10_000
+
+
+def test_compare_on_the_papers_timing_keeps_the_papers_comparison(capsys) -> None:  # noqa: ANN001
+    assert main(["--json", "motion", "compare", "--timing", "paper", "--arms", "left"]) == 0
+    data = _strict_json(capsys.readouterr().out)
+    assert data["improved"]["timing"] == "paper"
+    assert data["improved"]["peak_joint_speed"] < data["attractor"]["peak_joint_speed"]
+    assert data["improved"]["duration"] > 10 * data["rrt"]["duration"]  # the paper's slow, gentle motion
 
 
 def test_bad_arguments_get_a_clear_error(capsys, tmp_path) -> None:  # noqa: ANN001
@@ -48,3 +62,5 @@ def test_bad_arguments_get_a_clear_error(capsys, tmp_path) -> None:  # noqa: ANN
     assert "--duration" in capsys.readouterr().err
     assert main(["motion", "attractor-1d", "--plot", str(tmp_path / "missing" / "x.png")]) == 2
     assert "does not exist" in capsys.readouterr().err
+    assert main(["motion", "compare", "--speed", "0.95"]) == 2
+    assert "--speed" in capsys.readouterr().err

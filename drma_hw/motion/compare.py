@@ -61,6 +61,9 @@ class ModelRun:
         if isinstance(self.plan, CartesianPlan):
             out["real_time_factor"] = self.plan.duration / self.planning_time if self.planning_time > 0 else float("inf")
             out["planned_duration"] = self.plan.duration
+            # On the planner's own clock (the paper's gains): where the models differ. Timed to
+            # the limits, both reach the same fraction of them, so their streamed peaks are equal.
+            out["planned_peak_joint_speed"] = float(np.abs(self.plan.dq).max())
         elif isinstance(self.plan, RRTPlan) and self.trajectory is not None:
             out["real_time_factor"] = self.trajectory.duration / self.planning_time if self.planning_time > 0 else float("inf")
             out["waypoints"] = int(len(self.plan.path))
