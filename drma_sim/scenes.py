@@ -252,6 +252,11 @@ ROPE_JITTER = (0.01, 0.02, 0.05)  # ± x, y (m) and yaw (rad) of the rope
 GROOVE_X = 0.47  # m, centre line of the groove
 GROOVE_WIDTH = 0.05  # m, clear width between the rails
 RAIL = (0.01, 0.016)  # m, rail width and height
+# Capsules of the rope's chain (5 cm each). 12 cost the twin 3× the physics time of 8 (nv 60
+# with 12 → MuJoCo's sparse solver path, slower here than the dense one at nv 48) and brought
+# the rope scene to 10× real time; the success predicate and the scripted demo hold on seeds 0-9
+# with 8 and 6 (benchmarks/bench_twin.py, docs/twin.md).
+ROPE_SEGMENTS = 8
 
 
 def _rope(b: _Builder, rng: np.random.Generator) -> Scene:
@@ -270,7 +275,7 @@ def _rope(b: _Builder, rng: np.random.Generator) -> Scene:
         x = GROOVE_X + sign * (GROOVE_WIDTH + RAIL[0]) / 2
         b.statics.append((f"groove_rail_{'far' if sign > 0 else 'near'}", (x, 0.0, top + RAIL[1] / 2), (RAIL[0], span + 0.02, RAIL[1]),
                           (0.35, 0.35, 0.4, 1)))
-    b.rope = sm.RopeSpec(tuple(start), tuple(end), segments=12, radius=0.008, mass=0.06, end_size=ROPE_END, end_mass=0.015,
+    b.rope = sm.RopeSpec(tuple(start), tuple(end), segments=ROPE_SEGMENTS, radius=0.008, mass=0.06, end_size=ROPE_END, end_mass=0.015,
                          start_name="rope_end_left", end_name="rope_end_right")
     hx = ROPE_END[0] / 2
     for name, p, side in (("rope_end_left", start - hx * direction, "left"), ("rope_end_right", end + hx * direction, "right")):

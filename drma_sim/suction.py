@@ -110,14 +110,12 @@ class SuctionCups:
         contact = data.contact
         geoms, dists, frames = contact.geom, contact.dist, contact.frame
         for cup in waiting:
-            for i in range(data.ncon):
+            # The cup's own contacts, found in numpy (a Python loop over every contact of the
+            # scene cost the rope scene ~40 µs per physics step while a cup was sucking).
+            touching = np.flatnonzero((geoms[: data.ncon] == cup.geom).any(axis=1))
+            for i in touching.tolist():
                 g1, g2 = geoms[i]
-                if g1 == cup.geom:
-                    other = g2
-                elif g2 == cup.geom:
-                    other = g1
-                else:
-                    continue
+                other = g2 if g1 == cup.geom else g1
                 body = int(m.geom_bodyid[other])
                 if body not in cup.welds or dists[i] > sm.CUP_MARGIN or self._held_elsewhere(body, cup):
                     continue

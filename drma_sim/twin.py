@@ -14,6 +14,7 @@ class, so there is one servo model:
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Callable
 from typing import Any
 
@@ -46,6 +47,11 @@ class Twin:
         self.qadr = np.array([m.jnt_qposadr[j] for j in jids])
         self.dadr = np.array([m.jnt_dofadr[j] for j in jids])
         self.actuators = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, j) for j in desc.joint_names])
+        # The robot's joints and actuators come first and in order in the generated MJCF: slices
+        # then address them without numpy's fancy indexing (the twin's per-tick cost is mostly
+        # such small calls around mj_step).
+        self._q_at, self._dq_at, self._ctrl_at = (_as_slice(a) for a in (self.qadr, self.dadr, self.actuators))
+        self._bad_warnings = [int(w) for w in (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADQPOS)]
         self.ctrl_lower, self.ctrl_upper = m.actuator_ctrlrange[self.actuators].T
         self.damping = m.dof_damping[self.dadr].copy()
         self.timestep = float(m.opt.timestep)
@@ -74,11 +80,11 @@ class Twin:
 
     @property
     def q(self) -> np.ndarray:
-        return self.data.qpos[self.qadr].copy()
+        return self.data.qpos[self._q_at].copy()
 
     @property
     def dq(self) -> np.ndarray:
-        return self.data.qvel[self.dadr].copy()
+        return self.data.qvel[self._dq_at].copy()
 
     @property
     def target(self) -> np.ndarray:
@@ -101,8 +107,7 @@ class Twin:
     def stable(self) -> bool:
         """False once the physics has gone numerically bad (NaN / divergence warnings)."""
         w = self.data.warning
-        bad = w[self._mj.mjtWarning.mjWARN_BADQACC].number + w[self._mj.mjtWarning.mjWARN_BADQVEL].number + w[self._mj.mjtWarning.mjWARN_BADQPOS].number
-        return bad == 0 and bool(np.all(np.isfinite(self.data.qpos)))
+        return not any(w[i].number for i in self._bad_warnings) and bool(np.isfinite(self.data.qpos).all())
 
     # -- commands -------------------------------------------------------------------
     def _check(self, q: np.ndarray, what: str) -> np.ndarray:
@@ -110,7 +115,7 @@ class Twin:
         n = self.description.n_joints
         if q.shape != (n,):
             raise TwinError(f"{what} must have shape ({n},), got {q.shape}")
-        if not np.all(np.isfinite(q)):
+        if not np.isfinite(q).all():
             raise TwinError(f"{what} contains NaN or inf")
         return q
 
@@ -128,25 +133,34 @@ class Twin:
         velocity is fed forward. ``on_step(data)`` is called after every physics step
         (video capture).
         """
-        q_target = np.clip(self._check(q_target, "joint setpoint"), self.ctrl_lower, self.ctrl_upper)
+        q_target = np.minimum(np.maximum(self._check(q_target, "joint setpoint"), self.ctrl_lower), self.ctrl_upper)
         # Whole timesteps only; the remainder is carried to the next call, so a caller with a
         # period that is not a multiple of the timestep still gets simulated time = wall time.
         steps = (duration + self._carry) / self.timestep
-        n = int(np.floor(steps + 1e-9))
+        n = int(math.floor(steps + 1e-9))
         self._carry = max(0.0, (steps - n) * self.timestep)
         start = self._target
+        d = self.data
         if n == 0:
             self._target = q_target
-            self.data.ctrl[self.actuators] = q_target
+            d.ctrl[self._ctrl_at] = q_target
             return
-        v_ff = (q_target - start) / (n * self.timestep)
-        mj, m, d = self._mj, self.model, self.data
-        d.qfrc_applied[self.dadr] = self.damping * v_ff
+        delta = q_target - start
+        mj_step, m, update = self._mj.mj_step, self.model, self.suction.update
+        d.qfrc_applied[self._dq_at] = self.damping * delta / (n * self.timestep)  # velocity feed-forward
+        ctrl = d.ctrl
         for k in range(1, n + 1):
-            d.ctrl[self.actuators] = start + (q_target - start) * (k / n)
-            mj.mj_step(m, d)
-            self.suction.update(d)
+            ctrl[self._ctrl_at] = q_target if k == n else start + delta * (k / n)
+            mj_step(m, d)
+            update(d)
             if on_step is not None:
                 on_step(d)
-        d.qfrc_applied[self.dadr] = 0.0
+        d.qfrc_applied[self._dq_at] = 0.0
         self._target = q_target
+
+
+def _as_slice(index: np.ndarray) -> slice | np.ndarray:
+    """``index`` as a slice when it is a run of consecutive integers (else unchanged)."""
+    if len(index) and np.array_equal(index, np.arange(index[0], index[0] + len(index))):
+        return slice(int(index[0]), int(index[0]) + len(index))
+    return index
