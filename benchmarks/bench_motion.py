@@ -1,14 +1,23 @@
-"""Motion planning benchmark: planning time against trajectory duration (real-time factor)
-for the improved attractor, the plain attractor and RRT-Connect, the smoothness table of
-the paper's grasp, and a profile of where the attractor planner's time goes.
+"""Motion planning benchmark, before and after issue 13 side by side in one process.
 
-Run by hand (not a test), one process, single-threaded BLAS:
+1. Planner speed: the improved attractor (both arms, Algorithm 2) on the paper grasp and on
+   random reachable goal pairs, planned by the current planner and by the planner as it was
+   at ``--before`` (loaded from git into this process: same machine, same moment,
+   interleaved repetitions). RTF (real-time factor) = planned motion time on the planner's
+   own clock (the paper's gains) / planning time; ``robot RTF`` = the streamed robot time
+   with the calibration file's ``[motion]`` timing / planning time.
+2. Timing of the paper grasp and of a whole bottles-1 task (``--task``): the paper's timing
+   (before) against the time scaling to the limits (after): duration, the time-optimal bound
+   for the same path under the same velocity and acceleration limits (TOPP-RA, ``toppra``;
+   ``pip install 'drma[bench]'``), their ratio, peak joint speed, RMS jerk, SPARC; RRT-Connect
+   timed at the limits as the reference.
 
-    /work/venv/bin/python benchmarks/bench_motion.py [--reps 5] [--goals 10] [--json]
+Run by hand (not a test), BLAS pinned to one thread:
 
-Real-time factor (RTF) = duration of the planned motion / wall-clock planning time. For
-the attractors the duration is that of the planned path (Algorithm 2 output); for RRT it is
-the ruckig-timed trajectory it hands over. The limit stage (ruckig) is timed separately.
+    python benchmarks/bench_motion.py [--reps 5] [--goals 10] [--before 9044ef5] [--clock cpu] [--task] [--json]
+
+``--clock cpu`` measures this process's CPU time instead of wall time (less inflated on a
+machine shared with other jobs); the load average is printed with the results.
 """
 
 from __future__ import annotations
@@ -19,24 +28,42 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")  # one core, as the target says
 
 import argparse  # noqa: E402
-import cProfile  # noqa: E402
-import io  # noqa: E402
+import importlib.util  # noqa: E402
 import json  # noqa: E402
 import platform  # noqa: E402
-import pstats  # noqa: E402
 import statistics  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
 import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+from types import ModuleType  # noqa: E402
 
 import numpy as np  # noqa: E402
 
 from drma_hw.description import load_description  # noqa: E402
-from drma_hw.errors import PlanningError  # noqa: E402
-from drma_hw.kinematics import build_model, kinematic_state, tool_poses  # noqa: E402
-from drma_hw.motion import AttractorParams, limit_trajectory, plan_cartesian, plan_rrt, trajectory_metrics  # noqa: E402
+from drma_hw.kinematics import build_model, tool_poses  # noqa: E402
+from drma_hw.motion import AttractorParams, plan_cartesian, plan_rrt, trajectory_metrics  # noqa: E402
 from drma_hw.motion.compare import grasp_goals  # noqa: E402
+from drma_hw.motion.timescale import TimeScaling, time_optimal_duration, timed_trajectory  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+PLANNER = "drma_hw/motion/planner.py"
 
 
-def _goal_sets(robot, desc, n: int, seed: int = 7) -> list[tuple[str, dict]]:  # noqa: ANN001
+def load_planner_at(rev: str) -> ModuleType:
+    """The planner module as it was at git revision ``rev``, importable next to today's."""
+    src = subprocess.run(["git", "-C", str(ROOT), "show", f"{rev}:{PLANNER}"], check=True, capture_output=True, text=True).stdout
+    path = Path(tempfile.mkdtemp()) / "planner_before.py"
+    path.write_text(src, encoding="utf-8")
+    spec = importlib.util.spec_from_file_location("drma_hw.motion._planner_before", path)
+    module = importlib.util.module_from_spec(spec)  # type: ignore[arg-type]
+    sys.modules[spec.name] = module  # type: ignore[union-attr]
+    spec.loader.exec_module(module)  # type: ignore[union-attr]
+    return module
+
+
+def goal_sets(robot, desc, n: int, seed: int = 7) -> list[tuple[str, dict]]:  # noqa: ANN001
     sets = [("paper grasp", grasp_goals(robot, desc.home))]
     rng = np.random.default_rng(seed)
     data = robot.create_data()
@@ -46,125 +73,119 @@ def _goal_sets(robot, desc, n: int, seed: int = 7) -> list[tuple[str, dict]]:  #
     return sets
 
 
-def _median_plan(fn, reps: int):  # noqa: ANN001, ANN202
-    times, result = [], None
-    for _ in range(reps):
-        t = time.perf_counter()
-        result = fn()
-        times.append(time.perf_counter() - t)
-    return statistics.median(times), result
+def timing_row(desc, robot, q, dt, timing: TimeScaling, goals=None) -> dict:  # noqa: ANN001
+    """Stream of path ``q`` under ``timing`` and its metrics, with the TOPP-RA bound of the path."""
+    traj = timed_trajectory(desc, q, dt, timing)
+    m = trajectory_metrics(traj, robot, goals).as_dict()
+    bound = time_optimal_duration(desc, q, dt)
+    return {"duration": traj.duration, "bound": bound, "ratio": traj.duration / bound, "peak_joint_speed": m["peak_joint_speed"],
+            "rms_jerk": m["rms_jerk"], "sparc": m["sparc"], "traj": traj}
+
+
+def bottles_task(desc, robot) -> list[tuple[str, np.ndarray, float]]:  # noqa: ANN001
+    """Every attractor path of bottles-1 (seed 0) executed on its optimal plan, as (label,
+    path, dt). Needs the step builder (drma_hw.motion.step, issue 12b)."""
+    raise NotImplementedError
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--reps", type=int, default=5, help="repetitions per plan; the median is reported")
     ap.add_argument("--goals", type=int, default=10, help="random reachable goal pairs besides the paper grasp")
+    ap.add_argument("--before", default="9044ef5", metavar="REV", help="git revision of the 'before' planner (default 9044ef5)")
+    ap.add_argument("--orientation", choices=("full", "axis"), default="full",
+                    help="orientation matching (the executor uses axis; the paper grasp full)")
+    ap.add_argument("--clock", choices=("wall", "cpu"), default="wall")
+    ap.add_argument("--task", action="store_true", help="also time every motion of a bottles-1 task (slow)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
+    clock = time.perf_counter if args.clock == "wall" else time.process_time
+    load0 = os.getloadavg()
 
     desc = load_description()
     robot = build_model(desc)
-    plain = AttractorParams.plain()
+    before = load_planner_at(args.before)
+    limits = TimeScaling.of(desc)
     rows = []
-    for name, goals in _goal_sets(robot, desc, args.goals):
-        t_imp, imp = _median_plan(lambda: plan_cartesian(robot, desc.home, goals), args.reps)
-        t_pl, pl = _median_plan(lambda: plan_cartesian(robot, desc.home, goals, plain), args.reps)
-        try:
-            t_rrt, rrt = _median_plan(lambda: plan_rrt(robot, desc.home, goals, seed=0), max(1, args.reps // 2))
-            rrt_row = {"success": rrt.success, "plan_s": t_rrt, "reason": rrt.reason,
-                       "duration_s": rrt.trajectory.duration if rrt.trajectory is not None else float("nan"),
-                       "rtf": (rrt.trajectory.duration / t_rrt) if rrt.trajectory is not None else float("nan"),
-                       "collision_checks": rrt.collision_checks}
-        except PlanningError as exc:  # e.g. the IK goal configuration collides with the torso
-            rrt_row = {"success": False, "plan_s": float("nan"), "duration_s": float("nan"), "rtf": float("nan"), "reason": str(exc)}
-        t_lim, _ = _median_plan(lambda: limit_trajectory(desc, imp.q, imp.dt), max(1, args.reps // 2))
-        rows.append({
-            "goals": name,
-            "improved": {"success": imp.success, "plan_s": t_imp, "duration_s": imp.duration, "rtf": imp.duration / t_imp,
-                         "steps": len(imp.q), "us_per_step": t_imp / len(imp.q) * 1e6, "limit_stage_s": t_lim,
-                         "rtf_with_limit_stage": imp.duration / (t_imp + t_lim)},
-            "attractor": {"success": pl.success, "plan_s": t_pl, "duration_s": pl.duration, "rtf": pl.duration / t_pl},
-            "rrt": rrt_row,
-        })
+    for name, goals in goal_sets(robot, desc, args.goals):
+        times: dict[str, list[float]] = {"before": [], "after": []}
+        plans = {}
+        for _ in range(args.reps):  # interleaved: both see the same machine load
+            for key, fn in (("before", lambda: before.plan_cartesian(robot, desc.home, goals, orientation=args.orientation)),
+                            ("after", lambda: plan_cartesian(robot, desc.home, goals, orientation=args.orientation))):
+                t = clock()
+                plans[key] = fn()
+                times[key].append(clock() - t)
+        row = {"goals": name}
+        for key, plan in plans.items():
+            t = statistics.median(times[key])
+            row[key] = {"success": plan.success, "plan_s": t, "steps": len(plan.q), "us_per_step": t / len(plan.q) * 1e6,
+                        "planned_s": plan.duration, "rtf": plan.duration / t}
+        if plans["after"].success:
+            robot_s = timed_trajectory(desc, plans["after"].q, plans["after"].dt, limits).duration
+            row["after"].update(robot_s=robot_s, robot_rtf=robot_s / row["after"]["plan_s"])
+        rows.append(row)
 
-    # Smoothness table of the paper grasp, on the streamed (limited) trajectories.
+    # Timing of the paper grasp: the paper's (before) against the limits (after), RRT as reference.
     goals = grasp_goals(robot, desc.home)
-    smooth = {}
-    for label, params in (("improved", AttractorParams()), ("attractor", plain)):
-        plan = plan_cartesian(robot, desc.home, goals, params)
-        traj = plan.trajectory()
-        smooth[label] = trajectory_metrics(traj, robot, goals, planning_time=plan.planning_time).as_dict()
+    old_plan = before.plan_cartesian(robot, desc.home, goals)
+    new_plan = plan_cartesian(robot, desc.home, goals)
+    grasp = {"before (paper timing, dt 10 ms)": timing_row(desc, robot, old_plan.q, old_plan.dt, TimeScaling("paper"), goals),
+             f"after (limits, speed {limits.speed:g})": timing_row(desc, robot, new_plan.q, new_plan.dt, limits, goals)}
     rrt = plan_rrt(robot, desc.home, goals, seed=0)
-    smooth["rrt"] = trajectory_metrics(rrt.trajectory, robot, goals, planning_time=rrt.planning_time).as_dict()
+    m = trajectory_metrics(rrt.trajectory, robot, goals).as_dict()
+    grasp["RRT-Connect (limits)"] = {"duration": rrt.trajectory.duration, "bound": float("nan"), "ratio": float("nan"),
+                                     "peak_joint_speed": m["peak_joint_speed"], "rms_jerk": m["rms_jerk"], "sparc": m["sparc"]}
+    task = {}
+    if args.task:
+        for label, path, dt in bottles_task(desc, robot):
+            task[label] = {k: timing_row(desc, robot, path, dt, t) for k, t in (("before", TimeScaling("paper")), ("after", limits))}
 
-    # Where the time goes: a profile of one improved plan, and the per-step kinematics cost.
-    prof = cProfile.Profile()
-    prof.enable()
-    plan = plan_cartesian(robot, desc.home, goals)
-    prof.disable()
-    buf = io.StringIO()
-    pstats.Stats(prof, stream=buf).sort_stats("tottime").print_stats(8)
-    data = robot.create_data()
-    q, v = desc.home.copy(), np.full(desc.n_joints, 0.1)
-    ks = kinematic_state(robot, data, q, v)
-    J = np.concatenate([ks.jacobians["left"], ks.jacobians["right"]])
-    A = J @ J.T + 1e-6 * np.eye(12)
-    R, Rg = ks.poses["left"][:3, :3], goals["left"][:3, :3]
-    from scipy.linalg.lapack import dposv
-
-    def cost(fn, n: int = 3000) -> float:  # µs per call
-        t = time.perf_counter()
-        for _ in range(n):
-            fn()
-        return (time.perf_counter() - t) / n * 1e6
-
-    kin_us = cost(lambda: kinematic_state(robot, data, q, v))
-    parts = {
-        "kinematic_state (FK, 2 Jacobians, 2 J̇q̇: one pinocchio pass)": kin_us,
-        "J W Jᵀ (12×15)": cost(lambda: J @ J.T),
-        "Cholesky solve (LAPACK dposv, 12×12, 15 rhs)": cost(lambda: dposv(A, J)),
-        "eigvalsh 12×12 (every 5th step)": cost(lambda: np.linalg.eigvalsh(A)) / 5,
-        "one small numpy op (e.g. R.T @ Rg)": cost(lambda: R.T @ Rg),
-    }
-
-    result = {"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}",
-              "reps": args.reps, "runs": rows, "smoothness": smooth, "kinematic_state_us": kin_us, "step_parts_us": parts}
+    load1 = os.getloadavg()
+    machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
+    result = {"machine": machine, "clock": args.clock, "load_average": [load0, load1], "reps": args.reps, "before": args.before,
+              "orientation": args.orientation, "runs": rows,
+              "grasp": {k: {kk: vv for kk, vv in v.items() if kk != "traj"} for k, v in grasp.items()},
+              "task": {k: {kk: {a: b for a, b in vv.items() if a != "traj"} for kk, vv in v.items()} for k, v in task.items()}}
     if args.json:
         print(json.dumps(result, indent=2, default=float))
         return 0
 
-    def med(model: str, key: str) -> float:
-        vals = [r[model][key] for r in rows if r[model]["success"]]
+    def med(key: str, field: str) -> float:
+        vals = [r[key][field] for r in rows if r[key]["success"] and field in r[key]]
         return statistics.median(vals) if vals else float("nan")
 
-    print(f"machine: {result['machine']}; medians of {args.reps} runs per plan; {len(rows)} goal pairs\n")
-    print("| goals | improved plan [ms] | duration [s] | RTF | attractor plan [ms] | RTF | RRT plan [ms] | duration [s] | RTF | limit stage [ms] |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print(f"machine: {machine}; clock {args.clock}; load average {load0[0]:.1f} → {load1[0]:.1f}; medians of {args.reps} "
+          f"interleaved runs per plan; {len(rows)} goal pairs, both arms, orientation {args.orientation}; before = {args.before}\n")
+    print("| goals | before: plan [ms] | steps | µs/step | RTF | after: plan [ms] | steps | µs/step | RTF | robot time [s] | robot RTF |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        i, a, b = r["improved"], r["attractor"], r["rrt"]
-        if not b["success"]:
-            print(f"| {r['goals']} | {i['plan_s'] * 1e3:.0f} | {i['duration_s']:.2f} | {i['rtf']:.0f} | {a['plan_s'] * 1e3:.0f} | {a['rtf']:.0f} | "
-                  f"— | — | — | {i['limit_stage_s'] * 1e3:.0f} |")
-            continue
-        print(f"| {r['goals']} | {i['plan_s'] * 1e3:.0f} | {i['duration_s']:.2f} | {i['rtf']:.0f} | {a['plan_s'] * 1e3:.0f} | {a['rtf']:.0f} | "
-              f"{b['plan_s'] * 1e3:.0f} | {b['duration_s']:.2f} | {b['rtf']:.1f} | {i['limit_stage_s'] * 1e3:.0f} |")
-    print(f"\nmedian RTF: improved {med('improved', 'rtf'):.0f}× (with the limit stage {med('improved', 'rtf_with_limit_stage'):.0f}×), "
-          f"attractor {med('attractor', 'rtf'):.0f}×, RRT {med('rrt', 'rtf'):.1f}×; "
-          f"improved {med('improved', 'us_per_step'):.0f} µs per step, of which kinematic_state {kin_us:.1f} µs")
-    failed = [f"{r['goals']}: {r['rrt']['reason']}" for r in rows if not r["rrt"]["success"]]
-    if failed:
-        print("\nRRT not run / failed: " + "; ".join(failed))
-    print("\nsmoothness, paper grasp (streamed at 250 Hz, after the limit stage):\n")
-    print("| model | duration [s] | converge [s] | peak q̇ [rad/s] | RMS jerk [rad/s³] | SPARC | joint path [rad] | plan [ms] |")
-    print("|---|---|---|---|---|---|---|---|")
-    for name, m in smooth.items():
-        print(f"| {name} | {m['duration']:.2f} | {m['time_to_converge']:.2f} | {m['peak_joint_speed']:.3f} | {m['rms_jerk']:.2f} | "
-              f"{m['sparc']:.3f} | {m['joint_path_length']:.3f} | {m['planning_time'] * 1e3:.0f} |")
-    print("\ncost of the pieces of one planner step (µs):\n")
-    for name, us in parts.items():
-        print(f"- {name}: {us:.1f}")
-    print("\nprofile of one improved plan (tottime):\n")
-    print("\n".join(line for line in buf.getvalue().splitlines() if line.strip())[:3000])
+        b, a = r["before"], r["after"]
+        print(f"| {r['goals']} | {b['plan_s'] * 1e3:.0f} | {b['steps']} | {b['us_per_step']:.0f} | {b['rtf']:.0f} | "
+              f"{a['plan_s'] * 1e3:.0f} | {a['steps']} | {a['us_per_step']:.0f} | {a['rtf']:.0f} | "
+              f"{a.get('robot_s', float('nan')):.2f} | {a.get('robot_rtf', float('nan')):.0f} |")
+    print(f"\nmedian: before {med('before', 'us_per_step'):.0f} µs/step, RTF {med('before', 'rtf'):.0f}×; "
+          f"after {med('after', 'us_per_step'):.0f} µs/step, RTF {med('after', 'rtf'):.0f}× "
+          f"(planning time against the time-scaled robot time: {med('after', 'robot_rtf'):.0f}×)")
+    print("\npaper grasp, streamed at 250 Hz (bound: TOPP-RA, same path, velocity + acceleration limits):\n")
+    print("| timing | duration [s] | bound [s] | ratio | peak q̇ [rad/s] | RMS jerk [rad/s³] | SPARC |")
+    print("|---|---|---|---|---|---|---|")
+    for name, g in grasp.items():
+        print(f"| {name} | {g['duration']:.2f} | {g['bound']:.2f} | {g['ratio']:.2f} | {g['peak_joint_speed']:.3f} | "
+              f"{g['rms_jerk']:.2f} | {g['sparc']:.3f} |")
+    if task:
+        print("\nbottles-1 task, every attractor motion (before: paper timing; after: limits):\n")
+        print("| motion | before [s] | after [s] | bound [s] | after/bound | peak q̇ before/after | RMS jerk before/after | SPARC before/after |")
+        print("|---|---|---|---|---|---|---|---|")
+        for label, t in task.items():
+            b, a = t["before"], t["after"]
+            print(f"| {label} | {b['duration']:.2f} | {a['duration']:.2f} | {a['bound']:.2f} | {a['ratio']:.2f} | "
+                  f"{b['peak_joint_speed']:.3f} / {a['peak_joint_speed']:.3f} | {b['rms_jerk']:.2f} / {a['rms_jerk']:.2f} | "
+                  f"{b['sparc']:.3f} / {a['sparc']:.3f} |")
+        tot = {k: sum(t[k]["duration"] for t in task.values()) for k in ("before", "after")}
+        bound = sum(t["after"]["bound"] for t in task.values())
+        print(f"\ntotal attractor motion: before {tot['before']:.1f} s, after {tot['after']:.1f} s, "
+              f"time-optimal bound {bound:.1f} s, after/bound {tot['after'] / bound:.2f}")
     return 0
 
 

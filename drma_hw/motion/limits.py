@@ -39,7 +39,8 @@ DEFAULT_PERIOD = 0.004  # s; 250 Hz control loop
 SCALE_HEADROOM = 0.85
 POSITION_TOLERANCE = 1e-9  # rad; float noise at a position limit, clamped away; more is refused
 LIMIT_CLEARANCE = 1e-4  # rad; the limited reference keeps this far from the position limits
-SETTLED_GAP = 1e-9  # rad, rad/s, rad/s²: a tracking residue this small is float noise, not motion
+SETTLED_GAP = 1e-7  # rad: a tracking residue this small at the end is noise, not motion ...
+SETTLED_SPEED = 1e-6  # rad/s, rad/s²: ... at this little speed and acceleration
 
 
 def _check_path(desc: RobotDescription, q_path: np.ndarray, what: str) -> np.ndarray:
@@ -253,9 +254,10 @@ def limit_trajectory(
     rest = [0.0] * n
     for target in (x[-1], q[-1]) if np.any(x[-1] != q[-1]) else (q[-1],):
         gap = max(abs(a - b) for a, b in zip(state[0], target))
-        if gap < SETTLED_GAP and max(abs(v) for v in state[1]) < SETTLED_GAP and max(abs(a) for a in state[2]) < SETTLED_GAP:
-            # Already there up to float noise: ruckig's synchronisation can fail on a
-            # femtometre-scale problem (seen after a time-scaled input, which ends at rest).
+        if gap < SETTLED_GAP and max(abs(v) for v in state[1]) < SETTLED_SPEED and max(abs(a) for a in state[2]) < SETTLED_SPEED:
+            # Already there up to a tracking residue: ruckig's time synchronisation can fail
+            # on such a nanoscale problem (seen after a time-scaled input, which ends at rest).
+            # The last sample is set exactly onto the path's end below: a step under 1e-7 rad.
             continue
         follow((target.tolist(), rest, rest), None, None)
     qs, dqs = np.array(pos), np.array(vel)

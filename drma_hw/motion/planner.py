@@ -252,6 +252,7 @@ def plan_cartesian(
     inertia = np.asarray(p.inertia, dtype=float)
     m_inv = np.tile(1.0 / inertia[:rows], len(SIDES))
     gain = p.sigma * m_inv  # σ M⁻¹ (diagonal)
+    g_ab, g_a = gain * (p.alpha * p.beta), gain * p.alpha  # σ M⁻¹ α β and σ M⁻¹ α
     dt = p.dt
     vmax, amax = desc.velocity_limit, desc.acceleration_limit
     margin = max(p.limit_margin, 1e-9)
@@ -259,12 +260,12 @@ def plan_cartesian(
     lam2_max = p.damping**2
 
     n_max = int(math.ceil(p.time_limit / dt)) + 1
-    Q = np.empty((n_max, nq))
-    DQ = np.empty((n_max, nq))
+    Q: list[np.ndarray] = []  # q and v are fresh arrays every step: stored by reference
+    DQ: list[np.ndarray] = []
     # Tool poses are stored as rotation and position (the 4×4 is assembled once at the end).
     rot = {s: np.empty((n_max, 3, 3)) for s in SIDES}
     pos = {s: np.empty((n_max, 3)) for s in SIDES}
-    errs = {s: np.empty((n_max, 2)) for s in SIDES}
+    errs: dict[str, list[tuple[float, float]]] = {s: [] for s in SIDES}
     goal_R = {s: goal[s][:3, :3] for s in SIDES}
     goal_p = {s: goal[s][:3, 3] for s in SIDES}
     goal_cols = {s: goal[s][:3, :3].T.tolist() for s in SIDES}
@@ -353,9 +354,10 @@ def plan_cartesian(
             pos_err = math.sqrt(dp[0] * dp[0] + dp[1] * dp[1] + dp[2] * dp[2])
             rot[side][n] = Rs
             pos[side][n] = P[side]
-            errs[side][n] = (pos_err, rot_err)
+            errs[side].append((pos_err, rot_err))
             score = max(score, pos_err * inv_eps_p, rot_err * inv_eps_r)
-        Q[n], DQ[n] = q, v
+        Q.append(q)
+        DQ.append(v)
         if score <= 1.0:
             success, reason = True, f"converged in {n * dt:.2f} s"
             break
@@ -370,10 +372,9 @@ def plan_cartesian(
 
         # --- improved attractor: f_a = σ[α(β d − ẏ) − μ f(c ẏ)], p̈ = M⁻¹ f_a
         ydot = J @ v
-        f = alpha * (beta * e - ydot)
+        pdd = g_ab * e - g_a * ydot
         if kind != "none":
-            f -= constraint_term(ydot, mu, c, kind)
-        pdd = gain * f
+            pdd -= gain * constraint_term(ydot, mu, c, kind)
 
         # --- joint limits: weights and null-space push, only where a joint is in its margin
         d_lo, d_hi = q - lower, upper - q
@@ -387,9 +388,11 @@ def plan_cartesian(
             push = p.limit_push * (np.maximum(1.0 - d_lo / margin, 0.0) - np.maximum(1.0 - d_hi / margin, 0.0))
             qdd0 = push - p.nullspace_damping * v
             JW = J * w
+            task = pdd - jdq - J @ qdd0  # what the task still needs after the null-space term
         else:
             qdd0 = -p.nullspace_damping * v
             JW = J
+            task = pdd - jdq + p.nullspace_damping * ydot  # J q̈0 = −k J q̇ = −k ẏ
 
         # --- damped weighted pseudo-inverse: q̈ = q̈0 + J⁺(p̈ − J̇q̇ − J q̈0), J⁺ = W Jᵀ(J W Jᵀ + λ²I)⁻¹
         A = JW @ J.T
@@ -405,7 +408,7 @@ def plan_cartesian(
         if info != 0:  # not positive definite: exactly singular; fall back to full damping
             A.flat[:: k + 1] += lam2_max
             X = np.linalg.lstsq(A, JW, rcond=None)[0]
-        qdd = qdd0 + (pdd - jdq - J @ qdd0) @ X
+        qdd = qdd0 + task @ X
 
         # --- semi-implicit Euler, then the limits: speed, stopping distance, position
         v = v + qdd * dt
@@ -437,8 +440,9 @@ def plan_cartesian(
             Jd[side] = pin.getFrameJacobianTimeVariation(model, data, fid, WORLD) @ v
 
     N = n + 1
-    pos_final = {s: float(errs[s][n, 0]) for s in SIDES}
-    rot_final = {s: float(errs[s][n, 1]) for s in SIDES}
+    err_arrays = {s: np.array(errs[s], dtype=float).reshape(-1, 2) for s in SIDES}
+    pos_final = {s: float(err_arrays[s][n, 0]) for s in SIDES}
+    rot_final = {s: float(err_arrays[s][n, 1]) for s in SIDES}
     if not success:
         worst = ", ".join(f"{s} {pos_final[s] * 1000:.1f} mm / {math.degrees(rot_final[s]):.2f}°" for s in SIDES)
         reason = f"{reason}; remaining error {worst}"
@@ -446,15 +450,15 @@ def plan_cartesian(
     plan = CartesianPlan(
         success=success,
         reason=reason,
-        q=Q[:N].copy(),
-        dq=DQ[:N].copy(),
+        q=np.array(Q),
+        dq=np.array(DQ),
         dt=dt,
         position_error=pos_final,
         rotation_error=rot_final,
         planning_time=time.perf_counter() - t_start,
         goals=goal,
         tool_poses={s: _homogeneous(rot[s][:N], pos[s][:N]) for s in SIDES},
-        errors={s: errs[s][:N].copy() for s in SIDES},
+        errors=err_arrays,
         params=p,
         orientation=orientation,
         description=desc,
