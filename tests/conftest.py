@@ -31,7 +31,7 @@ def robot(desc: RobotDescription) -> RobotModel:
 def twin_env(desc: RobotDescription):
     """``(env, backend, events)``: a PhysicalEnvironment on the bottles-1 twin (4 ms, not real
     time), its safety layer checking the executable stream; ``events`` collects progress."""
-    from drma_agents.execution import PhysicalEnvironment
+    from drma_agents.execution import ExecutionSettings, PhysicalEnvironment
     from drma_agents.validation import SceneKinematics, Validator, attractor_motion_check
     from drma_agents.world import Observation
     from drma_hw.loop import ControlLoop
@@ -54,6 +54,8 @@ def twin_env(desc: RobotDescription):
             o = observe(be.twin)
             return Observation(objects=o.positions, holding=o.held)
 
+        # Motions timed to the limits last about a second: progress every 0.1 s of motion, so the
+        # tests can act (inject a fault, drop a part) in the middle of one.
         env = PhysicalEnvironment(layout, desc, be, loop, safety, observe_scene, lambda: check_success(be.twin).success,
-                                  progress=lambda kind, f: events.append((kind, f)))
+                                  settings=ExecutionSettings(progress_every_s=0.1), progress=lambda kind, f: events.append((kind, f)))
         yield env, be, events

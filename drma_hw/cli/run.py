@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from ..errors import DrmaError
-from ._common import emit, robot_description, to_json
+from ._common import add_timing_arguments, emit, robot_description, to_json
 
 log = logging.getLogger("drma_hw.cli")
 
@@ -59,6 +59,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-plots", action="store_true", help="do not draw the joint trajectory plot")
     p.add_argument("--quiet", action="store_true", help="no progress lines (the summary is still printed)")
     add_backend_arguments(p)
+    add_timing_arguments(p)
     p.set_defaults(func=cmd_run, backend="mujoco", plant="twin")
 
 
@@ -201,7 +202,8 @@ def run_trial(args: argparse.Namespace, stream: TextIO | None = None) -> dict[st
     planner = make_planner(args.mode, choice, settings, args.turns)
     config = RunConfig(args.replans, args.rounds, args.feedback)
     progress = Progress(None if args.quiet else stream)
-    meta = {"provider": choice.as_dict(), "scene_seed": args.seed, "backend": args.backend, "command": "drma-hw run"}
+    meta = {"provider": choice.as_dict(), "scene_seed": args.seed, "backend": args.backend, "command": "drma-hw run",
+            "motion_timing": {"timing": desc.motion.timing, "speed": desc.motion.speed, "jerk_ratio": desc.motion.jerk_ratio}}
     t_start = time.perf_counter()
 
     if args.backend == "symbolic":
@@ -222,7 +224,10 @@ def run_trial(args: argparse.Namespace, stream: TextIO | None = None) -> dict[st
 
     period = control_period(args, desc)
     # The validator builds the stream the executor plays: it must time it for this loop.
-    timing = with_timing(MotionTiming(period=period, dwell_s=DWELL))
+    from ..motion.timescale import TimeScaling
+
+    scaling = TimeScaling.of(desc)  # [motion] of the calibration file, or --timing / --speed
+    timing = with_timing(MotionTiming(period=period, dwell_s=DWELL, scaling=scaling))
     validator = Validator(layout, SceneKinematics(desc, layout, motion_check=timing))
     safety = Validator(layout, SceneKinematics(desc, layout, motion_check=timing))
     backend = open_backend(args, desc, period)

@@ -42,6 +42,7 @@ from ..kinematics import RobotModel
 from ..trajectory import JointTrajectory
 from .limits import DEFAULT_PERIOD, plan_joint_move
 from .planner import AttractorParams, plan_cartesian
+from .timescale import TimeScaling
 
 log = logging.getLogger(__name__)
 
@@ -64,12 +65,16 @@ class MotionTiming:
     ``attractor`` None: the paper's parameters (:class:`AttractorParams`). ``period``: the
     control period every sample is spaced by (s). ``dwell_s``: hold at a touch pose after
     sealing / releasing (s). ``settle_s``: hold at the end of a step's last motion (s).
+    ``scaling``: how each attractor path is timed (:class:`~drma_hw.motion.timescale.TimeScaling`:
+    to a fraction of the joint limits, or the paper's clock); None: the robot description's
+    ``[motion]``.
     """
 
     attractor: AttractorParams | None = None
     period: float = DEFAULT_PERIOD
     dwell_s: float = 0.3
     settle_s: float = 0.5
+    scaling: TimeScaling | None = None
 
     def validate(self) -> None:
         for name in ("period", "dwell_s", "settle_s"):
@@ -78,6 +83,8 @@ class MotionTiming:
                 raise PlanningError(f"motion timing {name} must be a {'positive' if name == 'period' else 'non-negative'} number, got {v!r}")
         if self.attractor is not None:
             self.attractor.validate()
+        if self.scaling is not None:
+            self.scaling.validate()
 
 
 @dataclass(frozen=True)
@@ -171,7 +178,7 @@ def phase_motion(robot: RobotModel, q0: np.ndarray, phase: PhaseSpec, timing: Mo
         plan = plan_cartesian(robot, q0, dict(phase.poses), timing.attractor, orientation="axis")
         if not plan.success:
             raise PhasePlanningError(index, phase.label, plan.reason)
-        parts["cartesian"] = plan.trajectory(period, label=phase.label)
+        parts["cartesian"] = plan.trajectory(period, label=phase.label, timing=timing.scaling)
     if len(joint_idx):
         goal = q0.copy()
         goal[joint_idx] = [phase.joints[int(j)] for j in joint_idx]
