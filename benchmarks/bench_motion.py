@@ -82,10 +82,43 @@ def timing_row(desc, robot, q, dt, timing: TimeScaling, goals=None) -> dict:  # 
             "rms_jerk": m["rms_jerk"], "sparc": m["sparc"], "traj": traj}
 
 
-def bottles_task(desc, robot) -> list[tuple[str, np.ndarray, float]]:  # noqa: ANN001
-    """Every attractor path of bottles-1 (seed 0) executed on its optimal plan, as (label,
-    path, dt). Needs the step builder (drma_hw.motion.step, issue 12b)."""
-    raise NotImplementedError
+def moving_duration(traj) -> float:  # noqa: ANN001
+    """Duration up to the last sample that still moves (a segment may end with a settle hold)."""
+    moving = np.flatnonzero(np.any(np.abs(traj.q - traj.q[-1]) > 1e-9, axis=1))
+    return float((moving[-1] + 1) * traj.dt) if moving.size else 0.0
+
+
+def bottles_task(desc, timing: TimeScaling) -> list[tuple[str, object]]:  # noqa: ANN001
+    """Every move of bottles-1 (seed 0) on its optimal plan, as the validator builds and
+    checks it and the executor plays it (``build_step``), timed by ``timing``: (label, stream)."""
+    from drma_agents.search import fewest_steps
+    from drma_agents.skills import apply_step
+    from drma_agents.validation import SceneKinematics, Validator, with_timing
+    from drma_agents.world import initial_state
+    from drma_hw.motion.step import MotionTiming
+    from drma_sim.scenes import build_scene
+
+    layout = build_scene("bottles-1", desc, 0).layout
+    validator = Validator(layout, SceneKinematics(desc, layout, motion_check=with_timing(MotionTiming(scaling=timing))))
+    state, q = initial_state(layout), desc.home.copy()
+    moves = []
+    for k, step in enumerate(fewest_steps(layout).plan or ()):
+        verdict = validator.validate_plan(step, state, q)
+        if not verdict.ok:
+            raise RuntimeError(f"step {k + 1} of the optimal plan refused: {verdict.failure}")
+        built = verdict.keyframes.motion.trajectory
+        moves += [(f"{k + 1}: {seg.label}", seg.trajectory) for seg in built.segments if seg.kind == "move"]
+        state, q = apply_step(layout, state, step), built.q_final
+    return moves
+
+
+def stream_row(desc, traj) -> dict:  # noqa: ANN001
+    """Metrics of a streamed move and the TOPP-RA bound of its path."""
+    m = trajectory_metrics(traj).as_dict()
+    duration = moving_duration(traj)
+    bound = time_optimal_duration(desc, traj.q, traj.dt)
+    return {"duration": duration, "bound": bound, "ratio": duration / bound if bound > 0 else float("nan"),
+            "peak_joint_speed": m["peak_joint_speed"], "rms_jerk": m["rms_jerk"], "sparc": m["sparc"]}
 
 
 def main() -> int:
@@ -138,8 +171,9 @@ def main() -> int:
                                      "peak_joint_speed": m["peak_joint_speed"], "rms_jerk": m["rms_jerk"], "sparc": m["sparc"]}
     task = {}
     if args.task:
-        for label, path, dt in bottles_task(desc, robot):
-            task[label] = {k: timing_row(desc, robot, path, dt, t) for k, t in (("before", TimeScaling("paper")), ("after", limits))}
+        runs = {key: bottles_task(desc, t) for key, t in (("before", TimeScaling("paper")), ("after", limits))}
+        for (label, b), (_, a) in zip(runs["before"], runs["after"]):
+            task[label] = {"before": stream_row(desc, b), "after": stream_row(desc, a)}
 
     load1 = os.getloadavg()
     machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
@@ -174,7 +208,8 @@ def main() -> int:
         print(f"| {name} | {g['duration']:.2f} | {g['bound']:.2f} | {g['ratio']:.2f} | {g['peak_joint_speed']:.3f} | "
               f"{g['rms_jerk']:.2f} | {g['sparc']:.3f} |")
     if task:
-        print("\nbottles-1 task, every attractor motion (before: paper timing; after: limits):\n")
+        print("\nbottles-1 (seed 0), every move of the optimal plan as build_step makes it (before: paper timing; after: limits; "
+              "durations without the settle hold):\n")
         print("| motion | before [s] | after [s] | bound [s] | after/bound | peak q̇ before/after | RMS jerk before/after | SPARC before/after |")
         print("|---|---|---|---|---|---|---|---|")
         for label, t in task.items():
@@ -184,7 +219,7 @@ def main() -> int:
                   f"{b['sparc']:.3f} / {a['sparc']:.3f} |")
         tot = {k: sum(t[k]["duration"] for t in task.values()) for k in ("before", "after")}
         bound = sum(t["after"]["bound"] for t in task.values())
-        print(f"\ntotal attractor motion: before {tot['before']:.1f} s, after {tot['after']:.1f} s, "
+        print(f"\ntotal moving time: before {tot['before']:.1f} s, after {tot['after']:.1f} s, "
               f"time-optimal bound {bound:.1f} s, after/bound {tot['after'] / bound:.2f}")
     return 0
 

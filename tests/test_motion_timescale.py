@@ -90,6 +90,21 @@ def test_random_paths_stay_inside_the_fraction_and_the_limits(desc, seed, speed,
     assert_within_limits(desc, timed_trajectory(desc, q, 0.01, timing, PERIOD))
 
 
+def test_time_optimal_bound_of_a_one_joint_move_is_the_trapezoid(desc) -> None:  # noqa: ANN001
+    pytest.importorskip("toppra")  # optional (extras "test" and "bench")
+    from drma_hw.motion.timescale import time_optimal_duration
+
+    j = desc.index("left_5")
+    q = np.repeat(desc.home[None, :], 101, axis=0)
+    q[:, j] += np.linspace(0.0, 1.0, 101)
+    v, a = desc.velocity_limit[j], desc.acceleration_limit[j]
+    trapezoid = 1.0 / v + v / a  # accelerate, cruise, brake at the limits (1 rad ≥ v²/a)
+    assert time_optimal_duration(desc, q, 0.01) == pytest.approx(trapezoid, rel=0.02)
+    # The jerk-limited timing of the same path is slower, but not by much.
+    traj = timed_trajectory(desc, q, 0.01, TimeScaling("limits", 0.85, 1.0), PERIOD)
+    assert trapezoid < traj.duration < 1.5 * trapezoid
+
+
 def test_a_path_that_does_not_move_is_one_sample(desc) -> None:  # noqa: ANN001
     q = np.repeat(desc.home[None, :], 5, axis=0)
     assert len(time_scale_path(desc, q, 0.01, 0.5, PERIOD).q) == 1

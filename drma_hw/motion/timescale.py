@@ -47,6 +47,7 @@ from .limits import DEFAULT_PERIOD, SCALE_HEADROOM, limit_trajectory
 TimingMode = Literal["limits", "paper"]
 TIMING_MODES: tuple[str, ...] = ("limits", "paper")
 MAX_SPEED = SCALE_HEADROOM  # above this the limit stage would stretch the path again
+TRACKING_MARGIN = 0.99
 _KNOTS = 400  # resampled knots of the path curve (the planner's samples cluster at the goal)
 _ITERATIONS = 4  # fixed-point passes adjusting the 1-D limits to the path (then one exact stretch)
 
@@ -241,7 +242,9 @@ def timed_trajectory(desc: RobotDescription, q_path: np.ndarray, dt_in: float, t
     if timing.mode == "paper":
         traj = limit_trajectory(desc, q_path, dt_in, period, label=label)
     else:
-        scaled = time_scale_path(desc, q_path, dt_in, timing.speed, period, jerk=timing.jerk)
+        # 1 % under the fractions: the limit stage's spline peaks a little between the samples,
+        # and at the 0.85 headroom it would otherwise re-time or smooth the stream again.
+        scaled = time_scale_path(desc, q_path, dt_in, TRACKING_MARGIN * timing.speed, period, jerk=TRACKING_MARGIN * timing.jerk)
         traj = limit_trajectory(desc, scaled.q, period, period, label=label)
         traj.meta["retime_stretch"] = scaled.stretch
     limits = timing.mode == "limits"
