@@ -163,6 +163,9 @@ def main() -> int:
     goals = grasp_goals(robot, desc.home)
     old_plan = before.plan_cartesian(robot, desc.home, goals)
     new_plan = plan_cartesian(robot, desc.home, goals)
+    same_dt = plan_cartesian(robot, desc.home, goals, AttractorParams(dt=old_plan.dt))
+    n = min(len(same_dt.q), len(old_plan.q))
+    same_path = float(np.abs(same_dt.q[:n] - old_plan.q[:n]).max()) if len(same_dt.q) == len(old_plan.q) else float("inf")
     grasp = {"before (paper timing, dt 10 ms)": timing_row(desc, robot, old_plan.q, old_plan.dt, TimeScaling("paper"), goals),
              f"after (limits, speed {limits.speed:g})": timing_row(desc, robot, new_plan.q, new_plan.dt, limits, goals)}
     rrt = plan_rrt(robot, desc.home, goals, seed=0)
@@ -178,7 +181,7 @@ def main() -> int:
     load1 = os.getloadavg()
     machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
     result = {"machine": machine, "clock": args.clock, "load_average": [load0, load1], "reps": args.reps, "before": args.before,
-              "orientation": args.orientation, "runs": rows,
+              "orientation": args.orientation, "runs": rows, "same_path_as_before_rad": same_path,
               "grasp": {k: {kk: vv for kk, vv in v.items() if kk != "traj"} for k, v in grasp.items()},
               "task": {k: {kk: {a: b for a, b in vv.items() if a != "traj"} for kk, vv in v.items()} for k, v in task.items()}}
     if args.json:
@@ -201,6 +204,8 @@ def main() -> int:
     print(f"\nmedian: before {med('before', 'us_per_step'):.0f} µs/step, RTF {med('before', 'rtf'):.0f}×; "
           f"after {med('after', 'us_per_step'):.0f} µs/step, RTF {med('after', 'rtf'):.0f}× "
           f"(planning time against the time-scaled robot time: {med('after', 'robot_rtf'):.0f}×)")
+    print(f"\nsame path as before at dt {old_plan.dt * 1e3:g} ms: largest joint difference {same_path:.1e} rad "
+          f"({len(old_plan.q)} samples)")
     print("\npaper grasp, streamed at 250 Hz (bound: TOPP-RA, same path, velocity + acceleration limits):\n")
     print("| timing | duration [s] | bound [s] | ratio | peak q̇ [rad/s] | RMS jerk [rad/s³] | SPARC |")
     print("|---|---|---|---|---|---|---|")

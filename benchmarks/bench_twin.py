@@ -117,6 +117,18 @@ def cpu_name() -> str:
     return platform.processor() or platform.machine()
 
 
+def check_rope(n: int) -> None:
+    """The scripted demo and the success predicate on the rope scene, seeds 0..n-1."""
+    from drma_sim.demo import run_demo
+
+    desc = load_description()
+    for name in ("rope", "rope@12"):
+        results = [run_demo(build_variant(name, desc, seed)) for seed in range(n)]
+        failed = [f"seed {seed}: {r.success.reasons}" for seed, r in enumerate(results) if not r.success.success]
+        print(f"{name}: scripted demo succeeds by the physics predicate on {n - len(failed)}/{n} seeds (0-{n - 1})"
+              + (f"; failed: {'; '.join(failed)}" if failed else ""), flush=True)
+
+
 def main() -> None:
     global clock
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -126,7 +138,12 @@ def main() -> None:
     ap.add_argument("--clock", choices=("wall", "cpu"), default="wall", help="RTF against wall time (default) or this process's CPU time")
     ap.add_argument("--no-video", action="store_true", help="skip the loop+video column")
     ap.add_argument("--split", action="store_true", help="also the per-tick split: mj_step alone, Twin.advance, whole loop tick")
+    ap.add_argument("--rope-seeds", type=int, default=0, metavar="N",
+                    help="instead: the scripted demo on rope and rope@12, seeds 0..N-1, and the physics success predicate")
     args = ap.parse_args()
+    if args.rope_seeds:
+        check_rope(args.rope_seeds)
+        return
     if args.clock == "cpu":
         clock = time.process_time
     desc = load_description()
