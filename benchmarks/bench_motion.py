@@ -77,7 +77,7 @@ def timing_row(desc, robot, q, dt, timing: TimeScaling, goals=None) -> dict:  # 
     """Stream of path ``q`` under ``timing`` and its metrics, with the TOPP-RA bound of the path."""
     traj = timed_trajectory(desc, q, dt, timing)
     m = trajectory_metrics(traj, robot, goals).as_dict()
-    bound = time_optimal_duration(desc, q, dt)
+    bound = time_optimal_duration(desc, q)
     return {"duration": traj.duration, "bound": bound, "ratio": traj.duration / bound, "peak_joint_speed": m["peak_joint_speed"],
             "rms_jerk": m["rms_jerk"], "sparc": m["sparc"], "traj": traj}
 
@@ -116,7 +116,7 @@ def stream_row(desc, traj) -> dict:  # noqa: ANN001
     """Metrics of a streamed move and the TOPP-RA bound of its path."""
     m = trajectory_metrics(traj).as_dict()
     duration = moving_duration(traj)
-    bound = time_optimal_duration(desc, traj.q, traj.dt)
+    bound = time_optimal_duration(desc, traj.q)
     return {"duration": duration, "bound": bound, "ratio": duration / bound if bound > 0 else float("nan"),
             "peak_joint_speed": m["peak_joint_speed"], "rms_jerk": m["rms_jerk"], "sparc": m["sparc"]}
 

@@ -45,7 +45,6 @@ def test_grasp_is_timed_to_the_chosen_fraction_on_the_same_path(robot, desc, gra
     np.testing.assert_array_equal(scaled.q[-1], grasp.q[-1])
     # On the planned path: within 0.1 mrad of the polyline through the planned samples.
     assert _distance_to_path(grasp.q, scaled.q) < 1e-4
-    assert np.all(np.diff(scaled.source_time) >= 0) and scaled.source_time[-1] == pytest.approx(grasp.duration)
 
 
 def test_faster_fraction_means_a_shorter_motion_and_paper_timing_is_the_planners(desc, grasp) -> None:  # noqa: ANN001
@@ -99,7 +98,7 @@ def test_time_optimal_bound_of_a_one_joint_move_is_the_trapezoid(desc) -> None: 
     q[:, j] += np.linspace(0.0, 1.0, 101)
     v, a = desc.velocity_limit[j], desc.acceleration_limit[j]
     trapezoid = 1.0 / v + v / a  # accelerate, cruise, brake at the limits (1 rad ≥ v²/a)
-    assert time_optimal_duration(desc, q, 0.01) == pytest.approx(trapezoid, rel=0.02)
+    assert time_optimal_duration(desc, q) == pytest.approx(trapezoid, rel=0.02)
     # The jerk-limited timing of the same path is slower, but not by much.
     traj = timed_trajectory(desc, q, 0.01, TimeScaling("limits", 0.85, 1.0), PERIOD)
     assert trapezoid < traj.duration < 1.5 * trapezoid

@@ -32,7 +32,8 @@ Where the paper leaves choices open, this module makes them (and says so):
   the limit margins. After integration the velocity is bounded by the joint velocity limit
   and by what the acceleration limit can still stop before each position limit, and the
   position is clamped: no planned sample is ever outside the limits.
-- The paper does not give dt; 10 ms is ample for its gains (fastest pole ≈ 3.7 s⁻¹).
+- The paper does not give dt; 40 ms is ample for its gains (fastest pole ≈ 3.7 s⁻¹, dt·λ = 0.15;
+  the path stays within 1.3 mrad of the one at 10 ms, and the path is what is executed).
 """
 
 from __future__ import annotations

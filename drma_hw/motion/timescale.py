@@ -15,8 +15,8 @@ length with each joint divided by its velocity limit) follows a jerk-limited res
 profile from ruckig — a smooth rise, a bounded peak, a smooth fall, no sudden changes, which
 is what the paper's constraint term is for — and the profile is then stretched uniformly in
 time (velocity ∝ 1/k, acceleration ∝ 1/k², jerk ∝ 1/k³) by exactly the factor at which the
-tightest joint reaches ``speed`` × its velocity, acceleration or jerk limit, whichever comes
-first. The result is meant for the limit stage (:func:`~drma_hw.motion.limits.limit_trajectory`),
+tightest joint reaches ``speed`` × its velocity or acceleration limit or ``speed × jerk_ratio``
+× its jerk limit, whichever comes first. The result is meant for the limit stage (:func:`~drma_hw.motion.limits.limit_trajectory`),
 which then only tracks it (``speed`` ≤ its 0.85 headroom: no further stretching).
 
 Why hand-written: ruckig times a path's *parameter*, not a multi-joint path; TOPP-RA (toppra)
@@ -24,7 +24,7 @@ does the latter time-optimally but without a jerk limit, and its bang-bang accel
 exactly what a nursing robot should not do. It is used as the reference bound instead
 (:func:`time_optimal_duration`).
 
-``TimeScaling`` is what callers pass around: ``"limits"`` (this module) or ``"paper"`` (the
+``TimeScaling`` is what callers pass around (``drma_hw.motion.step.MotionTiming.scaling``): ``"limits"`` (this module) or ``"paper"`` (the
 planner's own time, the paper's gains: the reference of the paper's comparison).
 """
 
@@ -37,7 +37,7 @@ from typing import Literal
 
 import numpy as np
 from ruckig import InputParameter, Result, Ruckig, RuckigError, Trajectory
-from scipy.interpolate import CubicSpline, PchipInterpolator
+from scipy.interpolate import CubicSpline
 
 from ..description import RobotDescription
 from ..errors import PlanningError
@@ -47,7 +47,7 @@ from .limits import DEFAULT_PERIOD, SCALE_HEADROOM, limit_trajectory
 TimingMode = Literal["limits", "paper"]
 TIMING_MODES: tuple[str, ...] = ("limits", "paper")
 MAX_SPEED = SCALE_HEADROOM  # above this the limit stage would stretch the path again
-TRACKING_MARGIN = 0.99
+TRACKING_MARGIN = 0.99  # timed_trajectory aims 1 % under the fractions (see there)
 _KNOTS = 400  # resampled knots of the path curve (the planner's samples cluster at the goal)
 _ITERATIONS = 4  # fixed-point passes adjusting the 1-D limits to the path (then one exact stretch)
 
@@ -93,13 +93,10 @@ class TimeScaling:
 
 @dataclass(frozen=True)
 class TimeScaled:
-    """A path retimed at the control period: ``q`` (M×nq) and, per output tick, the time of
-    the planned path it shows (``source_time``, s, non-decreasing) — to time another path
-    planned on the same clock the same way (:func:`warp_path`)."""
+    """A path retimed at the control period: ``q`` (M×nq), rest to rest."""
 
     period: float
     q: np.ndarray
-    source_time: np.ndarray
     stretch: float  # the final uniform stretch of the 1-D profile (1: the profile was exact)
 
     @property
@@ -107,15 +104,13 @@ class TimeScaled:
         return (len(self.q) - 1) * self.period
 
 
-def _path_curve(desc: RobotDescription, q: np.ndarray, dt_in: float) -> tuple[CubicSpline, np.ndarray, PchipInterpolator | None, float]:
+def _path_curve(desc: RobotDescription, q: np.ndarray) -> tuple[CubicSpline, np.ndarray, float]:
     """A C² curve q(s) through the path over its normalised arc length s (Δs = ‖Δq / v_max‖),
-    through a subset of the planned samples at least length/_KNOTS apart, and the planned
-    time at each knot.
+    through a subset of the planned samples at least length/_KNOTS apart; its knots; the length.
 
     Why a subset: the planner's samples crowd near the goal (it creeps), where a spline through
     every one of them would turn float noise into curvature; interpolating between samples
     instead would put kinks into the curve (jerk spikes once it is timed fast)."""
-    t = np.arange(len(q)) * dt_in
     ds = np.linalg.norm(np.diff(q, axis=0) / desc.velocity_limit, axis=1)
     s = np.concatenate([[0.0], np.cumsum(ds)])
     length = float(s[-1])
@@ -128,9 +123,7 @@ def _path_curve(desc: RobotDescription, q: np.ndarray, dt_in: float) -> tuple[Cu
         keep.pop()  # the last knot is the path's end; keep the one before it a full spacing away
     keep.append(len(s) - 1)
     idx = np.array(keep)
-    grid, q_grid, tk = s[idx], q[idx], t[idx]
-    # Planned time over s: PCHIP through the knots (monotone, C¹), for warp_path.
-    return CubicSpline(grid, q_grid, axis=0), grid, PchipInterpolator(grid, tk), length
+    return CubicSpline(s[idx], q[idx], axis=0), s[idx], length
 
 
 def _profile(length: float, limits: tuple[float, float, float]) -> Trajectory:
@@ -186,10 +179,9 @@ def time_scale_path(desc: RobotDescription, q_path: np.ndarray, dt_in: float, sp
     q = np.asarray(q_path, dtype=float)
     if q.ndim != 2 or q.shape[1] != desc.n_joints or not np.all(np.isfinite(q)):
         raise PlanningError(f"joint path must be a finite N×{desc.n_joints} array, got shape {q.shape}")
-    t_end = (len(q) - 1) * dt_in
-    if len(q) < 2 or float(np.max(np.abs(q[-1] - q[0]) + np.max(np.abs(np.diff(q, axis=0)), axis=0))) < 1e-12:
-        return TimeScaled(period, q[:1].copy(), np.zeros(1), 1.0)
-    curve, grid, clock, length = _path_curve(desc, q, dt_in)
+    if len(q) < 2 or float(np.ptp(q, axis=0).max()) < 1e-12:  # nothing moves
+        return TimeScaled(period, q[:1].copy(), 1.0)
+    curve, grid, length = _path_curve(desc, q)
     # First guess of the 1-D limits from the path's direction alone (|q'_j| ≤ v_max_j by the
     # normalisation); the passes below correct them for what the curve really does.
     d1 = np.abs(curve(grid, 1))
@@ -216,21 +208,7 @@ def time_scale_path(desc: RobotDescription, q_path: np.ndarray, dt_in: float, sp
     x = curve(s)
     x[0], x[-1] = q[0], q[-1]
     x = np.clip(x, np.minimum(desc.lower, q.min(axis=0)), np.maximum(desc.upper, q.max(axis=0)))
-    return TimeScaled(period, x, np.clip(clock(s), 0.0, t_end), stretch)
-
-
-def warp_path(q_path: np.ndarray, dt_in: float, source_time: np.ndarray) -> np.ndarray:
-    """Another path planned on the same clock, shown at ``source_time`` (from a
-    :class:`TimeScaled`): the plain attractor on the improved one's time law, so the two
-    models are compared at the same timing. Past its own end the path holds its last sample;
-    if it is longer than the clock, the rest follows at its own planned speed."""
-    q = np.asarray(q_path, dtype=float)
-    t = np.arange(len(q)) * dt_in
-    period = float(source_time[1] - source_time[0]) if len(source_time) > 1 else dt_in
-    tail = np.arange(source_time[-1], t[-1], max(period, 1e-9))[1:] if t[-1] > source_time[-1] else np.empty(0)
-    ts = np.concatenate([source_time, tail, [t[-1]] if tail.size or t[-1] > source_time[-1] else []])
-    ts = np.minimum(ts, t[-1])
-    return CubicSpline(t, q, axis=0)(ts) if len(q) > 1 else np.repeat(q[:1], len(ts), axis=0)
+    return TimeScaled(period, x, stretch)
 
 
 def timed_trajectory(desc: RobotDescription, q_path: np.ndarray, dt_in: float, timing: TimeScaling | None = None,
@@ -252,7 +230,7 @@ def timed_trajectory(desc: RobotDescription, q_path: np.ndarray, dt_in: float, t
     return traj
 
 
-def time_optimal_duration(desc: RobotDescription, q_path: np.ndarray, dt_in: float) -> float:
+def time_optimal_duration(desc: RobotDescription, q_path: np.ndarray) -> float:
     """Duration of the time-optimal rest-to-rest motion along the same path (the curve
     :func:`time_scale_path` follows) under the joint velocity and acceleration limits —
     TOPP-RA (``toppra``, optional: ``pip install drma[bench]``). No jerk limit: a lower bound
@@ -263,9 +241,9 @@ def time_optimal_duration(desc: RobotDescription, q_path: np.ndarray, dt_in: flo
         import toppra.constraint
     except ImportError as exc:  # optional dependency of the benchmarks and tests
         raise PlanningError("the time-optimal bound needs toppra: pip install 'drma[bench]'") from exc
-    logging.getLogger("toppra").setLevel(logging.WARNING)
+    logging.getLogger("toppra").setLevel(logging.WARNING)  # it logs every solver pass at INFO
     q = np.asarray(q_path, dtype=float)
-    curve, grid, _, length = _path_curve(desc, q, dt_in)
+    curve, grid, length = _path_curve(desc, q)
     path = toppra.SplineInterpolator(grid, curve(grid))
     vlim = np.stack([-desc.velocity_limit, desc.velocity_limit], axis=1)
     alim = np.stack([-desc.acceleration_limit, desc.acceleration_limit], axis=1)
