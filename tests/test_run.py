@@ -39,7 +39,8 @@ def _assert_physical_success(m: dict, out: Path) -> None:
     assert all(p["ok"] for p in m["placements"].values())
     assert m["steps"] == 4 and m["planning_iterations"] == 4  # the optimum of bottles-1
     assert m["safety_violations"] == 0, m["safety"]
-    assert m["motion_time_s"] > 60  # the attractor's slow, smooth phases really ran
+    # The phases really ran: ≈ 10 s of robot time timed to the limits (≈ 130 s on the paper's clock).
+    assert 5 < m["motion_time_s"] < 30
     motions = json.loads((out / "motions.json").read_text())
     assert all(rec["status"] == "completed" and rec["clamped_ticks"] == 0 for rec in motions)
     recs = _records(out / "transcript.jsonl")
@@ -100,6 +101,14 @@ def test_embedded_model_round_completes_cleanly(tmp_path, capsys) -> None:
     # every executed step had passed validation (feedback mode: nothing unvalidated runs)
     for step in (r for r in recs if r["type"] == "step"):
         assert any(v["ok"] and v["plan"] == step["plan"] for v in verdicts)
+
+
+def test_timing_flags_are_recorded_and_checked(tmp_path, capsys) -> None:
+    m, _ = _run(tmp_path, capsys, "--backend", "symbolic", "--timing", "paper", "--speed", "0.5")
+    start = next(r for r in _records(tmp_path / "run" / "transcript.jsonl") if r["type"] == "run_start")
+    assert start["meta"]["motion_timing"] == {"timing": "paper", "speed": 0.5, "jerk_ratio": 0.3}
+    assert main(["run", "bottles-1", "--llm", f"script:{SCRIPT}", "--speed", "0.95", "--out", str(tmp_path / "r")]) == 2
+    assert "--speed" in capsys.readouterr().err
 
 
 def test_bad_llm_spec_is_a_clear_error(tmp_path, capsys) -> None:
