@@ -177,7 +177,7 @@ def parse_scene(text: str, desc: RobotDescription, source: str = "<scene>") -> S
         ends = r.strings(t["ends"], "rope: ends")
         if len(ends) != 2:
             raise r.fail("rope", f"ends must name the two end objects, got {list(ends)}")
-        rope = RopeModel((ends[0], ends[1]), t.get("segments", 12), t.get("radius", 0.008), t.get("mass", 0.06),
+        rope = RopeModel((ends[0], ends[1]), t.get("segments", RopeModel.segments), t.get("radius", 0.008), t.get("mass", 0.06),
                          t.get("stiffness", 0.02), t.get("damping", 0.002))
     extra: dict[str, Any] = {"source": dict(r.typed(top.get("source", {}), dict, "source"))}
     if "step_limit" in top:
@@ -227,6 +227,18 @@ def check_solvable(layout: SceneLayout, solver: Solver, source: str) -> int:
         raise InvalidSceneError(f"{source}: max_steps: the goal cannot be reached within max_steps = {layout.max_steps} steps "
                                 "(no plan found by the search over the skills); raise max_steps or change the goal", "max_steps")
     return steps
+
+
+def resolve_scene(scene: "Scene | str | Path", desc: RobotDescription, seed: int = 0) -> Scene:
+    """A scene reference as a built scene: a :class:`Scene` as it is, a built-in name (placed
+    by ``seed``), or the path of a scene file (checked and solved on loading)."""
+    from .scenes import SCENE_NAMES, build_scene
+
+    if isinstance(scene, Scene):
+        return scene
+    if str(scene) in SCENE_NAMES:
+        return build_scene(str(scene), desc, seed)
+    return load_scene_file(scene, desc)
 
 
 # --------------------------------------------------------------------------- writing
