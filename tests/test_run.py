@@ -113,6 +113,6 @@ def test_timing_flags_are_recorded_and_checked(tmp_path, capsys) -> None:
 
 def test_bad_llm_spec_is_a_clear_error(tmp_path, capsys) -> None:
     assert main(["run", "bottles-1", "--llm", "gpt:x", "--out", str(tmp_path / "r")]) == 2
-    assert "expected embedded, ollama:MODEL or script:FILE" in capsys.readouterr().err
+    assert "expected embedded, ollama:MODEL, script:FILE or search" in capsys.readouterr().err
     assert main(["run", "bottles-1", "--llm", "script:/nonexistent.jsonl", "--out", str(tmp_path / "r")]) == 2
     assert "no such file" in capsys.readouterr().err

@@ -142,7 +142,7 @@ def test_commands_take_a_scene_file_and_a_run_on_a_file_replays(tmp_path, capsys
     from drma_hw.cli import main
 
     out = tmp_path / "s.toml"
-    assert main(["scene", "generate", "rope", "--seed", "3", "-o", str(out)]) == 0
+    assert main(["scene", "export", "bottles-2", "--seed", "3", "-o", str(out)]) == 0
     assert main(["--json", "agents", "optimum", "--scene", str(out)]) == 0
     capsys.readouterr()
     transcript = tmp_path / "t.jsonl"

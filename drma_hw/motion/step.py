@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 from typing import Literal, Mapping
 
 import numpy as np
+from ruckig import RuckigError
 
 from ..description import SIDES
 from ..errors import PlanningError
@@ -178,7 +179,10 @@ def phase_motion(robot: RobotModel, q0: np.ndarray, phase: PhaseSpec, timing: Mo
         plan = plan_cartesian(robot, q0, dict(phase.poses), timing.attractor, orientation="axis")
         if not plan.success:
             raise PhasePlanningError(index, phase.label, plan.reason)
-        parts["cartesian"] = plan.trajectory(period, label=phase.label, timing=timing.scaling)
+        try:
+            parts["cartesian"] = plan.trajectory(period, label=phase.label, timing=timing.scaling)
+        except RuckigError as exc:  # ruckig refusing a limit-stage profile: this phase cannot be timed, a refusal, not a crash
+            raise PhasePlanningError(index, phase.label, f"the limit stage cannot time the path ({str(exc).strip().splitlines()[0]})") from exc
     if len(joint_idx):
         goal = q0.copy()
         goal[joint_idx] = [phase.joints[int(j)] for j in joint_idx]
