@@ -116,3 +116,22 @@ def test_joint_move_on_a_ruckig_profile_boundary(desc) -> None:  # noqa: ANN001
     traj = plan_joint_move(desc, q0, q1, 0.005)
     np.testing.assert_array_equal(traj.q[-1], q1)
     assert np.all(np.abs(np.diff(traj.q, axis=0)) / 0.005 <= desc.velocity_limit * (1 + 1e-9))
+
+
+def test_a_come_to_rest_ruckig_refuses_at_the_exact_limits_is_retried_just_below_them() -> None:
+    # right_4 coming to rest after the time-scaled grasp of generated rope scene 3: ruckig's
+    # step 1 raises on this input at exactly 1.5 rad/s, 5 rad/s², 50 rad/s³.
+    from ruckig import InputParameter, Result, Ruckig, RuckigError, Trajectory
+
+    from drma_hw.motion.limits import _calculate
+
+    inp = InputParameter(1)
+    inp.current_position, inp.current_velocity, inp.current_acceleration = [2.3302247802263616], [0.03240905802489901], [-1.8002359249205304]
+    inp.target_position, inp.target_velocity, inp.target_acceleration = [2.330613753438572], [0.0], [0.0]
+    inp.max_velocity, inp.max_acceleration, inp.max_jerk = [1.5], [5.0], [50.0]
+    with pytest.raises(RuckigError):
+        Ruckig(1).calculate(inp, Trajectory(1))
+    traj = Trajectory(1)
+    assert _calculate(Ruckig(1), inp, traj) in (Result.Working, Result.Finished)
+    assert inp.max_velocity == [1.5] and inp.max_acceleration == [5.0] and inp.max_jerk == [50.0]  # limits given back
+    assert traj.at_time(traj.duration)[0][0] == pytest.approx(2.330613753438572, abs=1e-9)

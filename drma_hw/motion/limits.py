@@ -150,6 +150,30 @@ def _limits(desc: RobotDescription, inp: InputParameter) -> None:
     inp.max_jerk = desc.jerk_limit.tolist()
 
 
+# Ruckig's step 1 can raise on inputs that sit exactly on a boundary between two profile
+# shapes (seen: a 0.1 rad move of left_3; a come-to-rest of right_4 after a time-scaled grasp).
+# Slightly lower limits move the input off that boundary and are always safe.
+RETRY_SCALES = (1.0, 1 - 1e-6, 0.999, 0.99)
+
+
+def _calculate(otg: Ruckig, inp: InputParameter, traj: Trajectory) -> Result:
+    """``otg.calculate(inp, traj)``, retried with the limits in ``inp`` lowered by
+    :data:`RETRY_SCALES` when ruckig raises; ``inp`` gets its own limits back either way.
+    Re-raises the last :class:`RuckigError` if every scale fails."""
+    limits = (list(inp.max_velocity), list(inp.max_acceleration), list(inp.max_jerk))
+    try:
+        for i, scale in enumerate(RETRY_SCALES):
+            inp.max_velocity, inp.max_acceleration, inp.max_jerk = ([x * scale for x in lim] for lim in limits)
+            try:
+                return otg.calculate(inp, traj)
+            except RuckigError:
+                if i == len(RETRY_SCALES) - 1:
+                    raise
+        raise AssertionError("unreachable")
+    finally:
+        inp.max_velocity, inp.max_acceleration, inp.max_jerk = limits
+
+
 def limit_trajectory(
     desc: RobotDescription,
     q_path: np.ndarray,
@@ -227,16 +251,19 @@ def limit_trajectory(
         inp.target_position, inp.target_velocity, inp.target_acceleration = target
         inp.minimum_duration = min_duration
         try:
-            result = otg.calculate(inp, traj)
+            result = _calculate(otg, inp, traj)
         except RuckigError:
             # A target state ruckig refuses (its acceleration would carry it past a velocity
             # limit): aim at the same position and velocity without acceleration, else at rest.
             inp.target_acceleration = [0.0] * n
             try:
-                result = otg.calculate(inp, traj)
+                result = _calculate(otg, inp, traj)
             except RuckigError:
                 inp.target_velocity = [0.0] * n
-                result = otg.calculate(inp, traj)
+                try:
+                    result = _calculate(otg, inp, traj)
+                except RuckigError as exc:
+                    raise PlanningError(f"ruckig could not follow the path at sample {len(pos)}: {str(exc).strip().splitlines()[0]}") from None
         if result not in (Result.Working, Result.Finished):
             raise PlanningError(f"ruckig could not follow the path at sample {len(pos)}: {result}")
         duration = traj.duration
@@ -300,19 +327,12 @@ def plan_joint_move(
     a_max = float(np.min(desc.acceleration_limit[moving] / np.abs(d[moving])))
     j_max = float(np.min(desc.jerk_limit[moving] / np.abs(d[moving])))
     traj = Trajectory(1)
-    # Ruckig's step 1 can raise on inputs that sit exactly on a boundary between two profile
-    # shapes (seen: a 0.1 rad move of left_3). Slightly lower limits move the input off that
-    # boundary and are always safe, so retry with them before giving up.
-    for scale in (1.0, 0.999, 0.99):
-        inp.max_velocity, inp.max_acceleration, inp.max_jerk = [v_max * scale], [a_max * scale], [j_max * scale]
-        try:
-            result = Ruckig(1).calculate(inp, traj)
-        except RuckigError:
-            continue
-        break
-    else:
+    inp.max_velocity, inp.max_acceleration, inp.max_jerk = [v_max], [a_max], [j_max]
+    try:
+        result = _calculate(Ruckig(1), inp, traj)
+    except RuckigError:
         raise PlanningError(f"ruckig could not plan the joint move of {np.count_nonzero(moving)} joints (largest step "
-                            f"{np.max(np.abs(d)):.4f} rad) even with 1% lower limits")
+                            f"{np.max(np.abs(d)):.4f} rad) even with 1% lower limits") from None
     if result not in (Result.Working, Result.Finished):
         raise PlanningError(f"ruckig could not plan the joint move: {result}")
     m = int(math.ceil(traj.duration / period - 1e-9))
