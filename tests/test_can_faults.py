@@ -223,7 +223,7 @@ def _short_motion(be, desc, **kw):
 def test_drives_fault_on_sync_loss_when_nobody_cycles_after_a_motion(rig, desc):
     be, spy = rig
     _short_motion(be, desc, hold_when_idle=False)
-    time.sleep(0.4)  # SYNC loss after 20 cycles = 100 ms
+    time.sleep(0.9)  # SYNC loss after 100 cycles = 0.5 s
     faults = {f.code for f in be.master.faults()}
     assert "emcy_sync_lost" in faults
     assert all(d.state == State.FAULT for d in be.emulator.drives)

@@ -46,8 +46,8 @@ BUS_FAULTS = {
     "silence": (lambda inj, n, ch: inj.silence(n), ("stale_feedback",), Reaction.ESTOP, 3),
     "drive fault": (lambda inj, n, ch: inj.drive_fault(n), ("emcy_overcurrent", "drive_fault"), Reaction.ESTOP, 2),
     "bus-off": (lambda inj, n, ch: inj.bus_off(ch), ("bus_off",), Reaction.ESTOP, 2),
-    # the master waits a lockstep period for answers each tick: the drives' own SYNC-loss
-    # fault (100 ms) and the master's stale feedback come at about the same time
+    # the drives hear no SYNC, so they do not answer: stale after two missed answers; their own
+    # SYNC-loss fault (0.5 s) would come later (accepted should the loop stall that long)
     "SYNC loss": (lambda inj, n, ch: inj.lose_sync(ch), ("stale_feedback", "emcy_sync_lost"), Reaction.ESTOP, 3),
 }
 OTHER = {

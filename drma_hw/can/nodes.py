@@ -373,9 +373,10 @@ class EmulatedDrive(EmulatedNode):
     # SYNC loss: no SYNC for this many communication cycle periods (0x1006) while in
     # Operation Enabled and streaming → FAULT, EMCY 0x8700. Armed by the first cyclic target
     # (RPDO) after enabling: until then the drive holds its position on its own. Real CSP drives are about this strict or
-    # stricter (a few cycles); 20 (100 ms at 5 ms) leaves room for a loaded test host's late
-    # ticks (load 11 on 2 cores seen while testing).
-    SYNC_LOSS_CYCLES = 20
+    # stricter (a few cycles). 100 (0.5 s at 5 ms): the master's hold is a Python thread, and
+    # a native call that keeps the GIL in the main thread (collision sweeps, planning) or a
+    # host at load 20 (seen while testing) stalls it for more than 100 ms.
+    SYNC_LOSS_CYCLES = 100
 
     def __init__(self, node_id: int, channel: str, joint_index: int, desc: RobotDescription) -> None:
         self.joint_index = joint_index
