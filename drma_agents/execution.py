@@ -63,6 +63,13 @@ SceneObserver = Callable[[], Observation]
 ProgressSink = Callable[[str, dict[str, Any]], None]
 
 
+# Settling before a segment's start is measured: the drives' position may still be closing its
+# following error to the held setpoint (emulated drives: a first-order lag of tens of ms).
+SETTLE_WAIT_S = 1.0  # s, at most
+SETTLE_POLL_S = 0.02  # s between readings
+SETTLED_STEP_RAD = 2e-5  # largest joint change between two readings that counts as at rest
+
+
 @dataclass(frozen=True)
 class ExecutionSettings:
     """How validated steps are played. (How they are *timed* is the validator's
@@ -334,7 +341,18 @@ class PhysicalEnvironment:
         starts from the stale value would start a step away from where the supervisor is
         seeded (measured: 1e-4 rad on the torso after homing, clamped twice)."""
         time.sleep(2 * self.loop.period)
-        return self.backend.read().q.copy()
+        q = self.backend.read().q.copy()
+        # While the drives hold between motions (a bus on the wall clock) they are still closing
+        # their following error to the last setpoint: wait until they stop moving (bounded), or a
+        # start measured mid-settle is a gap that re-planning from it cannot close.
+        deadline = time.monotonic() + SETTLE_WAIT_S
+        while time.monotonic() < deadline:
+            time.sleep(SETTLE_POLL_S)
+            q_next = self.backend.read().q.copy()
+            if float(np.max(np.abs(q_next - q))) < SETTLED_STEP_RAD:
+                return q_next
+            q = q_next
+        return q
 
     def _with_suction(self, traj: JointTrajectory, suction: dict[str, bool]) -> JointTrajectory:
         s = np.repeat(np.array([[bool(suction[side]) for side in SIDES]]), len(traj), axis=0)
