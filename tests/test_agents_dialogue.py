@@ -148,7 +148,7 @@ def test_without_feedback_a_refused_step_is_wasted_and_never_explained(desc) -> 
     assert not steps[0]["ok"] and "refused by the safety layer" in steps[0]["reason"]
     assert steps[1]["ok"]
     for call in tr.of_type("llm_call"):
-        assert "No plan has failed yet" in call["messages"][1]["content"]  # the agents never learn why
+        assert "failed: nothing failed yet" in call["messages"][1]["content"]  # the agents never learn why
     assert [str(p) for p, _ in env.executed] == ["left_arm: Grasp block_1; right_arm: Wait"]
 
 

@@ -35,68 +35,64 @@ def template(name: str) -> Template:
 
 
 def scene_text(layout: SceneLayout) -> str:
-    """Element 1: the locations and objects, in words."""
-    lines = ["Locations:"]
-    for loc in layout.locations:
-        who = " and ".join(AGENT_OF[s] for s in loc.reachable_by) or "no arm"
-        desc = f" ({loc.description})" if loc.description else ""
-        lines.append(f"- {loc.name}{desc}: reachable by {who}")
-    lines.append("Objects:")
-    for o in layout.objects:
-        desc = f" ({o.description})" if o.description else ""
-        lines.append(f"- {o.name}: {o.kind.replace('_', ' ')}{desc}")
-    return "\n".join(lines)
+    """Element 1: the locations (with the arms that reach them) and the objects, in words."""
+    def who(sides: tuple[str, ...]) -> str:
+        return "both" if set(sides) == {"left", "right"} else (" and ".join(AGENT_OF[s] for s in sides) or "no arm")
+
+    locs = ", ".join(f"{loc.name} ({who(loc.reachable_by)})" for loc in layout.locations)
+    objs = ", ".join(f"{o.name} ({o.kind.replace('_', ' ')})" for o in layout.objects)
+    return f"{locs}. Objects: {objs}."
 
 
 def goal_text(layout: SceneLayout) -> str:
-    parts = [f"{obj} must end in {loc}" for obj, loc in layout.goal.items()]
-    return "Goal state: " + "; ".join(parts) + "."
+    """The goal state: where each goal object ends, and both arms home (the success check)."""
+    return ", ".join(f"{obj} in {loc}" for obj, loc in layout.goal.items()) + ", both arms home with empty cups."
 
 
 def handles_text(layout: SceneLayout, side: str | None = None) -> str:
-    """Task rules on who may handle what (only the restricted objects are listed)."""
+    """Task rules on who may handle what (only the restricted objects; for ``side``, only
+    those it may not handle). Empty or starts with a space."""
     lines = []
     for o in layout.objects:
         if set(o.handled_by) != {"left", "right"}:
             who = " and ".join(AGENT_OF[s] for s in o.handled_by) or "no arm"
             if side is None or side not in o.handled_by:
-                lines.append(f"Only {who} may handle {o.name}.")
-    return " ".join(lines)
+                lines.append(f" Only {who} may handle {o.name}.")
+    return "".join(lines)
 
 
 def constraints_text(layout: SceneLayout) -> str:
-    lines = [f"Rule: {c}." for c in layout.constraints]
-    for group in layout.coupled:
-        lines.append(f"Rule: {' and '.join(group)} are parts of one object; both arms must grasp them in the same round, then Move To and Place them together.")
-    return "\n".join(lines)
+    """The scene's rules, the coupled objects and the hand-over rule (starts with a space)."""
+    rules = [str(c).rstrip(".") for c in layout.constraints]
+    rules += [f"{' and '.join(g)} are one object: both arms Grasp, Move To and Place them in the same round" for g in layout.coupled]
+    shared = [loc.name for loc in layout.locations if set(loc.reachable_by) == {"left", "right"}]
+    if shared and len(shared) < len(layout.locations):  # a hand-over is possible and may be needed
+        rules.append(f"an object out of an arm's reach is handed over through {' or '.join(shared)}")
+    return " Rules: " + "; ".join(rules) + "." if rules else ""
 
 
 def observation_text(layout: SceneLayout, state: WorldState) -> str:
     """Element 3: where everything is now."""
-    lines = []
-    for o in state.objects:
-        if o.held_by:
-            lines.append(f"- {o.name} is held by {AGENT_OF[o.held_by]}")
-        else:
-            lines.append(f"- {o.name} is in {o.location}")
+    objs = "; ".join(f"{o.name} held by {AGENT_OF[o.held_by]}" if o.held_by else f"{o.name} in {o.location}" for o in state.objects)
+    arms = []
     for a in state.arms:
-        where = "at its home posture" if a.at == HOME else f"above {a.at}"
-        hold = f"holds {a.holding}" if a.holding else "holds nothing"
-        lines.append(f"- {AGENT_OF[a.side]} is {where} and {hold}")
-    return "\n".join(lines)
+        where = "home" if a.at == HOME else f"above {a.at}"
+        arms.append(f"{AGENT_OF[a.side]}: {where}, holds {a.holding or 'nothing'}.")
+    return f"{objs}. " + " ".join(arms)
 
 
 def feedback_text(feedback: list[str]) -> str:
     """Element 5: the reasons of this round's refused plans (newest last)."""
     if not feedback:
-        return "No plan has failed yet in this round."
-    return "\n".join(f"- Attempt {i}: {reason}" for i, reason in enumerate(feedback, 1)) + "\nMake a plan that avoids these problems."
+        return "nothing failed yet."
+    return "".join(f"\n- attempt {i}: {reason}" for i, reason in enumerate(feedback, 1)) + "\nAvoid these problems."
 
 
 def dialogue_text(turns: list[tuple[str, str]]) -> str:
+    """The messages of this attempt so far (model text clipped to one line)."""
     if not turns:
-        return "(nobody has spoken yet; you open the discussion)"
-    return "\n".join(f"{who}: {clip(msg, MESSAGE_ECHO) or '(no message)'}" for who, msg in turns)
+        return "none yet."
+    return "".join(f"\n{who}: {clip(msg, MESSAGE_ECHO) or '(no message)'}" for who, msg in turns)
 
 
 def _examples(layout: SceneLayout) -> dict[str, str]:
@@ -119,11 +115,9 @@ def agent_turn(layout: SceneLayout, state: WorldState, side: str, round_no: int,
     """Turn prompt of an agent (elements 3, 5, the dialogue so far and what to do now)."""
     other = AGENT_OF["right" if side == "left" else "left"]
     if final:
-        instruction = (f"You are the last speaker of round {round_no}: give the plan now, one action for each arm: "
-                       f'{{"plan": {{"round": {round_no}, "left_arm": "<action>", "right_arm": "<action>"}}, "message": "<one sentence>"}}')
+        instruction = f"you speak last: give the plan of round {round_no}."
     else:
-        instruction = (f'Reply to {other} with {{"message": "...", "next": "continue"}}, or with "next": "summarize" '
-                       f"to ask {other} to give the plan of round {round_no}.")
+        instruction = f"your turn: talk to {other}, or ask it to summarize."
     return template("agent_turn").substitute(
         round=round_no, max_rounds=layout.max_steps, observation=observation_text(layout, state),
         feedback=feedback_text(feedback), dialogue=dialogue_text(turns), agent=AGENT_OF[side], instruction=instruction,

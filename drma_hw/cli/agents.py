@@ -70,6 +70,38 @@ def register(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--output", type=Path, default=None, help="write the groups as JSON")
     _provider_args(b)
     b.set_defaults(func=cmd_bench)
+    d = asub.add_parser("dataset", help="training examples from the search optimum, rendered with the agents' prompts (seeds 0-999 only)")
+    d.add_argument("--scenes", nargs="+", default=list(SCENES), help="paper scenes and/or family:NAME (generated scenes)")
+    d.add_argument("--seeds", default="0-99", help="scene seeds, e.g. 0-199 or 3,5,8 (0-999 only: seeds >= 1000 are evaluation only)")
+    d.add_argument("--seed", type=int, default=0, help="the generator's own seed (detours, feedback, wrong proposals)")
+    d.add_argument("--off-path", type=float, default=0.3, help="probability of a random feasible detour per step (default 0.3)")
+    d.add_argument("--feedback-rate", type=float, default=0.25, help="probability of a refusal-feedback example per state (default 0.25)")
+    d.add_argument("--wrong-proposal", type=float, default=0.15, help="probability that the DRMA opener proposes a wrong step (default 0.15)")
+    d.add_argument("--modes", nargs="+", choices=("drma", "single"), default=["drma", "single"])
+    d.add_argument("--rollouts", type=int, default=1, help="rollouts per scene and seed")
+    d.add_argument("--out", type=Path, required=True, help="JSONL file to write (its spec goes beside it as FILE.spec.json)")
+    d.set_defaults(func=cmd_dataset)
+    t = asub.add_parser("train", help="LoRA fine-tuning of the embedded model on a dataset (needs the [train] extra)")
+    t.add_argument("--dataset", type=Path, default=None, help="JSONL from `agents dataset` (not needed with --smoke)")
+    t.add_argument("--out", type=Path, default=Path("runs/train"), help="folder for adapter.gguf, manifest.json, loss.png")
+    t.add_argument("--ckpt-dir", type=Path, default=None, help="checkpoints (default: OUT/ckpt); keep it outside git")
+    t.add_argument("--resume", action="store_true", help="continue from CKPT_DIR/last.pt")
+    t.add_argument("--base-model", default=None, help="base GGUF (default: the embedded provider's SmolLM2-135M-Instruct)")
+    t.add_argument("--rank", type=int, default=16)
+    t.add_argument("--alpha", type=int, default=32)
+    t.add_argument("--top-layers", type=int, default=None, help="LoRA on the top N layers only (faster: backward stops there)")
+    t.add_argument("--lr", type=float, default=1e-3)
+    t.add_argument("--group", type=int, default=8, help="examples per optimiser step (default 8)")
+    t.add_argument("--epochs", type=float, default=1.0)
+    t.add_argument("--max-steps", type=int, default=None)
+    t.add_argument("--time-budget", type=float, default=None, metavar="MIN", help="stop after MIN minutes; without --max-steps the run is sized from its first steps' speed")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--threads", type=int, default=2)
+    t.add_argument("--ckpt-every", type=float, default=10.0, metavar="MIN", help="minutes between checkpoints (default 10)")
+    t.add_argument("--no-prefix-cache", action="store_true", help="train on whole sequences (no shared system-prompt cache)")
+    t.add_argument("--llama-cpp-src", default=None, help="llama.cpp folder or llama-cpp-python sdist with convert_lora_to_gguf.py (default: see docs)")
+    t.add_argument("--smoke", action="store_true", help="a few steps on a tiny generated dataset, through conversion and one llama.cpp load")
+    t.set_defaults(func=cmd_train)
 
 
 def cmd_optimum(args: argparse.Namespace) -> int:
@@ -149,4 +181,82 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.output:
         args.output.write_text(json.dumps(data, indent=2), encoding="utf-8")
     emit(args, data, table([g.row() for g in groups], GroupMetrics.HEADER) + f"\n\nmachine: {machine}")
+    return 0
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``"0-99"`` or ``"3,5,8"`` or ``"0-9,20"`` -> the list of seeds."""
+    out: list[int] = []
+    try:
+        for part in text.split(","):
+            a, _, b = part.strip().partition("-")
+            out += list(range(int(a), int(b) + 1)) if b else [int(a)]
+    except ValueError:
+        raise ValueError(f"seeds {text!r}: write a range like 0-99 or a list like 3,5,8") from None
+    return out
+
+
+def layout_factory(args: argparse.Namespace):
+    """``(scene, seed) -> SceneLayout`` for paper scenes and ``family:NAME`` generated ones."""
+    desc = robot_description(args)
+
+    def layout_of(scene: str, seed: int):
+        if scene.startswith("family:"):
+            from drma_sim.families import generate_scene
+
+            return generate_scene(scene.split(":", 1)[1], seed, desc).layout
+        if scene not in SCENES:
+            raise ValueError(f"unknown scene {scene!r}; choose {', '.join(SCENES)} or family:NAME")
+        return _layout(args, scene, seed)
+
+    return layout_of
+
+
+def cmd_dataset(args: argparse.Namespace) -> int:
+    from drma_agents.dataset import DatasetSpec, generate, write_jsonl
+
+    spec = DatasetSpec(list(args.scenes), parse_seeds(args.seeds), args.seed, args.off_path, args.feedback_rate, args.wrong_proposal,
+                       list(args.modes), args.rollouts)
+    n, digest = write_jsonl(generate(spec, layout_factory(args)), args.out)
+    meta = {"spec": spec.as_dict(), "examples": n, "sha256": digest, "file": str(args.out)}
+    Path(str(args.out) + ".spec.json").write_text(json.dumps(meta, indent=2), encoding="utf-8")
+    emit(args, meta, f"{n} examples -> {args.out} (sha256 {digest[:16]}…)")
+    return 0
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    import logging
+    import tempfile
+
+    from drma_agents.finetune import TrainConfig, train
+
+    logging.getLogger("drma_agents").setLevel(logging.INFO)
+    tmp = tempfile.TemporaryDirectory() if args.smoke else None
+    dataset = args.dataset
+    if args.smoke:
+        from drma_agents.dataset import DatasetSpec, generate, write_jsonl
+
+        dataset = Path(tmp.name) / "smoke.jsonl"
+        spec = DatasetSpec(["bottles-1"], [0], off_path=0.0, feedback=0.0, wrong_proposal=0.0, modes=["single"])
+        write_jsonl(generate(spec, layout_factory(args)), dataset)
+    elif dataset is None:
+        raise ValueError("agents train needs --dataset FILE (make one with `drma-hw agents dataset`), or --smoke")
+    cfg = TrainConfig(
+        str(dataset), str(args.out), str(args.ckpt_dir or args.out / "ckpt"), args.base_model,
+        rank=4 if args.smoke else args.rank, alpha=8 if args.smoke else args.alpha, top_layers=2 if args.smoke else args.top_layers,
+        lr=args.lr, group=2 if args.smoke else args.group, epochs=args.epochs, max_steps=2 if args.smoke else args.max_steps,
+        seed=args.seed, threads=args.threads, ckpt_every_s=args.ckpt_every * 60.0, prefix_cache=not args.no_prefix_cache,
+        time_budget_s=args.time_budget * 60.0 if args.time_budget else None, log_every=1 if args.smoke else 5,
+        llama_cpp_src=args.llama_cpp_src,
+    )
+    try:
+        m = train(cfg, resume=args.resume)
+    finally:
+        if tmp is not None:
+            tmp.cleanup()
+    text = (f"{'finished' if m['finished'] else 'stopped'} after {m['steps']}/{m['total_steps']} steps, {m['examples_seen']} examples, "
+            f"{m['wall_s']:.0f} s ({m['tokens_per_s']} tok/s); last reply loss {m['loss_curve'][-1][2]:.3f}\n"
+            f"adapter {args.out / m['adapter']['file']} ({m['adapter']['bytes'] / 1e6:.1f} MB, llama.cpp load {m['adapter']['llama_cpp_load_s']} s); "
+            f"manifest {args.out / 'manifest.json'}")
+    emit(args, m, text)
     return 0

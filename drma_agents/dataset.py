@@ -1,0 +1,196 @@
+"""Training data for the embedded planner: optimal next steps spoken through the real prompts.
+
+Each example is one LLM call as the agents make it — the system and turn prompts rendered by
+:mod:`drma_agents.prompts` (the same templates every provider gets) — with the reply the
+search optimum would give. States come from rollouts of the optimal plan with random
+feasible off-path steps mixed in (DAgger-style: the model must also recover from states its
+own mistakes lead to; the label there is the optimum *from that state*). Per state:
+
+- DRMA: both agents' turns of a two-message dialogue — the opener proposes the step in its
+  message and asks the other to summarise; the other gives the plan (sometimes after a wrong
+  proposal, so it learns to give the optimum, not to copy);
+- single agent: the central planner's plan;
+- with refusal feedback (element 5): the reason a wrong plan was refused, then the optimum.
+
+Deterministic: everything follows from :class:`DatasetSpec` (its ``seed`` and the scene
+seeds). **Scene seeds 0–999 only**: seeds from :data:`FIRST_EVAL_SEED` on are kept for
+evaluation, and asking for them here is an error.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import random
+from dataclasses import asdict, dataclass, field
+from typing import Any, Callable, Iterator
+
+from drma_hw.scene import SceneLayout
+
+from . import prompts
+from .errors import AgentError
+from .parse import FormatError, parse_plan
+from .search import fewest_steps
+from .skills import Action, Skill, StepPlan, apply_step, candidate_actions, check_step
+from .world import AGENT_OF, WorldState, goal_reached, initial_state
+
+log = logging.getLogger(__name__)
+
+FIRST_EVAL_SEED = 1000  # scene seeds >= this are evaluation only (SPEC §7)
+PLAN_MESSAGE = "agreed"  # the plan reply's message: short, it is not read by anyone
+
+
+class DatasetError(AgentError):
+    """A dataset request that would leak evaluation scenes or cannot be built."""
+
+
+def check_training_seeds(seeds: list[int] | range) -> None:
+    """Refuse any scene seed outside 0..999 (seeds >= 1000 are evaluation only)."""
+    bad = [s for s in seeds if not 0 <= int(s) < FIRST_EVAL_SEED]
+    if bad:
+        raise DatasetError(f"scene seeds {bad[:5]}{'…' if len(bad) > 5 else ''} are not training seeds: training uses seeds 0-{FIRST_EVAL_SEED - 1} "
+                           f"only, seeds >= {FIRST_EVAL_SEED} are kept for evaluation")
+
+
+@dataclass
+class DatasetSpec:
+    """Everything a dataset is made from (written into the training manifest)."""
+
+    scenes: list[str]  # paper scene names (bottles-1, ...) or "family:NAME" (generated families)
+    seeds: list[int]  # scene seeds, all in 0..999
+    seed: int = 0  # the generator's own randomness (off-path steps, feedback, wrong proposals)
+    off_path: float = 0.3  # probability that a rollout takes a random feasible step instead of the optimum
+    feedback: float = 0.25  # probability that a state also gets a refusal-feedback example
+    wrong_proposal: float = 0.15  # probability that the DRMA opener's proposal is a wrong step
+    modes: list[str] = field(default_factory=lambda: ["drma", "single"])
+    rollouts: int = 1  # rollouts per scene and seed
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class Example:
+    """One LLM call: the chat messages the agent sees and the reply to learn."""
+
+    messages: list[dict[str, str]]
+    reply: str
+    meta: dict[str, Any]
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"messages": self.messages, "reply": self.reply, "meta": self.meta}
+
+
+def plan_reply(round_no: int, step: StepPlan) -> str:
+    """The plan message exactly as the schema orders it (plan first)."""
+    return json.dumps({"plan": {"round": round_no, "left_arm": str(step.left), "right_arm": str(step.right)}, "message": PLAN_MESSAGE})
+
+
+def proposal_reply(step: StepPlan) -> str:
+    """The DRMA opener's message: the step it proposes, and a request to summarise."""
+    return json.dumps({"message": f"I propose {step}.", "next": "summarize"})
+
+
+def _rng(spec: DatasetSpec, *parts: Any) -> random.Random:
+    digest = hashlib.sha256(json.dumps([spec.seed, *parts]).encode()).digest()
+    return random.Random(int.from_bytes(digest[:8], "big"))
+
+
+def _joint_steps(layout: SceneLayout, state: WorldState) -> list[StepPlan]:
+    acts = candidate_actions(layout)
+    return [StepPlan(a, b) for a in acts for b in acts if not (a.skill is Skill.WAIT and b.skill is Skill.WAIT)]
+
+
+def _refusal(layout: SceneLayout, state: WorldState, round_no: int, best: StepPlan, rng: random.Random) -> str:
+    """The reason a plausible wrong plan is refused, worded as the validator words it."""
+    kind = rng.random()
+    if kind < 0.2:  # the small model's typical format slip: the placeholder copied
+        fields = {"round": round_no, "left_arm": "<action>", "right_arm": str(best.right)} if rng.random() < 0.5 else \
+                 {"round": round_no, "left_arm": str(best.left), "right_arm": "<action>"}
+        try:
+            parse_plan(fields, round_no)
+        except FormatError as exc:
+            return str(exc)
+    wrong = [s for s in _joint_steps(layout, state) if check_step(layout, state, s)]
+    fails = check_step(layout, state, rng.choice(wrong)) if wrong else []
+    return " ".join(f.reason for f in fails[:3]) or "the plan was refused"
+
+
+def _examples_at(layout: SceneLayout, state: WorldState, round_no: int, best: StepPlan, spec: DatasetSpec, rng: random.Random,
+                 meta: dict[str, Any], feedback: list[str]) -> Iterator[Example]:
+    plan = plan_reply(round_no, best)
+    meta = {**meta, "round": round_no, "best": str(best), "feedback": bool(feedback)}
+    if "single" in spec.modes:
+        yield Example([{"role": "system", "content": prompts.single_system(layout)},
+                       {"role": "user", "content": prompts.single_turn(layout, state, round_no, feedback)}], plan, {**meta, "mode": "single", "turn": 0})
+    if "drma" in spec.modes:
+        opener = "left" if round_no % 2 == 1 else "right"
+        other = "right" if opener == "left" else "left"
+        yield Example([{"role": "system", "content": prompts.agent_system(layout, opener)},
+                       {"role": "user", "content": prompts.agent_turn(layout, state, opener, round_no, feedback, [], False)}],
+                      proposal_reply(best), {**meta, "mode": "drma", "turn": 0, "agent": AGENT_OF[opener]})
+        proposed = best
+        if rng.random() < spec.wrong_proposal:
+            proposed = rng.choice(_joint_steps(layout, state))
+        said = json.loads(proposal_reply(proposed))["message"]
+        yield Example([{"role": "system", "content": prompts.agent_system(layout, other)},
+                       {"role": "user", "content": prompts.agent_turn(layout, state, other, round_no, feedback, [(AGENT_OF[opener], said)], True)}],
+                      plan, {**meta, "mode": "drma", "turn": 1, "agent": AGENT_OF[other], "proposal_wrong": proposed != best})
+
+
+def rollout_examples(layout: SceneLayout, spec: DatasetSpec, rng: random.Random, meta: dict[str, Any]) -> Iterator[Example]:
+    """Examples along one rollout of ``layout`` (optimal steps, random feasible detours)."""
+    state = initial_state(layout)
+    limit = max(layout.max_steps, 16)
+    plan: tuple[StepPlan, ...] = ()
+    for round_no in range(1, layout.max_steps + 1):
+        if goal_reached(layout, state):
+            return
+        if not plan:
+            res = fewest_steps(layout, start=state, max_steps=limit)
+            if not res.plan:
+                log.debug("%s: no plan from round %d on", layout.name, round_no)
+                return
+            plan = res.plan
+        best = plan[0]
+        yield from _examples_at(layout, state, round_no, best, spec, rng, meta, [])
+        if rng.random() < spec.feedback:
+            yield from _examples_at(layout, state, round_no, best, spec, rng, meta, [_refusal(layout, state, round_no, best, rng)])
+        if rng.random() < spec.off_path:
+            detours = [s for s in _joint_steps(layout, state) if s != best and not check_step(layout, state, s)]
+            if detours:
+                state = apply_step(layout, state, rng.choice(detours))
+                plan = ()  # the optimum from the new state is searched again
+                continue
+        state = apply_step(layout, state, best)
+        plan = plan[1:]
+
+
+LayoutFactory = Callable[[str, int], SceneLayout]
+
+
+def generate(spec: DatasetSpec, layout_of: LayoutFactory) -> Iterator[Example]:
+    """Every example of ``spec``; ``layout_of(scene, seed)`` builds a scene's layout."""
+    check_training_seeds(spec.seeds)
+    for scene in spec.scenes:
+        for seed in spec.seeds:
+            layout = layout_of(scene, seed)
+            for r in range(spec.rollouts):
+                yield from rollout_examples(layout, spec, _rng(spec, scene, seed, r), {"scene": scene, "scene_seed": seed, "rollout": r})
+
+
+def write_jsonl(examples: Iterator[Example], path: Any) -> tuple[int, str]:
+    """Write examples as JSONL; returns (count, sha256 of the file's bytes)."""
+    h = hashlib.sha256()
+    n = 0
+    with open(path, "w", encoding="utf-8") as f:
+        for ex in examples:
+            line = json.dumps(ex.as_dict(), sort_keys=True) + "\n"
+            f.write(line)
+            h.update(line.encode("utf-8"))
+            n += 1
+    return n, h.hexdigest()
+
+
+__all__ = ["DatasetSpec", "DatasetError", "Example", "FIRST_EVAL_SEED", "check_training_seeds", "generate", "write_jsonl", "plan_reply", "proposal_reply"]

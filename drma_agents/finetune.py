@@ -1,0 +1,380 @@
+"""LoRA fine-tuning of the embedded GGUF model on CPU (the optional ``[train]`` extra).
+
+Pipeline: the base GGUF is loaded into transformers (dequantised to fp32), PEFT puts LoRA on
+the seven projection layers, the examples of :mod:`drma_agents.dataset` are tokenised
+exactly as llama.cpp will see them (:mod:`drma_agents.providers.chat_tokens`), and the loss
+is taken on the reply tokens only. The adapter is converted to a GGUF LoRA with llama.cpp's
+own ``convert_lora_to_gguf.py`` (:mod:`drma_agents.lora_gguf`) and loaded once by llama.cpp
+before it is declared done.
+
+Speed on 2 CPU threads is the constraint (≈85 tokens/s forward+backward). Examples that share
+a system prompt (every seed of a scene, one agent) are trained in one group: the system
+prompt's key/value cache is computed once per group without gradient, with the current
+weights, and each example then runs only its turn prompt and reply through the model. The
+forward pass is exact; the only approximation is that no gradient flows into the system
+prompt's positions (``prefix_cache=False`` trains on full sequences instead).
+
+Resumable: every ``ckpt_every_s`` seconds the LoRA weights, optimiser, schedule, position in
+the (seeded) example order and the loss history go to ``ckpt_dir/last.pt``; ``resume=True``
+continues from there bit for bit in the example order.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import platform
+import random
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .errors import AgentError
+
+log = logging.getLogger(__name__)
+
+TARGETS = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj")  # no lm_head/embed: tied embeddings
+TRAIN_EXTRA = "pip install 'drma[train]' (torch==2.13.0 CPU, transformers, peft, gguf)"
+
+
+class TrainingError(AgentError):
+    """Training cannot start or finish (missing extra, bad dataset, conversion failed)."""
+
+
+@dataclass
+class TrainConfig:
+    """Hyper-parameters and files of one training run (all of it goes into the manifest)."""
+
+    dataset: str  # JSONL from `drma-hw agents dataset`
+    out: str  # folder for adapter.gguf, manifest.json, loss.png
+    ckpt_dir: str  # checkpoints (outside git)
+    base_model: str | None = None  # GGUF (default: the embedded provider's default model)
+    rank: int = 16
+    top_layers: int | None = None  # LoRA on the top N transformer layers only (backward stops there); None: all
+    alpha: int = 32
+    dropout: float = 0.0
+    lr: float = 1e-3
+    warmup: int = 10  # optimiser steps of linear warm-up, then cosine decay to 10 %
+    group: int = 8  # examples per optimiser step (sharing one system prompt)
+    epochs: float = 1.0
+    max_steps: int | None = None  # stop after this many optimiser steps (overrides epochs)
+    max_examples: int | None = None  # use only the first N examples of the shuffled order
+    seed: int = 0
+    threads: int = 2
+    ckpt_every_s: float = 600.0
+    prefix_cache: bool = True
+    time_budget_s: float | None = None  # stop (and save) after this much wall time
+    log_every: int = 5
+    calibrate_steps: int = 3  # with a time budget and no max_steps: size the run from the first steps' speed
+    llama_cpp_src: str | None = None  # where convert_lora_to_gguf.py is (see lora_gguf.converter_dir)
+
+    def hyper(self) -> dict[str, Any]:
+        d = asdict(self)
+        for k in ("dataset", "out", "ckpt_dir", "base_model"):
+            d.pop(k)
+        return d
+
+    def identity(self) -> dict[str, Any]:
+        """What a resumed run must share with the checkpoint (not timing or logging)."""
+        return {k: v for k, v in self.hyper().items() if k not in ("threads", "ckpt_every_s", "time_budget_s", "log_every", "llama_cpp_src")}
+
+
+@dataclass
+class TrainState:
+    """What a checkpoint holds besides the tensors."""
+
+    step: int = 0  # optimiser steps done
+    total: int = 0  # optimiser steps planned (0: not sized yet)
+    examples: int = 0
+    tokens: int = 0  # tokens run forward+backward
+    wall_s: float = 0.0
+    losses: list[tuple[int, int, float]] = field(default_factory=list)  # (step, examples seen, mean reply loss)
+
+
+def _need_train_extra() -> None:
+    try:
+        import peft  # noqa: F401
+        import torch  # noqa: F401
+        import transformers  # noqa: F401
+    except ImportError as exc:
+        raise TrainingError(f"training needs the [train] extra ({exc}): {TRAIN_EXTRA}") from None
+
+
+def sha256_file(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def load_examples(path: str | Path) -> list[dict[str, Any]]:
+    rows = []
+    with open(path, encoding="utf-8") as f:
+        for i, line in enumerate(f, 1):
+            if not line.strip():
+                continue
+            try:
+                row = json.loads(line)
+                row["messages"], row["reply"]  # noqa: B018 - both keys must be there
+            except (json.JSONDecodeError, KeyError, TypeError):
+                raise TrainingError(f"{path}:{i}: not a dataset example (a JSON object with messages and reply)") from None
+            rows.append(row)
+    if not rows:
+        raise TrainingError(f"{path} holds no examples")
+    return rows
+
+
+@dataclass
+class Tokenised:
+    prefix: tuple[int, ...]  # system part (shared within a group)
+    suffix: list[int]  # turn prompt + reply
+    n_reply: int  # the last n_reply tokens of suffix carry the loss
+
+
+def tokenise(rows: list[dict[str, Any]], base_model: Path) -> list[Tokenised]:
+    """Examples as llama.cpp's token ids, split after the system message's end."""
+    from llama_cpp import Llama
+
+    from .providers.chat_tokens import chat_formatter, prompt_tokens, reply_tokens
+
+    vocab = Llama(model_path=str(base_model), vocab_only=True, verbose=False)
+    fmt = chat_formatter(vocab)
+    out = []
+    cache: dict[str, tuple[int, ...]] = {}
+    for r in rows:
+        msgs = r["messages"]
+        full = prompt_tokens(vocab, msgs, fmt)
+        sys_text = msgs[0]["content"] if msgs and msgs[0]["role"] == "system" else ""
+        if sys_text not in cache:
+            # The system turn alone, without the generation prompt: its tokens are a prefix
+            # of every chat that starts with it (checked below).
+            probe = prompt_tokens(vocab, msgs[:1] + [{"role": "user", "content": "\x00"}], fmt)
+            k = 0
+            while k < min(len(probe), len(full)) and probe[k] == full[k]:
+                k += 1
+            cache[sys_text] = tuple(full[:k])
+        pre = cache[sys_text]
+        if tuple(full[: len(pre)]) != pre:
+            pre = ()
+        rep = reply_tokens(vocab, r["reply"])
+        out.append(Tokenised(pre, full[len(pre):] + rep, len(rep)))
+    return out
+
+
+def order(items: list[Tokenised], group: int, seed: int) -> list[list[int]]:
+    """Seeded optimiser steps: indices of examples sharing a system prompt, ``group`` at most."""
+    rng = random.Random(seed)
+    by_prefix: dict[tuple[int, ...], list[int]] = {}
+    for i, t in enumerate(items):
+        by_prefix.setdefault(t.prefix, []).append(i)
+    steps = []
+    for idx in by_prefix.values():
+        rng.shuffle(idx)
+        steps += [idx[k:k + group] for k in range(0, len(idx), group)]
+    rng.shuffle(steps)
+    return steps
+
+
+def load_base(base_model: Path, threads: int) -> Any:
+    """The GGUF dequantised into a transformers model (fp32, CPU)."""
+    import torch
+    from transformers import AutoModelForCausalLM
+
+    torch.set_num_threads(threads)
+    model = AutoModelForCausalLM.from_pretrained(str(base_model.parent), gguf_file=base_model.name, dtype=torch.float32)
+    # A GGUF-loaded model carries a quantisation config that save_pretrained refuses.
+    if getattr(model.config, "quantization_config", None) is not None:
+        del model.config.quantization_config
+    model.hf_quantizer = None
+    return model
+
+
+def _lr_at(cfg: TrainConfig, step: int, total: int) -> float:
+    import math
+
+    if step < cfg.warmup:
+        return cfg.lr * (step + 1) / cfg.warmup
+    p = min(1.0, (step - cfg.warmup) / max(1, total - cfg.warmup))
+    return cfg.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * p)))
+
+
+def _step_loss(model: Any, items: list[Tokenised], prefix_cache: bool) -> tuple[float, int]:
+    """Forward+backward of one group (gradients accumulate); returns (mean reply loss, tokens)."""
+    import torch
+
+    losses, tokens = [], 0
+    cache = None
+    pre = items[0].prefix
+    if prefix_cache and pre:
+        from transformers import DynamicCache
+
+        with torch.no_grad():
+            cache = DynamicCache()
+            model(input_ids=torch.tensor([list(pre)]), past_key_values=cache, use_cache=True)
+    for t in items:
+        if cache is not None:
+            ids = torch.tensor([t.suffix])
+            labels = ids.clone()
+            labels[0, : len(t.suffix) - t.n_reply] = -100
+            out = model(input_ids=ids, past_key_values=cache, use_cache=True)
+            tokens += len(t.suffix)
+        else:
+            seq = list(t.prefix) + t.suffix
+            ids = torch.tensor([seq])
+            labels = ids.clone()
+            labels[0, : len(seq) - t.n_reply] = -100
+            out = model(input_ids=ids)
+            tokens += len(seq)
+        # Shifted next-token loss on the reply tokens only.
+        logits = out.logits[0, :-1]
+        target = labels[0, 1:]
+        loss = torch.nn.functional.cross_entropy(logits, target, ignore_index=-100)
+        (loss / len(items)).backward()
+        losses.append(float(loss.detach()))
+        if cache is not None:
+            cache.crop(-len(t.suffix))  # drop this example's keys/values, keep the shared system prompt
+            for layer in cache.layers:  # the kept slices are views into this example's graph
+                layer.keys, layer.values = layer.keys.detach(), layer.values.detach()
+    return sum(losses) / len(losses), tokens
+
+
+def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
+    """Run (or resume) training; returns the manifest (also written to ``cfg.out``)."""
+    _need_train_extra()
+    import torch
+    from peft import LoraConfig, get_peft_model, get_peft_model_state_dict, set_peft_model_state_dict
+
+    from .providers.embedded import default_model_path
+
+    base = Path(cfg.base_model) if cfg.base_model else default_model_path()
+    out, ckdir = Path(cfg.out), Path(cfg.ckpt_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    ckdir.mkdir(parents=True, exist_ok=True)
+    rows = load_examples(cfg.dataset)
+    items = tokenise(rows, base)
+    steps = order(items, cfg.group, cfg.seed)
+    if cfg.max_examples is not None:
+        keep, n = [], 0
+        for s in steps:
+            if n >= cfg.max_examples:
+                break
+            keep.append(s[: cfg.max_examples - n])
+            n += len(keep[-1])
+        steps = keep
+    per_epoch = len(steps)
+    epoch_total = max(1, int(round(cfg.epochs * per_epoch)))
+    sized = cfg.max_steps is not None or cfg.time_budget_s is None
+    torch.manual_seed(cfg.seed)
+    random.seed(cfg.seed)
+    model = load_base(base, cfg.threads)
+    n_layers = int(model.config.num_hidden_layers)
+    layers = list(range(n_layers - cfg.top_layers, n_layers)) if cfg.top_layers else None
+    lcfg = LoraConfig(r=cfg.rank, lora_alpha=cfg.alpha, lora_dropout=cfg.dropout, target_modules=list(TARGETS),
+                      layers_to_transform=layers, task_type="CAUSAL_LM")
+    model = get_peft_model(model, lcfg)
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=0.0)
+    st = TrainState(total=cfg.max_steps if cfg.max_steps is not None else (epoch_total if sized else 0))
+    ckpt = ckdir / "last.pt"
+    if resume:
+        if not ckpt.is_file():
+            raise TrainingError(f"nothing to resume: no checkpoint {ckpt}")
+        saved = torch.load(ckpt, weights_only=False)
+        if saved["dataset_sha256"] != sha256_file(cfg.dataset) or saved["identity"] != cfg.identity():
+            raise TrainingError(f"{ckpt} was made from another dataset or other hyper-parameters; start a new run with another --ckpt-dir")
+        set_peft_model_state_dict(model, saved["lora"])
+        opt.load_state_dict(saved["optimizer"])
+        st = TrainState(**saved["state"])
+        torch.set_rng_state(saved["torch_rng"])
+        log.info("resumed from %s at step %d", ckpt, st.step)
+
+    def save_checkpoint() -> None:
+        tmp = ckpt.with_suffix(".tmp")
+        torch.save({"lora": get_peft_model_state_dict(model), "optimizer": opt.state_dict(), "state": asdict(st),
+                    "torch_rng": torch.get_rng_state(), "dataset_sha256": sha256_file(cfg.dataset), "identity": cfg.identity()}, tmp)
+        os.replace(tmp, ckpt)  # a crash while saving never leaves a broken checkpoint
+        log.info("checkpoint: step %d/%d -> %s", st.step, st.total, ckpt)
+
+    model.train()
+    t_start, t_ckpt = time.perf_counter(), time.perf_counter()
+    wall0 = st.wall_s
+    window: list[float] = []
+    while st.total == 0 or st.step < st.total:
+        if cfg.time_budget_s is not None and st.wall_s >= cfg.time_budget_s:
+            log.info("time budget %.0f s reached at step %d", cfg.time_budget_s, st.step)
+            break
+        group = [items[i] for i in steps[st.step % per_epoch]]
+        for g in opt.param_groups:
+            g["lr"] = _lr_at(cfg, st.step, st.total or epoch_total)
+        opt.zero_grad(set_to_none=True)
+        loss, ntok = _step_loss(model, group, cfg.prefix_cache)
+        opt.step()
+        st.step += 1
+        st.examples += len(group)
+        st.tokens += ntok
+        st.wall_s = wall0 + time.perf_counter() - t_start
+        window.append(loss)
+        if st.total == 0 and st.step >= cfg.calibrate_steps:
+            # Sized from this machine's speed now (it is shared): the steps that fit the budget.
+            st.total = max(st.step + 1, min(epoch_total, int(cfg.time_budget_s * st.step / st.wall_s)))
+            log.info("%.1f s per step: sized the run to %d steps (%d examples) for %.0f s", st.wall_s / st.step, st.total,
+                     st.total * cfg.group, cfg.time_budget_s)
+        if st.step % cfg.log_every == 0 or st.step == st.total:
+            st.losses.append((st.step, st.examples, sum(window) / len(window)))
+            log.info("step %d/%d  examples %d  reply loss %.3f  %.0f tok/s", st.step, st.total, st.examples, st.losses[-1][2], st.tokens / max(st.wall_s, 1e-9))
+            window = []
+        if time.perf_counter() - t_ckpt >= cfg.ckpt_every_s:
+            save_checkpoint()
+            t_ckpt = time.perf_counter()
+    save_checkpoint()
+    finished = st.total > 0 and st.step >= st.total
+    peft_dir = ckdir / "peft"
+    model.save_pretrained(str(peft_dir))
+    from .lora_gguf import check_loads, convert
+
+    base_config = {**model.config.to_dict(), "architectures": [type(model.get_base_model()).__name__]}  # the GGUF-loaded config names none
+    (ckdir / "base_config.json").write_text(json.dumps(base_config), encoding="utf-8")
+    adapter = convert(peft_dir, base_config, out / "adapter.gguf", cfg.llama_cpp_src)
+    load_s = check_loads(base, adapter, cfg.threads)
+    manifest = {
+        "finished": finished, "steps": st.step, "total_steps": st.total, "examples_seen": st.examples, "tokens": st.tokens,
+        "wall_s": round(st.wall_s, 1), "tokens_per_s": round(st.tokens / max(st.wall_s, 1e-9), 1),
+        "base_model": {"file": base.name, "sha256": sha256_file(base)},
+        "dataset": {"file": Path(cfg.dataset).name, "sha256": sha256_file(cfg.dataset), "examples": len(rows), "spec": _dataset_spec(cfg.dataset)},
+        "hyper": cfg.hyper(), "targets": list(TARGETS), "trainable_parameters": sum(p.numel() for p in params),
+        "loss_curve": [list(x) for x in st.losses],
+        "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
+                    "threads": cfg.threads, "torch": torch.__version__, "load_avg": round(os.getloadavg()[0], 2)},
+        "peft_dir": str(peft_dir), "checkpoint": str(ckpt),
+        "adapter": {"file": adapter.name, "sha256": sha256_file(adapter), "bytes": adapter.stat().st_size, "llama_cpp_load_s": round(load_s, 2)},
+    }
+    _plot_loss(st.losses, out / "loss.png")
+    (out / "manifest.json").write_text(json.dumps(manifest, indent=2), encoding="utf-8")
+    return manifest
+
+
+def _dataset_spec(path: str) -> Any:
+    spec = Path(str(path) + ".spec.json")
+    return json.loads(spec.read_text(encoding="utf-8")) if spec.is_file() else None
+
+
+def _plot_loss(losses: list[tuple[int, int, float]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.5), dpi=100)
+    if losses:
+        ax.plot([x[1] for x in losses], [x[2] for x in losses], lw=1.5)
+    ax.set_xlabel("training examples seen")
+    ax.set_ylabel("mean reply loss (nats/token)")
+    ax.set_yscale("log")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

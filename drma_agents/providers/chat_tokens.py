@@ -1,0 +1,41 @@
+"""The exact token ids llama.cpp feeds the model for a chat, for training and for scoring.
+
+llama-cpp-python renders chat messages with the GGUF's own chat template
+(``tokenizer.chat_template``, through its ``Jinja2ChatFormatter``) and tokenizes the result
+with the model's vocabulary. Training examples and scored continuations must see exactly
+those tokens, so this module does the same two steps with the same classes (the template is
+not restated here, and transformers' tokenizer built from the GGUF is not used: it reports
+``<|im_start|>`` as end-of-sequence).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from ..llm import Message
+
+
+def chat_formatter(llm: Any) -> Any:
+    """The formatter ``Llama.create_chat_completion`` uses for this model (its GGUF template)."""
+    from llama_cpp import llama_chat_format
+
+    template = llm.metadata.get("tokenizer.chat_template")
+    if not template:
+        raise ValueError("the GGUF has no tokenizer.chat_template; cannot render chats for it")
+    model = llm._model  # noqa: SLF001 - the same fields Llama.__init__ reads for its own formatter
+    eos, bos = model.token_eos(), model.token_bos()
+    return llama_chat_format.Jinja2ChatFormatter(
+        template=template, eos_token=model.token_get_text(eos) if eos != -1 else "",
+        bos_token=model.token_get_text(bos) if bos != -1 else "", stop_token_ids=[eos],
+    )
+
+
+def prompt_tokens(llm: Any, messages: list[Message], formatter: Any = None) -> list[int]:
+    """Token ids of the chat prompt up to the assistant's first token (generation prompt included)."""
+    result = (formatter or chat_formatter(llm))(messages=messages)
+    return llm.tokenize(result.prompt.encode("utf-8"), add_bos=not result.added_special, special=True)
+
+
+def reply_tokens(llm: Any, reply: str, end: str = "<|im_end|>") -> list[int]:
+    """Token ids of an assistant reply followed by the end-of-turn token."""
+    return llm.tokenize((reply + end).encode("utf-8"), add_bos=False, special=True)
