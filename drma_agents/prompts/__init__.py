@@ -35,11 +35,14 @@ def template(name: str) -> Template:
 
 
 def scene_text(layout: SceneLayout) -> str:
-    """Element 1: the locations (with the arms that reach them) and the objects, in words."""
+    """Element 1: the locations (with the arms that reach them and room, if limited) and the objects, in words."""
     def who(sides: tuple[str, ...]) -> str:
         return "both" if set(sides) == {"left", "right"} else (" and ".join(AGENT_OF[s] for s in sides) or "no arm")
 
-    locs = ", ".join(f"{loc.name} ({who(loc.reachable_by)})" for loc in layout.locations)
+    def room(loc) -> str:
+        return "" if loc.capacity is None else f"; holds {loc.capacity}"
+
+    locs = ", ".join(f"{loc.name} ({who(loc.reachable_by)}{room(loc)})" for loc in layout.locations)
     objs = ", ".join(f"{o.name} ({o.kind.replace('_', ' ')})" for o in layout.objects)
     return f"{locs}. Objects: {objs}."
 
