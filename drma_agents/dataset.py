@@ -32,7 +32,7 @@ from . import prompts
 from .errors import AgentError
 from .parse import FormatError, parse_plan
 from .search import fewest_steps
-from .skills import Action, Skill, StepPlan, apply_step, candidate_actions, check_step
+from .skills import Skill, StepPlan, apply_step, candidate_actions, check_step
 from .world import AGENT_OF, WorldState, goal_reached, initial_state
 
 log = logging.getLogger(__name__)

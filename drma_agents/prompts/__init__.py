@@ -65,12 +65,9 @@ def handles_text(layout: SceneLayout, side: str | None = None) -> str:
 
 
 def constraints_text(layout: SceneLayout) -> str:
-    """The scene's rules, the coupled objects and the hand-over rule (starts with a space)."""
+    """The scene's rules (hand-overs among them) and the coupled objects; empty or starts with a space."""
     rules = [str(c).rstrip(".") for c in layout.constraints]
     rules += [f"{' and '.join(g)} are one object: both arms Grasp, Move To and Place them in the same round" for g in layout.coupled]
-    shared = [loc.name for loc in layout.locations if set(loc.reachable_by) == {"left", "right"}]
-    if shared and len(shared) < len(layout.locations):  # a hand-over is possible and may be needed
-        rules.append(f"an object out of an arm's reach is handed over through {' or '.join(shared)}")
     return " Rules: " + "; ".join(rules) + "." if rules else ""
 
 
