@@ -30,15 +30,14 @@ from drma_hw.scene import SceneLayout
 
 from . import prompts
 from .errors import AgentError
-from .parse import FormatError, parse_plan
+from .parse import FormatError, parse_plan, plan_text, proposal_text
 from .search import fewest_steps
-from .skills import Skill, StepPlan, apply_step, candidate_actions, check_step
+from .skills import StepPlan, apply_step, check_step, joint_steps
 from .world import AGENT_OF, WorldState, goal_reached, initial_state
 
 log = logging.getLogger(__name__)
 
 FIRST_EVAL_SEED = 1000  # scene seeds >= this are evaluation only (SPEC §7)
-PLAN_MESSAGE = "agreed"  # the plan reply's message: short, it is not read by anyone
 
 
 class DatasetError(AgentError):
@@ -82,24 +81,9 @@ class Example:
         return {"messages": self.messages, "reply": self.reply, "meta": self.meta}
 
 
-def plan_reply(round_no: int, step: StepPlan) -> str:
-    """The plan message exactly as the schema orders it (plan first)."""
-    return json.dumps({"plan": {"round": round_no, "left_arm": str(step.left), "right_arm": str(step.right)}, "message": PLAN_MESSAGE})
-
-
-def proposal_reply(step: StepPlan) -> str:
-    """The DRMA opener's message: the step it proposes, and a request to summarise."""
-    return json.dumps({"message": f"I propose {step}.", "next": "summarize"})
-
-
 def _rng(spec: DatasetSpec, *parts: Any) -> random.Random:
     digest = hashlib.sha256(json.dumps([spec.seed, *parts]).encode()).digest()
     return random.Random(int.from_bytes(digest[:8], "big"))
-
-
-def _joint_steps(layout: SceneLayout, state: WorldState) -> list[StepPlan]:
-    acts = candidate_actions(layout)
-    return [StepPlan(a, b) for a in acts for b in acts if not (a.skill is Skill.WAIT and b.skill is Skill.WAIT)]
 
 
 def _refusal(layout: SceneLayout, state: WorldState, round_no: int, best: StepPlan, rng: random.Random) -> str:
@@ -112,14 +96,14 @@ def _refusal(layout: SceneLayout, state: WorldState, round_no: int, best: StepPl
             parse_plan(fields, round_no)
         except FormatError as exc:
             return str(exc)
-    wrong = [s for s in _joint_steps(layout, state) if check_step(layout, state, s)]
+    wrong = [s for s in joint_steps(layout) if check_step(layout, state, s)]
     fails = check_step(layout, state, rng.choice(wrong)) if wrong else []
     return " ".join(f.reason for f in fails[:3]) or "the plan was refused"
 
 
 def _examples_at(layout: SceneLayout, state: WorldState, round_no: int, best: StepPlan, spec: DatasetSpec, rng: random.Random,
                  meta: dict[str, Any], feedback: list[str]) -> Iterator[Example]:
-    plan = plan_reply(round_no, best)
+    plan = plan_text(round_no, best)
     meta = {**meta, "round": round_no, "best": str(best), "feedback": bool(feedback)}
     if "single" in spec.modes:
         yield Example([{"role": "system", "content": prompts.single_system(layout)},
@@ -129,11 +113,11 @@ def _examples_at(layout: SceneLayout, state: WorldState, round_no: int, best: St
         other = "right" if opener == "left" else "left"
         yield Example([{"role": "system", "content": prompts.agent_system(layout, opener)},
                        {"role": "user", "content": prompts.agent_turn(layout, state, opener, round_no, feedback, [], False)}],
-                      proposal_reply(best), {**meta, "mode": "drma", "turn": 0, "agent": AGENT_OF[opener]})
+                      proposal_text(best), {**meta, "mode": "drma", "turn": 0, "agent": AGENT_OF[opener]})
         proposed = best
         if rng.random() < spec.wrong_proposal:
-            proposed = rng.choice(_joint_steps(layout, state))
-        said = json.loads(proposal_reply(proposed))["message"]
+            proposed = rng.choice(joint_steps(layout))
+        said = json.loads(proposal_text(proposed))["message"]
         yield Example([{"role": "system", "content": prompts.agent_system(layout, other)},
                        {"role": "user", "content": prompts.agent_turn(layout, state, other, round_no, feedback, [(AGENT_OF[opener], said)], True)}],
                       plan, {**meta, "mode": "drma", "turn": 1, "agent": AGENT_OF[other], "proposal_wrong": proposed != best})
@@ -158,7 +142,7 @@ def rollout_examples(layout: SceneLayout, spec: DatasetSpec, rng: random.Random,
         if rng.random() < spec.feedback:
             yield from _examples_at(layout, state, round_no, best, spec, rng, meta, [_refusal(layout, state, round_no, best, rng)])
         if rng.random() < spec.off_path:
-            detours = [s for s in _joint_steps(layout, state) if s != best and not check_step(layout, state, s)]
+            detours = [s for s in joint_steps(layout) if s != best and not check_step(layout, state, s)]
             if detours:
                 state = apply_step(layout, state, rng.choice(detours))
                 plan = ()  # the optimum from the new state is searched again
@@ -193,4 +177,4 @@ def write_jsonl(examples: Iterator[Example], path: Any) -> tuple[int, str]:
     return n, h.hexdigest()
 
 
-__all__ = ["DatasetSpec", "DatasetError", "Example", "FIRST_EVAL_SEED", "check_training_seeds", "generate", "write_jsonl", "plan_reply", "proposal_reply"]
+__all__ = ["DatasetSpec", "DatasetError", "Example", "FIRST_EVAL_SEED", "check_training_seeds", "generate", "write_jsonl"]

@@ -22,8 +22,9 @@ from drma_hw.scene import SceneLayout
 
 from . import prompts
 from .llm import LLMClient, Message, Reply
-from .parse import FormatError, parse_turn, turn_schema
-from .skills import Failure, candidate_actions, feasible_actions
+from .errors import ProviderError
+from .parse import FormatError, parse_turn, plan_text, proposal_text, turn_schema
+from .skills import Action, Failure, Skill, StepPlan, candidate_actions, feasible_actions, feasible_steps
 from .transcript import Transcript
 from .world import AGENT_OF, WorldState
 
@@ -36,6 +37,7 @@ class LLMSettings:
     temperature: float = 0.0
     max_tokens: int = 160
     masked: bool = False  # feasibility-masked decoding (off: the paper's setting)
+    decoding: str = "free"  # "free": generate (schema-constrained); "score": pick the likeliest feasible step
 
 
 @dataclass
@@ -89,6 +91,36 @@ def call_llm(
     return reply
 
 
+DECODINGS = ("free", "score")
+
+
+def choose_llm(
+    client: LLMClient, who: str, messages: list[Message], options: list[str], settings: LLMSettings, seed: int,
+    transcript: Transcript, stats: CallStats, **where: Any,
+) -> Reply:
+    """One recorded scored call: the client picks the likeliest of ``options`` (the reply
+    texts of the feasible steps); recorded like a generated call, with the options."""
+    choose = getattr(client, "choose", None)
+    if choose is None:
+        raise ProviderError(f"{client.name} cannot score replies (it gives no token log-probabilities); use --decoding free")
+    reply = choose(messages, options, seed=seed)
+    stats.add(reply)
+    transcript.write(
+        "llm_call", agent=who, provider=client.name, messages=messages, schema=None, options=options, reply=reply.content,
+        prompt_tokens=reply.prompt_tokens, completion_tokens=reply.completion_tokens, latency_s=round(reply.latency_s, 4),
+        seed=seed, temperature=settings.temperature, max_tokens=settings.max_tokens, **where,
+    )
+    return reply
+
+
+def scored_options(layout: SceneLayout, state: WorldState, round_no: int, final: bool) -> list[str]:
+    """The replies scored decoding chooses from: the plan (``final``) or the proposal of
+    every joint step that breaks no symbolic rule now (Wait for both if none does)."""
+
+    steps = feasible_steps(layout, state) or [StepPlan(Action(Skill.WAIT), Action(Skill.WAIT))]
+    return [plan_text(round_no, s) if final else proposal_text(s) for s in steps]
+
+
 def masks(layout: SceneLayout, state: WorldState, sides: tuple[str, ...]) -> dict[str, list[str]]:
     """Admissible action strings per arm for feasibility-masked decoding: the actions that are
     feasible now for each arm in ``sides`` (the speaker's own arm), and every well-formed
@@ -126,8 +158,12 @@ def dialogue_round(
             {"role": "user", "content": prompts.agent_turn(layout, state, agent.side, round_no, feedback, turns, final)},
         ]
         seed = settings.seed * 100_003 + round_no * 1009 + attempt * 31 + k
-        reply = call_llm(agent.client, agent.name, messages, schema, settings, seed, transcript, stats,
-                         round=round_no, attempt=attempt, turn=k, final=final)
+        if settings.decoding == "score":
+            reply = choose_llm(agent.client, agent.name, messages, scored_options(layout, state, round_no, final), settings, seed,
+                               transcript, stats, round=round_no, attempt=attempt, turn=k, final=final)
+        else:
+            reply = call_llm(agent.client, agent.name, messages, schema, settings, seed, transcript, stats,
+                             round=round_no, attempt=attempt, turn=k, final=final)
         spoken.add(agent.name)
         try:
             turn = parse_turn(reply.content)

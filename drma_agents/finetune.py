@@ -48,7 +48,7 @@ class TrainingError(AgentError):
 class TrainConfig:
     """Hyper-parameters and files of one training run (all of it goes into the manifest)."""
 
-    dataset: str  # JSONL from `drma-hw agents dataset`
+    dataset: list[str]  # JSONL files from `drma-hw agents dataset` (used together)
     out: str  # folder for adapter.gguf, manifest.json, loss.png
     ckpt_dir: str  # checkpoints (outside git)
     base_model: str | None = None  # GGUF (default: the embedded provider's default model)
@@ -73,7 +73,7 @@ class TrainConfig:
 
     def hyper(self) -> dict[str, Any]:
         d = asdict(self)
-        for k in ("dataset", "out", "ckpt_dir", "base_model"):
+        for k in ("dataset", "out", "ckpt_dir", "base_model", "llama_cpp_src"):
             d.pop(k)
         return d
 
@@ -254,7 +254,7 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
     out, ckdir = Path(cfg.out), Path(cfg.ckpt_dir)
     out.mkdir(parents=True, exist_ok=True)
     ckdir.mkdir(parents=True, exist_ok=True)
-    rows = load_examples(cfg.dataset)
+    rows = [r for path in cfg.dataset for r in load_examples(path)]
     items = tokenise(rows, base)
     steps = order(items, cfg.group, cfg.seed)
     if cfg.max_examples is not None:
@@ -284,7 +284,7 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
         if not ckpt.is_file():
             raise TrainingError(f"nothing to resume: no checkpoint {ckpt}")
         saved = torch.load(ckpt, weights_only=False)
-        if saved["dataset_sha256"] != sha256_file(cfg.dataset) or saved["identity"] != cfg.identity():
+        if saved["dataset_sha256"] != _datasets_sha(cfg) or saved["identity"] != cfg.identity():
             raise TrainingError(f"{ckpt} was made from another dataset or other hyper-parameters; start a new run with another --ckpt-dir")
         set_peft_model_state_dict(model, saved["lora"])
         opt.load_state_dict(saved["optimizer"])
@@ -295,7 +295,7 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
     def save_checkpoint() -> None:
         tmp = ckpt.with_suffix(".tmp")
         torch.save({"lora": get_peft_model_state_dict(model), "optimizer": opt.state_dict(), "state": asdict(st),
-                    "torch_rng": torch.get_rng_state(), "dataset_sha256": sha256_file(cfg.dataset), "identity": cfg.identity()}, tmp)
+                    "torch_rng": torch.get_rng_state(), "dataset_sha256": _datasets_sha(cfg), "identity": cfg.identity()}, tmp)
         os.replace(tmp, ckpt)  # a crash while saving never leaves a broken checkpoint
         log.info("checkpoint: step %d/%d -> %s", st.step, st.total, ckpt)
 
@@ -344,7 +344,7 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
         "finished": finished, "steps": st.step, "total_steps": st.total, "examples_seen": st.examples, "tokens": st.tokens,
         "wall_s": round(st.wall_s, 1), "tokens_per_s": round(st.tokens / max(st.wall_s, 1e-9), 1),
         "base_model": {"file": base.name, "sha256": sha256_file(base)},
-        "dataset": {"file": Path(cfg.dataset).name, "sha256": sha256_file(cfg.dataset), "examples": len(rows), "spec": _dataset_spec(cfg.dataset)},
+        "dataset": {"examples": len(rows), "files": [{"file": Path(p).name, "sha256": sha256_file(p), "spec": _dataset_spec(p)} for p in cfg.dataset]},
         "hyper": cfg.hyper(), "targets": list(TARGETS), "trainable_parameters": sum(p.numel() for p in params),
         "loss_curve": [list(x) for x in st.losses],
         "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
@@ -355,6 +355,10 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
     _plot_loss(st.losses, out / "loss.png")
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2), encoding="utf-8")
     return manifest
+
+
+def _datasets_sha(cfg: TrainConfig) -> list[str]:
+    return [sha256_file(p) for p in cfg.dataset]
 
 
 def _dataset_spec(path: str) -> Any:

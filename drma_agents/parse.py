@@ -178,6 +178,21 @@ def parse_plan(plan: dict[str, Any] | None, round_no: int) -> StepPlan:
     return StepPlan(acts["left_arm"], acts["right_arm"])
 
 
+# --------------------------------------------------------------------------- canonical replies
+PLAN_MESSAGE = "agreed"  # message of a plan reply written by code (training labels, scored decoding)
+
+
+def plan_text(round_no: int, step: StepPlan) -> str:
+    """A plan reply in the schema's order (plan first), as the training labels and the
+    scored decoding write it."""
+    return json.dumps({"plan": {"round": round_no, "left_arm": str(step.left), "right_arm": str(step.right)}, "message": PLAN_MESSAGE})
+
+
+def proposal_text(step: StepPlan) -> str:
+    """A dialogue turn that proposes ``step`` and asks the other agent to give the plan."""
+    return json.dumps({"message": f"I propose {step}.", "next": "summarize"})
+
+
 # --------------------------------------------------------------------------- schema
 def action_schema(allowed: list[str] | None) -> dict[str, Any]:
     """Schema of one action: any string (the paper's free choice) or, with feasibility
@@ -209,4 +224,4 @@ def plan_schema(round_no: int, left: list[str] | None = None, right: list[str] |
     return turn_schema(round_no, True, left, right)
 
 
-__all__ = ["FormatError", "Turn", "parse_turn", "parse_plan", "turn_schema", "plan_schema", "extract_json", "SKILL_SYNTAX"]
+__all__ = ["FormatError", "Turn", "parse_turn", "parse_plan", "turn_schema", "plan_schema", "extract_json", "SKILL_SYNTAX", "plan_text", "proposal_text"]

@@ -46,7 +46,8 @@ def replay(path: str | Path, desc: RobotDescription, output: str | Path | None =
     replies = ScriptReplies([{"content": c["reply"], "agent": c["agent"]} for c in calls], source=f"{path} (recorded replies)")
     s = start.get("settings") or {}
     settings = LLMSettings(seed=int(s.get("seed", 0)), temperature=float(s.get("temperature", 0.0)),
-                           max_tokens=int(s.get("max_tokens", 160)), masked=bool(s.get("masked", False)))
+                           max_tokens=int(s.get("max_tokens", 160)), masked=bool(s.get("masked", False)),
+                           decoding=str(s.get("decoding", "free")))
     if start["mode"] == "drma":
         planner = DRMAPlanner(replies.client("left_arm"), replies.client("right_arm"), settings, int(start.get("max_turns") or 4))
     elif start["mode"] == "single":

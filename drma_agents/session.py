@@ -33,11 +33,12 @@ class ProviderChoice:
     script: str | Path | ScriptReplies | None = None  # script: a JSONL file or loaded replies
     n_ctx: int = 2048
     n_threads: int = 2
+    adapter: str | None = None  # embedded: GGUF LoRA file, "none", or None for the packaged default
 
     def as_dict(self) -> dict[str, Any]:
         return {"provider": self.provider, "model": self.model, "host": self.host,
                 "script": None if isinstance(self.script, ScriptReplies) else (str(self.script) if self.script else None),
-                "n_ctx": self.n_ctx, "n_threads": self.n_threads}
+                "n_ctx": self.n_ctx, "n_threads": self.n_threads, "adapter": self.adapter}
 
 
 def clients(choice: ProviderChoice, names: tuple[str, ...]) -> dict[str, LLMClient]:
@@ -50,7 +51,7 @@ def clients(choice: ProviderChoice, names: tuple[str, ...]) -> dict[str, LLMClie
     if choice.provider == "embedded":
         # One model instance per agent: each keeps its own KV cache, so its (unchanging)
         # system prompt is evaluated once, not on every turn.
-        return {n: make_client("embedded", model=choice.model, n_ctx=choice.n_ctx, n_threads=choice.n_threads) for n in names}
+        return {n: make_client("embedded", model=choice.model, adapter=choice.adapter, n_ctx=choice.n_ctx, n_threads=choice.n_threads) for n in names}
     return {n: make_client(choice.provider, model=choice.model, host=choice.host) for n in names}
 
 

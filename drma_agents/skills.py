@@ -252,3 +252,15 @@ def candidate_actions(layout: SceneLayout) -> list[Action]:
 def feasible_actions(layout: SceneLayout, state: WorldState, side: str) -> list[Action]:
     """The actions that break none of ``side``'s own rules now (for masked decoding)."""
     return [a for a in candidate_actions(layout) if not check_arm(layout, state, side, a)]
+
+
+def joint_steps(layout: SceneLayout) -> list[StepPlan]:
+    """Every well-formed joint step of the scene (both arms waiting excluded)."""
+    acts = candidate_actions(layout)
+    return [StepPlan(a, b) for a in acts for b in acts if not (a.skill is Skill.WAIT and b.skill is Skill.WAIT)]
+
+
+def feasible_steps(layout: SceneLayout, state: WorldState) -> list[StepPlan]:
+    """The joint steps that break no symbolic rule now (what scored decoding ranks; reach by
+    IK and collisions are still the validator's)."""
+    return [s for s in joint_steps(layout) if not check_step(layout, state, s)]

@@ -93,3 +93,11 @@ class ScriptClient:
         # Word counts stand in for tokens: a script has no tokenizer.
         prompt_words = sum(len(m.get("content", "").split()) for m in messages)
         return Reply(content, prompt_words, len(content.split()), time.perf_counter() - t0)
+
+    def choose(self, messages: list[Message], options: list[str], *, seed: int = 0) -> Reply:
+        """The next scripted reply, which must be one of ``options`` (replaying a scored run)."""
+        reply = self.complete(messages, None, seed=seed)
+        if reply.content not in options:
+            raise ProviderError(f"{self.replies.source}: reply {self.replies.position} is not one of the {len(options)} options this call scores; "
+                                "the script is out of step with the dialogue")
+        return reply

@@ -38,6 +38,10 @@ def _provider_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mode", choices=("drma", "single"), default="drma", help="two arm agents in dialogue, or one central planner")
     p.add_argument("--no-feedback", action="store_true", help="ablation: execute plans unvalidated, never tell the agents why a step failed")
     p.add_argument("--masked", action="store_true", help="feasibility-masked decoding: each agent can only write actions feasible for its arm")
+    p.add_argument("--decoding", choices=("free", "score"), default="free",
+                   help="free: generate the reply; score: pick the likeliest feasible step by log-probability (embedded only)")
+    p.add_argument("--adapter", default=None, metavar="FILE|none",
+                   help="embedded: GGUF LoRA adapter (default: the one shipped for the default model; none: the bare model)")
     p.add_argument("--rounds", type=int, default=None, metavar="T", help="rounds per task (default: the scene's 10-step limit)")
     p.add_argument("--replans", type=int, default=5, metavar="K", help="planning attempts per round (default 5)")
     p.add_argument("--turns", type=int, default=4, help="dialogue messages per attempt (default 4, at least 2)")
@@ -84,7 +88,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--out", type=Path, required=True, help="JSONL file to write (its spec goes beside it as FILE.spec.json)")
     d.set_defaults(func=cmd_dataset)
     t = asub.add_parser("train", help="LoRA fine-tuning of the embedded model on a dataset (needs the [train] extra)")
-    t.add_argument("--dataset", type=Path, default=None, help="JSONL from `agents dataset` (not needed with --smoke)")
+    t.add_argument("--dataset", type=Path, nargs="+", default=None, help="JSONL files from `agents dataset`, used together (not needed with --smoke)")
     t.add_argument("--out", type=Path, default=Path("runs/train"), help="folder for adapter.gguf, manifest.json, loss.png")
     t.add_argument("--ckpt-dir", type=Path, default=None, help="checkpoints (default: OUT/ckpt); keep it outside git")
     t.add_argument("--resume", action="store_true", help="continue from CKPT_DIR/last.pt")
@@ -93,6 +97,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--alpha", type=int, default=32)
     t.add_argument("--top-layers", type=int, default=None, help="LoRA on the top N layers only (faster: backward stops there)")
     t.add_argument("--lr", type=float, default=1e-3)
+    t.add_argument("--warmup", type=int, default=10, help="optimiser steps of linear warm-up (default 10)")
     t.add_argument("--group", type=int, default=8, help="examples per optimiser step (default 8)")
     t.add_argument("--epochs", type=float, default=1.0)
     t.add_argument("--max-steps", type=int, default=None)
@@ -130,7 +135,7 @@ def _choice(args: argparse.Namespace):
     from drma_agents.session import ProviderChoice
 
     provider = args.provider or default_provider()
-    return ProviderChoice(provider, args.model, args.host, args.script, args.n_ctx, args.threads)
+    return ProviderChoice(provider, args.model, args.host, args.script, args.n_ctx, args.threads, args.adapter)
 
 
 def _trial(args: argparse.Namespace, name: str, seed: int, mode: str, feedback: bool, masked: bool, transcript: Path | None):
@@ -143,7 +148,7 @@ def _trial(args: argparse.Namespace, name: str, seed: int, mode: str, feedback: 
     scene = _scene(args, name, seed)
     layout = scene.layout
     choice = _choice(args)
-    planner = make_planner(mode, choice, LLMSettings(seed, args.temperature, args.max_tokens, masked), args.turns)
+    planner = make_planner(mode, choice, LLMSettings(seed, args.temperature, args.max_tokens, masked, args.decoding), args.turns)
     validator, env = symbolic_world(desc, layout)
     with Transcript(transcript) as tr:
         return run_task(layout, planner, validator, env, RunConfig(args.replans, args.rounds, feedback), tr,
@@ -241,15 +246,15 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.smoke:
         from drma_agents.dataset import DatasetSpec, generate, write_jsonl
 
-        dataset = Path(tmp.name) / "smoke.jsonl"
+        dataset = [Path(tmp.name) / "smoke.jsonl"]
         spec = DatasetSpec(["bottles-1"], [0], off_path=0.0, feedback=0.0, wrong_proposal=0.0, modes=["single"])
-        write_jsonl(generate(spec, layout_factory(args)), dataset)
+        write_jsonl(generate(spec, layout_factory(args)), dataset[0])
     elif dataset is None:
         raise ValueError("agents train needs --dataset FILE (make one with `drma-hw agents dataset`), or --smoke")
     cfg = TrainConfig(
-        str(dataset), str(args.out), str(args.ckpt_dir or args.out / "ckpt"), args.base_model,
+        [str(p) for p in dataset], str(args.out), str(args.ckpt_dir or args.out / "ckpt"), args.base_model,
         rank=4 if args.smoke else args.rank, alpha=8 if args.smoke else args.alpha, top_layers=2 if args.smoke else args.top_layers,
-        lr=args.lr, group=2 if args.smoke else args.group, epochs=args.epochs, max_steps=2 if args.smoke else args.max_steps,
+        lr=args.lr, warmup=1 if args.smoke else args.warmup, group=2 if args.smoke else args.group, epochs=args.epochs, max_steps=2 if args.smoke else args.max_steps,
         seed=args.seed, threads=args.threads, ckpt_every_s=args.ckpt_every * 60.0, prefix_cache=not args.no_prefix_cache,
         time_budget_s=args.time_budget * 60.0 if args.time_budget else None, log_every=1 if args.smoke else 5,
         llama_cpp_src=args.llama_cpp_src,

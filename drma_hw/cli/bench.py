@@ -71,6 +71,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-tokens", type=int, default=160)
     p.add_argument("--temperature", type=float, default=0.0)
     p.add_argument("--masked", action="store_true", help="feasibility-masked decoding")
+    p.add_argument("--decoding", choices=("free", "score"), default="free", help="free generation or log-probability scoring of the feasible steps")
+    p.add_argument("--adapter", default=None, metavar="FILE|none", help="embedded: LoRA adapter (default: the shipped one; none: bare model)")
     p.add_argument("--out", type=Path, default=None, metavar="DIR", help="output folder (default runs/bench-<time>)")
     p.set_defaults(func=cmd_bench)
 
@@ -90,6 +92,10 @@ def trial_argv(args: argparse.Namespace, task: str, mode: str, feedback: bool, s
         argv += ["--rounds", str(args.rounds)]
     if args.masked:
         argv.append("--masked")
+    if args.decoding != "free":
+        argv += ["--decoding", args.decoding]
+    if args.adapter:
+        argv += ["--adapter", args.adapter]
     if args.backend != "symbolic":
         argv += ["--realtime-off"]
     return argv
@@ -330,4 +336,8 @@ def _command(args: argparse.Namespace) -> str:
         parts += ["--seed", str(args.seed)]
     if args.masked:
         parts.append("--masked")
+    if args.decoding != "free":
+        parts += ["--decoding", args.decoding]
+    if args.adapter:
+        parts += ["--adapter", args.adapter]
     return " ".join(parts)

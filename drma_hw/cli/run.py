@@ -53,6 +53,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--temperature", type=float, default=0.0)
     p.add_argument("--max-tokens", type=int, default=160, help="completion tokens per LLM call (default 160)")
     p.add_argument("--masked", action="store_true", help="feasibility-masked decoding")
+    p.add_argument("--decoding", choices=("free", "score"), default="free",
+                   help="free: generate the reply; score: pick the likeliest feasible step by log-probability (embedded only)")
+    p.add_argument("--adapter", default=None, metavar="FILE|none",
+                   help="embedded: GGUF LoRA adapter (default: the one shipped for the default model; none: the bare model)")
     p.add_argument("--n-ctx", type=int, default=2048, help="embedded: context tokens")
     p.add_argument("--threads", type=int, default=2, help="embedded: CPU threads")
     p.add_argument("--no-video", action="store_true", help="do not record the twin's MP4")
@@ -160,7 +164,7 @@ def provider_choice(args: argparse.Namespace):
     spec = args.llm or default_provider()
     kind, _, arg = spec.partition(":")
     if kind == "embedded":
-        return ProviderChoice("embedded", args.gguf or (arg or None), None, None, args.n_ctx, args.threads)
+        return ProviderChoice("embedded", args.gguf or (arg or None), None, None, args.n_ctx, args.threads, args.adapter)
     if kind == "ollama":
         model = arg or os.environ.get("OLLAMA_MODEL")
         if not model:
@@ -201,7 +205,7 @@ def run_trial(args: argparse.Namespace, stream: TextIO | None = None) -> dict[st
     if args.trace is not None and args.trace.parent == Path("."):
         args.trace = out / args.trace.name
     layout = scene.layout
-    settings = LLMSettings(args.seed, args.temperature, args.max_tokens, args.masked)
+    settings = LLMSettings(args.seed, args.temperature, args.max_tokens, args.masked, args.decoding)
     planner = make_planner(args.mode, choice, settings, args.turns)
     config = RunConfig(args.replans, args.rounds, args.feedback)
     progress = Progress(None if args.quiet else stream)
