@@ -22,8 +22,10 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import os
 import random
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any, Callable, Iterator
 
 from drma_hw.scene import SceneLayout
@@ -155,8 +157,13 @@ LayoutFactory = Callable[[str, int], SceneLayout]
 
 
 def generate(spec: DatasetSpec, layout_of: LayoutFactory) -> Iterator[Example]:
-    """Every example of ``spec``; ``layout_of(scene, seed)`` builds a scene's layout."""
+    """Every example of ``spec``; ``layout_of(scene, seed)`` builds a scene's layout.
+    Raises :class:`DatasetError` at once (not on first use) for evaluation seeds."""
     check_training_seeds(spec.seeds)
+    return _generate(spec, layout_of)
+
+
+def _generate(spec: DatasetSpec, layout_of: LayoutFactory) -> Iterator[Example]:
     for scene in spec.scenes:
         for seed in spec.seeds:
             layout = layout_of(scene, seed)
@@ -168,12 +175,17 @@ def write_jsonl(examples: Iterator[Example], path: Any) -> tuple[int, str]:
     """Write examples as JSONL; returns (count, sha256 of the file's bytes)."""
     h = hashlib.sha256()
     n = 0
-    with open(path, "w", encoding="utf-8") as f:
-        for ex in examples:
-            line = json.dumps(ex.as_dict(), sort_keys=True) + "\n"
-            f.write(line)
-            h.update(line.encode("utf-8"))
-            n += 1
+    tmp = Path(str(path) + ".part")  # a failed or interrupted run leaves no half file under the real name
+    try:
+        with open(tmp, "w", encoding="utf-8") as f:
+            for ex in examples:
+                line = json.dumps(ex.as_dict(), sort_keys=True) + "\n"
+                f.write(line)
+                h.update(line.encode("utf-8"))
+                n += 1
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
     return n, h.hexdigest()
 
 

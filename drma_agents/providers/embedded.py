@@ -108,11 +108,7 @@ class EmbeddedClient:
 
     def choose(self, messages: list[Message], options: list[str], *, seed: int = 0) -> Reply:
         """The reply among ``options`` the model finds most likely after ``messages`` (sum of
-        token log-probabilities; the text all options end with is left out, it scores alike).
-
-        Options that share a beginning share its evaluation: they are walked as a token
-        tree on the model's KV cache, one token per step, after the prompt (whose cached
-        prefix from the previous call is reused)."""
+        token log-probabilities; the text all options end with is left out, it scores alike)."""
         if not options:
             raise ValueError("choose() needs at least one option")
         from .chat_tokens import chat_formatter, prompt_tokens
@@ -126,46 +122,51 @@ class EmbeddedClient:
             raise ProviderError(f"the prompt has {len(prompt)} tokens; context {self.n_ctx} tokens is too small")
         tail = os.path.commonprefix([o[::-1] for o in options])[::-1] if len(options) > 1 else ""
         seqs = [llm.tokenize(o[: len(o) - len(tail)].encode("utf-8"), add_bos=False, special=True) for o in options]
-        scores = _score_tree(llm, prompt, seqs)
+        scores = _score_options(llm, prompt, seqs)
         best = max(range(len(options)), key=lambda i: (scores[i], -i))
         log.debug("scored %d options in %.2f s; best %.2f: %s", len(options), time.perf_counter() - t0, scores[best], options[best])
         return Reply(options[best], len(prompt), len(seqs[best]), time.perf_counter() - t0)
 
 
-def _log_softmax(llm: Any) -> np.ndarray:
-    """Log-probabilities of the next token after the last evaluated one (a copy)."""
-    logits = np.ctypeslib.as_array(llm._ctx.get_logits(), shape=(llm.n_vocab(),)).astype(np.float64)  # noqa: SLF001
-    m = logits.max()
-    return logits - m - np.log(np.exp(logits - m).sum())
+def _log_softmax(logits: np.ndarray) -> np.ndarray:
+    x = logits.astype(np.float64)
+    m = x.max(axis=-1, keepdims=True)
+    return x - m - np.log(np.exp(x - m).sum(axis=-1, keepdims=True))
 
 
-def _score_tree(llm: Any, prompt: list[int], seqs: list[list[int]]) -> list[float]:
-    """Sum of log-probabilities of each token sequence after ``prompt``, sharing prefixes.
+def _decode_all(llm: Any, tokens: list[int], pos: int) -> np.ndarray:
+    """Decode ``tokens`` at position ``pos`` in one batch and return the logits of every one
+    of them (``Llama.eval`` keeps only the last unless the whole context keeps all)."""
+    llm._ctx.kv_cache_seq_rm(-1, pos, -1)  # noqa: SLF001 - the same calls Llama.eval makes
+    llm._batch.set_batch(batch=tokens, n_past=pos, logits_all=True)  # noqa: SLF001
+    llm._ctx.decode(llm._batch)  # noqa: SLF001
+    llm.input_ids[pos:pos + len(tokens)] = tokens
+    llm.n_tokens = pos + len(tokens)
+    return np.ctypeslib.as_array(llm._ctx.get_logits(), shape=(len(tokens) * llm.n_vocab(),)).reshape(len(tokens), -1).copy()  # noqa: SLF001
 
-    Written by hand: llama-cpp-python scores only generated tokens (and only with
-    ``logits_all``, a 400 MB buffer at this context); here the KV cache is rolled back to
-    each branch point (``n_tokens``, as ``Llama.generate`` does for its prefix reuse)."""
+
+def _score_options(llm: Any, prompt: list[int], seqs: list[list[int]]) -> list[float]:
+    """Sum of log-probabilities of each token sequence after ``prompt``.
+
+    Written by hand: llama-cpp-python scores only generated tokens. The prompt and the
+    tokens every option starts with are evaluated once (reusing the cached prefix of the
+    previous call, as ``Llama.generate`` does); then each option's own tokens in one batch
+    from there, the KV cache rolled back between options. The shared beginning scores the
+    same for every option and is left out of the sums."""
+    common = len(os.path.commonprefix(seqs)) if len(seqs) > 1 else 0
+    common = min(common, min(len(q) for q in seqs) - 1)
+    head = prompt + seqs[0][:common]
     cached = list(llm.input_ids[: llm.n_tokens])
     k = 0
-    while k < min(len(cached), len(prompt) - 1) and cached[k] == prompt[k]:
+    while k < min(len(cached), len(head) - 1) and cached[k] == head[k]:
         k += 1
     llm.n_tokens = k
-    llm.eval(prompt[k:])
-    scores = [0.0] * len(seqs)
-
-    def walk(members: list[int], depth: int, lp: np.ndarray, pos: int) -> None:
-        groups: dict[int, list[int]] = {}
-        for i in members:
-            if depth < len(seqs[i]):
-                groups.setdefault(seqs[i][depth], []).append(i)
-        for tok, group in groups.items():
-            for i in group:
-                scores[i] += float(lp[tok])
-            deeper = [i for i in group if depth + 1 < len(seqs[i])]
-            if deeper:
-                llm.n_tokens = pos
-                llm.eval([tok])
-                walk(deeper, depth + 1, _log_softmax(llm), pos + 1)
-
-    walk(list(range(len(seqs))), 0, _log_softmax(llm), len(prompt))
+    if len(head) - 1 > k:
+        llm.eval(head[k:-1])
+    pos = len(head) - 1
+    scores = []
+    for q in seqs:
+        rest = q[common:]
+        lp = _log_softmax(_decode_all(llm, [head[-1]] + rest[:-1], pos))
+        scores.append(float(sum(lp[j, t] for j, t in enumerate(rest))))
     return scores

@@ -1,0 +1,100 @@
+"""Training data from the search optimum: what a user of `drma-hw agents dataset` relies on."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from drma_sim.scenes import build_scene
+
+from drma_agents import prompts
+from drma_agents.dataset import DatasetError, DatasetSpec, check_training_seeds, generate, write_jsonl
+from drma_agents.parse import parse_plan, parse_turn
+from drma_agents.search import fewest_steps
+from drma_agents.skills import check_step
+from drma_agents.world import initial_state
+from drma_hw.cli import main
+
+
+def _layout_of(desc):
+    return lambda scene, seed: build_scene(scene, desc, seed).layout
+
+
+def test_evaluation_seeds_are_refused_with_a_clear_error(desc) -> None:
+    check_training_seeds(range(0, 1000))
+    with pytest.raises(DatasetError, match="seeds >= 1000 are kept for evaluation"):
+        check_training_seeds([5, 1000])
+    with pytest.raises(DatasetError):
+        list(generate(DatasetSpec(["bottles-1"], [1234]), _layout_of(desc)))
+    with pytest.raises(DatasetError):
+        check_training_seeds([-1])
+
+
+def test_cli_refuses_evaluation_seeds_and_writes_nothing(tmp_path, capsys) -> None:
+    out = tmp_path / "d.jsonl"
+    assert main(["agents", "dataset", "--scenes", "bottles-1", "--seeds", "998-1001", "--out", str(out)]) == 2
+    assert "not training seeds" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_dataset_is_deterministic_and_recorded_with_its_spec(tmp_path, capsys) -> None:
+    files = []
+    for name in ("a", "b"):
+        out = tmp_path / f"{name}.jsonl"
+        assert main(["agents", "dataset", "--scenes", "bottles-1", "--seeds", "0-1", "--seed", "3", "--out", str(out)]) == 0
+        files.append(out)
+    assert files[0].read_bytes() == files[1].read_bytes()
+    spec = json.loads((tmp_path / "a.jsonl.spec.json").read_text())
+    assert spec["spec"]["seeds"] == [0, 1] and spec["examples"] == len(files[0].read_text().splitlines())
+    assert len(spec["sha256"]) == 64
+
+
+def test_examples_are_the_agents_own_prompts_with_the_optimal_next_step(desc) -> None:
+    layout = build_scene("bottles-1", desc, 0).layout
+    spec = DatasetSpec(["bottles-1"], [0], off_path=0.0, feedback=0.0, wrong_proposal=0.0)
+    examples = list(generate(spec, _layout_of(desc)))
+    first = [e for e in examples if e.meta["round"] == 1]
+    single = next(e for e in first if e.meta["mode"] == "single")
+    state = initial_state(layout)
+    # Exactly what the single planner sends in round 1 (one set of templates for every provider).
+    assert single.messages == [{"role": "system", "content": prompts.single_system(layout)},
+                               {"role": "user", "content": prompts.single_turn(layout, state, 1, [])}]
+    optimum = fewest_steps(layout).plan
+    assert str(parse_plan(parse_turn(single.reply).plan, 1)) == str(optimum[0])
+    # DRMA: the opener proposes the step and asks for the summary; the other agent gives the plan.
+    opener, closer = (e for e in first if e.meta["mode"] == "drma")
+    assert opener.messages[1]["content"] == prompts.agent_turn(layout, state, "left", 1, [], [], False)
+    assert parse_turn(opener.reply).next == "summarize" and str(optimum[0]) in parse_turn(opener.reply).message
+    assert closer.meta["agent"] == "right_arm" and "left_arm: I propose" in closer.messages[1]["content"]
+    assert str(parse_plan(parse_turn(closer.reply).plan, 1)) == str(optimum[0])
+    # On the optimal rollout every round's label is the next step of the optimum.
+    labels = [e.meta["best"] for e in examples if e.meta["mode"] == "single"]
+    assert labels == [str(s) for s in optimum]
+
+
+def test_detours_and_refusals_are_labelled_with_the_optimum_from_that_state(desc) -> None:
+    spec = DatasetSpec(["bottles-2"], [0, 1, 2], seed=5, off_path=0.6, feedback=1.0)
+    examples = list(generate(spec, _layout_of(desc)))
+    with_feedback = [e for e in examples if e.meta["feedback"]]
+    assert with_feedback, "feedback examples"
+    for e in with_feedback:
+        assert "5. Why the previous plan failed: \n- attempt 1: " in e.messages[1]["content"]
+    # Every label is a step that breaks no rule in its own state (checked by replaying the
+    # single-agent labels of one rollout in the symbolic world).
+    rollouts = {}
+    for e in examples:
+        if e.meta["mode"] == "single" and not e.meta["feedback"]:
+            rollouts.setdefault(e.meta["scene_seed"], []).append(e)
+    assert sum(len(v) for v in rollouts.values()) > 3 * 4  # detours make rollouts longer than the optimum
+    layout = build_scene("bottles-2", desc, 0).layout
+    plan = parse_plan(parse_turn(rollouts[0][0].reply).plan, 1)
+    assert check_step(layout, initial_state(layout), plan) == []
+
+
+def test_write_jsonl_returns_the_file_hash(tmp_path, desc) -> None:
+    import hashlib
+
+    spec = DatasetSpec(["rope"], [0], off_path=0.0, feedback=0.0, modes=["single"])
+    n, digest = write_jsonl(generate(spec, _layout_of(desc)), tmp_path / "r.jsonl")
+    assert n == 4 and digest == hashlib.sha256((tmp_path / "r.jsonl").read_bytes()).hexdigest()

@@ -1,0 +1,86 @@
+"""Scored decoding (`--decoding score`): the planner picks one of the feasible steps by the
+model's log-probability instead of generating text. With the script provider the scored call
+is replayed from a recording; with the embedded model it is the real thing."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from drma_hw.description import load_description
+from drma_sim.scenes import build_scene
+
+from drma_agents.dialogue import LLMSettings, scored_options
+from drma_agents.errors import ProviderError
+from drma_agents.parse import parse_plan, parse_turn, plan_text, proposal_text
+from drma_agents.planners import DRMAPlanner, SingleAgentPlanner
+from drma_agents.providers.script import ScriptReplies
+from drma_agents.replay import replay
+from drma_agents.runner import RunConfig, run_task
+from drma_agents.search import fewest_steps
+from drma_agents.session import symbolic_world
+from drma_agents.skills import check_step
+from drma_agents.transcript import Transcript
+from drma_agents.world import initial_state
+
+
+@pytest.fixture(scope="module")
+def desc():
+    return load_description()
+
+
+def test_the_options_are_exactly_the_feasible_steps_in_the_reply_format(desc) -> None:
+    layout = build_scene("bottles-1", desc, 0).layout
+    state = initial_state(layout)
+    plans = scored_options(layout, state, 1, True)
+    steps = [parse_plan(parse_turn(o).plan, 1) for o in plans]
+    assert steps and all(check_step(layout, state, s) == [] for s in steps)
+    assert str(fewest_steps(layout).plan[0]) in {str(s) for s in steps}
+    assert "left_arm: Grasp bottle_2" not in {str(s) for s in steps}  # bottle_2 is the right arm's
+    talks = scored_options(layout, state, 1, False)
+    assert [parse_turn(t).next for t in talks] == ["summarize"] * len(steps)
+
+
+def test_scored_run_with_recorded_choices_succeeds_and_replays(desc, tmp_path) -> None:
+    layout = build_scene("bottles-1", desc, 0).layout
+    optimum = fewest_steps(layout).plan
+    lines = []
+    for rnd, step in enumerate(optimum, 1):
+        opener, closer = ("left_arm", "right_arm") if rnd % 2 else ("right_arm", "left_arm")
+        lines += [{"agent": opener, "content": proposal_text(step)}, {"agent": closer, "content": plan_text(rnd, step)}]
+    replies = ScriptReplies.of(lines)
+    settings = LLMSettings(decoding="score")
+    planner = DRMAPlanner(replies.client("left_arm"), replies.client("right_arm"), settings, max_turns=4)
+    validator, env = symbolic_world(desc, layout)
+    path = tmp_path / "t.jsonl"
+    with Transcript(path) as tr:
+        result = run_task(layout, planner, validator, env, RunConfig(max_replans=2), tr)
+    assert result.success and result.steps == len(optimum) and result.plans == len(optimum)
+    calls = [json.loads(line) for line in path.read_text().splitlines() if '"llm_call"' in line]
+    assert all(c["reply"] in c["options"] for c in calls)
+    assert replay(path, desc).compared > 0  # the scored run replays identically from its transcript
+
+
+def test_a_scripted_reply_outside_the_options_is_refused(desc) -> None:
+    layout = build_scene("bottles-1", desc, 0).layout
+    replies = ScriptReplies.of([json.dumps({"plan": {"round": 1, "left_arm": "Grasp bottle_2", "right_arm": "Wait"}, "message": "x"})])
+    planner = SingleAgentPlanner(replies.client("central"), LLMSettings(decoding="score"))
+    validator, env = symbolic_world(desc, layout)
+    with pytest.raises(ProviderError, match="not one of the"):
+        run_task(layout, planner, validator, env, RunConfig(max_replans=1, max_rounds=1), Transcript())
+
+
+@pytest.mark.slow
+def test_embedded_model_scores_the_feasible_steps(desc) -> None:
+    from drma_agents import prompts
+    from drma_agents.providers.embedded import EmbeddedClient
+
+    layout = build_scene("bottles-1", desc, 0).layout
+    state = initial_state(layout)
+    msgs = [{"role": "system", "content": prompts.single_system(layout)}, {"role": "user", "content": prompts.single_turn(layout, state, 1, [])}]
+    options = scored_options(layout, state, 1, True)
+    client = EmbeddedClient(adapter="none")
+    first = client.choose(msgs, options)
+    assert first.content in options and first.prompt_tokens > 100
+    assert client.choose(msgs, options).content == first.content  # deterministic, and the cached prompt is reused
