@@ -133,3 +133,55 @@ def test_hand_written_scene_needs_a_hand_over_and_its_optimum_passes_full_valida
         assert verdict.ok, f"{step}: {verdict.failure}"
         assert env.execute(step, verdict.keyframes).ok
     assert env.success()
+
+
+# --------------------------------------------------------------------------- the commands
+def test_commands_take_a_scene_file_and_a_run_on_a_file_replays(tmp_path, capsys):
+    import json
+
+    from drma_hw.cli import main
+
+    out = tmp_path / "s.toml"
+    assert main(["scene", "generate", "rope", "--seed", "3", "-o", str(out)]) == 0
+    assert main(["--json", "agents", "optimum", "--scene", str(out)]) == 0
+    capsys.readouterr()
+    transcript = tmp_path / "t.jsonl"
+    assert main(["--json", "agents", "run", "--scene", str(out), "--provider", "search", "--transcript", str(transcript)]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["success"] is True
+    start = json.loads(transcript.read_text().splitlines()[0])
+    recorded = start["meta"]["scene_file"]
+    assert recorded["path"] == str(out) and recorded["text"] == out.read_text() and len(recorded["sha256"]) == 64
+    out.unlink()  # the replay needs only the transcript
+    assert main(["replay", str(transcript)]) == 0
+    assert "identical" in capsys.readouterr().out
+
+
+def test_bad_scene_reference_is_one_clear_error(tmp_path, capsys):
+    from drma_hw.cli import main
+
+    assert main(["agents", "optimum", "--scene", "kitchen"]) == 2
+    assert "unknown scene 'kitchen'" in capsys.readouterr().err
+    bad = tmp_path / "bad.toml"
+    bad.write_text(GOOD.replace("version = 1", "version = 7"))
+    assert main(["sim", "show", "--scene", str(bad), "-o", str(tmp_path / "x.png")]) == 2
+    assert "version" in capsys.readouterr().err
+
+
+def test_a_full_tray_refuses_another_bottle_with_the_reason(desc, reach):
+    from drma_agents.skills import Action, Skill, StepPlan, apply_step, check_step
+    from drma_agents.world import initial_state
+
+    # bed_2_tray made long enough for two bottles, but its capacity stays 1
+    text = _edit("center = [0.38, -0.21]\nsize = [0.08, 0.08]", "center = [0.38, -0.21]\nsize = [0.08, 0.14]")
+    lay = scene_from_text(text, desc, solver=None, reach=reach).layout
+    wait = Action(Skill.WAIT)
+    state = initial_state(lay)
+    for act in (Action(Skill.GRASP, "bottle_c"), Action(Skill.MOVE_TO, "bed_2_tray"), Action(Skill.PLACE), Action(Skill.GRASP, "bottle_b"),
+                Action(Skill.MOVE_TO, "bed_2_tray")):
+        step = StepPlan(wait, act)
+        assert check_step(lay, state, step) == []
+        state = apply_step(lay, state, step)
+    # two free cells, but capacity 1 and bottle_c is in it
+    failures = check_step(lay, state, StepPlan(wait, Action(Skill.PLACE)))
+    assert [f.reason for f in failures] == ["bed_2_tray has no free space for bottle_b; right_arm must place it elsewhere."]
