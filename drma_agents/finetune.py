@@ -79,7 +79,7 @@ class TrainConfig:
 
     def identity(self) -> dict[str, Any]:
         """What a resumed run must share with the checkpoint (not timing or logging)."""
-        return {k: v for k, v in self.hyper().items() if k not in ("threads", "ckpt_every_s", "time_budget_s", "log_every", "llama_cpp_src")}
+        return {k: v for k, v in self.hyper().items() if k not in ("threads", "ckpt_every_s", "time_budget_s", "log_every", "max_steps", "calibrate_steps")}
 
 
 @dataclass
@@ -284,11 +284,14 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
         if not ckpt.is_file():
             raise TrainingError(f"nothing to resume: no checkpoint {ckpt}")
         saved = torch.load(ckpt, weights_only=False)
-        if saved["dataset_sha256"] != _datasets_sha(cfg) or saved["identity"] != cfg.identity():
+        mine = cfg.identity()
+        if saved["dataset_sha256"] != _datasets_sha(cfg) or any(saved["identity"].get(k) != v for k, v in mine.items()):
             raise TrainingError(f"{ckpt} was made from another dataset or other hyper-parameters; start a new run with another --ckpt-dir")
         set_peft_model_state_dict(model, saved["lora"])
         opt.load_state_dict(saved["optimizer"])
         st = TrainState(**saved["state"])
+        if cfg.max_steps is not None:  # a resumed run may be given a new length (the schedule follows it)
+            st.total = cfg.max_steps
         torch.set_rng_state(saved["torch_rng"])
         log.info("resumed from %s at step %d", ckpt, st.step)
 
@@ -304,7 +307,7 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
     wall0 = st.wall_s
     window: list[float] = []
     while st.total == 0 or st.step < st.total:
-        if cfg.time_budget_s is not None and st.wall_s >= cfg.time_budget_s:
+        if cfg.time_budget_s is not None and st.wall_s - wall0 >= cfg.time_budget_s:  # the budget of this invocation
             log.info("time budget %.0f s reached at step %d", cfg.time_budget_s, st.step)
             break
         group = [items[i] for i in steps[st.step % per_epoch]]
