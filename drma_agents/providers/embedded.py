@@ -170,39 +170,40 @@ def _log_softmax(logits: np.ndarray) -> np.ndarray:
     return x - m - np.log(np.exp(x - m).sum(axis=-1, keepdims=True))
 
 
-def _decode_all(llm: Any, tokens: list[int], pos: int) -> np.ndarray:
-    """Decode ``tokens`` at position ``pos`` in one batch and return the logits of every one
-    of them (``Llama.eval`` keeps only the last unless the whole context keeps all)."""
-    llm._ctx.kv_cache_seq_rm(-1, pos, -1)  # noqa: SLF001 - the same calls Llama.eval makes
-    llm._batch.set_batch(batch=tokens, n_past=pos, logits_all=True)  # noqa: SLF001
-    llm._ctx.decode(llm._batch)  # noqa: SLF001
-    llm.input_ids[pos:pos + len(tokens)] = tokens
-    llm.n_tokens = pos + len(tokens)
-    return np.ctypeslib.as_array(llm._ctx.get_logits(), shape=(len(tokens) * llm.n_vocab(),)).reshape(len(tokens), -1).copy()  # noqa: SLF001
+def _next_logprobs(llm: Any) -> np.ndarray:
+    """Log-probabilities of the token after the last evaluated one (a copy)."""
+    return _log_softmax(np.ctypeslib.as_array(llm._ctx.get_logits(), shape=(llm.n_vocab(),)))  # noqa: SLF001
 
 
 def _score_options(llm: Any, prompt: list[int], seqs: list[list[int]]) -> list[float]:
     """Sum of log-probabilities of each token sequence after ``prompt``.
 
-    Written by hand: llama-cpp-python scores only generated tokens. The prompt and the
-    tokens every option starts with are evaluated once (reusing the cached prefix of the
-    previous call, as ``Llama.generate`` does); then each option's own tokens in one batch
-    from there, the KV cache rolled back between options. The shared beginning scores the
-    same for every option and is left out of the sums."""
-    common = len(os.path.commonprefix(seqs)) if len(seqs) > 1 else 0
-    common = min(common, min(len(q) for q in seqs) - 1)
-    head = prompt + seqs[0][:common]
+    Written by hand: llama-cpp-python scores only generated tokens. The options are walked
+    as a token tree on the KV cache — a shared beginning is evaluated once — one token per
+    decode (a decode that returns the logits of every token of a batch costs ~70x a one-token
+    decode here), rolling the cache back to each branch point as ``Llama.generate`` does for
+    its prefix reuse; the prompt's cached prefix from the previous call is reused too."""
     cached = list(llm.input_ids[: llm.n_tokens])
     k = 0
-    while k < min(len(cached), len(head) - 1) and cached[k] == head[k]:
+    while k < min(len(cached), len(prompt) - 1) and cached[k] == prompt[k]:
         k += 1
     llm.n_tokens = k
-    if len(head) - 1 > k:
-        llm.eval(head[k:-1])
-    pos = len(head) - 1
-    scores = []
-    for q in seqs:
-        rest = q[common:]
-        lp = _log_softmax(_decode_all(llm, [head[-1]] + rest[:-1], pos))
-        scores.append(float(sum(lp[j, t] for j, t in enumerate(rest))))
+    llm.eval(prompt[k:])
+    scores = [0.0] * len(seqs)
+
+    def walk(members: list[int], depth: int, lp: np.ndarray, pos: int) -> None:
+        groups: dict[int, list[int]] = {}
+        for i in members:
+            if depth < len(seqs[i]):
+                groups.setdefault(seqs[i][depth], []).append(i)
+        for tok, group in groups.items():
+            for i in group:
+                scores[i] += float(lp[tok])
+            deeper = [i for i in group if depth + 1 < len(seqs[i])]
+            if deeper:
+                llm.n_tokens = pos
+                llm.eval([tok])
+                walk(deeper, depth + 1, _next_logprobs(llm), pos + 1)
+
+    walk(list(range(len(seqs))), 0, _next_logprobs(llm), len(prompt))
     return scores

@@ -40,12 +40,10 @@ from ..world import AGENT_OF, HOME, SIDE_OF, ArmState, ObjectState, WorldState, 
 
 EXTRA_STEPS = 10  # past the step limit, the oracle still heads for the goal (the run fails, but shows how far it was)
 
-_ROUND_RE = re.compile(r"\(round (\d+) of at most (\d+)\)")
-_HELD_RE = re.compile(r"^- (\S+) is held by (\S+)$")
-_IN_RE = re.compile(r"^- (\S+) is in (\S+)$")
-_ARM_RE = re.compile(r"^- (left_arm|right_arm) is (at its home posture|above (\S+)) and (holds nothing|holds (\S+))$")
-_ATTEMPT_RE = re.compile(r"^- Attempt \d+: ", re.MULTILINE)
-
+_ROUND_RE = re.compile(r"^3\. Round (\d+) of (\d+)\. (.*)$", re.MULTILINE)
+_OBJ_RE = re.compile(r"(\S+) (?:in (\S+?)|held by (left_arm|right_arm))[;.](?: |$)")
+_ARM_RE = re.compile(r"(left_arm|right_arm): (?:home|above (\S+?)), holds (nothing|\S+?)\.(?: |$)")
+_ATTEMPT_RE = re.compile(r"^- attempt \d+: ", re.MULTILINE)
 
 @dataclass(frozen=True)
 class _Prompt:
@@ -59,33 +57,22 @@ class _Prompt:
     final: bool  # this reply must give the plan
 
 
-def _section(text: str, heading: str) -> str:
-    start = text.find(heading)
-    if start < 0:
-        return ""
-    body = text[text.index("\n", start) + 1:] if "\n" in text[start:] else ""
-    end = body.find("\n## ")
-    return body if end < 0 else body[:end]
-
-
 def read_prompt(text: str) -> _Prompt:
     """The round, observation, feedback count and turn kind of a turn prompt
     (:func:`drma_agents.prompts.agent_turn` or ``single_turn``)."""
     m = _ROUND_RE.search(text)
     if m is None:
-        raise ProviderError("the search oracle found no '(round N of at most T)' in its prompt; it only reads the DRMA prompts")
+        raise ProviderError("the search oracle found no '3. Round N of T.' line in its prompt; it only reads the DRMA prompts")
+    line = m.group(3)
+    arms_at = line.find("left_arm: ")
     objects: dict[str, tuple[str | None, str | None]] = {}
+    for o in _OBJ_RE.finditer(line[:arms_at] if arms_at >= 0 else line):
+        objects[o.group(1)] = (o.group(2), None) if o.group(2) else (None, SIDE_OF.get(o.group(3)))
     arms: dict[str, tuple[str, str | None]] = {}
-    for line in _section(text, "## 3. Current observation").splitlines():
-        line = line.strip()
-        if a := _ARM_RE.match(line):
-            arms[SIDE_OF[a.group(1)]] = (a.group(3) or HOME, a.group(5))
-        elif h := _HELD_RE.match(line):
-            objects[h.group(1)] = (None, SIDE_OF.get(h.group(2)))
-        elif i := _IN_RE.match(line):
-            objects[i.group(1)] = (i.group(2), None)
-    feedback = len(_ATTEMPT_RE.findall(_section(text, "## 5. Why the previous plan failed")))
-    final = "## Your turn" not in text or "You are the last speaker" in text  # the single planner always gives the plan
+    for a in _ARM_RE.finditer(line[arms_at:] if arms_at >= 0 else ""):
+        arms[SIDE_OF[a.group(1)]] = (a.group(2) or HOME, None if a.group(3) == "nothing" else a.group(3))
+    feedback = len(_ATTEMPT_RE.findall(text))
+    final = "your turn:" not in text  # the single planner and the last speaker give the plan
     return _Prompt(int(m.group(1)), int(m.group(2)), objects, arms, feedback, final)
 
 

@@ -99,6 +99,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--backend", choices=("symbolic", "mujoco", "vcan"), default="symbolic",
                    help="symbolic: planning only (default); mujoco/vcan: every step executed on the twin")
     p.add_argument("--jobs", type=int, default=1, help="worker processes of the local pool (default 1)")
+    p.add_argument("--threads", type=int, default=None, help="llama.cpp threads per trial (default: 2 with one job, else 1)")
     p.add_argument("--ray", default=None, metavar="ADDRESS", help="run the trials on a Ray cluster (ADDRESS, or 'local' to start one here)")
     p.add_argument("--rounds", type=int, default=None, metavar="T", help="rounds per trial (default: the scene's step limit)")
     p.add_argument("--replans", type=int, default=5, metavar="K", help="planning attempts per round (default 5)")
@@ -416,7 +417,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
     log = sys.stderr if args.json else sys.stdout
     cases = scene_cases(args, out, log)
     specs = trial_specs(args, cases, out)
-    threads = 1 if (args.jobs > 1 or args.ray) else 2  # llama.cpp threads per trial: jobs × threads ≤ cores
+    # llama.cpp threads per trial: jobs × threads ≤ cores. On a loaded machine 1 is faster
+    # than 2 (the second thread's barrier waits cost more than it computes): --threads 1.
+    threads = args.threads or (1 if (args.jobs > 1 or args.ray) else 2)
     calls: list[Call] = [(args.robot, trial_argv(args, s, threads), asdict(s)) for s in specs]
     trials_log = TrialLog(out / "trials.jsonl")
     trials_log.path.write_text("", encoding="utf-8")
@@ -461,6 +464,8 @@ def _command(args: argparse.Namespace) -> str:
     parts += ["--modes", ",".join(args.modes), "--feedback", ",".join(args.feedback), "--llm", args.llm or "embedded",
               "--backend", args.backend, "--replans", str(args.replans), "--turns", str(args.turns), "--max-tokens", str(args.max_tokens)]
     parts += ["--ray", args.ray] if args.ray else ["--jobs", str(args.jobs)]
+    if args.threads:
+        parts += ["--threads", str(args.threads)]
     if args.no_oracle:
         parts.append("--no-oracle")
     if args.rounds is not None:
