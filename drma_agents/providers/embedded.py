@@ -61,7 +61,8 @@ class EmbeddedClient:
     the adapter shipped with the package when the base is the default model (it was trained
     on that model; on another base model no adapter is loaded)."""
 
-    def __init__(self, model: str | Path | None = None, *, adapter: str | Path | None = None, n_ctx: int = 2048, n_threads: int = 2, seed: int = 0) -> None:
+    def __init__(self, model: str | Path | None = None, *, adapter: str | Path | None = None, n_ctx: int = 2048, n_threads: int = 2, seed: int = 0,
+                 exhaustive: bool = False) -> None:
         self.path = Path(model) if model else default_model_path()
         if not self.path.is_file():
             raise ProviderError(f"no GGUF model file at {self.path}")
@@ -76,6 +77,7 @@ class EmbeddedClient:
         self.n_ctx = n_ctx
         self.n_threads = n_threads
         self.seed = seed
+        self.exhaustive = exhaustive  # choose(): score every option in full, or part by part
         self.name = f"embedded:{self.path.name}" + (f"+{self.adapter.name}" if self.adapter else "")
         self.load_s = 0.0
         self._llm: Any = None
@@ -143,8 +145,13 @@ class EmbeddedClient:
         return Reply(content, int(usage.get("prompt_tokens", 0)), int(usage.get("completion_tokens", 0)), latency)
 
     def choose(self, messages: list[Message], options: list[str], *, seed: int = 0) -> Reply:
-        """The reply among ``options`` the model finds most likely after ``messages`` (sum of
-        token log-probabilities; the text all options end with is left out, it scores alike)."""
+        """The reply among ``options`` the model finds most likely after ``messages``.
+
+        Default (``exhaustive=False`` at construction): part by part — where the options
+        branch (the left arm's action, then the right arm's), the branch whose tokens up to
+        its next branch point have the highest mean log-probability is taken; a third or less
+        of the decodes of scoring every option in full (``exhaustive=True``: the option with
+        the highest summed log-probability)."""
         if not options:
             raise ValueError("choose() needs at least one option")
         from .chat_tokens import chat_formatter, prompt_tokens
@@ -156,11 +163,16 @@ class EmbeddedClient:
         prompt = prompt_tokens(llm, messages, self._formatter)
         if len(prompt) + 64 > self.n_ctx:
             raise ProviderError(f"the prompt has {len(prompt)} tokens; context {self.n_ctx} tokens is too small")
-        tail = os.path.commonprefix([o[::-1] for o in options])[::-1] if len(options) > 1 else ""
+        # The text every option ends with scores alike and is left out — but for its first
+        # character (the closing quote), so that no option is a beginning of another.
+        tail = os.path.commonprefix([o[::-1] for o in options])[::-1][1:] if len(options) > 1 else ""
         seqs = [llm.tokenize(o[: len(o) - len(tail)].encode("utf-8"), add_bos=False, special=True) for o in options]
-        scores = _score_options(llm, prompt, seqs)
-        best = max(range(len(options)), key=lambda i: (scores[i], -i))
-        log.debug("scored %d options in %.2f s; best %.2f: %s", len(options), time.perf_counter() - t0, scores[best], options[best])
+        if self.exhaustive:
+            scores = _score_options(llm, prompt, seqs)
+            best = max(range(len(options)), key=lambda i: (scores[i], -i))
+        else:
+            best = _choose_greedy(llm, prompt, seqs)
+        log.debug("chose among %d options in %.2f s: %s", len(options), time.perf_counter() - t0, options[best])
         return Reply(options[best], len(prompt), len(seqs[best]), time.perf_counter() - t0)
 
 
@@ -175,6 +187,53 @@ def _next_logprobs(llm: Any) -> np.ndarray:
     return _log_softmax(np.ctypeslib.as_array(llm._ctx.get_logits(), shape=(llm.n_vocab(),)))  # noqa: SLF001
 
 
+def _eval_prompt(llm: Any, prompt: list[int]) -> None:
+    """Evaluate ``prompt``, reusing the cached prefix of the previous call (at least the last
+    token is evaluated, for its logits)."""
+    cached = list(llm.input_ids[: llm.n_tokens])
+    k = 0
+    while k < min(len(cached), len(prompt) - 1) and cached[k] == prompt[k]:
+        k += 1
+    llm.n_tokens = k
+    llm.eval(prompt[k:])
+
+
+def _choose_greedy(llm: Any, prompt: list[int], seqs: list[list[int]]) -> int:
+    """Index of the option taken part by part (see :meth:`EmbeddedClient.choose`)."""
+    _eval_prompt(llm, prompt)
+    lp, pos, depth = _next_logprobs(llm), len(prompt), 0
+    members = list(range(len(seqs)))
+    while len(members) > 1:
+        groups: dict[int, list[int]] = {}
+        for i in members:
+            groups.setdefault(seqs[i][depth], []).append(i)
+        if len(groups) == 1:  # one way on: take the token
+            (tok,) = groups
+            llm.n_tokens = pos
+            llm.eval([tok])
+            lp, pos, depth = _next_logprobs(llm), pos + 1, depth + 1
+            continue
+        best: tuple[float, int] | None = None
+        for tok, group in groups.items():  # each branch scored up to where it branches again (or ends)
+            total, n, d = float(lp[tok]), 1, depth + 1
+            q = seqs[group[0]]
+            llm.n_tokens = pos
+            llm.eval([tok])
+            while d < len(q) and all(len(seqs[i]) > d and seqs[i][d] == q[d] for i in group):
+                total, n = total + float(_next_logprobs(llm)[q[d]]), n + 1
+                if d + 1 < len(q):
+                    llm.eval([q[d]])
+                d += 1
+            score = total / n  # branches of different lengths compared per token
+            if best is None or score > best[0]:
+                best = (score, tok)
+        members = groups[best[1]]
+        llm.n_tokens = pos
+        llm.eval([best[1]])
+        lp, pos, depth = _next_logprobs(llm), pos + 1, depth + 1
+    return members[0]
+
+
 def _score_options(llm: Any, prompt: list[int], seqs: list[list[int]]) -> list[float]:
     """Sum of log-probabilities of each token sequence after ``prompt``.
 
@@ -183,12 +242,7 @@ def _score_options(llm: Any, prompt: list[int], seqs: list[list[int]]) -> list[f
     decode (a decode that returns the logits of every token of a batch costs ~70x a one-token
     decode here), rolling the cache back to each branch point as ``Llama.generate`` does for
     its prefix reuse; the prompt's cached prefix from the previous call is reused too."""
-    cached = list(llm.input_ids[: llm.n_tokens])
-    k = 0
-    while k < min(len(cached), len(prompt) - 1) and cached[k] == prompt[k]:
-        k += 1
-    llm.n_tokens = k
-    llm.eval(prompt[k:])
+    _eval_prompt(llm, prompt)
     scores = [0.0] * len(seqs)
 
     def walk(members: list[int], depth: int, lp: np.ndarray, pos: int) -> None:
