@@ -25,7 +25,7 @@ from . import prompts
 from .errors import ProviderError
 from .llm import LLMClient, Message, Reply, writable
 from .parse import FormatError, parse_turn, plan_text, proposal_text, turn_schema
-from .skills import Action, Failure, Skill, StepPlan, candidate_actions, feasible_actions, feasible_steps
+from .skills import Action, Failure, Skill, StepPlan, candidate_actions, feasible_actions, feasible_steps, idle
 from .transcript import Transcript
 from .world import AGENT_OF, WorldState
 
@@ -118,9 +118,11 @@ def choose_llm(
 
 def scored_options(layout: SceneLayout, state: WorldState, round_no: int, final: bool) -> list[str]:
     """The replies scored decoding chooses from: the plan (``final``) or the proposal of
-    every joint step that breaks no symbolic rule now (Wait for both if none does)."""
+    every joint step that breaks no symbolic rule now and has no idle action
+    (:func:`skills.idle`; Wait for both if no step is left)."""
 
-    steps = feasible_steps(layout, state) or [StepPlan(Action(Skill.WAIT), Action(Skill.WAIT))]
+    steps = [s for s in feasible_steps(layout, state) if not (idle(state, "left", s.left) or idle(state, "right", s.right))]
+    steps = steps or [StepPlan(Action(Skill.WAIT), Action(Skill.WAIT))]
     return [plan_text(round_no, s) if final else proposal_text(s) for s in steps]
 
 

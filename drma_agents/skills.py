@@ -267,3 +267,15 @@ def feasible_steps(layout: SceneLayout, state: WorldState) -> list[StepPlan]:
     """The joint steps that break no symbolic rule now (what scored decoding ranks; reach by
     IK and collisions are still the validator's)."""
     return [s for s in joint_steps(layout) if not check_step(layout, state, s)]
+
+
+def idle(state: WorldState, side: str, action: Action) -> bool:
+    """An action that changes nothing useful: Reset at home, Move To where the arm already is,
+    or Move To with an empty cup (Grasp approaches by itself). No fewest-steps plan uses one
+    (the search prunes them too); Wait is not idle in this sense, it lets the other arm act."""
+    arm = state.arm(side)
+    if action.skill is Skill.RESET:
+        return arm.at == HOME
+    if action.skill is Skill.MOVE_TO:
+        return arm.holding is None or action.target == arm.at
+    return False

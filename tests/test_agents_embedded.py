@@ -62,3 +62,16 @@ def test_schema_constrained_output_follows_the_schema() -> None:
     assert reply.content.lstrip().startswith('{ "plan"') or reply.content.lstrip().startswith('{"plan"')
     plan = parse_turn(reply.content).plan
     assert plan["round"] == 1 and plan["left_arm"] in allowed and plan["right_arm"] in allowed
+
+
+def test_the_shipped_adapter_is_loaded_by_default_and_none_gives_the_bare_model(tmp_path) -> None:
+    from drma_agents.errors import ProviderError
+    from drma_agents.providers.embedded import default_adapter_path
+
+    shipped = default_adapter_path()
+    assert shipped is not None and shipped.stat().st_size <= 16_000_000  # package data, at most 16 MB
+    assert EmbeddedClient().adapter == shipped and shipped.name in EmbeddedClient().name
+    assert EmbeddedClient(adapter="none").adapter is None
+    assert EmbeddedClient(model=default_model_path()).adapter is None  # another --model: no adapter unless given
+    with pytest.raises(ProviderError, match="no LoRA adapter file"):
+        EmbeddedClient(adapter=tmp_path / "missing.gguf")

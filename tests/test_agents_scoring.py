@@ -38,6 +38,7 @@ def test_the_options_are_exactly_the_feasible_steps_in_the_reply_format(desc) ->
     assert steps and all(check_step(layout, state, s) == [] for s in steps)
     assert str(fewest_steps(layout).plan[0]) in {str(s) for s in steps}
     assert "left_arm: Grasp bottle_2" not in {str(s) for s in steps}  # bottle_2 is the right arm's
+    assert not any(s.left.skill.value in ("Move To", "Reset") for s in steps)  # idle at home with an empty cup: never offered
     talks = scored_options(layout, state, 1, False)
     assert [parse_turn(t).next for t in talks] == ["summarize"] * len(steps)
 
