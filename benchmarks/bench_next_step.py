@@ -1,0 +1,65 @@
+"""Next-step accuracy of scored decoding: on the states of the optimal rollouts of held-out
+scenes, how often the model's choice among the feasible steps is an optimal next step.
+
+    PYTHONPATH=$PWD python benchmarks/bench_next_step.py --family bottles --seeds 1000-1004 --adapter none
+    PYTHONPATH=$PWD python benchmarks/bench_next_step.py --family bottles --seeds 1000-1004   # the shipped adapter
+
+Single-agent prompts (round r of the scene's limit, no feedback). A choice counts as optimal
+when the fewest-steps plan from the state after it is one step shorter than from the state
+before (several steps can be optimal). Prints one JSON line per state and a summary.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+from drma_hw.description import load_description
+from drma_sim.families import generate_scene
+
+from drma_agents import prompts
+from drma_agents.dialogue import scored_options
+from drma_agents.parse import parse_plan, parse_turn
+from drma_agents.providers.embedded import EmbeddedClient
+from drma_agents.search import fewest_steps
+from drma_agents.skills import apply_step
+from drma_agents.world import initial_state
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--family", default="bottles")
+    ap.add_argument("--seeds", default="1000-1004")
+    ap.add_argument("--adapter", default=None, help="GGUF LoRA, none, or the shipped one (default)")
+    ap.add_argument("--threads", type=int, default=1)
+    args = ap.parse_args()
+    a, _, b = args.seeds.partition("-")
+    desc = load_description(None)
+    client = EmbeddedClient(adapter=args.adapter, n_threads=args.threads)
+    hits = n = 0
+    lat = []
+    for seed in range(int(a), int(b or a) + 1):
+        layout = generate_scene(args.family, seed, desc).layout
+        state = initial_state(layout)
+        plan = fewest_steps(layout, start=state, max_steps=max(layout.max_steps, 16)).plan or ()
+        for r, best in enumerate(plan, 1):
+            left = len(fewest_steps(layout, start=state, max_steps=max(layout.max_steps, 16)).plan or ())
+            msgs = [{"role": "system", "content": prompts.single_system(layout)},
+                    {"role": "user", "content": prompts.single_turn(layout, state, r, [])}]
+            t0 = time.perf_counter()
+            reply = client.choose(msgs, scored_options(layout, state, r, True))
+            lat.append(time.perf_counter() - t0)
+            step = parse_plan(parse_turn(reply.content).plan, r)
+            after = fewest_steps(layout, start=apply_step(layout, state, step), max_steps=max(layout.max_steps, 16)).plan
+            ok = after is not None and len(after) == left - 1
+            hits, n = hits + ok, n + 1
+            print(json.dumps({"seed": seed, "round": r, "chosen": str(step), "optimum": str(best), "optimal": ok, "latency_s": round(lat[-1], 2)}), flush=True)
+            state = apply_step(layout, state, best)
+    lat.sort()
+    print(json.dumps({"adapter": str(client.adapter), "states": n, "optimal": hits, "accuracy": round(hits / max(n, 1), 3),
+                      "median_latency_s": round(lat[len(lat) // 2], 2) if lat else None}))
+
+
+if __name__ == "__main__":
+    main()
