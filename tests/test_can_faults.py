@@ -233,9 +233,13 @@ def test_the_hold_between_motions_keeps_sync_and_supervision_running(rig, desc):
     be, spy = rig
     loop = _short_motion(be, desc)
     n0 = be.master.sync_count
-    time.sleep(0.4)
+    # SYNC keeps flowing while idle: 20 more cycles (0.1 s at the nominal rate). Waited for, not
+    # timed: on a loaded shared host the hold runs slower than its period, which is no fault here.
+    deadline = time.monotonic() + 5.0
+    while be.master.sync_count - n0 < 20 and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert be.master.sync_count - n0 >= 20
     assert be.master.faults() == () and be.lifecycle.value == "active"
-    assert be.master.sync_count - n0 >= 0.4 / PERIOD / 4  # SYNC kept flowing (loaded host: a quarter of the rate at least)
     # a fault while idle is caught by the hold: e-stop, named, and the next motion is refused naming it
     be.emulator.inject.drive_fault(desc.joint("right_4").can.node_id)
     deadline = time.monotonic() + 2.0
