@@ -126,3 +126,17 @@ def test_bench_on_a_local_ray_instance_gives_the_same_trials(tmp_path, capsys) -
     keep = ("group", "llm", "mode", "feedback", "trials", "successes", "ans", "optimum", "anp", "refused", "errors")
     assert [{k: g[k] for k in keep} for g in ray["groups"]] == [{k: g[k] for k in keep} for g in pool["groups"]]
     assert "Ray cluster local" in (tmp_path / "ray" / "bench.md").read_text()
+
+
+def test_scored_decoding_and_the_adapter_go_to_the_embedded_trials_only() -> None:
+    import argparse
+
+    from drma_hw.cli.bench import TrialSpec, trial_argv
+
+    args = argparse.Namespace(backend="symbolic", replans=2, turns=2, max_tokens=64, temperature=0.0, host=None, rounds=None,
+                              masked=False, decoding="score", adapter="none")
+    spec = dict(group="bottles", scene="s.toml", seed=1000, optimum=7, mode="drma", feedback=True, out="o")
+    embedded = trial_argv(args, TrialSpec(llm="embedded", **spec), 1)
+    oracle = trial_argv(args, TrialSpec(llm="search", **spec), 1)
+    assert embedded[-4:] == ["--decoding", "score", "--adapter", "none"]
+    assert "--decoding" not in oracle and "--adapter" not in oracle  # the oracle has no log-probabilities to score

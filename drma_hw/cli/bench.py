@@ -219,10 +219,11 @@ def trial_argv(args: argparse.Namespace, spec: TrialSpec, threads: int) -> list[
         argv += ["--rounds", str(args.rounds)]
     if args.masked:
         argv.append("--masked")
-    if args.decoding != "free":
-        argv += ["--decoding", args.decoding]
-    if args.adapter:
-        argv += ["--adapter", args.adapter]
+    if spec.llm.partition(":")[0] == "embedded":  # the model's decoding and adapter; the oracle and others keep theirs
+        if args.decoding != "free":
+            argv += ["--decoding", args.decoding]
+        if args.adapter:
+            argv += ["--adapter", args.adapter]
     if args.backend != "symbolic":
         argv += ["--realtime-off"]
     return argv
