@@ -92,7 +92,7 @@ class RopeModel:
     between the end pieces' inner faces, so the end objects' positions fix the geometry."""
 
     ends: tuple[str, str]
-    segments: int = 12
+    segments: int = 8  # capsules; = drma_sim.scenes.ROPE_SEGMENTS (why 8: see there)
     radius: float = 0.008  # m
     mass: float = 0.06  # kg, without the end pieces
     stiffness: float = 0.02  # N·m/rad

@@ -39,7 +39,8 @@ def _assert_physical_success(m: dict, out: Path) -> None:
     assert all(p["ok"] for p in m["placements"].values())
     assert m["steps"] == 4 and m["planning_iterations"] == 4  # the optimum of bottles-1
     assert m["safety_violations"] == 0, m["safety"]
-    assert m["motion_time_s"] > 60  # the attractor's slow, smooth phases really ran
+    # The phases really ran: ≈ 10 s of robot time timed to the limits (≈ 130 s on the paper's clock).
+    assert 5 < m["motion_time_s"] < 30
     motions = json.loads((out / "motions.json").read_text())
     assert all(rec["status"] == "completed" and rec["clamped_ticks"] == 0 for rec in motions)
     recs = _records(out / "transcript.jsonl")
@@ -74,10 +75,13 @@ def test_one_arm_resets_while_the_other_places(tmp_path, capsys) -> None:
 
 
 def test_script_plan_on_emulated_can_drives_with_the_twin_as_plant(tmp_path, capsys) -> None:
-    m, _ = _run(tmp_path, capsys, "--backend", "vcan", "--no-video", "--no-plots", "--trace", "bus.log")
+    # 10 ms, not the bus budget's 5 ms: the emulated drives, the twin they move and the hold
+    # between motions are Python threads sharing two cores with the planner; at 5 ms a loaded
+    # host can delay two SYNC answers in a row and the supervisor rightly calls that stale.
+    m, _ = _run(tmp_path, capsys, "--backend", "vcan", "--period", "10", "--no-video", "--no-plots", "--trace", "bus.log")
     out = tmp_path / "run"
     _assert_physical_success(m, out)
-    assert m["backend"] == "vcan" and m["period_s"] == pytest.approx(0.005)
+    assert m["backend"] == "vcan" and m["period_s"] == pytest.approx(0.010)
     # the drives powered up off home: the run homed them first, through the same loop
     assert json.loads((out / "motions.json").read_text())[0]["label"] == "homing"
     trace = out / "bus.log"
@@ -102,8 +106,16 @@ def test_embedded_model_round_completes_cleanly(tmp_path, capsys) -> None:
         assert any(v["ok"] and v["plan"] == step["plan"] for v in verdicts)
 
 
+def test_timing_flags_are_recorded_and_checked(tmp_path, capsys) -> None:
+    m, _ = _run(tmp_path, capsys, "--backend", "symbolic", "--timing", "paper", "--speed", "0.5")
+    start = next(r for r in _records(tmp_path / "run" / "transcript.jsonl") if r["type"] == "run_start")
+    assert start["meta"]["motion_timing"] == {"timing": "paper", "speed": 0.5, "jerk_ratio": 0.3}
+    assert main(["run", "bottles-1", "--llm", f"script:{SCRIPT}", "--speed", "0.95", "--out", str(tmp_path / "r")]) == 2
+    assert "--speed" in capsys.readouterr().err
+
+
 def test_bad_llm_spec_is_a_clear_error(tmp_path, capsys) -> None:
     assert main(["run", "bottles-1", "--llm", "gpt:x", "--out", str(tmp_path / "r")]) == 2
-    assert "expected embedded, ollama:MODEL or script:FILE" in capsys.readouterr().err
+    assert "expected embedded, ollama:MODEL, script:FILE or search" in capsys.readouterr().err
     assert main(["run", "bottles-1", "--llm", "script:/nonexistent.jsonl", "--out", str(tmp_path / "r")]) == 2
     assert "no such file" in capsys.readouterr().err

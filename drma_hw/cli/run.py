@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from ..errors import DrmaError
-from ._common import emit, robot_description, to_json
+from ._common import add_timing_arguments, emit, robot_description, to_json
 
 log = logging.getLogger("drma_hw.cli")
 
@@ -64,6 +64,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-plots", action="store_true", help="do not draw the joint trajectory plot")
     p.add_argument("--quiet", action="store_true", help="no progress lines (the summary is still printed)")
     add_backend_arguments(p)
+    add_timing_arguments(p)
     p.set_defaults(func=cmd_run, backend="mujoco", plant="twin")
 
 
@@ -196,12 +197,13 @@ def run_trial(args: argparse.Namespace, stream: TextIO | None = None) -> dict[st
     from ._scenes import is_file_ref, load_scene, scene_label, scene_meta, scene_ref
 
     desc = robot_description(args)
+    args.seed = 0 if args.seed is None else args.seed
     ref = scene_ref(args, "task")
     choice = provider_choice(args)
     scene = load_scene(ref, desc, args.seed)
     args.task = ref if not is_file_ref(ref) else scene.name
     args.scene_file = ref if is_file_ref(ref) else None
-    args.scene = scene  # the backend's twin is the task's scene
+    args.scene = scene  # the backend's twin is the task's scene (built once, shared with the agents)
     out: Path = args.out or default_out(scene_label(ref))
     out.mkdir(parents=True, exist_ok=True)
     if args.trace is not None and args.trace.parent == Path("."):
@@ -212,7 +214,9 @@ def run_trial(args: argparse.Namespace, stream: TextIO | None = None) -> dict[st
     config = RunConfig(args.replans, args.rounds, args.feedback)
     progress = Progress(None if args.quiet else stream)
     meta = {"provider": choice.as_dict(), "scene_seed": layout.seed if args.scene_file else args.seed, "backend": args.backend,
-            "command": "drma-hw run", **scene_meta(scene)}
+            "command": "drma-hw run",
+            "motion_timing": {"timing": desc.motion.timing, "speed": desc.motion.speed, "jerk_ratio": desc.motion.jerk_ratio},
+            **scene_meta(scene)}
     t_start = time.perf_counter()
 
     if args.backend == "symbolic":
@@ -224,16 +228,22 @@ def run_trial(args: argparse.Namespace, stream: TextIO | None = None) -> dict[st
         return metrics
 
     from drma_agents.execution import ExecutionSettings, PhysicalEnvironment
-    from drma_agents.validation import SceneKinematics, Validator, attractor_motion_check
+    from drma_agents.validation import SceneKinematics, Validator, with_timing
     from drma_sim.demo import DWELL
 
     from ..loop import ControlLoop
+    from ..motion.step import MotionTiming
     from ..safety import SafetySupervisor
 
     period = control_period(args, desc)
-    validator = Validator(layout, SceneKinematics(desc, layout, motion_check=attractor_motion_check))
-    safety = Validator(layout, SceneKinematics(desc, layout, motion_check=attractor_motion_check))
-    backend = open_backend(args, desc, period)
+    # The validator builds the stream the executor plays: it must time it for this loop.
+    from ..motion.timescale import TimeScaling
+
+    scaling = TimeScaling.of(desc)  # [motion] of the calibration file, or --timing / --speed
+    timing = with_timing(MotionTiming(period=period, dwell_s=DWELL, scaling=scaling))
+    validator = Validator(layout, SceneKinematics(desc, layout, motion_check=timing))
+    safety = Validator(layout, SceneKinematics(desc, layout, motion_check=timing))
+    backend = open_backend(args, desc, period, **_twin_options(args))
     recorder = None
     env = None
     try:
@@ -248,17 +258,21 @@ def run_trial(args: argparse.Namespace, stream: TextIO | None = None) -> dict[st
             backend.enable()
             loop = ControlLoop(backend, SafetySupervisor.for_robot(desc, period), period, realtime=not args.realtime_off,
                                handle_signals=True, rt_priority=args.rt_priority)
+            loop.hold()  # supervised from the moment the drives are powered, through every pause of the dialogue
             observe_scene = success_check = None
             if twin is not None:
-                observe_scene, success_check = _twin_callables(twin)
+                observe_scene, success_check = _twin_callables(twin, backend.lock)
             env = PhysicalEnvironment(layout, desc, backend, loop, safety, observe_scene, success_check,
-                                      ExecutionSettings(dwell_s=DWELL), progress.event)
+                                      ExecutionSettings(), progress.event)
             try:
                 env.go_home()
                 with _progress_transcript(out / "transcript.jsonl", progress, env) as tr:
                     result = run_task(layout, planner, validator, env, config, tr, meta={**meta, "period_s": period})
             finally:
                 (out / "motions.json").write_text(to_json([m.summary() for m in env.motions]) + "\n", encoding="utf-8")
+            # The run is over: power down (ends the hold) before looking at the twin, which the
+            # emulated drives would otherwise keep stepping while it is rendered.
+            backend.disable()
             report = None
             if twin is not None:
                 from drma_sim.render import snapshot
@@ -280,6 +294,28 @@ def run_trial(args: argparse.Namespace, stream: TextIO | None = None) -> dict[st
     return metrics
 
 
+def _twin_options(args: argparse.Namespace) -> dict[str, Any]:
+    """The task's scene behind the backend: the twin itself (mujoco), the emulated drives'
+    plant (vcan, ``--plant twin`` by default); nothing on a real bus."""
+    if args.backend == "mujoco":
+        return {"plant": None, "scene": args.scene, "seed": args.seed}
+    if args.backend == "vcan":
+        return {"plant": args.plant, "scene": args.scene, "seed": args.seed}
+    return {"plant": None, "scene": None, "seed": None}
+
+
+def check_run_arguments(args: argparse.Namespace) -> None:
+    """Everything ``run`` can refuse from its arguments alone, before anything runs."""
+    if args.backend not in SIMULATED and args.realtime_off:
+        raise DrmaError("--realtime-off is only for simulated backends (mujoco, vcan, symbolic), not a real bus")
+    if args.video_fps is not None and args.video_fps <= 0:
+        raise DrmaError(f"--video-fps must be a positive number of frames per second, got {args.video_fps}")
+    for name in ("rounds", "replans", "turns", "max_tokens"):
+        v = getattr(args, name)
+        if v is not None and v < 1:
+            raise DrmaError(f"--{name.replace('_', '-')} must be at least 1, got {v}")
+
+
 def _twin_of(backend: Any):
     if getattr(backend, "name", "") == "mujoco":
         return backend.twin
@@ -287,16 +323,23 @@ def _twin_of(backend: Any):
     return getattr(plant, "twin", None)
 
 
-def _twin_callables(twin: Any):
+def _twin_callables(twin: Any, lock: Any):
+    """Observation and success check of the twin, each under the backend's lock: between
+    motions the hold keeps the emulated drives (and the twin behind them) stepping."""
     from drma_agents.world import Observation
     from drma_sim.observe import observe
     from drma_sim.success import check_success
 
     def observe_scene() -> Observation:
-        o = observe(twin)
+        with lock:
+            o = observe(twin)
         return Observation(objects=o.positions, holding=o.held)
 
-    return observe_scene, (lambda: check_success(twin).success)
+    def success() -> bool:
+        with lock:
+            return check_success(twin).success
+
+    return observe_scene, success
 
 
 def _metrics(args: argparse.Namespace, result: Any, wall: float, env: Any, out: Path, report: Any = None, period: float | None = None) -> dict[str, Any]:
@@ -366,8 +409,7 @@ def _plot_joints(desc: Any, env: Any, out: Path) -> None:
 
 # --------------------------------------------------------------------------- command
 def cmd_run(args: argparse.Namespace) -> int:
-    if args.backend not in SIMULATED and args.realtime_off:
-        raise DrmaError("--realtime-off is only for simulated backends (mujoco, vcan, symbolic), not a real bus")
+    check_run_arguments(args)
     m = run_trial(args, sys.stdout if not args.json else sys.stderr)
     out = Path(m["out"])
     files = [p.name for p in sorted(out.iterdir())]
