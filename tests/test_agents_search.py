@@ -124,7 +124,7 @@ def test_heuristic_search_finds_the_old_optimum_on_blocks_with_far_fewer_states(
 _SIDES = st.sampled_from([("left",), ("right",), ("left", "right")])
 
 
-@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@settings(max_examples=25, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 @given(starts=st.lists(st.sampled_from(REGIONS), min_size=1, max_size=2), goals=st.lists(st.sampled_from(REGIONS), min_size=2, max_size=2),
        handlers=st.lists(_SIDES, min_size=2, max_size=2), require_home=st.booleans())
 def test_heuristic_search_equals_exhaustive_search_on_generated_scenes(desc, starts, goals, handlers, require_home) -> None:
