@@ -66,27 +66,25 @@ def per_tick_split(scene, traj) -> tuple[float, float, float]:
         for _ in range(int(round(traj.dt / tw.timestep))):
             mujoco.mj_step(m, d)
     raw = (clock() - t) / len(traj) * 1e6
-    tw = Twin(scene)
-    t = clock()
-    for i in range(len(traj)):
-        s = traj.suction_at(i)
-        if s is not None:
-            tw.set_suction(s)
-        tw.advance(traj.q[i], traj.dt)
-    adv = (clock() - t) / len(traj) * 1e6
+    adv = _advance_through(Twin(scene), traj)[1] / len(traj) * 1e6
     loop_rtf = run_loop(scene, traj, None)
     return raw, adv, traj.dt / loop_rtf * 1e6
 
 
-def run_physics(scene, traj) -> float:
-    tw = Twin(scene)
+def _advance_through(tw: Twin, traj) -> tuple[Twin, float]:
+    """Play ``traj`` (setpoints + suction) on the twin; the twin and the elapsed clock time."""
     t = clock()
     for i in range(len(traj)):
         s = traj.suction_at(i)
         if s is not None:
             tw.set_suction(s)
         tw.advance(traj.q[i], traj.dt)
-    return tw.time / (clock() - t)
+    return tw, clock() - t
+
+
+def run_physics(scene, traj) -> float:
+    tw, elapsed = _advance_through(Twin(scene), traj)
+    return tw.time / elapsed
 
 
 def run_loop(scene, traj, video_dir: Path | None) -> float:
