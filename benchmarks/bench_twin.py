@@ -16,15 +16,24 @@ loop tick for the same trajectory.
 ``rope@12`` is the rope scene as it was before issue 13 (a 12-capsule chain instead of
 ``ROPE_SEGMENTS``), run side by side in the same process with the same trajectory.
 
+``--against REV``: the same measurements for the code at git revision ``REV`` (its tree
+unpacked with ``git archive``) in interleaved subprocesses — before, after, before, after… —
+on the same trajectory (planned once, by this tree, and handed to both), so that the load of
+a shared machine falls on both sides alike. The ratio column is before ÷ after µs per tick.
+
     MUJOCO_GL=egl python benchmarks/bench_twin.py [--repeats 3] [--scenes bottles-1 rope] [--clock cpu] [--split]
+    MUJOCO_GL=egl python benchmarks/bench_twin.py --against 7b3b3a4 --repeats 5 --no-video --split
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import platform
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -41,6 +50,7 @@ from drma_sim.render import VideoRecorder  # noqa: E402
 import drma_sim.scenes as scenes  # noqa: E402
 from drma_sim.scenes import SCENE_NAMES, build_scene  # noqa: E402
 from drma_sim.twin import Twin  # noqa: E402
+from drma_hw.trajectory import JointTrajectory  # noqa: E402
 
 clock = time.perf_counter  # --clock cpu: time.process_time
 BEFORE_ROPE_SEGMENTS = 12  # the rope's chain before issue 13
@@ -127,6 +137,49 @@ def check_rope(n: int) -> None:
               + (f"; failed: {'; '.join(failed)}" if failed else ""), flush=True)
 
 
+def measure(name: str, traj, *, video_dir: Path | None, split: bool) -> dict[str, float]:
+    """One repeat of every column for scene variant ``name`` playing ``traj``."""
+    scene = build_variant(name, load_description())
+    row = {"physics": run_physics(scene, traj), "loop": run_loop(scene, traj, None)}
+    if video_dir is not None:
+        row["video"] = run_loop(scene, traj, video_dir)
+    if split:
+        row["mj_step"], row["advance"], row["tick"] = per_tick_split(scene, traj)
+    return row
+
+
+def _save(traj, path: Path) -> None:
+    import numpy as np
+
+    np.savez(path, dt=traj.dt, q=traj.q, suction=traj.suction if traj.suction is not None else np.zeros((0, 2), bool))
+
+
+def _load(path: Path):  # noqa: ANN202
+    import numpy as np
+
+    z = np.load(path)
+    return JointTrajectory(float(z["dt"]), z["q"], None, z["suction"] if len(z["suction"]) else None)
+
+
+def _worker(tree: Path, name: str, traj_file: Path, args: argparse.Namespace, video_dir: Path) -> dict[str, float]:
+    """``measure`` in a subprocess importing the package from ``tree`` (this script's code)."""
+    cmd = [sys.executable, __file__, "--worker", name, str(traj_file), "--clock", args.clock]
+    cmd += ["--no-video"] if args.no_video else ["--video-dir", str(video_dir)]
+    cmd += ["--split"] if args.split else []
+    env = dict(os.environ, PYTHONPATH=str(tree))
+    out = subprocess.run(cmd, env=env, check=True, capture_output=True, text=True, cwd=tree).stdout
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def _unpack(rev: str, where: Path) -> Path:
+    root = Path(__file__).resolve().parent.parent
+    tree = where / f"tree-{rev}"
+    tree.mkdir()
+    archive = subprocess.run(["git", "-C", str(root), "archive", rev], check=True, capture_output=True).stdout
+    subprocess.run(["tar", "-x", "-C", str(tree)], input=archive, check=True)
+    return tree
+
+
 def main() -> None:
     global clock
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -136,37 +189,55 @@ def main() -> None:
     ap.add_argument("--clock", choices=("wall", "cpu"), default="wall", help="RTF against wall time (default) or this process's CPU time")
     ap.add_argument("--no-video", action="store_true", help="skip the loop+video column")
     ap.add_argument("--split", action="store_true", help="also the per-tick split: mj_step alone, Twin.advance, whole loop tick")
+    ap.add_argument("--against", metavar="REV", help="also measure git revision REV, interleaved in subprocesses (before/after)")
     ap.add_argument("--rope-seeds", type=int, default=0, metavar="N",
                     help="instead: the scripted demo on rope and rope@12, seeds 0..N-1, and the physics success predicate")
+    ap.add_argument("--worker", nargs=2, metavar=("SCENE", "TRAJ"), help=argparse.SUPPRESS)
+    ap.add_argument("--video-dir", type=Path, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.rope_seeds:
         check_rope(args.rope_seeds)
         return
     if args.clock == "cpu":
         clock = time.process_time
+    if args.worker:
+        print(json.dumps(measure(args.worker[0], _load(Path(args.worker[1])), video_dir=args.video_dir, split=args.split)))
+        return
     desc = load_description()
     print(f"machine: {cpu_name()}, {os.cpu_count()} CPUs, python {platform.python_version()}, "
           f"MUJOCO_GL={os.environ['MUJOCO_GL']}; twin timestep {desc.twin.timestep} s, loop period {DEFAULT_PERIOD} s; "
-          f"clock {args.clock}; load average {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
-    print(f"{'scene':<10} {'motion s':>8} {'physics RTF':>12} {'loop RTF':>9} {'loop+video RTF':>15}"
-          + (f" {'µs/tick: mj_step':>17} {'advance':>8} {'loop tick':>10}" if args.split else ""))
+          f"clock {args.clock}; repeats {args.repeats}; load average {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
+    cols = ["physics", "loop"] + ([] if args.no_video else ["video"]) + (["mj_step", "advance", "tick"] if args.split else [])
+    heads = {"physics": "physics RTF", "loop": "loop RTF", "video": "loop+video RTF", "mj_step": "µs/tick: 2×mj_step",
+             "advance": "advance", "tick": "loop tick"}
+    print(f"{'scene':<10} {'code':<8} {'motion s':>8} " + " ".join(f"{heads[c]:>{max(9, len(heads[c]))}}" for c in cols)
+          + ("  before/after loop tick" if args.against else ""))
     with tempfile.TemporaryDirectory() as tmp:
+        here = Path(__file__).resolve().parent.parent
+        before = _unpack(args.against, Path(tmp)) if args.against else None
         for name in args.scenes:
             scene = build_variant(name, desc)
             traj = plan_demo(scene, choose_picks(scene), DEFAULT_PERIOD)
-            phys, loop, video, split = [], [], [], []
-            for _ in range(args.repeats):
-                phys.append(run_physics(scene, traj))
-                loop.append(run_loop(scene, traj, None))
-                if not args.no_video:
-                    video.append(run_loop(scene, traj, Path(tmp)))
-                if args.split:
-                    split.append(per_tick_split(scene, traj))
-            row = (f"{name:<10} {traj.duration:8.2f} {statistics.median(phys):11.1f}x {statistics.median(loop):8.1f}x "
-                   f"{(f'{statistics.median(video):14.1f}x') if video else f'{chr(8212):>15}'}")
-            if split:
-                row += " " + " ".join(f"{statistics.median(x[k] for x in split):{w}.0f}" for k, w in ((0, 17), (1, 8), (2, 10)))
-            print(row, flush=True)
+            rows: dict[str, list[dict[str, float]]] = {"before": [], "after": []}
+            if before is None:
+                for _ in range(args.repeats):
+                    rows["after"].append(measure(name, traj, video_dir=None if args.no_video else Path(tmp), split=args.split))
+            else:
+                traj_file = Path(tmp) / f"{name}.npz"
+                _save(traj, traj_file)
+                for _ in range(args.repeats):
+                    rows["before"].append(_worker(before, name, traj_file, args, Path(tmp)))
+                    rows["after"].append(_worker(here, name, traj_file, args, Path(tmp)))
+            med = {k: {c: statistics.median(r[c] for r in v) for c in cols} for k, v in rows.items() if v}
+            for k, m in med.items():
+                label = args.against if k == "before" else "this"
+                line = f"{name:<10} {label:<8} {traj.duration:8.2f} " + " ".join(
+                    f"{m[c]:{max(9, len(heads[c])) - 1}.1f}x" if c in ("physics", "loop", "video") else f"{m[c]:{max(9, len(heads[c]))}.0f}"
+                    for c in cols)
+                if k == "after" and "before" in med:
+                    # loop µs per tick = period / loop RTF: the ratio of RTFs is the inverse ratio of tick costs
+                    line += f"  {med['after']['loop'] / med['before']['loop']:.2f}x faster"
+                print(line, flush=True)
     print(f"load average after: {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
 
 

@@ -37,6 +37,8 @@ from .errors import BackendError
 
 log = logging.getLogger(__name__)
 
+_SIDE_SET = frozenset(SIDES)
+
 
 class Lifecycle(enum.Enum):
     UNCONFIGURED = "unconfigured"
@@ -161,10 +163,10 @@ class Backend(ABC):
                 raise self.error(f"{self.name}: write() needs an active backend, this one is {self.lifecycle.value}")
             q = np.asarray(q, dtype=float)
             n = self.description.n_joints
-            if q.shape != (n,) or not np.all(np.isfinite(q)):
+            if q.shape != (n,) or not np.isfinite(q).all():
                 raise self.error(f"{self.name}: joint setpoint must be {n} finite numbers, got shape {q.shape}")
             if suction is not None:
-                unknown = set(suction) - set(SIDES)
+                unknown = suction.keys() - _SIDE_SET
                 if unknown:
                     raise self.error(f"{self.name}: unknown suction cup(s) {sorted(unknown)}; cups are {', '.join(SIDES)}")
             self._write(q, suction)

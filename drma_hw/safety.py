@@ -124,9 +124,18 @@ class SafetySupervisor:
     def __init__(self, limits: SafetyLimits, period: float) -> None:
         if not (period > 0 and math.isfinite(period)):
             raise ValueError(f"supervisor period must be a positive number of seconds, got {period}")
-        self.limits = limits
+        self._limits = limits
         self.period = float(period)
         n = len(limits.names)
+        # Per-tick constants, computed once: the checks below run every tick on a 15-joint
+        # vector, where each numpy call costs about as much as the arithmetic it does.
+        # Products are formed in the same order as written out in the checks, so the results
+        # are bit-for-bit those of the plain expressions.
+        self._q_low = limits.lower - limits.position_tolerance
+        self._q_high = limits.upper + limits.position_tolerance
+        self._neg_vmax = -limits.velocity
+        self._a_dt = limits.acceleration * self.period
+        self._two_a = 2.0 * limits.acceleration
         self._q = None  # last setpoint sent (rad); None until seeded
         self._v = np.zeros(n)  # last setpoint velocity (rad/s)
         self._fault: Fault | None = None  # latched
@@ -143,6 +152,11 @@ class SafetySupervisor:
         return cls(SafetyLimits.from_description(desc, period, **kwargs), period)
 
     # ------------------------------------------------------------------ state
+    @property
+    def limits(self) -> SafetyLimits:
+        """What is enforced (fixed for the supervisor's life: its per-tick constants derive from it)."""
+        return self._limits
+
     @property
     def fault(self) -> Fault | None:
         """The latched fault, if any."""
@@ -217,32 +231,36 @@ class SafetySupervisor:
         if state.faults:
             return self.latch(state.faults[0])
         q = np.asarray(state.q, dtype=float)
-        if not np.all(np.isfinite(q)):
-            j = int(np.flatnonzero(~np.isfinite(q))[0])
+        # Each check is one comparison over the vector and one reduction; the fault message
+        # is only built when a check fails.
+        finite = np.isfinite(q)
+        if not finite.all():
+            j = int(np.flatnonzero(~finite)[0])
             return self.latch(Fault(lim.names[j], "invalid_feedback", f"measured position of {lim.names[j]} is {q[j]}", now))
         if state.missed_cycles is not None:
             # Counted in SYNC cycles by the backend: exact whatever the loop's lateness; the
             # joint has missed this many answers in a row.
             missed = np.asarray(state.missed_cycles)
-            if np.any(missed >= lim.stale_cycles):
+            if (missed >= lim.stale_cycles).any():
                 j = int(np.argmax(missed))
                 return self.latch(Fault(lim.names[j], "stale_feedback",
                                         f"no feedback from {lim.names[j]} for {int(missed[j])} SYNC cycles "
                                         f"(limit {lim.stale_cycles})", now))
-        age = now - np.asarray(state.joint_stamps, dtype=float)
-        if state.missed_cycles is None and np.any(age > lim.stale_after):
-            j = int(np.argmax(age))
-            return self.latch(Fault(lim.names[j], "stale_feedback",
-                                    f"no feedback from {lim.names[j]} for {age[j] * 1e3:.1f} ms (limit {lim.stale_after * 1e3:.1f} ms)", now))
-        out = (q < lim.lower - lim.position_tolerance) | (q > lim.upper + lim.position_tolerance)
-        if np.any(out):
+        else:
+            age = now - np.asarray(state.joint_stamps, dtype=float)
+            if (age > lim.stale_after).any():
+                j = int(np.argmax(age))
+                return self.latch(Fault(lim.names[j], "stale_feedback",
+                                        f"no feedback from {lim.names[j]} for {age[j] * 1e3:.1f} ms (limit {lim.stale_after * 1e3:.1f} ms)", now))
+        out = (q < self._q_low) | (q > self._q_high)
+        if out.any():
             j = int(np.flatnonzero(out)[0])
             return self.latch(Fault(lim.names[j], "position_limit",
                                     f"{lim.names[j]} measured at {q[j]:+.4f} rad, outside [{lim.lower[j]:+.4f}, {lim.upper[j]:+.4f}]", now))
         if self._q is not None:
             err = np.abs(q - self._q)
             bad = err > lim.following_error
-            if np.any(bad):
+            if bad.any():
                 j = int(np.argmax(np.where(bad, err, -1.0)))
                 return self.latch(Fault(lim.names[j], "following_error",
                                         f"{lim.names[j]} is {err[j]:.4f} rad from its setpoint (limit {lim.following_error[j]:.4f} rad)", now))
@@ -263,19 +281,20 @@ class SafetySupervisor:
                        controlled=True)
             return self._ramp_down()
         finite = np.isfinite(wanted)
-        if not np.all(finite):
+        if not finite.all():
             j = int(np.flatnonzero(~finite)[0])
             self.latch(Fault(lim.names[j], "invalid_setpoint", f"setpoint of {lim.names[j]} is {wanted[j]}", time.monotonic()), controlled=True)
             return self._ramp_down()
         q_next, v_next = self._limited_step(wanted)
         self.report.ticks += 1
         dev = np.abs(q_next - wanted)
+        worst = float(dev.max())  # any(dev > x) is max(dev) > x: one reduction for both tests
         notes: tuple[str, ...] = ()
-        clamped = dev > 1e-9
-        if np.any(clamped):
-            notes = tuple(self._note(j, wanted[j], q_next[j]) for j in np.flatnonzero(clamped))
-            self._count(np.flatnonzero(clamped), notes)
-        if np.any(dev > lim.max_deviation):
+        if worst > 1e-9:
+            clamped = np.flatnonzero(dev > 1e-9)
+            notes = tuple(self._note(j, wanted[j], q_next[j]) for j in clamped)
+            self._count(clamped, notes)
+        if worst > lim.max_deviation:
             j = int(np.argmax(dev))
             fault = self.latch(Fault(lim.names[j], "setpoint_rejected",
                                      f"wanted {lim.names[j]} at {wanted[j]:+.4f} rad, the limits allow {q_next[j]:+.4f} rad "
@@ -296,21 +315,35 @@ class SafetySupervisor:
 
     # ------------------------------------------------------------------ internals
     def _limited_step(self, wanted: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        # The same sequence of clips as written out in the comments, as in-place ufuncs on
+        # one buffer (np.clip(x, lo, hi) is maximum then minimum; the wrapper alone costs
+        # more than the arithmetic on 15 joints).
         lim, dt = self.limits, self.period
         q, v = self._q, self._v
-        vmax, amax = lim.velocity, lim.acceleration
+        vmax, neg_vmax = lim.velocity, self._neg_vmax
         with np.errstate(over="ignore", invalid="ignore"):  # hostile 1e308 inputs: clipped right below
-            v_want = (wanted - q) / dt
-        v_new = np.clip(v_want, -vmax, vmax)
-        v_new = np.clip(v_new, v - amax * dt, v + amax * dt)
-        # Braking: never move faster toward a limit than lets us stop in front of it.
-        room_up = np.maximum(lim.upper - q, 0.0)
-        room_dn = np.maximum(q - lim.lower, 0.0)
-        v_new = np.minimum(v_new, np.sqrt(2.0 * amax * room_up))
-        v_new = np.maximum(v_new, -np.sqrt(2.0 * amax * room_dn))
-        # Hard guarantees, in this order: step size, then position range.
-        v_new = np.clip(v_new, -vmax, vmax)
-        q_new = np.clip(q + v_new * dt, lim.lower, lim.upper)
+            v_new = (wanted - q) / dt
+        # v_new = clip(v_want, -vmax, vmax)
+        np.maximum(v_new, neg_vmax, out=v_new)
+        np.minimum(v_new, vmax, out=v_new)
+        # v_new = clip(v_new, v - amax·dt, v + amax·dt)
+        np.maximum(v_new, v - self._a_dt, out=v_new)
+        np.minimum(v_new, v + self._a_dt, out=v_new)
+        # Braking: never move faster toward a limit than lets us stop in front of it:
+        # v_new ≤ √(2·amax·room_up), v_new ≥ −√(2·amax·room_down).
+        room = lim.upper - q
+        np.maximum(room, 0.0, out=room)
+        np.minimum(v_new, np.sqrt(self._two_a * room, out=room), out=v_new)
+        room = q - lim.lower
+        np.maximum(room, 0.0, out=room)
+        np.sqrt(self._two_a * room, out=room)
+        np.maximum(v_new, np.negative(room, out=room), out=v_new)
+        # Hard guarantees, in this order: step size (clip to ±vmax), then position range.
+        np.maximum(v_new, neg_vmax, out=v_new)
+        np.minimum(v_new, vmax, out=v_new)
+        q_new = q + v_new * dt
+        np.maximum(q_new, lim.lower, out=q_new)
+        np.minimum(q_new, lim.upper, out=q_new)
         return q_new, (q_new - q) / dt
 
     def _ramp_down(self) -> Verdict:

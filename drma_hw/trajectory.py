@@ -14,6 +14,10 @@ import numpy as np
 from .description import SIDES
 
 
+# The suction command of every valve-state code (bit k: cup SIDES[k] sucks).
+_SUCTION_DICTS = tuple({side: bool(code >> k & 1) for k, side in enumerate(SIDES)} for code in range(1 << len(SIDES)))
+
+
 @dataclass(frozen=True)
 class JointTrajectory:
     """Joint positions (N×nq, rad) every ``dt`` seconds, with optional velocities and
@@ -45,6 +49,9 @@ class JointTrajectory:
             if s.shape != (q.shape[0], len(SIDES)):
                 raise ValueError(f"suction commands must be N×{len(SIDES)}, got {s.shape}")
             object.__setattr__(self, "suction", s)
+            # Each row's valve states as one small integer, so that the loop's per-tick
+            # suction_at is a lookup instead of a dict built from numpy scalars.
+            object.__setattr__(self, "_suction_code", (s @ (1 << np.arange(len(SIDES)))).tolist())
 
     def __len__(self) -> int:
         return self.q.shape[0]
@@ -61,7 +68,7 @@ class JointTrajectory:
         """Suction command of sample ``i`` (None: leave the cups as they are)."""
         if self.suction is None:
             return None
-        return {side: bool(self.suction[i, k]) for k, side in enumerate(SIDES)}
+        return dict(_SUCTION_DICTS[self._suction_code[i]])
 
     @staticmethod
     def hold(q: np.ndarray, dt: float, duration: float, suction: dict[str, bool] | None = None, label: str = "hold") -> "JointTrajectory":

@@ -91,7 +91,12 @@ def scene_root(desc: RobotDescription, name: str) -> tuple[ET.Element, ET.Elemen
     root.set("model", f"{desc.name}-{name}")
     option = root.find("option")
     assert option is not None
-    ET.SubElement(option, "flag", energy="enable")  # kinetic + potential energy for stability checks
+    # energy: kinetic + potential energy for the stability checks. sleep: MuJoCo puts a body
+    # tree at rest (velocity under opt.sleep_tolerance) to sleep and skips it until an awake
+    # body touches it, a weld ties it to one or a force acts on it; the robot, being actuated,
+    # never sleeps. Parts resting on the table then cost no collision or solver time: the rope's
+    # chain was half of the rope scene's physics time (measured in docs/twin.md).
+    ET.SubElement(option, "flag", energy="enable", sleep="enable")
     visual = ET.Element("visual")
     ET.SubElement(visual, "global", offwidth="1280", offheight="720")
     ET.SubElement(visual, "quality", shadowsize="2048")

@@ -70,40 +70,60 @@ class SuctionCups:
             self.cups[side] = _Cup(side, mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, sm.cup_geom_name(side)),
                                    mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, sm.cup_body_name(desc, side)), welds)
         self._cos_seal = math.cos(SEAL_ANGLE)
+        # What the cups report, rebuilt only when a valve or a seal changes (the backend reads
+        # it every tick; the cups change a few times per task).
+        self._waiting: tuple[_Cup, ...] = ()
+        self._commands: dict[str, bool] = {}
+        self._vacuum: dict[str, bool] = {}
+        self._held: dict[str, str | None] = {}
+        self._changed()
 
     def reset(self, data) -> None:
         """Valves closed, nothing held."""
         for cup in self.cups.values():
             cup.command = False
             self._release(data, cup)
+        self._changed()
 
     def command(self, data, side: str, on: bool) -> None:
         """Open (``True``) or close the vacuum valve of ``side``. Closing releases at once."""
         cup = self.cups[side]
-        cup.command = bool(on)
-        if not cup.command:
+        on = bool(on)
+        if on == cup.command:
+            return  # the loop repeats the valve state every tick; a closed cup holds nothing already
+        cup.command = on
+        if not on:
             self._release(data, cup)
+        self._changed()
 
     def vacuum_ok(self) -> dict[str, bool]:
         """The pressure switches: a cup has sealed on a part."""
-        return {side: cup.held >= 0 for side, cup in self.cups.items()}
+        return dict(self._vacuum)
 
     def held(self) -> dict[str, str | None]:
         """Name of the body each cup holds (None: nothing)."""
-        return {side: (self._body_name[cup.held] if cup.held >= 0 else None) for side, cup in self.cups.items()}
+        return dict(self._held)
 
     @property
     def commands(self) -> dict[str, bool]:
-        return {side: cup.command for side, cup in self.cups.items()}
+        return dict(self._commands)
+
+    def _changed(self) -> None:
+        cups = self.cups.values()
+        self._waiting = tuple(c for c in cups if c.command and c.held < 0)
+        self._commands = {c.side: c.command for c in cups}
+        self._vacuum = {c.side: c.held >= 0 for c in cups}
+        self._held = {c.side: (self._body_name[c.held] if c.held >= 0 else None) for c in cups}
 
     def _release(self, data, cup: _Cup) -> None:
         if cup.held >= 0:
             data.eq_active[cup.welds[cup.held]] = 0
             cup.held = -1
+            self._changed()
 
     def update(self, data) -> None:
         """Seal any sucking, empty cup that touches a graspable part (see module docstring)."""
-        waiting = [c for c in self.cups.values() if c.command and c.held < 0]
+        waiting = self._waiting
         if not waiting or data.ncon == 0:
             return
         m = self.model
@@ -142,3 +162,4 @@ class SuctionCups:
         self.model.eq_data[eq, 10] = 1.0
         data.eq_active[eq] = 1
         cup.held = body
+        self._changed()

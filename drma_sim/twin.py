@@ -51,7 +51,8 @@ class Twin:
         # then address them without numpy's fancy indexing (the twin's per-tick cost is mostly
         # such small calls around mj_step).
         self._q_at, self._dq_at, self._ctrl_at = (_as_slice(a) for a in (self.qadr, self.dadr, self.actuators))
-        self._bad_warnings = [int(w) for w in (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADQPOS)]
+        bad = sorted(int(w) for w in (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADQPOS))
+        self._bad_warnings = _as_slice(np.array(bad))
         self.ctrl_lower, self.ctrl_upper = m.actuator_ctrlrange[self.actuators].T
         self.damping = m.dof_damping[self.dadr].copy()
         self.timestep = float(m.opt.timestep)
@@ -106,8 +107,10 @@ class Twin:
 
     def stable(self) -> bool:
         """False once the physics has gone numerically bad (NaN / divergence warnings)."""
-        w = self.data.warning
-        return not any(w[i].number for i in self._bad_warnings) and bool(np.isfinite(self.data.qpos).all())
+        # The warning counters as one array (indexing the list of warning structs one by one
+        # cost more per tick than the check itself).
+        d = self.data
+        return not d.warning.number[self._bad_warnings].any() and bool(np.isfinite(d.qpos).all())
 
     # -- commands -------------------------------------------------------------------
     def _check(self, q: np.ndarray, what: str) -> np.ndarray:
