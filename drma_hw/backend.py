@@ -163,7 +163,7 @@ class Backend(ABC):
                 raise self.error(f"{self.name}: write() needs an active backend, this one is {self.lifecycle.value}")
             q = np.asarray(q, dtype=float)
             n = self.description.n_joints
-            if q.shape != (n,) or not np.isfinite(q).all():
+            if q.shape != (n,) or np.count_nonzero(np.isfinite(q)) != n:
                 raise self.error(f"{self.name}: joint setpoint must be {n} finite numbers, got shape {q.shape}")
             if suction is not None:
                 unknown = suction.keys() - _SIDE_SET

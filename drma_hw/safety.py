@@ -135,7 +135,11 @@ class SafetySupervisor:
         self._q_high = limits.upper + limits.position_tolerance
         self._neg_vmax = -limits.velocity
         self._a_dt = limits.acceleration * self.period
-        self._two_a = 2.0 * limits.acceleration
+        # Braking room above and below, as one 2×n computation: rows (upper − q, q − lower),
+        # formed as (bound − q)·(+1, −1), which IEEE arithmetic makes exactly q − lower.
+        self._bounds = np.stack([limits.upper, limits.lower])
+        self._sides = np.array([[1.0], [-1.0]])
+        self._two_a = np.stack([2.0 * limits.acceleration] * 2)
         self._q = None  # last setpoint sent (rad); None until seeded
         self._v = np.zeros(n)  # last setpoint velocity (rad/s)
         self._fault: Fault | None = None  # latched
@@ -231,36 +235,37 @@ class SafetySupervisor:
         if state.faults:
             return self.latch(state.faults[0])
         q = np.asarray(state.q, dtype=float)
-        # Each check is one comparison over the vector and one reduction; the fault message
-        # is only built when a check fails.
+        # Each check is one comparison over the vector and one count (np.count_nonzero: a
+        # fraction of the cost of .any()/.all() on 15 joints); the fault message is only built
+        # when a check fails.
         finite = np.isfinite(q)
-        if not finite.all():
+        if np.count_nonzero(finite) != finite.size:
             j = int(np.flatnonzero(~finite)[0])
             return self.latch(Fault(lim.names[j], "invalid_feedback", f"measured position of {lim.names[j]} is {q[j]}", now))
         if state.missed_cycles is not None:
             # Counted in SYNC cycles by the backend: exact whatever the loop's lateness; the
             # joint has missed this many answers in a row.
             missed = np.asarray(state.missed_cycles)
-            if (missed >= lim.stale_cycles).any():
+            if np.count_nonzero(missed >= lim.stale_cycles):
                 j = int(np.argmax(missed))
                 return self.latch(Fault(lim.names[j], "stale_feedback",
                                         f"no feedback from {lim.names[j]} for {int(missed[j])} SYNC cycles "
                                         f"(limit {lim.stale_cycles})", now))
         else:
             age = now - np.asarray(state.joint_stamps, dtype=float)
-            if (age > lim.stale_after).any():
+            if np.count_nonzero(age > lim.stale_after):
                 j = int(np.argmax(age))
                 return self.latch(Fault(lim.names[j], "stale_feedback",
                                         f"no feedback from {lim.names[j]} for {age[j] * 1e3:.1f} ms (limit {lim.stale_after * 1e3:.1f} ms)", now))
         out = (q < self._q_low) | (q > self._q_high)
-        if out.any():
+        if np.count_nonzero(out):
             j = int(np.flatnonzero(out)[0])
             return self.latch(Fault(lim.names[j], "position_limit",
                                     f"{lim.names[j]} measured at {q[j]:+.4f} rad, outside [{lim.lower[j]:+.4f}, {lim.upper[j]:+.4f}]", now))
         if self._q is not None:
             err = np.abs(q - self._q)
             bad = err > lim.following_error
-            if bad.any():
+            if np.count_nonzero(bad):
                 j = int(np.argmax(np.where(bad, err, -1.0)))
                 return self.latch(Fault(lim.names[j], "following_error",
                                         f"{lim.names[j]} is {err[j]:.4f} rad from its setpoint (limit {lim.following_error[j]:.4f} rad)", now))
@@ -281,7 +286,7 @@ class SafetySupervisor:
                        controlled=True)
             return self._ramp_down()
         finite = np.isfinite(wanted)
-        if not finite.all():
+        if np.count_nonzero(finite) != finite.size:
             j = int(np.flatnonzero(~finite)[0])
             self.latch(Fault(lim.names[j], "invalid_setpoint", f"setpoint of {lim.names[j]} is {wanted[j]}", time.monotonic()), controlled=True)
             return self._ramp_down()
@@ -331,13 +336,14 @@ class SafetySupervisor:
         np.minimum(v_new, v + self._a_dt, out=v_new)
         # Braking: never move faster toward a limit than lets us stop in front of it:
         # v_new ≤ √(2·amax·room_up), v_new ≥ −√(2·amax·room_down).
-        room = lim.upper - q
+        room = self._bounds - q
+        room *= self._sides  # (upper − q, q − lower)
         np.maximum(room, 0.0, out=room)
-        np.minimum(v_new, np.sqrt(self._two_a * room, out=room), out=v_new)
-        room = q - lim.lower
-        np.maximum(room, 0.0, out=room)
-        np.sqrt(self._two_a * room, out=room)
-        np.maximum(v_new, np.negative(room, out=room), out=v_new)
+        room *= self._two_a
+        np.sqrt(room, out=room)
+        room *= self._sides  # (+√(2·amax·room_up), −√(2·amax·room_down))
+        np.minimum(v_new, room[0], out=v_new)
+        np.maximum(v_new, room[1], out=v_new)
         # Hard guarantees, in this order: step size (clip to ±vmax), then position range.
         np.maximum(v_new, neg_vmax, out=v_new)
         np.minimum(v_new, vmax, out=v_new)

@@ -93,12 +93,13 @@ class MujocoBackend(Backend):
     def _read(self) -> RobotState:
         tw = self._twin()
         now = time.monotonic()
-        n = self.description.n_joints
+        stamps = np.empty(self.description.n_joints)
+        stamps.fill(now)  # np.full costs three times as much
         if not tw.stable() and not any(f.code == "physics_unstable" for f in self._faults):
             self._faults.append(Fault("twin", "physics_unstable", "the MuJoCo simulation diverged (NaN or bad accelerations)", now))
             self.lifecycle = Lifecycle.ERROR
         return RobotState(
-            timestamp=now, q=tw.q, dq=tw.dq, joint_stamps=np.full(n, now),
+            timestamp=now, q=tw.q, dq=tw.dq, joint_stamps=stamps,
             suction_command=tw.suction.commands, vacuum_ok=tw.suction.vacuum_ok(),
             faults=tuple(self._faults), lifecycle=self.lifecycle,
             extra={"sim_time": tw.time, "held": tw.suction.held(), "setpoint": tw.target},

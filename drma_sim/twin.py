@@ -110,7 +110,8 @@ class Twin:
         # The warning counters as one array (indexing the list of warning structs one by one
         # cost more per tick than the check itself).
         d = self.data
-        return not d.warning.number[self._bad_warnings].any() and bool(np.isfinite(d.qpos).all())
+        qpos = d.qpos
+        return not np.count_nonzero(d.warning.number[self._bad_warnings]) and np.count_nonzero(np.isfinite(qpos)) == qpos.size
 
     # -- commands -------------------------------------------------------------------
     def _check(self, q: np.ndarray, what: str) -> np.ndarray:
@@ -118,7 +119,7 @@ class Twin:
         n = self.description.n_joints
         if q.shape != (n,):
             raise TwinError(f"{what} must have shape ({n},), got {q.shape}")
-        if not np.isfinite(q).all():
+        if np.count_nonzero(np.isfinite(q)) != n:
             raise TwinError(f"{what} contains NaN or inf")
         return q
 
