@@ -121,6 +121,51 @@ def stream_row(desc, traj) -> dict:  # noqa: ANN001
             "peak_joint_speed": m["peak_joint_speed"], "rms_jerk": m["rms_jerk"], "sparc": m["sparc"]}
 
 
+def same_duration_peaks(robot, desc, goals) -> dict:  # noqa: ANN001
+    """Peak joint speed of the improved and the plain attractor (the paper's gains, its own
+    clock) with both motions scaled to the same duration — normalised so that the time to
+    cover a fraction f of the joint path is 1 s (peak × t_f). Uniform time scaling keeps each
+    profile's shape, so this compares shapes; limit timing makes the peaks equal by construction."""
+    out = {}
+    for name, params in (("improved", AttractorParams()), ("plain", AttractorParams.plain())):
+        plan = plan_cartesian(robot, desc.home, goals, params)
+        peak = float((np.abs(np.diff(plan.q, axis=0)) / plan.dt).max())
+        ds = np.linalg.norm(np.diff(plan.q, axis=0), axis=1)
+        s = np.concatenate([[0.0], np.cumsum(ds)]) / ds.sum()
+        row = {"converged_s": plan.duration, "peak": peak}
+        for f in (0.5, 0.9, 0.99):
+            row[f"peak_at_t{int(f * 100)}_1s"] = peak * float(np.searchsorted(s, f) * plan.dt)
+        row["peak_at_converged_1s"] = peak * plan.duration
+        out[name] = row
+    return out
+
+
+def jerk_table(ratios: list[float]) -> int:
+    """Grasp and bottles-1 task per jerk_ratio: duration ÷ TOPP-RA bound, RMS jerk, SPARC range
+    over the task's moves (a SPARC or bound that moves means the limit stage re-timed the path)."""
+    desc = load_description()
+    robot = build_model(desc)
+    goals = grasp_goals(robot, desc.home)
+    plan = plan_cartesian(robot, desc.home, goals)
+    grasp_bound = time_optimal_duration(desc, plan.q)
+    print("| speed, jerk_ratio | grasp [s] | grasp / bound | grasp RMS jerk | grasp SPARC | task moves [s] | task bound [s] | "
+          "task / bound | move ratios | move RMS jerk | move SPARC |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for r in ratios:
+        timing = TimeScaling("limits", 0.85, r)
+        g = timing_row(desc, robot, plan.q, plan.dt, timing, goals)
+        moves = [stream_row(desc, traj) for _, traj in bottles_task(desc, timing)]
+        dur, bound = sum(m["duration"] for m in moves), sum(m["bound"] for m in moves)
+
+        def span(key: str, fmt: str) -> str:
+            vals = [m[key] for m in moves]
+            return f"{min(vals):{fmt}}–{max(vals):{fmt}}"
+
+        print(f"| 0.85, {r:g} | {g['duration']:.2f} | {g['ratio']:.2f} | {g['rms_jerk']:.1f} | {g['sparc']:.3f} | {dur:.2f} | "
+              f"{bound:.2f} | {dur / bound:.3f} | {span('ratio', '.2f')} | {span('rms_jerk', '.0f')} | {span('sparc', '.3f')} |", flush=True)
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--reps", type=int, default=5, help="repetitions per plan; the median is reported")
@@ -131,9 +176,13 @@ def main() -> int:
     ap.add_argument("--clock", choices=("wall", "cpu"), default="wall")
     ap.add_argument("--task", action="store_true", help="also time every motion of a bottles-1 task (slow)")
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--jerk-ratios", type=float, nargs="+", metavar="R",
+                    help="instead: the grasp and the whole bottles-1 task timed at speed 0.85 with each jerk_ratio (where the time goes)")
     args = ap.parse_args()
     clock = time.perf_counter if args.clock == "wall" else time.process_time
     load0 = os.getloadavg()
+    if args.jerk_ratios:
+        return jerk_table(args.jerk_ratios)
 
     desc = load_description()
     robot = build_model(desc)
@@ -172,6 +221,7 @@ def main() -> int:
     m = trajectory_metrics(rrt.trajectory, robot, goals).as_dict()
     grasp["RRT-Connect (limits)"] = {"duration": rrt.trajectory.duration, "bound": float("nan"), "ratio": float("nan"),
                                      "peak_joint_speed": m["peak_joint_speed"], "rms_jerk": m["rms_jerk"], "sparc": m["sparc"]}
+    peaks = same_duration_peaks(robot, desc, goals)
     task = {}
     if args.task:
         runs = {key: bottles_task(desc, t) for key, t in (("before", TimeScaling("paper")), ("after", limits))}
@@ -181,7 +231,7 @@ def main() -> int:
     load1 = os.getloadavg()
     machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
     result = {"machine": machine, "clock": args.clock, "load_average": [load0, load1], "reps": args.reps, "before": args.before,
-              "orientation": args.orientation, "runs": rows, "same_path_as_before_rad": same_path,
+              "orientation": args.orientation, "runs": rows, "same_path_as_before_rad": same_path, "same_duration_peaks": peaks,
               "grasp": {k: {kk: vv for kk, vv in v.items() if kk != "traj"} for k, v in grasp.items()},
               "task": {k: {kk: {a: b for a, b in vv.items() if a != "traj"} for kk, vv in v.items()} for k, v in task.items()}}
     if args.json:
@@ -212,6 +262,13 @@ def main() -> int:
     for name, g in grasp.items():
         print(f"| {name} | {g['duration']:.2f} | {g['bound']:.2f} | {g['ratio']:.2f} | {g['peak_joint_speed']:.3f} | "
               f"{g['rms_jerk']:.2f} | {g['sparc']:.3f} |")
+    print("\npeak joint speed of the paper grasp at the same duration (own clock, paper gains, uniformly rescaled so that "
+          "the time to cover f of the joint path is 1 s; rad/s):\n")
+    print("| model | converged [s] | peak [rad/s] | t50 = 1 s | t90 = 1 s | t99 = 1 s | converged = 1 s |")
+    print("|---|---|---|---|---|---|---|")
+    for name, r in peaks.items():
+        print(f"| {name} | {r['converged_s']:.2f} | {r['peak']:.4f} | {r['peak_at_t50_1s']:.3f} | {r['peak_at_t90_1s']:.3f} | "
+              f"{r['peak_at_t99_1s']:.3f} | {r['peak_at_converged_1s']:.3f} |")
     if task:
         print("\nbottles-1 (seed 0), every move of the optimal plan as build_step makes it (before: paper timing; after: limits; "
               "durations without the settle hold):\n")

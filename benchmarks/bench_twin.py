@@ -180,6 +180,61 @@ def _unpack(rev: str, where: Path) -> Path:
     return tree
 
 
+# Physics options measured for the rope (--rope-options): name -> how it changes model.opt.
+def _rope_option(tw: Twin, name: str) -> None:
+    import mujoco
+
+    o = tw.model.opt
+    changes = {
+        "default": lambda: None,
+        "no sleep": lambda: setattr(o, "enableflags", o.enableflags & ~int(mujoco.mjtEnableBit.mjENBL_SLEEP)),
+        "CG solver": lambda: setattr(o, "solver", int(mujoco.mjtSolver.mjSOL_CG)),
+        "PGS solver": lambda: setattr(o, "solver", int(mujoco.mjtSolver.mjSOL_PGS)),
+        "iterations 20/10": lambda: (setattr(o, "iterations", 20), setattr(o, "ls_iterations", 10)),
+        "sparse Jacobian": lambda: setattr(o, "jacobian", int(mujoco.mjtJacobian.mjJAC_SPARSE)),
+        "elliptic cone": lambda: setattr(o, "cone", int(mujoco.mjtCone.mjCONE_ELLIPTIC)),
+        "no islands": lambda: setattr(o, "disableflags", o.disableflags | int(mujoco.mjtDisableBit.mjDSBL_ISLAND)),
+        "libccd (no native ccd)": lambda: setattr(o, "disableflags", o.disableflags | int(mujoco.mjtDisableBit.mjDSBL_NATIVECCD)),
+    }
+    changes[name]()
+    tw.reset()
+
+
+ROPE_OPTIONS = ("default", "no sleep", "CG solver", "PGS solver", "iterations 20/10", "sparse Jacobian", "elliptic cone",
+                "no islands", "libccd (no native ccd)")
+
+
+def rope_options(repeats: int, segments: tuple[int, ...] = (12, 8, 6)) -> None:
+    """µs of physics per 4 ms tick (Twin.advance along the demo, clock as chosen) for each
+    option × chain length, medians of ``repeats``; and the scripted demo on seeds 0-9."""
+    from drma_sim.demo import run_demo
+
+    desc = load_description()
+    print(f"{'rope option':<24} " + " ".join(f"{f'{n} capsules':>12}" for n in segments))
+    table: dict[str, list[float]] = {o: [] for o in ROPE_OPTIONS}
+    for n in segments:
+        with mock.patch.object(scenes, "ROPE_SEGMENTS", n):
+            scene = build_scene("rope", desc, 0)
+        traj = plan_demo(scene, choose_picks(scene), DEFAULT_PERIOD)
+        runs: dict[str, list[float]] = {o: [] for o in ROPE_OPTIONS}
+        for _ in range(repeats):
+            for o in ROPE_OPTIONS:
+                tw = Twin(scene)
+                _rope_option(tw, o)
+                runs[o].append(_advance_through(tw, traj)[1] / len(traj) * 1e6)
+        for o in ROPE_OPTIONS:
+            table[o].append(statistics.median(runs[o]))
+    for o in ROPE_OPTIONS:
+        print(f"{o:<24} " + " ".join(f"{v:12.0f}" for v in table[o]), flush=True)
+    for n in segments:
+        ok = 0
+        for seed in range(10):
+            with mock.patch.object(scenes, "ROPE_SEGMENTS", n):
+                scene = build_scene("rope", desc, seed)
+            ok += run_demo(scene).success.success
+        print(f"{n} capsules, default options: scripted demo succeeds by the physics predicate on {ok}/10 seeds (0-9)", flush=True)
+
+
 def main() -> None:
     global clock
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -192,6 +247,8 @@ def main() -> None:
     ap.add_argument("--against", metavar="REV", help="also measure git revision REV, interleaved in subprocesses (before/after)")
     ap.add_argument("--rope-seeds", type=int, default=0, metavar="N",
                     help="instead: the scripted demo on rope and rope@12, seeds 0..N-1, and the physics success predicate")
+    ap.add_argument("--rope-options", action="store_true",
+                    help="instead: physics µs per tick of the rope for solver/contact options × chain length, and the demo on seeds 0-9")
     ap.add_argument("--worker", nargs=2, metavar=("SCENE", "TRAJ"), help=argparse.SUPPRESS)
     ap.add_argument("--video-dir", type=Path, help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -200,6 +257,11 @@ def main() -> None:
         return
     if args.clock == "cpu":
         clock = time.process_time
+    if args.rope_options:
+        print(f"machine: {cpu_name()}, clock {args.clock}, repeats {args.repeats}, load average {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
+        rope_options(args.repeats)
+        print(f"load average after: {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
+        return
     if args.worker:
         print(json.dumps(measure(args.worker[0], _load(Path(args.worker[1])), video_dir=args.video_dir, split=args.split)))
         return
