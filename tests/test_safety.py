@@ -126,3 +126,30 @@ def test_estop_latches():
     assert sup.fault.code == "estop"
     v = sup.filter(DESC.home + 0.01)
     assert np.allclose(v.q, DESC.home)
+
+
+def _reference_step(q, v, wanted, dt):
+    """The supervisor's step written out as plain clips (the documented order), for comparison
+    with its in-place implementation."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        v_new = np.clip((wanted - q) / dt, -VMAX, VMAX)
+    v_new = np.clip(v_new, v - AMAX * dt, v + AMAX * dt)
+    v_new = np.minimum(v_new, np.sqrt(2.0 * AMAX * np.maximum(HI - q, 0.0)))
+    v_new = np.maximum(v_new, -np.sqrt(2.0 * AMAX * np.maximum(q - LO, 0.0)))
+    v_new = np.clip(v_new, -VMAX, VMAX)
+    q_new = np.clip(q + v_new * dt, LO, HI)
+    return q_new, (q_new - q) / dt
+
+
+@settings(max_examples=200, deadline=None, derandomize=True)
+@given(st.lists(st.lists(st.floats(-1e6, 1e6) | st.sampled_from([1e308, -1e308]) | st.floats(-0.01, 0.01),
+                         min_size=N, max_size=N), min_size=1, max_size=30),
+       st.lists(st.floats(0.0, 1.0), min_size=N, max_size=N))
+def test_the_limited_step_is_the_plain_clip_sequence_bit_for_bit(offsets, start):
+    sup = SafetySupervisor.for_robot(DESC, PERIOD)
+    sup.seed(LO + np.asarray(start) * (HI - LO))
+    for off in offsets:
+        q, v = sup.setpoint, sup.setpoint_velocity
+        wanted = q + np.asarray(off)
+        assert all(np.array_equal(a, b) for a, b in zip(sup._limited_step(wanted), _reference_step(q, v, wanted, PERIOD)))
+        sup._q, sup._v = _reference_step(q, v, wanted, PERIOD)  # walk on, also into the limits

@@ -172,3 +172,17 @@ def test_observation_follows_the_physics(desc):
     after = observed_layout(tw)
     assert {o.name: o.location for o in after.objects} == {"bottle_1": "central_slot_left", "bottle_2": "central_slot_right"}
     assert after.object("bottle_1").position != scene.layout.object("bottle_1").position
+
+
+def test_suction_commands_of_a_trajectory_are_per_sample_and_independent():
+    import numpy as np
+
+    from drma_hw.trajectory import JointTrajectory
+
+    s = np.array([[False, False], [True, False], [True, True], [False, True]])
+    traj = JointTrajectory(PERIOD, np.zeros((4, 15)), suction=s)
+    assert [traj.suction_at(i) for i in range(4)] == [{"left": a, "right": b} for a, b in s.tolist()]
+    got = traj.suction_at(1)
+    got["left"] = False  # a caller changing its copy changes no later sample
+    assert traj.suction_at(1) == {"left": True, "right": False}
+    assert JointTrajectory(PERIOD, np.zeros((2, 15))).suction_at(0) is None

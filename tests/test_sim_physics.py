@@ -217,3 +217,23 @@ def test_any_setpoints_inside_the_limits_keep_the_physics_finite(targets, suctio
         tw.advance(q, 0.25)
         assert tw.stable()
         assert np.all(np.isfinite(tw.q)) and np.all(np.isfinite(tw.dq))
+
+
+def test_a_part_at_rest_sleeps_and_a_cup_still_seals_on_it(desc, robot):
+    # The twin lets resting parts sleep (MuJoCo's sleep flag, the rope scene's main cost):
+    # a sleeping bottle must wake for the cup and be carried like an awake one.
+    scene, tw, sc, bottle, _ = _bottles(desc, robot)
+    tw.advance(sc.q, 1.0)
+    tree = tw.model.body_treeid[tw.model.body("bottle_1").id]
+    assert tw.data.tree_asleep[tree] >= 0  # asleep
+    tw.set_suction({"left": True})
+    sc.to(np.array(bottle.position) + [0, 0, bottle.height / 2 + 0.03])
+    tw.advance(sc.q, 0.3)
+    sc.to(np.array(bottle.position) + [0, 0, bottle.height / 2 - 0.001])
+    tw.advance(sc.q, 0.1)
+    assert tw.suction.held()["left"] == "bottle_1"
+    z0 = tw.body_position("bottle_1")[2]
+    sc.to(np.array(bottle.position) + [0, 0, bottle.height / 2 + 0.10])
+    tw.advance(sc.q, 0.5)
+    assert tw.data.tree_asleep[tree] < 0  # awake while carried
+    assert tw.body_position("bottle_1")[2] > z0 + 0.08
