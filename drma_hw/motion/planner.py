@@ -297,6 +297,10 @@ def plan_cartesian(
     P = {s: ks.poses[s][:3, 3] for s in SIDES}
     Js = ks.jacobians
     Jd = ks.jdot_qdot
+    oMf = data.oMf  # the frame placements' vector, a reference into data: indexed per step without re-fetching it
+    # σ M⁻¹ μ (and the arctan's 2/π) folded into one gain for the constraint term f(c ẏ).
+    gain_mu = gain * (mu * (2.0 / math.pi) if kind == "arctan" else mu)
+    squash = np.arctan if kind == "arctan" else np.tanh
     while True:
         # --- pose deviation of each tool, task Jacobian rows (world axes; axis mode: tool x, y)
         score = 0.0  # worst error relative to its tolerance, for convergence and stall checks
@@ -345,9 +349,9 @@ def plan_cartesian(
                     e[r0 + 3], e[r0 + 4] = rot_err, 0.0
                 Rt = Rs[:, :2].T
                 J[r0 : r0 + 3] = Js[side][:3]
-                J[r0 + 3 : r0 + 5] = Rt @ Js[side][3:]
+                J[r0 + 3 : r0 + 5] = Rt.dot(Js[side][3:])
                 jdq[r0 : r0 + 3] = Jd[side][:3]
-                jdq[r0 + 3 : r0 + 5] = Rt @ Jd[side][3:]
+                jdq[r0 + 3 : r0 + 5] = Rt.dot(Jd[side][3:])
             else:
                 J[r0 : r0 + 3] = Js[side][:3]
                 jdq[r0 : r0 + 3] = Jd[side][:3]
@@ -372,10 +376,12 @@ def plan_cartesian(
             window_error = score
 
         # --- improved attractor: f_a = σ[α(β d − ẏ) − μ f(c ẏ)], p̈ = M⁻¹ f_a
-        ydot = J @ v
+        # (ndarray.dot instead of @ throughout the step: the operator's dispatch costs 3-4×
+        # the arithmetic on these sizes.)
+        ydot = J.dot(v)
         pdd = g_ab * e - g_a * ydot
         if kind != "none":
-            pdd -= gain * constraint_term(ydot, mu, c, kind)
+            pdd -= gain_mu * squash(c * ydot)  # σ M⁻¹ · constraint_term(ẏ, μ, c, kind)
 
         # --- joint limits: weights and null-space push, only where a joint is in its margin
         d_lo, d_hi = q - lower, upper - q
@@ -389,14 +395,14 @@ def plan_cartesian(
             push = p.limit_push * (np.maximum(1.0 - d_lo / margin, 0.0) - np.maximum(1.0 - d_hi / margin, 0.0))
             qdd0 = push - p.nullspace_damping * v
             JW = J * w
-            task = pdd - jdq - J @ qdd0  # what the task still needs after the null-space term
+            task = pdd - jdq - J.dot(qdd0)  # what the task still needs after the null-space term
         else:
             qdd0 = -p.nullspace_damping * v
             JW = J
             task = pdd - jdq + p.nullspace_damping * ydot  # J q̈0 = −k J q̇ = −k ẏ
 
         # --- damped weighted pseudo-inverse: q̈ = q̈0 + J⁺(p̈ − J̇q̇ − J q̈0), J⁺ = W Jᵀ(J W Jᵀ + λ²I)⁻¹
-        A = JW @ J.T
+        A = JW.dot(J.T)
         if n % refresh == 0 or near or s2 < 4.0 * thr2:  # every step near a singularity or a limit
             w_min, _, _, _, info_ev = dsyevr(A, compute_v=0, range="I", il=1, iu=1)  # only the smallest eigenvalue
             s2 = float(w_min[0]) if info_ev == 0 else float(np.linalg.eigvalsh(A)[0])  # σ_min² of J√W
@@ -404,12 +410,14 @@ def plan_cartesian(
             lamI = lam2 * eye_k
         A += lamI
         # Cholesky solve straight through LAPACK: A is symmetric positive definite, and
-        # numpy's general solver costs more in argument checks than in arithmetic here.
-        _, X, info = dposv(A, JW)  # k×nq; J⁺ = Xᵀ
+        # numpy's general solver costs more in argument checks than in arithmetic here. Solved
+        # for the task vector, not for J⁺: J⁺ task = W Jᵀ A⁻¹ task (A symmetric), one right-hand
+        # side instead of nq.
+        _, y, info = dposv(A, task)
         if info != 0:  # not positive definite: exactly singular; fall back to full damping
             A.flat[:: k + 1] += lam2_max
-            X = np.linalg.lstsq(A, JW, rcond=None)[0]
-        qdd = qdd0 + task @ X
+            y = np.linalg.lstsq(A, task, rcond=None)[0]
+        qdd = qdd0 + y.dot(JW)
 
         # --- semi-implicit Euler, then the limits: speed, stopping distance, position
         v = v + qdd * dt
@@ -435,10 +443,10 @@ def plan_cartesian(
         pin.computeJointJacobiansTimeVariation(model, data, q, v)
         pin.updateFramePlacements(model, data)
         for side, fid in zip(SIDES, fids):
-            M = data.oMf[fid]
+            M = oMf[fid]
             R[side], P[side] = M.rotation, M.translation
             Js[side] = pin.getFrameJacobian(model, data, fid, WORLD)
-            Jd[side] = pin.getFrameJacobianTimeVariation(model, data, fid, WORLD) @ v
+            Jd[side] = pin.getFrameJacobianTimeVariation(model, data, fid, WORLD).dot(v)
 
     N = n + 1
     err_arrays = {s: np.array(errs[s], dtype=float).reshape(-1, 2) for s in SIDES}
