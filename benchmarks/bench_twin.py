@@ -167,8 +167,10 @@ def _worker(tree: Path, name: str, traj_file: Path, args: argparse.Namespace, vi
     cmd += ["--no-video"] if args.no_video else ["--video-dir", str(video_dir)]
     cmd += ["--split"] if args.split else []
     env = dict(os.environ, PYTHONPATH=str(tree))
-    out = subprocess.run(cmd, env=env, check=True, capture_output=True, text=True, cwd=tree).stdout
-    return json.loads(out.strip().splitlines()[-1])
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=tree)
+    if done.returncode != 0:
+        raise RuntimeError(f"{name} on {tree.name} failed:\n{done.stderr[-3000:]}")
+    return json.loads(done.stdout.strip().splitlines()[-1])
 
 
 def _unpack(rev: str, where: Path) -> Path:
