@@ -215,7 +215,7 @@ def main() -> int:
     same_dt = plan_cartesian(robot, desc.home, goals, AttractorParams(dt=old_plan.dt))
     n = min(len(same_dt.q), len(old_plan.q))
     same_path = float(np.abs(same_dt.q[:n] - old_plan.q[:n]).max()) if len(same_dt.q) == len(old_plan.q) else float("inf")
-    grasp = {"before (paper timing, dt 10 ms)": timing_row(desc, robot, old_plan.q, old_plan.dt, TimeScaling("paper"), goals),
+    grasp = {f"before (paper timing, dt {old_plan.dt * 1e3:g} ms)": timing_row(desc, robot, old_plan.q, old_plan.dt, TimeScaling("paper"), goals),
              f"after (limits, speed {limits.speed:g})": timing_row(desc, robot, new_plan.q, new_plan.dt, limits, goals)}
     rrt = plan_rrt(robot, desc.home, goals, seed=0)
     m = trajectory_metrics(rrt.trajectory, robot, goals).as_dict()
