@@ -1,6 +1,6 @@
 """The LLM provider interface: one method, one reply type.
 
-Every provider (``ollama``, ``embedded`` llama.cpp, ``script``, ``search`` — the oracle) implements
+Every provider (``ollama``, ``embedded`` llama.cpp, ``script``, ``search`` — the oracle, ``random`` — the floor) implements
 :class:`LLMClient`. ``schema`` is a JSON schema the reply must follow where the provider can
 enforce it (Ollama structured output, a llama.cpp grammar); the reply is parsed tolerantly
 either way, because the LLM is never trusted.
@@ -64,7 +64,7 @@ class LLMClient(Protocol):
         ...
 
 
-PROVIDERS = ("embedded", "ollama", "script", "search")
+PROVIDERS = ("embedded", "ollama", "script", "search", "random")
 
 
 def default_provider() -> str:
@@ -84,6 +84,7 @@ def make_client(provider: str, *, model: str | None = None, host: str | None = N
     - ``search``: the oracle (the search optimum as replies); ``layout`` is the scene's
       :class:`~drma_hw.scene.SceneLayout`, ``agent`` names the caller. Agents of one run
       should share one oracle: :func:`drma_agents.session.clients` does that.
+    - ``random``: the random-feasible baseline (scored decoding only).
     """
     if provider == "embedded":
         from .providers.embedded import EmbeddedClient
@@ -107,4 +108,8 @@ def make_client(provider: str, *, model: str | None = None, host: str | None = N
         from .providers.search import SearchOracle
 
         return SearchOracle(layout, **options).client(agent or "agent")
+    if provider == "random":
+        from .providers.random_policy import RandomPolicy
+
+        return RandomPolicy()
     raise ProviderError(f"unknown LLM provider {provider!r}; choose one of {', '.join(PROVIDERS)}")

@@ -1,0 +1,55 @@
+"""The random-feasible baseline (`--llm random`): it only ever picks one of the feasible steps
+it is offered, reproducibly from the trial's seed, and refuses free generation."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from drma_hw.description import load_description
+from drma_sim.scenes import build_scene
+
+from drma_agents.dialogue import LLMSettings
+from drma_agents.errors import ProviderError
+from drma_agents.llm import make_client
+from drma_agents.planners import DRMAPlanner, SingleAgentPlanner
+from drma_agents.runner import RunConfig, run_task
+from drma_agents.session import symbolic_world
+from drma_agents.transcript import Transcript
+
+
+@pytest.fixture(scope="module")
+def desc():
+    return load_description()
+
+
+def _choices(path):
+    rows = [json.loads(line) for line in path.read_text().splitlines()]
+    return [r["reply"] for r in rows if r["type"] == "llm_call"]
+
+
+def _run(desc, planner, path):
+    layout = build_scene("bottles-1", desc, 0).layout
+    validator, env = symbolic_world(desc, layout, motion_check=None)  # straight segments: the policy is under test, not the motion check
+    with Transcript(path) as tr:
+        return run_task(layout, planner, validator, env, RunConfig(max_replans=2), tr)
+
+
+@pytest.mark.parametrize("mode", ["drma", "single"])
+def test_random_policy_never_proposes_a_refused_step_and_repeats_itself(desc, tmp_path, mode) -> None:
+    results = []
+    for k in range(2):
+        policy = make_client("random")
+        settings = LLMSettings(seed=3, decoding="score")
+        planner = DRMAPlanner(policy, policy, settings) if mode == "drma" else SingleAgentPlanner(policy, settings)
+        results.append(_run(desc, planner, tmp_path / f"{k}.jsonl"))
+    # Feasible steps only: nothing the symbolic rules refuse is ever offered to it.
+    assert not any(f.startswith("rule") for f in results[0].failures), results[0].failures
+    assert _choices(tmp_path / "0.jsonl") == _choices(tmp_path / "1.jsonl")  # seeded: the same trial twice
+    assert len(set(_choices(tmp_path / "0.jsonl"))) > 1
+
+
+def test_random_policy_refuses_free_generation() -> None:
+    with pytest.raises(ProviderError, match="--decoding score"):
+        make_client("random").complete([{"role": "user", "content": "plan"}])
