@@ -339,8 +339,12 @@ class ControlLoop:
     def _checked_run(self, trajectory: JointTrajectory, on_tick: TickCallback | None) -> ExecutionResult:
         sup = self.supervisor
         gc.disable()
+        # Feedback age is judged at the moment of asking for it, as every tick does (the tick's
+        # start): time this process spends descheduled after the read is not the drives' delay
+        # (on a loaded host it was, once, a "stale" 8.1 ms against the 8 ms limit).
+        asked = time.monotonic()
         state = self.backend.read()
-        pre = sup.check_feedback(state)
+        pre = sup.check_feedback(state, asked)
         if pre is not None:
             self._safe_estop(pre)
             raise SafetyError(f"{pre.source}: {pre.message} ({pre.code}); motion not started")
@@ -545,8 +549,9 @@ class ControlLoop:
             run.deadline += self.period
             self._wait(run, run.realtime)
             try:
+                asked = time.monotonic()  # the age of the feedback when asked for, as in _tick
                 state = run.state = be.read()
-                f = sup.check_feedback(state)
+                f = sup.check_feedback(state, asked)
                 if f is not None:
                     raise SafetyError(f"{f.source}: {f.message} ({f.code})")
                 verdict = sup.filter(None)
