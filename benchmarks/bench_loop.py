@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from drma_hw.can.backend import virtual_backend
-from drma_hw.can.driver import DriverConfig
+from drma_hw.can.config import DriverConfig
 from drma_hw.description import load_description, with_channel
 from drma_hw.loop import ControlLoop
 from drma_hw.safety import SafetySupervisor

@@ -14,7 +14,7 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 from drma_hw.backend import Lifecycle
 from drma_hw.can.backend import virtual_backend
 from drma_hw.can.cia402 import State
-from drma_hw.can.driver import LOCKSTEP_PERIODS, DriverConfig
+from drma_hw.can.config import LOCKSTEP_PERIODS, DriverConfig
 from drma_hw.can.trace import read_trace
 from drma_hw.errors import BackendError, BackendTimeoutError
 from drma_hw.loop import COMPLETED, ControlLoop

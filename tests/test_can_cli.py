@@ -146,7 +146,7 @@ def test_failed_vcan_construction_leaves_no_emulator_running(desc, tmp_path):
     import threading
 
     from drma_hw.can.backend import virtual_backend
-    from drma_hw.can.driver import DriverConfig
+    from drma_hw.can.config import DriverConfig
     from drma_hw.errors import BackendError
 
     def emulators():

@@ -14,7 +14,7 @@ from canopen.profiles.p402 import BaseNode402
 
 from drma_hw import emulate_drives
 from drma_hw.can import objects as od
-from drma_hw.can.cia402 import PATH, State, Command, decode_statusword, next_state, statusword_of, step_towards
+from drma_hw.can.cia402 import NEXT_STEP, PATH, State, Command, decode_statusword, next_state, statusword_of
 from drma_hw.can.emulator import canopen_object_dictionary
 
 _ids = itertools.count()
@@ -125,10 +125,35 @@ def test_state_machine_tables_round_trip():
     for (frm, to), (cw, number) in PATH.items():
         got, num = next_state(frm, int(cw), 0)
         assert got == to and num == number, (frm, to)
-    assert step_towards(State.SWITCH_ON_DISABLED, State.OPERATION_ENABLED) == (Command.SHUTDOWN, 2)
-    assert step_towards(State.FAULT, State.OPERATION_ENABLED) == (Command.FAULT_RESET, 15)
+    assert PATH[(State.SWITCH_ON_DISABLED, NEXT_STEP[(State.SWITCH_ON_DISABLED, State.OPERATION_ENABLED)])] == (Command.SHUTDOWN, 2)
+    assert PATH[(State.FAULT, NEXT_STEP[(State.FAULT, State.OPERATION_ENABLED)])] == (Command.FAULT_RESET, 15)
+    # after a quick stop the master re-enables from Switch On Disabled (12, 2, 3, 4), never
+    # through 16, which would resume the old target without seeding it
+    route, s = [], State.QUICK_STOP_ACTIVE
+    while s != State.OPERATION_ENABLED:
+        s = NEXT_STEP[(s, State.OPERATION_ENABLED)]
+        route.append(s)
+    assert route == [State.SWITCH_ON_DISABLED, State.READY_TO_SWITCH_ON, State.SWITCHED_ON, State.OPERATION_ENABLED]
     assert next_state(State.OPERATION_ENABLED, 0x000B) == (State.QUICK_STOP_ACTIVE, 11)
     assert next_state(State.FAULT, 0x80, 0x80)[0] == State.FAULT  # reset needs a rising edge
+
+
+def test_every_route_of_the_master_reaches_its_target_with_the_controlwords_canopen_uses():
+    """NEXT_STEP (derived from PATH) leads from every state the master can leave to each
+    target, and each step's controlword is the one canopen's CiA 402 table sends."""
+    from canopen.profiles.p402 import State402
+
+    name = {s: s.name.replace("_", " ") for s in State}
+    for (frm, to), (cmd, _number) in PATH.items():
+        assert State402.TRANSITIONTABLE[(name[frm], name[to])] == int(cmd), (frm, to)
+    for target in (State.OPERATION_ENABLED, State.SWITCH_ON_DISABLED):
+        for start in State:
+            if start in (target, State.NOT_READY_TO_SWITCH_ON, State.FAULT_REACTION_ACTIVE):
+                continue
+            s, steps = start, 0
+            while s != target and steps < 6:
+                s, steps = NEXT_STEP[(s, target)], steps + 1
+            assert s == target, (start, target)
 
 
 def test_reset_node_keeps_the_encoder_position(desc):

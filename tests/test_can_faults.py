@@ -19,7 +19,7 @@ import pytest
 
 from drma_hw.can.backend import virtual_backend
 from drma_hw.can.cia402 import State, decode_statusword
-from drma_hw.can.driver import LOCKSTEP_PERIODS, DriverConfig
+from drma_hw.can.config import LOCKSTEP_PERIODS, DriverConfig
 from drma_hw.loop import COMPLETED, FAULTED, ControlLoop
 from drma_hw.motion import plan_joint_move
 from drma_hw.safety import SafetySupervisor
@@ -270,7 +270,7 @@ def test_late_reply_of_an_earlier_cycle_keeps_its_age(desc):
     stamped with cycle 1's SYNC time, one cycle missed — not this cycle's fresh feedback."""
     import os
 
-    from drma_hw.can.driver import CanopenMaster
+    from drma_hw.can.bringup import CanopenMaster
 
     ch = f"late-reply-{os.getpid()}"
     bus, drive = can.Bus(interface="virtual", channel=ch), can.Bus(interface="virtual", channel=ch)

@@ -135,7 +135,7 @@ def test_missing_file(tmp_path):
 
 
 def test_safety_thresholds_come_from_the_file(tmp_path):
-    from drma_hw.can.driver import DriverConfig
+    from drma_hw.can.config import DriverConfig
     from drma_hw.safety import SafetyLimits
 
     text = TEXT.replace("following_error = 0.1 ", "following_error = 0.07 ").replace("heartbeat_timeout = 0.35", "heartbeat_timeout = 0.5")

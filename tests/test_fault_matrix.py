@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 
 from drma_hw.can.backend import virtual_backend
-from drma_hw.can.driver import LOCKSTEP_PERIODS, DriverConfig
+from drma_hw.can.config import LOCKSTEP_PERIODS, DriverConfig
 from drma_hw.loop import FAULTED, STOPPED, ControlLoop, Reaction
 from drma_hw.motion import plan_joint_move
 from drma_hw.safety import SafetySupervisor

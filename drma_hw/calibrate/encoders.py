@@ -16,14 +16,12 @@ import can
 import canopen
 from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
 
+from ..can.cia402 import State, decode_statusword
+from ..can.objects import POSITION_ACTUAL, STATUSWORD
 from ..description import RobotDescription
 from ..errors import BackendError, BackendTimeoutError
 
 log = logging.getLogger(__name__)
-
-POSITION_ACTUAL = 0x6064  # CiA 402 position actual value, INTEGER32, counts
-STATUSWORD = 0x6041
-_OPERATION_ENABLED_MASK, _OPERATION_ENABLED = 0x006F, 0x0027
 
 
 class SdoCountsReader:
@@ -67,7 +65,7 @@ class SdoCountsReader:
         """Position actual value (counts) of ``joint``'s drive."""
         data = self._upload(joint, POSITION_ACTUAL)
         if len(data) != 4:
-            raise BackendError(f"drive of {joint} returned {len(data)} bytes for 0x6064, expected 4 (INTEGER32)")
+            raise BackendError(f"drive of {joint} returned {len(data)} bytes for 0x{POSITION_ACTUAL:04X}, expected 4 (INTEGER32)")
         return struct.unpack("<i", data)[0]
 
     def check_disabled(self) -> None:
@@ -75,7 +73,7 @@ class SdoCountsReader:
         about to move the joints by hand."""
         for joint in self.desc.joint_names:
             sw = struct.unpack("<H", self._upload(joint, STATUSWORD)[:2])[0]
-            if sw & _OPERATION_ENABLED_MASK == _OPERATION_ENABLED:
+            if decode_statusword(sw) == State.OPERATION_ENABLED:
                 raise BackendError(f"drive of {joint} is in Operation Enabled: disable the drives before calibrating joints")
 
     def close(self) -> None:

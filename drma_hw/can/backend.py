@@ -32,7 +32,9 @@ from ..description import SIDES, RobotDescription
 from ..errors import BackendError
 from .budget import DEFAULT_MAX_LOAD, BusLoad, check_budget
 from .cia402 import Command, State, decode_statusword
-from .driver import CanopenMaster, DriverConfig, NodeInfo, suction_outputs, vacuum_inputs
+from .bringup import CanopenMaster, NodeInfo
+from .config import DriverConfig
+from .cyclic import suction_outputs, vacuum_inputs
 from .trace import BusTrace
 
 log = logging.getLogger(__name__)

@@ -44,50 +44,55 @@ SW_FOLLOWING_ERROR = 1 << 13  # CSP: following error
 
 
 class Command(enum.IntEnum):
-    """Device-control commands and the controlword a master sends for each."""
+    """Device-control commands (CiA 402 table 28); the value is the controlword a master
+    sends for each."""
 
-    SHUTDOWN = 0x0006
-    SWITCH_ON = 0x0007
     DISABLE_VOLTAGE = 0x0000
     QUICK_STOP = 0x0002
-    DISABLE_OPERATION = 0x0007  # same bits as SWITCH_ON, different source state
+    SHUTDOWN = 0x0006
+    SWITCH_ON = 0x0007
+    DISABLE_OPERATION = 0x0007  # same bits as SWITCH_ON (an alias), taken from Operation Enabled
     ENABLE_OPERATION = 0x000F
-    FAULT_RESET = 0x0080
+    FAULT_RESET = 0x0080  # acts on the rising edge of bit 7
 
 
-# Controlword (mask, value) of each command — CiA 402 table 28. Order matters: the first
-# match wins (quick stop and disable voltage before the others).
-_COMMAND_BITS: tuple[tuple[str, int, int], ...] = (
-    ("DISABLE_VOLTAGE", 0x0082, 0x0000),
-    ("QUICK_STOP", 0x0086, 0x0002),
-    ("SHUTDOWN", 0x0087, 0x0006),
-    ("SWITCH_ON", 0x008F, 0x0007),
-    ("ENABLE_OPERATION", 0x008F, 0x000F),
-)
-
-# (state, command) → (next state, transition number). Fault reset (15) is an edge on bit 7,
-# handled by :func:`next_state`.
-TRANSITIONS: dict[tuple[State, str], tuple[State, int]] = {
-    (State.SWITCH_ON_DISABLED, "SHUTDOWN"): (State.READY_TO_SWITCH_ON, 2),
-    (State.READY_TO_SWITCH_ON, "SWITCH_ON"): (State.SWITCHED_ON, 3),
-    (State.READY_TO_SWITCH_ON, "ENABLE_OPERATION"): (State.OPERATION_ENABLED, 3),  # 3 + 4 in one go
-    (State.SWITCHED_ON, "ENABLE_OPERATION"): (State.OPERATION_ENABLED, 4),
-    (State.OPERATION_ENABLED, "SWITCH_ON"): (State.SWITCHED_ON, 5),  # disable operation
-    (State.SWITCHED_ON, "SHUTDOWN"): (State.READY_TO_SWITCH_ON, 6),
-    (State.READY_TO_SWITCH_ON, "DISABLE_VOLTAGE"): (State.SWITCH_ON_DISABLED, 7),
-    (State.READY_TO_SWITCH_ON, "QUICK_STOP"): (State.SWITCH_ON_DISABLED, 7),
-    (State.OPERATION_ENABLED, "SHUTDOWN"): (State.READY_TO_SWITCH_ON, 8),
-    (State.OPERATION_ENABLED, "DISABLE_VOLTAGE"): (State.SWITCH_ON_DISABLED, 9),
-    (State.SWITCHED_ON, "DISABLE_VOLTAGE"): (State.SWITCH_ON_DISABLED, 10),
-    (State.SWITCHED_ON, "QUICK_STOP"): (State.SWITCH_ON_DISABLED, 10),
-    (State.OPERATION_ENABLED, "QUICK_STOP"): (State.QUICK_STOP_ACTIVE, 11),
-    (State.QUICK_STOP_ACTIVE, "DISABLE_VOLTAGE"): (State.SWITCH_ON_DISABLED, 12),
-    (State.QUICK_STOP_ACTIVE, "ENABLE_OPERATION"): (State.OPERATION_ENABLED, 16),
+# Controlword mask of each command — CiA 402 table 28 (the value is the command itself).
+# Order matters: the first match wins (disable voltage and quick stop before the others).
+# Fault reset is not decoded here: it is an edge, handled by :func:`next_state`.
+COMMAND_MASK: dict[Command, int] = {
+    Command.DISABLE_VOLTAGE: 0x0082,
+    Command.QUICK_STOP: 0x0086,
+    Command.SHUTDOWN: 0x0087,
+    Command.SWITCH_ON: 0x008F,
+    Command.ENABLE_OPERATION: 0x008F,
 }
 
-# What the master sends to go one step from a state towards OPERATION_ENABLED or down to
-# SWITCH_ON_DISABLED: (from, to) → controlword (canopen's TRANSITIONTABLE, with numbers).
-PATH: dict[tuple[State, State], tuple[int, int]] = {
+# What a drive does: (state, command) → (next state, transition number). Fault reset (15)
+# is an edge on bit 7, handled by :func:`next_state`.
+TRANSITIONS: dict[tuple[State, Command], tuple[State, int]] = {
+    (State.SWITCH_ON_DISABLED, Command.SHUTDOWN): (State.READY_TO_SWITCH_ON, 2),
+    (State.READY_TO_SWITCH_ON, Command.SWITCH_ON): (State.SWITCHED_ON, 3),
+    (State.READY_TO_SWITCH_ON, Command.ENABLE_OPERATION): (State.OPERATION_ENABLED, 3),  # 3 + 4 in one go
+    (State.SWITCHED_ON, Command.ENABLE_OPERATION): (State.OPERATION_ENABLED, 4),
+    (State.OPERATION_ENABLED, Command.DISABLE_OPERATION): (State.SWITCHED_ON, 5),
+    (State.SWITCHED_ON, Command.SHUTDOWN): (State.READY_TO_SWITCH_ON, 6),
+    (State.READY_TO_SWITCH_ON, Command.DISABLE_VOLTAGE): (State.SWITCH_ON_DISABLED, 7),
+    (State.READY_TO_SWITCH_ON, Command.QUICK_STOP): (State.SWITCH_ON_DISABLED, 7),
+    (State.OPERATION_ENABLED, Command.SHUTDOWN): (State.READY_TO_SWITCH_ON, 8),
+    (State.OPERATION_ENABLED, Command.DISABLE_VOLTAGE): (State.SWITCH_ON_DISABLED, 9),
+    (State.SWITCHED_ON, Command.DISABLE_VOLTAGE): (State.SWITCH_ON_DISABLED, 10),
+    (State.SWITCHED_ON, Command.QUICK_STOP): (State.SWITCH_ON_DISABLED, 10),
+    (State.OPERATION_ENABLED, Command.QUICK_STOP): (State.QUICK_STOP_ACTIVE, 11),
+    (State.QUICK_STOP_ACTIVE, Command.DISABLE_VOLTAGE): (State.SWITCH_ON_DISABLED, 12),
+    (State.QUICK_STOP_ACTIVE, Command.ENABLE_OPERATION): (State.OPERATION_ENABLED, 16),
+}
+
+# The steps the master takes: (from, to) → (command, transition number) — canopen's
+# TRANSITIONTABLE with the standard's numbers. The single source of the master's routes
+# (:data:`NEXT_STEP` is derived from it). Deliberately absent: 16 (quick stop → Operation
+# Enabled would resume the old target without seeding it from the measured position) and
+# 9/10 (the master powers down through Ready to Switch On).
+PATH: dict[tuple[State, State], tuple[Command, int]] = {
     (State.SWITCH_ON_DISABLED, State.READY_TO_SWITCH_ON): (Command.SHUTDOWN, 2),
     (State.READY_TO_SWITCH_ON, State.SWITCHED_ON): (Command.SWITCH_ON, 3),
     (State.SWITCHED_ON, State.OPERATION_ENABLED): (Command.ENABLE_OPERATION, 4),
@@ -100,8 +105,31 @@ PATH: dict[tuple[State, State], tuple[int, int]] = {
     (State.FAULT, State.SWITCH_ON_DISABLED): (Command.FAULT_RESET, 15),
 }
 
-_UP = (State.SWITCH_ON_DISABLED, State.READY_TO_SWITCH_ON, State.SWITCHED_ON, State.OPERATION_ENABLED)
+# The states the master walks drives to.
+TARGETS = (State.OPERATION_ENABLED, State.SWITCHED_ON, State.SWITCH_ON_DISABLED)
 
+
+def _next_steps(path: dict[tuple[State, State], tuple[Command, int]]) -> dict[tuple[State, State], State]:
+    """(state, target) → the next state on a shortest route through ``path``'s edges (ties:
+    the edge listed first in ``path``, e.g. 8 before 11 on the way down)."""
+    table: dict[tuple[State, State], State] = {}
+    for target in TARGETS:
+        # breadth first, backwards from the target: each state's first hop towards it
+        frontier = [target]
+        while frontier:
+            reached = []
+            for to in frontier:
+                for (frm, nxt) in path:
+                    if nxt == to and frm != target and (frm, target) not in table:
+                        table[(frm, target)] = to
+                        reached.append(frm)
+            frontier = reached
+    return table
+
+
+# (state, target) → next state; no entry: already there or no route (e.g. from
+# NOT_READY_TO_SWITCH_ON, which the drive leaves on its own).
+NEXT_STEP: dict[tuple[State, State], State] = _next_steps(PATH)
 
 def decode_statusword(sw: int) -> State:
     """The state a statusword reports."""
@@ -121,11 +149,11 @@ def statusword_of(state: State) -> int:
     return sw
 
 
-def command_of(controlword: int) -> str | None:
-    """Name of the device-control command in ``controlword`` (None: no valid command)."""
-    for name, mask, value in _COMMAND_BITS:
-        if controlword & mask == value:
-            return name
+def command_of(controlword: int) -> Command | None:
+    """The device-control command in ``controlword`` (None: no valid command)."""
+    for cmd, mask in COMMAND_MASK.items():
+        if controlword & mask == cmd:
+            return cmd
     return None
 
 
@@ -141,29 +169,3 @@ def next_state(state: State, controlword: int, previous_controlword: int = 0) ->
     if cmd is None:
         return state, None
     return TRANSITIONS.get((state, cmd), (state, None))
-
-
-def step_towards(state: State, target: State) -> tuple[int, int] | None:
-    """(controlword, transition number) for the next step from ``state`` to ``target``
-    (OPERATION_ENABLED or SWITCH_ON_DISABLED); None when already there or no way."""
-    if state == target:
-        return None
-    if state == State.FAULT:
-        return PATH[(State.FAULT, State.SWITCH_ON_DISABLED)]
-    if target == State.OPERATION_ENABLED:
-        if state == State.QUICK_STOP_ACTIVE:
-            return PATH[(State.QUICK_STOP_ACTIVE, State.SWITCH_ON_DISABLED)]
-        if state in _UP:
-            nxt = _UP[_UP.index(state) + 1]
-            return PATH[(state, nxt)]
-        return None
-    if target == State.SWITCH_ON_DISABLED:
-        if state == State.OPERATION_ENABLED:
-            return PATH[(State.OPERATION_ENABLED, State.READY_TO_SWITCH_ON)]
-        if state == State.SWITCHED_ON:
-            return PATH[(State.SWITCHED_ON, State.READY_TO_SWITCH_ON)]
-        if state == State.READY_TO_SWITCH_ON:
-            return PATH[(State.READY_TO_SWITCH_ON, State.SWITCH_ON_DISABLED)]
-        if state == State.QUICK_STOP_ACTIVE:
-            return PATH[(State.QUICK_STOP_ACTIVE, State.SWITCH_ON_DISABLED)]
-    return None

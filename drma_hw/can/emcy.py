@@ -58,16 +58,22 @@ class Emergency:
         return self.code == 0x0000
 
 
+def emergency(code: int, register: int = 0, manufacturer: bytes = b"") -> Emergency:
+    """The named emergency of an error code (canopen's ``EmcyError`` carries the code, this
+    adds the stable name the faults use)."""
+    name, text = EMCY_CODES.get(code) or EMCY_CODES.get(code & 0xFFF0) or (None, None)  # type: ignore[misc]
+    if name is None:
+        cls = _CLASSES.get(code >> 8) or _CLASSES.get((code >> 8) & 0xF0, "unknown")
+        name, text = f"{cls}_{code:04x}", f"{cls.replace('_', ' ')} error 0x{code:04X}"
+    return Emergency(code, register, bytes(manufacturer), name, text)
+
+
 def decode_emcy(data: bytes) -> Emergency:
     """Decode an EMCY payload. Short payloads raise ValueError (a malformed frame)."""
     if len(data) < 3:
         raise ValueError(f"EMCY payload has {len(data)} bytes, at least 3 expected")
     code, register = struct.unpack_from("<HB", bytes(data))
-    name, text = EMCY_CODES.get(code) or EMCY_CODES.get(code & 0xFFF0) or (None, None)  # type: ignore[misc]
-    if name is None:
-        cls = _CLASSES.get(code >> 8) or _CLASSES.get((code >> 8) & 0xF0, "unknown")
-        name, text = f"{cls}_{code:04x}", f"{cls.replace('_', ' ')} error 0x{code:04X}"
-    return Emergency(code, register, bytes(data[3:8]), name, text)
+    return emergency(code, register, bytes(data[3:8]))
 
 
 def encode_emcy(code: int, register: int = 0x01, manufacturer: bytes = b"") -> bytes:

@@ -32,13 +32,13 @@ from . import objects as od
 from .cia402 import State
 from .emcy import CAN_ERR_BUSOFF, encode_emcy
 from .faults import BOOTUP, DROP, EMCY, HEARTBEAT, SDO, TPDO, FaultInjector
-from .nodes import MASTER_NODE_ID, EmulatedDrive, EmulatedIONode, EmulatedNode, canopen_object_dictionary
+from .nodes import EmulatedDrive, EmulatedIONode, EmulatedNode, canopen_object_dictionary
 from .plant import MotorPlant, Plant
 
 log = logging.getLogger(__name__)
 
 __all__ = ["DriveEmulator", "emulate_drives", "EmulatedDrive", "EmulatedIONode", "EmulatedNode",
-           "canopen_object_dictionary", "MASTER_NODE_ID"]
+           "canopen_object_dictionary"]
 
 
 class _DelayedFrames:
@@ -204,7 +204,7 @@ class DriveEmulator:
                             if n.nmt_command(data[0]):
                                 self._send(bus, channel, n, BOOTUP, od.HEARTBEAT + n.node_id, b"\x00")
             return
-        if cob == od.HEARTBEAT + MASTER_NODE_ID:
+        if cob == od.HEARTBEAT + od.MASTER_NODE_ID:
             t = _bus_time(msg)  # the consumer runs on bus time, like the SYNC supervision
             for n in nodes.values():
                 n.master_seen = t

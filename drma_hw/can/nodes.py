@@ -37,7 +37,6 @@ ABORT_RANGE = 0x0609_0030
 ABORT_STATE = 0x0800_0022
 
 VENDOR_ID = 0x0000_0DA4  # unassigned: marks emulated devices
-MASTER_NODE_ID = 0x7F  # the node id the master's heartbeat uses (driver.MASTER_NODE_ID)
 
 
 class SdoAbort(Exception):
@@ -358,7 +357,7 @@ class EmulatedNode:
 
     def consumer_timeout(self) -> float:
         v = int(self.get(od.CONSUMER_HEARTBEAT, 1))
-        return (v & 0xFFFF) / 1e3 if (v >> 16) & 0xFF == MASTER_NODE_ID else 0.0
+        return (v & 0xFFFF) / 1e3 if (v >> 16) & 0xFF == od.MASTER_NODE_ID else 0.0
 
 
 class EmulatedDrive(EmulatedNode):

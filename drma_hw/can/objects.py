@@ -21,6 +21,8 @@ HEARTBEAT = 0x700  # + node id
 
 COB_ID_INVALID = 0x8000_0000  # bit 31 of a PDO COB-ID: PDO disabled
 
+MASTER_NODE_ID = 0x7F  # node id of the master's heartbeat (the drives consume it)
+
 
 class NmtCommand(enum.IntEnum):
     START = 0x01

@@ -18,7 +18,7 @@ import numpy as np
 
 from ..backend import Backend
 from ..backend_spec import BackendSpec, make_backend
-from ..can.driver import LOCKSTEP_PERIODS
+from ..can.config import LOCKSTEP_PERIODS
 from ..description import RobotDescription
 from ..errors import DrmaError
 

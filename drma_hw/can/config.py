@@ -1,0 +1,45 @@
+"""``DriverConfig``: the settings of the CANopen master — the cyclic traffic and the
+bring-up timeouts."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from ..description import RobotDescription
+from .budget import TrafficLayout
+
+# vcan lockstep: a SYNC waits up to this many periods for the emulated drives' answers. They
+# share the CPU with the loop; on a loaded host (load 11 on 2 cores seen) one period is not
+# always enough, and a missing answer counts as a missed cycle (two in a row: stale).
+LOCKSTEP_PERIODS = 10
+
+
+@dataclass
+class DriverConfig:
+    """Settings of the cyclic traffic. Build it with :meth:`for_robot`: the heartbeat times
+    and the drives' following-error window are robot numbers from the description's
+    ``[safety]`` table."""
+
+    period: float  # s, SYNC and interpolation period
+    heartbeat_period: float  # s, producer heartbeat of every node and of the master
+    heartbeat_timeout: float  # s, consumer time (master → nodes and nodes → master)
+    following_error_window: float  # rad, drive-side backstop behind the supervisor's limit
+    velocity_feedback: bool = False  # second TPDO with 0x606C (costs one frame per drive per cycle)
+    boot_timeout: float = 2.0  # s to wait for boot-up messages
+    state_timeout: float = 1.0  # s for a state machine step
+    sdo_timeout: float = 0.3  # s per SDO response
+    wait_for_feedback: float | None = None  # s: sync() waits for every TPDO of the cycle (lockstep)
+
+    @classmethod
+    def for_robot(cls, desc: RobotDescription, period: float, **overrides: Any) -> "DriverConfig":
+        """Config for ``desc`` at ``period`` s; keyword arguments override any field."""
+        s = desc.safety
+        fields = {"heartbeat_period": s.heartbeat_period, "heartbeat_timeout": s.heartbeat_timeout,
+                  "following_error_window": s.drive_following_error, **overrides}
+        return cls(period=period, **fields)
+
+    @property
+    def layout(self) -> TrafficLayout:
+        """The frame layout the bus budget is computed for."""
+        return TrafficLayout(tpdo_bytes=(6, 4) if self.velocity_feedback else (6,), heartbeat_period=self.heartbeat_period)
