@@ -4,34 +4,29 @@ from __future__ import annotations
 
 import struct
 
-import pytest
 from hypothesis import given, settings, strategies as st
 
 from drma_hw.can import objects as od
-from drma_hw.can.emcy import decode_emcy, decode_error_frame, encode_emcy
+from drma_hw.can.emcy import decode_error_frame, emergency
 from drma_hw.can.emulator import EmulatedDrive, EmulatedIONode
 from drma_hw.description import load_description
 
 DESC = load_description()
 
 
-@given(st.binary(min_size=0, max_size=8))
-def test_emcy_decoder_names_every_code_or_refuses_short_frames(data):
-    if len(data) < 3:
-        with pytest.raises(ValueError, match="EMCY payload"):
-            decode_emcy(data)
-        return
-    e = decode_emcy(data)
-    assert e.name and e.text and e.code == struct.unpack_from("<H", data)[0]
+@given(st.integers(0, 0xFFFF), st.integers(0, 0xFF))
+def test_every_emcy_code_gets_a_name(code, register):
+    e = emergency(code, register)
+    assert e.name and e.text and e.code == code
 
 
-def test_known_emcy_codes_round_trip():
-    assert decode_emcy(encode_emcy(0x2310)).name == "overcurrent"
-    assert decode_emcy(encode_emcy(0x8611)).name == "following_error"
-    assert decode_emcy(encode_emcy(0x8130)).name == "heartbeat"
-    assert decode_emcy(encode_emcy(0x2311)).name == "overcurrent"  # same class of code
-    assert decode_emcy(encode_emcy(0x0000)).is_reset
-    assert decode_emcy(encode_emcy(0x5123)).name.startswith("hardware_")
+def test_known_emcy_codes_are_named():
+    assert emergency(0x2310).name == "overcurrent"
+    assert emergency(0x8611).name == "following_error"
+    assert emergency(0x8130).name == "heartbeat"
+    assert emergency(0x2311).name == "overcurrent"  # same class of code
+    assert emergency(0x0000).is_reset
+    assert emergency(0x5123).name.startswith("hardware_")
 
 
 @given(st.integers(0, 0x1FFFFFFF), st.binary(max_size=8))

@@ -295,6 +295,32 @@ def test_late_reply_of_an_earlier_cycle_keeps_its_age(desc):
         drive.shutdown()
 
 
+def test_emcy_frames_are_named_and_malformed_ones_refused(desc):
+    """canopen's EmcyConsumer receives a drive's EMCY; the master names it after the code. An
+    EMCY of the wrong length (canopen cannot unpack it) is a fault of its own, not lost."""
+    import os
+
+    from drma_hw.can.bringup import CanopenMaster
+    from drma_hw.can.emcy import encode_emcy
+
+    ch = f"emcy-{os.getpid()}"
+    bus, drive = can.Bus(interface="virtual", channel=ch), can.Bus(interface="virtual", channel=ch)
+    m = CanopenMaster(desc, {"can0": bus}, DriverConfig.for_robot(desc, PERIOD))
+    joint = desc.joints[2]
+    try:
+        m.start()
+        drive.send(can.Message(arbitration_id=0x80 + joint.can.node_id, data=encode_emcy(0x2310), is_extended_id=False))
+        drive.send(can.Message(arbitration_id=0x80 + joint.can.node_id, data=bytes(5), is_extended_id=False))
+        deadline = time.monotonic() + 1.0
+        while len(m.faults()) < 2 and time.monotonic() < deadline:
+            time.sleep(0.002)
+        assert {(f.source, f.code) for f in m.faults()} == {(joint.name, "emcy_overcurrent"), (joint.name, "malformed_emcy")}
+        assert m.nodes[("can0", joint.can.node_id)].error_code == 0x2310
+    finally:
+        m.close()
+        drive.shutdown()
+
+
 def test_late_feedback_carries_its_real_age(desc):
     """Every TPDO of one drive 1.5 periods late, no lockstep (the real-bus setting): stamped by
     arrival it looked a couple of ms old; stamped with the SYNC it answers it is two periods

@@ -2,11 +2,15 @@
 servos and the suction I/O node, the drive emulator that answers on a virtual bus, the
 bus budget and bus traces.
 
-Modules: ``objects`` (object dictionary indices), ``cia402`` (the drive state machine as
-tables), ``emcy`` (emergency codes → named faults), ``budget`` (bus load), ``plant``
-(what emulated drives move), ``nodes`` (the emulated devices), ``emulator`` (them on a python-can bus),
-``driver`` (the master), ``backend`` (``CanBackend``, the control loop's view),
-``trace`` (candump/ASC/BLF logs), ``faults`` (fault injection).
+Modules: ``objects`` (COB-IDs, object dictionary indices, the master's node id),
+``dictionary`` (the master's canopen object dictionaries of a drive and the I/O node),
+``cia402`` (the drive state machine as tables), ``emcy`` (emergency codes → named faults),
+``budget`` (bus load), ``config`` (``DriverConfig``), ``bringup`` (the master's bring-up
+through canopen's objects), ``cyclic`` (the master's hand-written RPDO/SYNC/TPDO path),
+``backend`` (``CanBackend``, the control loop's view), ``plant`` (what emulated drives
+move), ``emulated_node`` / ``emulated_drive`` / ``emulated_io`` (the emulated devices),
+``emulator`` (them on a python-can bus), ``trace`` (candump/ASC/BLF logs), ``faults``
+(fault injection).
 """
 
 from .plant import MotorPlant, Plant

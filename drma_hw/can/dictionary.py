@@ -8,6 +8,8 @@ here from the indices of :mod:`drma_hw.can.objects` instead of depending on a ve
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+
 from canopen import ObjectDictionary
 from canopen.objectdictionary import ODRecord, ODVariable
 from canopen.objectdictionary import datatypes as dt
@@ -66,22 +68,32 @@ def _pdo_objects(n_rpdo: int, n_tpdo: int) -> list[tuple[int, int, str, int, str
     return out
 
 
-def _build(node_id: int, entries: list[tuple[int, int, str, int, str, bool]]) -> ObjectDictionary:
+def build_dictionary(node_id: int, variables: Iterable[ODVariable]) -> ObjectDictionary:
+    """An ObjectDictionary of ``variables``: plain variables where an index has only
+    subindex 0, records otherwise."""
+    variables = list(variables)
     result = ObjectDictionary()
     result.node_id = node_id
-    with_subs = {index for index, sub, *_ in entries if sub}
+    with_subs = {v.index for v in variables if v.subindex}
     records: dict[int, ODRecord] = {}
+    for var in variables:
+        if var.index not in with_subs:
+            result.add_object(var)
+            continue
+        if var.index not in records:
+            records[var.index] = ODRecord(f"0x{var.index:04X}", var.index)
+            result.add_object(records[var.index])
+        records[var.index].add_member(var)
+    return result
+
+
+def _build(node_id: int, entries: list[tuple[int, int, str, int, str, bool]]) -> ObjectDictionary:
+    variables = []
     for index, sub, name, data_type, access, mappable in entries:
         var = ODVariable(name, index, sub)
         var.data_type, var.access_type, var.pdo_mappable = data_type, access, mappable
-        if index not in with_subs:
-            result.add_object(var)
-            continue
-        if index not in records:
-            records[index] = ODRecord(f"0x{index:04X}", index)
-            result.add_object(records[index])
-        records[index].add_member(var)
-    return result
+        variables.append(var)
+    return build_dictionary(node_id, variables)
 
 
 def drive_dictionary(node_id: int) -> ObjectDictionary:

@@ -1,7 +1,8 @@
 """Emergency messages and CAN error frames decoded into named faults.
 
 EMCY (CiA 301 §7.2.7): 8 bytes — error code (u16), error register (u8), 5 manufacturer
-bytes. Codes from CiA 301 table 21 and the CiA 402 drive additions; unknown codes keep
+bytes. canopen's ``EmcyConsumer`` receives and unpacks them; :func:`emergency` names the
+code. Codes from CiA 301 table 21 and the CiA 402 drive additions; unknown codes keep
 their class (the high byte) so the name is still useful.
 
 Error frames (SocketCAN ``linux/can/error.h``, which python-can passes through on every
@@ -68,15 +69,8 @@ def emergency(code: int, register: int = 0, manufacturer: bytes = b"") -> Emerge
     return Emergency(code, register, bytes(manufacturer), name, text)
 
 
-def decode_emcy(data: bytes) -> Emergency:
-    """Decode an EMCY payload. Short payloads raise ValueError (a malformed frame)."""
-    if len(data) < 3:
-        raise ValueError(f"EMCY payload has {len(data)} bytes, at least 3 expected")
-    code, register = struct.unpack_from("<HB", bytes(data))
-    return emergency(code, register, bytes(data[3:8]))
-
-
 def encode_emcy(code: int, register: int = 0x01, manufacturer: bytes = b"") -> bytes:
+    """The 8-byte EMCY payload an emulated drive sends."""
     return struct.pack("<HB", code, register) + bytes(manufacturer).ljust(5, b"\0")[:5]
 
 

@@ -1,10 +1,11 @@
 """Drive emulator: the robot's CiA 402 servo drives and its CiA 401 suction I/O node,
 answering on a python-can bus the way the real devices do.
 
-The devices themselves are in :mod:`drma_hw.can.nodes` (object dictionary, SDO server,
-NMT, heartbeat producer and consumer, dynamically mappable PDOs, the CiA 402 state machine
-in cyclic synchronous position mode with software limits, following-error window and quick
-stop, the CiA 401 I/O node). This module puts them on python-can buses, runs SYNC → plant
+The devices themselves are :mod:`drma_hw.can.emulated_node` (object dictionary, SDO
+server, NMT, heartbeat producer and consumer, dynamically mappable PDOs),
+:mod:`drma_hw.can.emulated_drive` (the CiA 402 state machine in cyclic synchronous position
+mode with software limits, following-error window and quick stop) and
+:mod:`drma_hw.can.emulated_io` (the CiA 401 I/O node). This module puts them on python-can buses, runs SYNC → plant
 step → TPDOs, heartbeats and fault injection. All joints move through one
 :class:`~drma_hw.can.plant.Plant`.
 
@@ -13,8 +14,9 @@ bus handed to the emulator) and sends every frame of the nodes on it. The plant 
 states are shared between workers under one lock; the plant steps on SYNC of the first
 channel (the I/O node's), other channels sample it.
 
-Why not canopen's LocalNode: it has no PDO support, and with one Notifier per bus
-(python-can ≥ 4.6) a LocalNode per drive cannot share the robot's bus.
+Why not a canopen ``LocalNode`` per device (it has an SDO server and ``tpdo``/``rpdo``
+maps): see :mod:`drma_hw.can.emulated_node` — the entries are canopen's ``ODVariable``s,
+the server around them is ours.
 """
 
 from __future__ import annotations
@@ -32,7 +34,9 @@ from . import objects as od
 from .cia402 import State
 from .emcy import CAN_ERR_BUSOFF, encode_emcy
 from .faults import BOOTUP, DROP, EMCY, HEARTBEAT, SDO, TPDO, FaultInjector
-from .nodes import EmulatedDrive, EmulatedIONode, EmulatedNode, canopen_object_dictionary
+from .emulated_drive import EmulatedDrive
+from .emulated_io import EmulatedIONode
+from .emulated_node import EmulatedNode, canopen_object_dictionary
 from .plant import MotorPlant, Plant
 
 log = logging.getLogger(__name__)

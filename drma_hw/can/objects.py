@@ -1,4 +1,4 @@
-"""CANopen identifiers and object dictionary indices used by the driver and the emulator.
+"""CANopen identifiers and object dictionary indices used by the master and the emulator.
 
 Numbers from CiA 301 (communication profile), CiA 402 (drives) and CiA 401 (generic I/O).
 Written out here, once, so the master and the emulated slaves cannot disagree.
@@ -7,7 +7,6 @@ Written out here, once, so the master and the emulated slaves cannot disagree.
 from __future__ import annotations
 
 import enum
-import struct
 
 # ------------------------------------------------------------------ COB-IDs (CiA 301 predefined set)
 NMT = 0x000
@@ -81,38 +80,6 @@ SUPPORTED_CSP = 1 << 7
 DIGITAL_INPUTS = 0x6000  # sub 1: inputs 1..8
 DIGITAL_OUTPUTS = 0x6200  # sub 1: outputs 1..8
 DEVICE_TYPE_IO = 0x0003_0191  # CiA 401, digital inputs + outputs
-
-
-# ------------------------------------------------------------------ data types
-class DataType(enum.Enum):
-    """CANopen basic types with their little-endian struct codes."""
-
-    BOOLEAN = "?"
-    INTEGER8 = "b"
-    INTEGER16 = "h"
-    INTEGER32 = "i"
-    UNSIGNED8 = "B"
-    UNSIGNED16 = "H"
-    UNSIGNED32 = "I"
-    VISIBLE_STRING = "s"
-
-    @property
-    def size(self) -> int | None:
-        return None if self is DataType.VISIBLE_STRING else struct.calcsize("<" + self.value)
-
-    @property
-    def bits(self) -> int:
-        return 8 * (self.size or 0)
-
-    def encode(self, value: int | str | bytes) -> bytes:
-        if self is DataType.VISIBLE_STRING:
-            return value.encode("ascii") if isinstance(value, str) else bytes(value)
-        return struct.pack("<" + self.value, value)
-
-    def decode(self, data: bytes) -> int | str:
-        if self is DataType.VISIBLE_STRING:
-            return bytes(data).decode("ascii", "replace")
-        return struct.unpack("<" + self.value, bytes(data[: self.size]))[0]
 
 
 def pdo_mapping_entry(index: int, subindex: int, bits: int) -> int:

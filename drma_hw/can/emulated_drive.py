@@ -1,0 +1,189 @@
+"""An emulated CiA 402 servo drive on one joint, in cyclic synchronous position mode:
+the state machine (:mod:`drma_hw.can.cia402`'s tables), software limits, following-error
+window, quick stop, SYNC loss and faults with EMCY, on the CiA 301 core of
+:class:`~drma_hw.can.emulated_node.EmulatedNode`."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+from canopen.objectdictionary import datatypes as dt
+
+from ..description import RobotDescription
+from . import objects as od
+from .cia402 import (SW_FOLLOWING_ERROR, SW_FOLLOWING_TARGET, SW_INTERNAL_LIMIT, SW_REMOTE, SW_TARGET_REACHED, State,
+                     next_state, statusword_of)
+from .emcy import EMCY_CODES, encode_emcy
+from .emulated_node import ABORT_RANGE, RO, RW, EmulatedNode, SdoAbort
+
+log = logging.getLogger(__name__)
+
+
+class EmulatedDrive(EmulatedNode):
+    """A CiA 402 servo drive on one joint (cyclic synchronous position mode)."""
+
+    device_type = od.DEVICE_TYPE_SERVO
+    name = "DRMA emulated CiA402 servo"
+    product_code = 0x0402_0001
+    default_rpdo = (((od.CONTROLWORD, 0), (od.TARGET_POSITION, 0)),)
+    default_tpdo = (((od.STATUSWORD, 0), (od.POSITION_ACTUAL, 0)), ((od.VELOCITY_ACTUAL, 0),))
+    QUICK_STOP_DECEL_FACTOR = 2.0  # quick stop ramp: twice the joint's acceleration limit
+    # SYNC loss: no SYNC for this many communication cycle periods (0x1006) while in
+    # Operation Enabled and streaming → FAULT, EMCY 0x8700. Armed by the first cyclic target
+    # (RPDO) after enabling: until then the drive holds its position on its own. Real CSP drives are about this strict or
+    # stricter (a few cycles). 100 (0.5 s at 5 ms): the master's hold is a Python thread, and
+    # a native call that keeps the GIL in the main thread (collision sweeps, planning) or a
+    # host at load 20 (seen while testing) stalls it for more than 100 ms.
+    SYNC_LOSS_CYCLES = 100
+
+    def __init__(self, node_id: int, channel: str, joint_index: int, desc: RobotDescription) -> None:
+        self.joint_index = joint_index
+        self.spec = desc.joints[joint_index]
+        self.map = self.spec.can
+        self.state = State.SWITCH_ON_DISABLED
+        self._prev_cw = 0
+        self.q_target = 0.0  # rad, what the plant is told
+        self.qs_velocity = 0.0  # quick stop ramp velocity (rad/s)
+        self.emcy_pending: list[bytes] = []
+        self.sync_seen = 0.0  # last SYNC while streaming in Operation Enabled (0: supervision not armed)
+        self.streaming = False  # a cyclic target arrived since entering Operation Enabled
+        super().__init__(node_id, channel)
+
+    def add_application_objects(self) -> None:
+        a = self.add
+        a(od.ERROR_CODE, 0, dt.UNSIGNED16, 0, RO, pdo=True, name="error code")
+        a(od.CONTROLWORD, 0, dt.UNSIGNED16, 0, RW, pdo=True, name="controlword")
+        a(od.STATUSWORD, 0, dt.UNSIGNED16, statusword_of(State.SWITCH_ON_DISABLED) | SW_REMOTE, RO, pdo=True, name="statusword")
+        a(od.QUICK_STOP_OPTION, 0, dt.INTEGER16, 2, RW, name="quick stop option code")
+        a(od.MODES_OF_OPERATION, 0, dt.INTEGER8, 0, RW, pdo=True, name="modes of operation")
+        a(od.MODES_DISPLAY, 0, dt.INTEGER8, 0, RO, pdo=True, name="modes of operation display")
+        a(od.POSITION_ACTUAL, 0, dt.INTEGER32, 0, RO, pdo=True, name="position actual value")
+        a(od.FOLLOWING_ERROR_WINDOW, 0, dt.UNSIGNED32, 0xFFFF_FFFF, RW, name="following error window")
+        a(od.VELOCITY_ACTUAL, 0, dt.INTEGER32, 0, RO, pdo=True, name="velocity actual value")
+        a(od.TORQUE_ACTUAL, 0, dt.INTEGER16, 0, RO, pdo=True, name="torque actual value")
+        a(od.TARGET_POSITION, 0, dt.INTEGER32, 0, RW, pdo=True, name="target position")
+        a(od.SOFTWARE_POSITION_LIMIT, 0, dt.UNSIGNED8, 2, RO, name="software position limit")
+        a(od.SOFTWARE_POSITION_LIMIT, 1, dt.INTEGER32, -(2**31), RW, name="min position limit")
+        a(od.SOFTWARE_POSITION_LIMIT, 2, dt.INTEGER32, 2**31 - 1, RW, name="max position limit")
+        a(od.INTERPOLATION_PERIOD, 0, dt.UNSIGNED8, 2, RO, name="interpolation time period")
+        a(od.INTERPOLATION_PERIOD, 1, dt.UNSIGNED8, 1, RW, name="interpolation time period value")
+        a(od.INTERPOLATION_PERIOD, 2, dt.INTEGER8, -3, RW, name="interpolation time index")
+        a(od.SUPPORTED_DRIVE_MODES, 0, dt.UNSIGNED32, od.SUPPORTED_CSP | 0x01, RO, name="supported drive modes")
+
+    def interpolation_period(self) -> float:
+        return int(self.get(od.INTERPOLATION_PERIOD, 1)) * 10.0 ** int(self.get(od.INTERPOLATION_PERIOD, 2))
+
+    def on_write(self, index: int, sub: int, value: int | str) -> None:
+        if index == od.CONTROLWORD:
+            self._controlword(int(value))
+        elif index == od.MODES_OF_OPERATION:
+            self.set(od.MODES_DISPLAY, 0, int(value))
+        elif index == od.TARGET_POSITION and self.state == State.OPERATION_ENABLED:
+            self.streaming = True
+
+    def write_value(self, index: int, sub: int, value: int | str) -> None:
+        if index == od.MODES_OF_OPERATION and int(value) not in (0, 1, od.MODE_CSP):
+            raise SdoAbort(ABORT_RANGE)
+        super().write_value(index, sub, value)
+
+    def _controlword(self, cw: int) -> None:
+        new, number = next_state(self.state, cw, self._prev_cw)
+        self._prev_cw = cw
+        if number is None or new == self.state:
+            return
+        if new == State.OPERATION_ENABLED and self.state != State.QUICK_STOP_ACTIVE:
+            # Enabling never moves: the target starts where the joint is.
+            self.set(od.TARGET_POSITION, 0, int(self.get(od.POSITION_ACTUAL, 0)))
+        if new == State.SWITCH_ON_DISABLED and self.state == State.FAULT:
+            self.set(od.ERROR_CODE, 0, 0)
+            self.set(od.ERROR_REGISTER, 0, 0)
+            self.emcy_pending.append(encode_emcy(0x0000, 0))
+        if new == State.QUICK_STOP_ACTIVE:
+            self.qs_velocity = float("nan")  # taken from the plant at the next step
+        if new == State.OPERATION_ENABLED:
+            self.sync_seen = 0.0
+            self.streaming = False
+        log.debug("node %d: %s → %s (transition %d)", self.node_id, self.state.name, new.name, number)
+        self.state = new
+        self._update_statusword(0.0, False)
+
+    def on_sync(self, now: float) -> None:
+        """A SYNC arrived (``now``: its bus time, wall clock)."""
+        if self.state == State.OPERATION_ENABLED and self.streaming:
+            self.sync_seen = now
+
+    def supervise_sync(self, now: float) -> None:
+        """SYNC consumer supervision: the master stopped cycling while the drive is powered."""
+        period = self.cycle_period()
+        if (self.state == State.OPERATION_ENABLED and period > 0 and self.sync_seen
+                and now - self.sync_seen > self.SYNC_LOSS_CYCLES * period):
+            log.info("node %d (%s): no SYNC for %.0f ms", self.node_id, self.spec.name, (now - self.sync_seen) * 1e3)
+            self.fault(0x8700)
+
+    def fault(self, code: int) -> None:
+        """Enter FAULT with an EMCY (brake holds the joint)."""
+        if self.state == State.FAULT:
+            return
+        self.state = State.FAULT
+        self.set(od.ERROR_CODE, 0, code)
+        self.set(od.ERROR_REGISTER, 0, 0x01 | (0x10 if code >> 12 == 8 else 0x02 if code >> 12 == 2 else 0))
+        self.emcy_pending.append(encode_emcy(code, int(self.get(od.ERROR_REGISTER, 0))))
+        log.info("node %d (%s): fault 0x%04X %s", self.node_id, self.spec.name, code, EMCY_CODES.get(code, ("", ""))[1])
+        self._update_statusword(0.0, False)
+
+    def target_for_plant(self, q: float, dq: float, dt: float) -> float:
+        """Position target this drive gives its position loop for the next ``dt``."""
+        if self.state == State.OPERATION_ENABLED and int(self.get(od.MODES_DISPLAY, 0)) == od.MODE_CSP:
+            counts = int(self.get(od.TARGET_POSITION, 0))
+            lo, hi = int(self.get(od.SOFTWARE_POSITION_LIMIT, 1)), int(self.get(od.SOFTWARE_POSITION_LIMIT, 2))
+            self._limited = not lo <= counts <= hi
+            counts = min(max(counts, lo), hi)
+            self.q_target = self.map.counts_to_rad(counts)
+        elif self.state == State.QUICK_STOP_ACTIVE:
+            if self.qs_velocity != self.qs_velocity:  # NaN: start of the ramp
+                self.qs_velocity = dq
+            dec = self.QUICK_STOP_DECEL_FACTOR * self.spec.acceleration * dt
+            self.qs_velocity = float(np.sign(self.qs_velocity) * max(abs(self.qs_velocity) - dec, 0.0))
+            self.q_target = q + self.qs_velocity * dt
+            if self.qs_velocity == 0.0 and abs(dq) < 1e-3:
+                self.state = State.SWITCH_ON_DISABLED  # quick stop option 2: then switch on disabled
+        else:
+            self.q_target = q  # brake: hold where it is
+        return self.q_target
+
+    def update_feedback(self, q: float, dq: float) -> None:
+        self._feedback = (q, dq)
+        counts = self.map.rad_to_counts(q)
+        self.set(od.POSITION_ACTUAL, 0, max(min(counts, 2**31 - 1), -(2**31)))
+        self.set(od.VELOCITY_ACTUAL, 0, max(min(self.map.rad_s_to_counts_s(dq), 2**31 - 1), -(2**31)))
+        ferr = False
+        if self.state == State.OPERATION_ENABLED:
+            err = abs(int(self.get(od.TARGET_POSITION, 0)) - counts)
+            ferr = err > int(self.get(od.FOLLOWING_ERROR_WINDOW, 0))
+            if ferr:
+                self.fault(0x8611)
+        self._update_statusword(abs(self.q_target - q), ferr)
+
+    _limited = False
+
+    def _update_statusword(self, err: float, ferr: bool) -> None:
+        sw = statusword_of(self.state) | SW_REMOTE
+        if self.state == State.OPERATION_ENABLED:
+            sw |= SW_FOLLOWING_TARGET
+            if err < 1e-3:
+                sw |= SW_TARGET_REACHED
+            if self._limited:
+                sw |= SW_INTERNAL_LIMIT
+        if ferr:
+            sw |= SW_FOLLOWING_ERROR
+        self.set(od.STATUSWORD, 0, sw)
+
+    _feedback = (0.0, 0.0)
+
+    def reset(self, application: bool) -> None:
+        super().reset(application)
+        if application and self.state != State.FAULT:
+            self.state = State.SWITCH_ON_DISABLED
+        q, dq = self._feedback
+        self.update_feedback(q, dq)  # the encoder does not forget where the joint is
