@@ -6,15 +6,16 @@ dynamically mappable PDOs. A pure state machine — no bus, no threads:
 The dictionary entries are canopen's own ``ODVariable`` objects (data type, access, PDO
 mappability, encoding), so a third-party master gets the same dictionary
 (:func:`canopen_object_dictionary`). The server around them is ours, not canopen's
-``LocalNode``, although LocalNode has an SDO server and ``tpdo``/``rpdo`` maps. Tried and
-read (canopen 2.4): its ``SdoServer.on_request`` unpacks the request before its error
-handling, so a short frame raises out of the callback instead of an abort (our fuzz test
-feeds it any bytes); its PDO maps do not follow a master re-mapping them over SDO, nor
-refuse a mapping change while a PDO is enabled (CiA 301 §7.4.8, abort 0x08000022); its
-heartbeat is a free-running python-can task while ours must answer on bus time under the
-emulator's lock, in lockstep with SYNC; and every frame the emulator sends must pass the
-fault injector (drop/delay/corrupt). So the state machine stays here and canopen supplies
-the dictionary objects.
+``LocalNode``, although LocalNode has an SDO server and ``tpdo``/``rpdo`` maps. Tried
+(canopen 2.4.1, a LocalNode on the master's drive dictionary, SDO requests fed to
+``sdo.on_request``): an empty request raises ``struct.error`` out of the callback, a
+2-byte one makes its abort path raise ``TypeError`` (our fuzz test feeds any bytes and
+wants an abort); a TPDO re-mapped over SDO keeps its old map until ``read()`` is called,
+and nothing refuses a mapping change while the PDO is enabled (CiA 301 §7.4.8, abort
+0x08000022). Its heartbeat is a free-running python-can task, while ours answers on bus
+time under the emulator's lock in lockstep with SYNC, and every frame the emulator sends
+must pass the fault injector (drop/delay/corrupt). So the state machine stays here and
+canopen supplies the dictionary objects.
 """
 
 from __future__ import annotations
