@@ -13,6 +13,7 @@ else is called from the owner's thread (the control loop).
 from __future__ import annotations
 
 import logging
+import struct
 import time
 from dataclasses import dataclass
 from typing import Callable
@@ -289,9 +290,9 @@ class CanopenMaster(CyclicMaster):
                 w(od.SOFTWARE_POSITION_LIMIT, 2, hi)
                 w(od.FOLLOWING_ERROR_WINDOW, 0, int(round(cfg.following_error_window * spec.can.counts_per_rad)))
                 w(od.QUICK_STOP_OPTION, 0, 2)
-                self._map_pdos(ch, nid, rpdo=[[od.CONTROLWORD, od.TARGET_POSITION], []],
-                               tpdo=[[od.STATUSWORD, od.POSITION_ACTUAL], [od.VELOCITY_ACTUAL] if cfg.velocity_feedback else []],
-                               sizes=(RPDO1.size, TPDO1.size, TPDO2.size))
+                self._map_pdos(ch, nid, rpdo=[(RPDO1, [(od.CONTROLWORD, 0), (od.TARGET_POSITION, 0)]), (None, [])],
+                               tpdo=[(TPDO1, [(od.STATUSWORD, 0), (od.POSITION_ACTUAL, 0)]),
+                                     (TPDO2, [(od.VELOCITY_ACTUAL, 0)] if cfg.velocity_feedback else [])])
                 sw = int(self.sdo_read(ch, nid, od.STATUSWORD, 0))
                 info.statusword, info.drive_state = sw, decode_statusword(sw).name.lower()
                 pos = int(self.sdo_read(ch, nid, od.POSITION_ACTUAL, 0))
@@ -301,8 +302,8 @@ class CanopenMaster(CyclicMaster):
             else:
                 if info.device_type & 0xFFFF != 401:
                     raise BackendError(f"suction I/O node {nid} on {ch} is not a CiA 401 device (device type 0x{info.device_type:08X})")
-                self._map_pdos(ch, nid, rpdo=[[(od.DIGITAL_OUTPUTS, 1)]], tpdo=[[(od.DIGITAL_INPUTS, 1)]], rpdo_type=255,
-                               sizes=(IO_PDO.size, IO_PDO.size))
+                self._map_pdos(ch, nid, rpdo=[(IO_PDO, [(od.DIGITAL_OUTPUTS, 1)])], tpdo=[(IO_PDO, [(od.DIGITAL_INPUTS, 1)])],
+                               rpdo_type=255)
                 w(od.DIGITAL_OUTPUTS, 1, 0)
             w(od.PRODUCER_HEARTBEAT, 0, hb_ms)
             w(od.CONSUMER_HEARTBEAT, 1, consumer)
@@ -326,33 +327,28 @@ class CanopenMaster(CyclicMaster):
                 ident.append(0)
         info.identity = (ident[0], ident[1], ident[2], ident[3])
 
-    def _map_pdos(self, ch: str, nid: int, *, rpdo: list[list], tpdo: list[list], sizes: tuple[int, ...],
-                  rpdo_type: int = 1) -> None:
-        """Map the node's PDOs with canopen's PdoMaps (``save()`` is the CiA 301 §7.4.8
-        sequence: disable, transmission type, clear, map, count, enable). An empty list
-        disables that PDO. ``sizes``: the bytes the cyclic master packs for each enabled PDO,
-        in order (RPDOs, then TPDOs) — checked against the maps."""
+    def _map_pdos(self, ch: str, nid: int, *, rpdo: list[tuple[struct.Struct | None, list[tuple[int, int]]]],
+                  tpdo: list[tuple[struct.Struct | None, list[tuple[int, int]]]], rpdo_type: int = 1) -> None:
+        """Map the node's PDOs 1, 2, … with canopen's PdoMaps (``save()`` is the CiA 301
+        §7.4.8 sequence: disable, transmission type, clear, map, count, enable). Each PDO:
+        (the struct the cyclic master packs it with, its (index, subindex) objects in frame
+        order); no objects disables it. A map whose size is not the struct's is refused."""
         node = self.remote[(ch, nid)]
-        net = self.networks[ch]
-        laid_out = []
-        for maps, objects, ttype in ((node.rpdo, rpdo, rpdo_type), (node.tpdo, tpdo, 1)):
-            for n, entries in enumerate(objects, start=1):
+        for maps, pdos, ttype in ((node.rpdo, rpdo, rpdo_type), (node.tpdo, tpdo, 1)):
+            for n, (packed, objects) in enumerate(pdos, start=1):
                 m = maps[n]
                 m.clear()
-                for entry in entries:
-                    index, sub = entry if isinstance(entry, tuple) else (entry, 0)
+                for index, sub in objects:
                     m.add_variable(index, sub)
-                m.cob_id = m.predefined_cob_id
-                m.trans_type = ttype
-                m.enabled = bool(entries)
+                m.cob_id, m.trans_type, m.enabled = m.predefined_cob_id, ttype, bool(objects)
                 self._sdo_call(ch, nid, m.com_record.od.index, 1, lambda _node, m=m: m.save(), f"PDO mapping ({m.name})")
-                if m.enabled:
-                    laid_out.append(m.length // 8)
-                    # save() subscribed canopen's decoder; the cyclic master decodes these frames
-                    net.unsubscribe(m.cob_id, m.on_message)
-        if tuple(laid_out) != sizes[:len(laid_out)]:
-            raise BackendError(f"{self.nodes[(ch, nid)].role} (node {nid}): PDO maps of {laid_out} bytes, "
-                               f"the cyclic master packs {list(sizes)}")
+                if not m.enabled:
+                    continue
+                # save() subscribed canopen's decoder; the cyclic master decodes these frames
+                self.networks[ch].unsubscribe(m.cob_id, m.on_message)
+                if packed is None or m.length != 8 * packed.size:
+                    raise BackendError(f"{self.nodes[(ch, nid)].role} (node {nid}): {m.name} maps {m.length} bits, "
+                                       f"the cyclic master packs {8 * packed.size if packed else 0}")
 
     # ------------------------------------------------------------------ CiA 402
     def read_states(self, joints: list[int]) -> dict[int, State]:
