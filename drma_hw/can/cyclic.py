@@ -4,9 +4,9 @@ feedback stamped with the SYNC they answer.
 
 Why by hand and not canopen's PDO maps: this runs every tick for every drive, and canopen's
 ``PdoMap``/``PdoVariable`` path (a property setter per mapped object, a bit-level codec, a
-condition variable and callbacks per received frame) costs about 10x the few ``struct``
-calls below — measured side by side in ``benchmarks/bench_pdo_path.py`` (figures in
-docs/can.md). The maps themselves are configured with canopen (:mod:`drma_hw.can.bringup`),
+condition variable and callbacks per received frame) costs about 6x the few ``struct``
+calls below: 0.21 ms against 0.035 ms per cycle of 15 drives, 4 % of a 5 ms period —
+measured side by side in ``benchmarks/bench_pdo_path.py`` (figures in docs/can.md). The maps themselves are configured with canopen (:mod:`drma_hw.can.bringup`),
 which checks that they are the layout the structs below pack.
 
 Threads: the receive callbacks run in the Notifier thread of the channel's
