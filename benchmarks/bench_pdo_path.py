@@ -44,7 +44,7 @@ def codec(cycles: int, repeats: int) -> dict:
     from drma_hw.can import objects as od
     from drma_hw.can.bringup import CanopenMaster
     from drma_hw.can.config import DriverConfig
-    from drma_hw.can.cyclic import RPDO1
+    from drma_hw.can.frames import RPDO1
     from drma_hw.can.dictionary import drive_dictionary
     from drma_hw.description import load_description
 

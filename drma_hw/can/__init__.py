@@ -5,7 +5,7 @@ bus budget and bus traces.
 Modules: ``objects`` (COB-IDs, object dictionary indices, the master's node id),
 ``dictionary`` (the master's canopen object dictionaries of a drive and the I/O node),
 ``cia402`` (the drive state machine as tables), ``emcy`` (emergency codes → named faults),
-``budget`` (bus load), ``config`` (``DriverConfig``), ``bringup`` (the master's bring-up
+``frames`` (byte layouts of the cyclic frames), ``budget`` (bus load), ``config`` (``DriverConfig``), ``bringup`` (the master's bring-up
 through canopen's objects), ``cyclic`` (the master's hand-written RPDO/SYNC/TPDO path),
 ``backend`` (``CanBackend``, the control loop's view), ``plant`` (what emulated drives
 move), ``emulated_node`` / ``emulated_drive`` / ``emulated_io`` (the emulated devices),

@@ -30,9 +30,10 @@ from ..errors import BackendError, BackendTimeoutError
 from . import objects as od
 from .cia402 import NEXT_STEP, PATH, Command, State, decode_statusword
 from .config import DriverConfig
-from .cyclic import IO_PDO, RPDO1, TPDO1, TPDO2, CyclicMaster, ErrorFrames
+from .cyclic import CyclicMaster, ErrorFrames
 from .dictionary import drive_dictionary, io_dictionary
 from .emcy import emergency
+from .frames import IO_PDO, RPDO1, TPDO1, TPDO2
 from .trace import BusTrace
 
 log = logging.getLogger(__name__)

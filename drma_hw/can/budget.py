@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 from ..description import RobotDescription
 from ..errors import BackendError
+from .frames import IO_PDO, RPDO1, TPDO1, TPDO2
 
 # Candidate loop periods (s) for the default: round numbers drives accept as 0x60C2.
 PERIOD_CHOICES = (0.001, 0.002, 0.0025, 0.004, 0.005, 0.008, 0.010, 0.020)
@@ -39,17 +40,17 @@ def frame_bits(data_bytes: int, *, extended: bool = False, worst_case: bool = Tr
 class TrafficLayout:
     """Frame sizes of the cyclic traffic (data bytes) and the heartbeat period."""
 
-    rpdo_bytes: int = 6  # controlword (2) + target position 0x607A (4)
-    tpdo_bytes: tuple[int, ...] = (6,)  # statusword (2) + position actual 0x6064 (4)
-    io_rpdo_bytes: int = 1  # CiA 401 outputs 0x6200:01
-    io_tpdo_bytes: int = 1  # CiA 401 inputs 0x6000:01
+    rpdo_bytes: int = RPDO1.size  # controlword (2) + target position 0x607A (4)
+    tpdo_bytes: tuple[int, ...] = (TPDO1.size,)  # statusword (2) + position actual 0x6064 (4)
+    io_rpdo_bytes: int = IO_PDO.size  # CiA 401 outputs 0x6200:01
+    io_tpdo_bytes: int = IO_PDO.size  # CiA 401 inputs 0x6000:01
     sync_bytes: int = 0
     heartbeat_period: float = 0.1  # s, every node (drives, I/O node, master)
 
     @classmethod
-    def with_velocity(cls, velocity: bool) -> "TrafficLayout":
+    def with_velocity(cls, velocity: bool, heartbeat_period: float = 0.1) -> "TrafficLayout":
         """Default layout, with a second TPDO carrying velocity actual 0x606C (4 bytes) if asked."""
-        return cls(tpdo_bytes=(6, 4)) if velocity else cls()
+        return cls(tpdo_bytes=(TPDO1.size, TPDO2.size) if velocity else (TPDO1.size,), heartbeat_period=heartbeat_period)
 
 
 @dataclass(frozen=True)

@@ -42,4 +42,4 @@ class DriverConfig:
     @property
     def layout(self) -> TrafficLayout:
         """The frame layout the bus budget is computed for."""
-        return TrafficLayout(tpdo_bytes=(6, 4) if self.velocity_feedback else (6,), heartbeat_period=self.heartbeat_period)
+        return TrafficLayout.with_velocity(self.velocity_feedback, self.heartbeat_period)

@@ -6,8 +6,9 @@ Why by hand and not canopen's PDO maps: this runs every tick for every drive, an
 ``PdoMap``/``PdoVariable`` path (a property setter per mapped object, a bit-level codec, a
 condition variable and callbacks per received frame) costs about 6x the few ``struct``
 calls below: 0.21 ms against 0.035 ms per cycle of 15 drives, 4 % of a 5 ms period —
-measured side by side in ``benchmarks/bench_pdo_path.py`` (figures in docs/can.md). The maps themselves are configured with canopen (:mod:`drma_hw.can.bringup`),
-which checks that they are the layout the structs below pack.
+measured side by side in ``benchmarks/bench_pdo_path.py`` (figures in docs/can.md). The
+maps themselves are configured with canopen (:mod:`drma_hw.can.bringup`), which checks them
+against the layouts of :mod:`~drma_hw.can.frames` that are packed here.
 
 Threads: the receive callbacks run in the Notifier thread of the channel's
 ``canopen.Network``; they only decode frames and store the results under ``_lock``.
@@ -18,7 +19,6 @@ Everything else is called from the owner's thread (the control loop). Timestamps
 from __future__ import annotations
 
 import logging
-import struct
 import threading
 import time
 
@@ -32,15 +32,12 @@ from . import objects as od
 from .cia402 import Command, State, decode_statusword
 from .config import DriverConfig
 from .emcy import decode_error_frame
+from .frames import IO_PDO, RPDO1, TPDO1, TPDO2
 from .trace import BusTrace
 
 log = logging.getLogger(__name__)
 
 SYNC_HISTORY = 1024  # SYNC send times kept, by cycle number modulo this (covers the heartbeat timeout)
-TPDO1 = struct.Struct("<Hi")  # statusword, position actual
-RPDO1 = struct.Struct("<Hi")  # controlword, target position
-TPDO2 = struct.Struct("<i")  # velocity actual
-IO_PDO = struct.Struct("<B")  # digital inputs / outputs 1-8
 
 
 class ErrorFrames(can.Listener):
