@@ -149,7 +149,7 @@ class EmbeddedClient:
 
         Default (``exhaustive=False`` at construction): part by part — where the options
         branch (the left arm's action, then the right arm's), the branch whose tokens up to
-        its next branch point have the highest mean log-probability is taken; a third or less
+        its next branch point have the highest summed log-probability is taken; a third or less
         of the decodes of scoring every option in full (``exhaustive=True``: the option with
         the highest summed log-probability)."""
         if not options:
@@ -215,16 +215,20 @@ def _choose_greedy(llm: Any, prompt: list[int], seqs: list[list[int]]) -> int:
             continue
         best: tuple[float, int] | None = None
         for tok, group in groups.items():  # each branch scored up to where it branches again (or ends)
-            total, n, d = float(lp[tok]), 1, depth + 1
+            total, d = float(lp[tok]), depth + 1
             q = seqs[group[0]]
             llm.n_tokens = pos
             llm.eval([tok])
             while d < len(q) and all(len(seqs[i]) > d and seqs[i][d] == q[d] for i in group):
-                total, n = total + float(_next_logprobs(llm)[q[d]]), n + 1
+                total += float(_next_logprobs(llm)[q[d]])
                 if d + 1 < len(q):
                     llm.eval([q[d]])
                 d += 1
-            score = total / n  # branches of different lengths compared per token
+            # Summed, not averaged: the tokens a branch runs on alone (e.g. the format after a
+            # one-word action like "Place") are near-certain and add ~0; a per-token mean
+            # inflated exactly those branches, so Place/Reset/Wait won where the model wanted
+            # a Move To (measured: issue 16, docs/benchmark.md).
+            score = total
             if best is None or score > best[0]:
                 best = (score, tok)
         members = groups[best[1]]
