@@ -32,7 +32,7 @@ def main() -> None:
     ap.add_argument("--seeds", type=_range, default=_range("0-199"), help="A-B, inclusive (default 0-199)")
     ap.add_argument("--families", default="bottles,blocks,rope")
     ap.add_argument("--motion-check", choices=("straight", "attractor"), default="straight")
-    ap.add_argument("-o", "--output", type=Path, default=None, help="per-seed results as JSON")
+    ap.add_argument("-o", "--out", type=Path, default=None, help="per-seed results as JSON")
     args = ap.parse_args()
 
     from drma_agents.search import fewest_steps
@@ -99,8 +99,8 @@ def main() -> None:
     for r in rows:
         print("| " + " | ".join(r) + " |")
     print(f"\nmachine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}")
-    if args.output:
-        args.output.write_text(json.dumps(per_seed, indent=1), encoding="utf-8")
+    if args.out:
+        args.out.write_text(json.dumps(per_seed, indent=1), encoding="utf-8")
 
 
 if __name__ == "__main__":

@@ -20,7 +20,7 @@ TILES = (("bottles", 1000, {}), ("bottles", 1001, {}), ("bottles", 1002, {"bottl
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("-o", "--output", type=Path, default=Path("docs/scenes/grid.png"))
+    ap.add_argument("-o", "--out", type=Path, default=Path("docs/scenes/grid.png"))
     args = ap.parse_args()
 
     import matplotlib
@@ -54,9 +54,9 @@ def main() -> None:
         ax.set_title(f"{family} seed {seed}: {what}\nhand-overs {len(hand_overs(lay))}, optimum {src['optimum']}, limit {lay.max_steps}", fontsize=9)
         ax.axis("off")
     fig.tight_layout()
-    args.output.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(args.output, dpi=80)
-    print(f"wrote {args.output}")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(args.out, dpi=80)
+    print(f"wrote {args.out}")
 
 
 if __name__ == "__main__":

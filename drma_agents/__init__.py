@@ -12,6 +12,9 @@ Public API (import from the modules; this package imports nothing heavy by itsel
     environment.Environment (protocol: observe, execute(plan, keyframes | None), success); SymbolicEnvironment
     runner.run_task(layout, planner, validator, env, RunConfig(K, T, feedback), Transcript(path)) -> TrialResult
     llm.make_client(provider, model=, host=, script=, agent=) -> LLMClient.complete(messages, schema, seed=, temperature=, max_tokens=) -> Reply
-    session.make_planner(mode, ProviderChoice(...), LLMSettings, max_turns);  session.symbolic_world(desc, layout)
-    replay.replay(transcript_path, desc) -> ReplayReport;  metrics.group_metrics(trials) -> GroupMetrics
+    session.ProviderChoice.parse("PROVIDER[:MODEL]");  session.make_planner(mode, choice, LLMSettings, max_turns)
+    session.symbolic_world(desc, layout)
+    replay.replay(transcript_path, desc) -> ReplayReport
+    benchmark.trial_specs(cases, llms, modes, feedbacks, out) -> [TrialSpec];  benchmark.summarise(records) -> [GroupRow]
+    bench_report.markdown(rows, ...) / write_tables(...) / plot(rows, path);  benchmark.PAPER (Tables 4 and 5)
 """

@@ -17,13 +17,65 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from statistics import mean
 from typing import Any
 
 STAGES = ("format", "capability", "safety", "execution")
 GROUP_KEYS = ("group", "llm", "mode", "feedback")  # a row of the table
+ORACLE = "search"  # the provider of the oracle row: the search optimum spoken through the same dialogue
+
+#: SPEC §9: the paper's Tables 4 and 5 (task, mode, feedback) -> (ASR, ANS, ANP, AET s).
+#: Bottle sorting was reported with feedback only.
+PAPER: dict[tuple[str, str, bool], tuple[float, float, float, float | None]] = {
+    ("rope", "single", True): (0.90, 3.2, 5.2, None), ("rope", "single", False): (0.70, 4.6, 4.6, None),
+    ("rope", "drma", True): (1.00, 2.4, 2.9, None), ("rope", "drma", False): (0.80, 3.8, 3.8, None),
+    ("blocks", "single", True): (0.70, 7.1, 12.0, None), ("blocks", "single", False): (0.20, 9.3, 9.3, None),
+    ("blocks", "drma", True): (0.70, 6.5, 6.8, None), ("blocks", "drma", False): (0.70, 6.9, 6.9, None),
+    ("bottles-1", "single", True): (1.00, 6.8, 7.8, 216.86), ("bottles-1", "drma", True): (1.00, 5.0, 5.7, 157.46),
+    ("bottles-2", "single", True): (0.90, 7.3, 8.9, 228.61), ("bottles-2", "drma", True): (1.00, 5.0, 5.8, 162.32),
+}
+
+
+
+@dataclass(frozen=True)
+class SceneCase:
+    """One scene of the grid: its group (row label), how ``drma-hw run`` names it, its seed and optimum."""
+
+    group: str
+    ref: str  # built-in task name or scene file path
+    seed: int
+    optimum: int | None
+
+
+@dataclass(frozen=True)
+class TrialSpec:
+    """One trial: a scene case, an LLM, a mode and feedback, and where its run folder goes."""
+
+    group: str
+    scene: str
+    seed: int
+    optimum: int | None
+    llm: str
+    mode: str
+    feedback: bool
+    out: str
+
+
+def trial_specs(cases: list[SceneCase], llms: list[str], modes: list[str], feedbacks: list[bool], out: Path,
+                oracle: bool = True) -> list[TrialSpec]:
+    """The grid: every case × LLM × mode × feedback, then (``oracle``) the oracle row per
+    case, each trial with its own run folder under ``out/trials``."""
+    specs = [TrialSpec(c.group, c.ref, c.seed, c.optimum, llm, mode, fb, "") for llm in llms for mode in modes for fb in feedbacks for c in cases]
+    if oracle and ORACLE not in llms:
+        specs += [TrialSpec(c.group, c.ref, c.seed, c.optimum, ORACLE, "drma", True, "") for c in cases]
+    named = []
+    for s in specs:
+        label = Path(s.scene).stem if s.scene.endswith(".toml") else f"{s.scene}-{s.seed}"
+        llm = s.llm.partition(":")[0]
+        named.append(TrialSpec(**{**asdict(s), "out": str(out / "trials" / f"{label}-{llm}-{s.mode}-fb{'on' if s.feedback else 'off'}")}))
+    return named
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:

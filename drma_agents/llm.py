@@ -91,13 +91,13 @@ def make_client(provider: str, *, model: str | None = None, host: str | None = N
         return EmbeddedClient(model, **options)
     if provider == "ollama":
         if not model:
-            raise ProviderError("the ollama provider needs a model name (e.g. --model qwen2.5:7b); list yours with `ollama list`")
+            raise ProviderError("the ollama provider needs a model name (e.g. --llm ollama:qwen2.5:7b); list yours with `ollama list`")
         from .providers.ollama import OllamaClient
 
         return OllamaClient(model, host=host, **options)
     if provider == "script":
         if not script:
-            raise ProviderError("the script provider needs a JSONL file of replies (--script FILE)")
+            raise ProviderError("the script provider needs a JSONL file of replies (--llm script:FILE)")
         from .providers.script import ScriptReplies
 
         return ScriptReplies.load(script).client(agent or "agent")

@@ -108,6 +108,9 @@ def run_task(
     for round_no in range(1, T + 1):
         rounds = round_no
         obs = env.observe()
+        # Recorded so that a replay can stand in for the backend (what physics reported, not
+        # what the skill model predicts): see drma_agents.replay.RecordedEnvironment.
+        tr.write("observation", round=round_no, objects=obs.objects, holding=obs.holding, q=obs.q, arms_at=obs.arms_at)
         state = state_from_observation(layout, obs, state)
         q = obs.q if obs.q is not None else q_home
         if q is None:
@@ -157,8 +160,9 @@ def run_task(
             if not outcome.ok:
                 failures["execution"] = failures.get("execution", 0) + 1
                 carry = [f"the last executed step ({executable}) failed: {outcome.reason}"]
-        tr.write("round_end", round=round_no, steps=steps, plans=plans)
-        if env.success():
+        done = env.success()
+        tr.write("round_end", round=round_no, steps=steps, plans=plans, success=done)
+        if done:
             success = True
             break
     st = planner.stats

@@ -5,6 +5,7 @@ The CLI, the replay and the benchmark all build their runs here, so they agree.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -15,7 +16,7 @@ from drma_hw.scene import SceneLayout
 from .dialogue import LLMSettings
 from .environment import SymbolicEnvironment
 from .errors import AgentError
-from .llm import LLMClient, make_client
+from .llm import LLMClient, default_provider, make_client
 from .planners import DRMAPlanner, Planner, SingleAgentPlanner
 from .providers.script import ScriptReplies
 from .validation import MotionCheckFactory, SceneKinematics, Validator, attractor_motion_check
@@ -35,6 +36,32 @@ class ProviderChoice:
     n_threads: int = 2
     adapter: str | None = None  # embedded: GGUF LoRA file, "none", or None for the packaged default
 
+    @classmethod
+    def parse(cls, spec: str | None, *, host: str | None = None, n_ctx: int = 2048, n_threads: int = 2,
+              adapter: str | None = None) -> ProviderChoice:
+        """``--llm PROVIDER[:MODEL]`` → the choice: ``embedded`` (or ``embedded:FILE.gguf``),
+        ``ollama:MODEL`` (or ``ollama`` with ``OLLAMA_MODEL`` set), ``script:FILE``, ``search``.
+        ``None``: :func:`~drma_agents.llm.default_provider`. The one parser of the spelling:
+        ``run``, ``bench`` and every other command that takes ``--llm`` use it."""
+        spec = spec or default_provider()
+        kind, _, arg = spec.partition(":")
+        if kind == "embedded":
+            return cls("embedded", arg or None, None, None, n_ctx, n_threads, adapter)
+        if kind == "ollama":
+            model = arg or os.environ.get("OLLAMA_MODEL")
+            if not model:
+                raise AgentError("--llm ollama needs a model name: --llm ollama:MODEL (e.g. ollama:qwen2.5:7b)")
+            return cls("ollama", model, host)
+        if kind == "script":
+            if not arg:
+                raise AgentError("--llm script needs the JSONL file of replies: --llm script:FILE")
+            if not Path(arg).is_file():
+                raise AgentError(f"--llm script:{arg}: no such file")
+            return cls("script", script=Path(arg))
+        if kind == "search" and not arg:
+            return cls("search")
+        raise AgentError(f"--llm {spec!r}: expected embedded[:FILE.gguf], ollama:MODEL, script:FILE or search")
+
     def as_dict(self) -> dict[str, Any]:
         return {"provider": self.provider, "model": self.model, "host": self.host,
                 "script": None if isinstance(self.script, ScriptReplies) else (str(self.script) if self.script else None),
@@ -46,7 +73,7 @@ def clients(choice: ProviderChoice, names: tuple[str, ...], layout: SceneLayout 
     oracle, which needs the scene's ``layout``)."""
     if choice.provider == "script":
         if choice.script is None:
-            raise AgentError("the script provider needs a JSONL file of replies (--script FILE)")
+            raise AgentError("the script provider needs a JSONL file of replies (--llm script:FILE)")
         replies = choice.script if isinstance(choice.script, ScriptReplies) else ScriptReplies.load(choice.script)
         return {n: replies.client(n) for n in names}
     if choice.provider == "search":

@@ -3,8 +3,10 @@ step and timing, one JSON object per line, written as it happens (a crash keeps 
 
 Record types (field ``type``): ``run_start`` (config, scene layout), ``llm_call`` (agent,
 round, attempt, turn, messages, schema, reply, tokens, latency, seed, temperature),
-``proposal`` (the plan fields a planner returned), ``verdict`` (stage, reason, keyframes),
-``step`` (executed plan and outcome), ``round_end``, ``run_end`` (result).
+``observation`` (what the environment reported at the start of a round: object centres, what
+each cup holds, joint configuration), ``proposal`` (the plan fields a planner returned),
+``verdict`` (stage, reason, keyframes), ``step`` (executed plan and outcome), ``round_end``
+(with the environment's success verdict), ``run_end`` (result).
 """
 
 from __future__ import annotations
@@ -83,10 +85,15 @@ def read_transcript(path: str | Path) -> list[dict[str, Any]]:
         if not line.strip():
             continue
         try:
-            out.append(json.loads(line))
+            rec = json.loads(line)
         except json.JSONDecodeError as exc:
             raise TranscriptError(f"{p}:{n}: not a JSON line ({exc.msg})") from None
-    if not out or out[0].get("type") != "run_start":
+        if not isinstance(rec, dict):
+            raise TranscriptError(f"{p}:{n}: a record must be a JSON object, not {type(rec).__name__}")
+        if not isinstance(rec.get("type"), str):
+            raise TranscriptError(f"{p}:{n}: the record has no \"type\" field (run_start, llm_call, verdict, step, ...)")
+        out.append(rec)
+    if not out or out[0]["type"] != "run_start":
         raise TranscriptError(f"{p} is not a drma agents transcript (it does not begin with a run_start record)")
     return out
 

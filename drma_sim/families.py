@@ -32,6 +32,7 @@ from drma_hw.scene import Location, SceneLayout, slot_candidates
 
 from . import scene_model as sm
 from .errors import InvalidSceneError, SceneError
+from .names import FAMILIES
 from .scene_file import Solver
 from .scene_spec import PLACE_CLEARANCE, FixtureSpec, LocationSpec, ObjectSpec, Reach, RopeModel, SceneSpec
 from .scenes import (BLOCK_MASS, BLOCK_SIZE, BLOCK_X, BOTTLE_HEIGHT, BOTTLE_MASS, BOTTLE_RADIUS, PLATFORM_HEIGHT, REGION_PITCH,
@@ -39,7 +40,6 @@ from .scenes import (BLOCK_MASS, BLOCK_SIZE, BLOCK_X, BOTTLE_HEIGHT, BOTTLE_MASS
 
 log = logging.getLogger(__name__)
 
-FAMILIES: tuple[str, ...] = ("bottles", "blocks", "rope")
 PAPER_STEP_LIMIT = 10  # paper: 10 steps per task
 STEP_MARGIN = 3  # steps added to the optimum when it exceeds the paper's limit
 SEARCH_LIMIT = 40  # deepest optimum the generators look for

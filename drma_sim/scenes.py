@@ -29,6 +29,7 @@ from drma_hw.scene import SceneLayout
 
 from . import scene_model as sm
 from .errors import InvalidSceneError, SceneError
+from .names import SCENE_NAMES
 from .scene_spec import (PLACE_CLEARANCE, FixtureSpec, LocationSpec, ObjectSpec, Reach, RopeModel, SceneSpec, check_physical,
                          layout_of, mjcf_of)
 
@@ -37,7 +38,6 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-SCENE_NAMES = ("bottles-1", "bottles-2", "rope", "blocks")
 
 
 # Medicine bottle: a 44 mm × 80 mm pill bottle with some pills in it.

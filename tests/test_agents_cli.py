@@ -1,8 +1,10 @@
-"""``drma-hw agents`` and ``drma-hw replay`` from the command line."""
+"""``drma-hw run --backend symbolic``, ``drma-hw agents`` and ``drma-hw replay`` from the command line."""
 
 from __future__ import annotations
 
 import json
+
+import pytest
 
 from drma_hw.cli import main
 
@@ -22,12 +24,17 @@ def _script(path) -> None:
     path.write_text("\n".join(json.dumps(x) for x in lines) + "\n")
 
 
+def _symbolic(script, out) -> list[str]:
+    return ["run", "bottles-1", "--backend", "symbolic", "--llm", f"script:{script}", "--out", str(out), "--quiet"]
+
+
 def test_run_then_replay_reproduces_the_transcript(tmp_path, capsys) -> None:
-    script, tr = tmp_path / "s.jsonl", tmp_path / "t.jsonl"
+    script, tr = tmp_path / "s.jsonl", tmp_path / "run" / "transcript.jsonl"
     _script(script)
-    assert main(["--json", "agents", "run", "bottles-1", "--provider", "script", "--script", str(script), "--transcript", str(tr)]) == 0
+    assert main(["--json", *_symbolic(script, tmp_path / "run")]) == 0
     out = json.loads(capsys.readouterr().out)
-    assert out["success"] and out["steps"] == 4 and out["plans"] == 5 and out["failures"] == {"capability": 1}
+    assert out["success"] and out["steps"] == 4 and out["planning_iterations"] == 5 and out["failures"] == {"capability": 1}
+    assert out["execution_time_s"] == out["planning_time_s"] and out["motion_time_s"] == 0.0  # nothing moves: AET is planning time
     kinds = [json.loads(line)["type"] for line in tr.read_text().splitlines()]
     assert kinds[0] == "run_start" and kinds[-1] == "run_end" and {"llm_call", "proposal", "verdict", "step"} <= set(kinds)
     assert main(["--json", "replay", str(tr)]) == 0
@@ -36,9 +43,9 @@ def test_run_then_replay_reproduces_the_transcript(tmp_path, capsys) -> None:
 
 
 def test_replay_reports_where_a_tampered_transcript_diverges(tmp_path, capsys) -> None:
-    script, tr = tmp_path / "s.jsonl", tmp_path / "t.jsonl"
+    script, tr = tmp_path / "s.jsonl", tmp_path / "run" / "transcript.jsonl"
     _script(script)
-    main(["agents", "run", "bottles-1", "--provider", "script", "--script", str(script), "--transcript", str(tr)])
+    main(_symbolic(script, tmp_path / "run"))
     records = [json.loads(line) for line in tr.read_text().splitlines()]
     verdict = next(r for r in records if r["type"] == "verdict")
     verdict["reason"] = "edited by hand"
@@ -60,13 +67,34 @@ def test_replay_in_another_process_is_identical(tmp_path) -> None:
     import subprocess
     import sys
 
-    script, tr = tmp_path / "s.jsonl", tmp_path / "t.jsonl"
+    script, tr = tmp_path / "s.jsonl", tmp_path / "run" / "transcript.jsonl"
     _script(script)
     run = [sys.executable, "-m", "drma_hw.cli"]
     env = dict(os.environ, PYTHONHASHSEED="1")
-    subprocess.run(run + ["agents", "run", "bottles-1", "--provider", "script", "--script", str(script), "--transcript", str(tr)],
+    subprocess.run(run + _symbolic(script, tmp_path / "run"),
                    check=True, env=env, capture_output=True)
     env["PYTHONHASHSEED"] = "2"
     out = subprocess.run(run + ["replay", str(tr)], env=env, capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     assert "identical" in out.stdout
+
+
+def test_the_old_agents_commands_name_their_new_spelling(capsys) -> None:
+    assert main(["agents", "run", "bottles-1", "--provider", "search"]) == 2
+    assert "`drma-hw agents run` is now `drma-hw run TASK --backend symbolic`" in capsys.readouterr().err
+    assert main(["agents", "bench", "--trials", "1"]) == 2
+    assert "`drma-hw agents bench` is now `drma-hw bench`" in capsys.readouterr().err
+    for old, new in ((["--no-feedback"], "--feedback off"), (["--provider", "search"], "--llm PROVIDER[:MODEL]"),
+                     (["--gguf", "m.gguf"], "--llm embedded:FILE")):
+        with pytest.raises(SystemExit):
+            main(["run", "bottles-1", *old])
+        assert f"{old[0]} is now spelled {new}" in capsys.readouterr().err
+
+
+def test_every_command_that_writes_files_spells_it_out(capsys) -> None:
+    """One spelling per idea: where a command writes is --out (-o), never --output."""
+    from drma_hw.cli import _subparsers, build_parser
+
+    for p in _subparsers(build_parser()):
+        flags = {s for a in p._actions if a.help != "==SUPPRESS==" for s in a.option_strings}
+        assert "--output" not in flags and "--no-feedback" not in flags and "--provider" not in flags, p.prog

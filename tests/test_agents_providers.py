@@ -27,6 +27,23 @@ class _Fake(BaseHTTPRequestHandler):
 
     def do_POST(self) -> None:  # noqa: N802 (http.server API)
         body = json.loads(self.rfile.read(int(self.headers["Content-Length"])))
+        if body["model"] == "dies:1b":  # the server process dies half way through its reply
+            self.send_response(200)
+            self.send_header("Content-Type", "application/json")
+            self.send_header("Content-Length", "400")
+            self.end_headers()
+            self.wfile.write(b'{"model": "dies:1b", "message": {"role": "assis')
+            self.wfile.flush()
+            self.close_connection = True
+            return
+        if body["model"] == "garbage:1b":  # something else answers on the port
+            data = b"<html>502 Bad Gateway</html>"
+            self.send_response(200)
+            self.send_header("Content-Type", "application/json")
+            self.send_header("Content-Length", str(len(data)))
+            self.end_headers()
+            self.wfile.write(data)
+            return
         if body["model"] != "known:1b":
             self._send(404, {"error": f"model '{body['model']}' not found"})
             return
@@ -62,6 +79,13 @@ def fake_ollama():
 def test_ollama_missing_model_says_to_pull_it(fake_ollama: str) -> None:
     with pytest.raises(ProviderError, match=r"ollama pull nothere:7b"):
         OllamaClient("nothere:7b", host=fake_ollama).complete(MESSAGES)
+
+
+@pytest.mark.parametrize(("model", "words"), [("dies:1b", "broke off its reply"), ("garbage:1b", "unreadable reply")])
+def test_ollama_server_dying_mid_reply_is_one_provider_error(fake_ollama: str, model: str, words: str) -> None:
+    with pytest.raises(ProviderError, match=words) as exc:
+        OllamaClient(model, host=fake_ollama, timeout_s=5).complete(MESSAGES)
+    assert fake_ollama in str(exc.value) and "\n" not in str(exc.value)
 
 
 def test_ollama_passes_schema_seed_temperature_and_counts_tokens(fake_ollama: str, monkeypatch) -> None:

@@ -145,8 +145,8 @@ def test_commands_take_a_scene_file_and_a_run_on_a_file_replays(tmp_path, capsys
     assert main(["scene", "export", "bottles-2", "--seed", "3", "-o", str(out)]) == 0
     assert main(["--json", "agents", "optimum", "--scene", str(out)]) == 0
     capsys.readouterr()
-    transcript = tmp_path / "t.jsonl"
-    assert main(["--json", "agents", "run", "--scene", str(out), "--provider", "search", "--transcript", str(transcript)]) == 0
+    transcript = tmp_path / "run" / "transcript.jsonl"
+    assert main(["--json", "run", "--scene", str(out), "--backend", "symbolic", "--llm", "search", "--out", str(tmp_path / "run"), "--quiet"]) == 0
     result = json.loads(capsys.readouterr().out)
     assert result["success"] is True
     start = json.loads(transcript.read_text().splitlines()[0])

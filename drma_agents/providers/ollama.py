@@ -1,8 +1,8 @@
 """``ollama`` provider: any model an Ollama server has pulled, through the ``ollama`` client.
 
 Structured output: the JSON schema goes in ``format``; temperature, seed and the token
-bound go in ``options``. A server that is down or a model it lacks is a
-:class:`ProviderError` that says what to run.
+bound go in ``options``. A server that is down, a model it lacks, or a server that dies in
+the middle of a reply is a :class:`ProviderError` that says what happened and what to run.
 """
 
 from __future__ import annotations
@@ -47,6 +47,12 @@ class OllamaClient:
             if exc.status_code == 404 or "not found" in str(exc.error).lower():
                 raise ProviderError(f"the Ollama server at {self.host} has no model {self.model!r}: run `ollama pull {self.model}`") from None
             raise ProviderError(f"the Ollama server at {self.host} refused the request: {exc.error}") from None
+        except httpx.HTTPError as exc:
+            # The server went away mid-reply (closed the connection, reset it, sent half a response).
+            raise ProviderError(f"the Ollama server at {self.host} broke off its reply (model {self.model}): "
+                                f"{type(exc).__name__}: {exc or 'connection lost'}; is it still running (`ollama ps`)?") from None
+        except ValueError as exc:  # a body that is not the JSON the client expects (pydantic's ValidationError is a ValueError)
+            raise ProviderError(f"the Ollama server at {self.host} sent an unreadable reply (model {self.model}): {str(exc)[:200]}") from None
         return Reply(
             content=resp.message.content or "",
             prompt_tokens=int(resp.prompt_eval_count or 0),

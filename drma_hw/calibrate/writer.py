@@ -170,7 +170,7 @@ def save_calibration(rendered: RenderedCalibration, *, output: str | Path | None
         raise CalibrationError(f"{source} changed on disk since the calibration was computed; run it again")
     if write:
         if output is not None and Path(output).resolve() != source.resolve():
-            raise CalibrationError("--write replaces the current calibration file; do not combine it with --output")
+            raise CalibrationError("--write replaces the current calibration file; do not combine it with --out")
         backup = source.with_name(f"{source.stem}.backup-{stamp}{source.suffix}")
         _write_new(backup, rendered.old_text)
         fd, tmp = tempfile.mkstemp(prefix=f".{source.name}.", dir=source.parent)
@@ -200,5 +200,5 @@ def _write_new(path: Path, text: str) -> None:
         with open(path, "x", encoding="utf-8") as fh:  # "x": fail rather than overwrite
             fh.write(text)
     except FileExistsError:
-        raise CalibrationError(f"{path} already exists; not overwriting it (choose another --output)") from None
+        raise CalibrationError(f"{path} already exists; not overwriting it (choose another --out)") from None
 

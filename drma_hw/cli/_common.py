@@ -25,9 +25,38 @@ def seed_arg(text: str) -> int:
     return value
 
 
-def robot_description(args: argparse.Namespace) -> RobotDescription:
+def comma_list(choices: tuple[str, ...]) -> Any:
+    """argparse type of a comma-separated list of names from ``choices`` (``--tasks rope,blocks``)."""
+    def parse(text: str) -> list[str]:
+        items = [t.strip() for t in text.split(",") if t.strip()]
+        bad = [t for t in items if t not in choices]
+        if bad or not items:
+            raise argparse.ArgumentTypeError(f"{text!r}: choose from {', '.join(choices)} (comma-separated)")
+        return items
+    return parse
+
+
+class _Renamed(argparse.Action):
+    """A flag that was renamed: using it is one error naming the new spelling."""
+
+    def __init__(self, option_strings: list[str], dest: str, new: str = "", **kwargs: Any) -> None:
+        self.new = new
+        super().__init__(option_strings, dest, nargs=kwargs.pop("nargs", 0), help=argparse.SUPPRESS, default=argparse.SUPPRESS)
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: Any, option_string: str | None = None) -> None:
+        parser.error(f"{option_string} is now spelled {self.new}")
+
+
+def renamed(p: argparse.ArgumentParser, old: str, new: str, *, takes_value: bool = False) -> None:
+    """Keep ``old`` as a hidden flag whose use is refused naming ``new`` (``--no-feedback`` →
+    ``--feedback off``): a script written for the old spelling fails with the fix in the message."""
+    p.add_argument(old, action=_Renamed, new=new, nargs=1 if takes_value else 0, dest=f"_renamed_{old.lstrip('-')}")
+
+
+def robot_description(args: Any) -> RobotDescription:
     """The description selected by ``--robot`` (validated), its ``[motion]`` timing replaced
-    by ``--timing`` / ``--speed`` where the command has them and they are given."""
+    by ``--timing`` / ``--speed`` where the command has them and they are given. ``args``:
+    parsed arguments or a :class:`~drma_hw.cli.trial.TrialConfig` (the same fields)."""
     desc = load_description(args.robot)
     timing, speed = getattr(args, "timing", None), getattr(args, "speed", None)
     if timing is None and speed is None:

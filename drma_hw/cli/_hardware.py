@@ -12,7 +12,9 @@ import argparse
 import json
 import logging
 import time
+from dataclasses import dataclass, fields
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -21,6 +23,7 @@ from ..backend_spec import BackendSpec, make_backend
 from ..can.driver import LOCKSTEP_PERIODS
 from ..description import RobotDescription
 from ..errors import DrmaError
+from ..motion.limits import DEFAULT_PERIOD
 
 log = logging.getLogger("drma_hw.cli")
 
@@ -33,11 +36,39 @@ OPTION_NAMES = (("velocity_feedback", "--velocity-feedback"), ("max_load", "--ma
                 ("interface", "--can-interface"), ("simulated_time", "--realtime-off"), ("fault_injection", "--inject"))
 
 
-def add_backend_arguments(p: argparse.ArgumentParser, *, mujoco: bool = True) -> None:
+@dataclass(frozen=True)
+class BackendOptions:
+    """The ``backend`` argument group, typed: which backend and its options (``None``: not
+    given, the default applies). Commands build it from their arguments (:meth:`of`); a
+    library caller (:func:`drma_hw.cli.trial.run_trial`) builds it directly."""
+
+    name: str = "vcan"  # vcan, mujoco, symbolic (run only) or a CAN channel such as can0
+    can_interface: str | None = None  # python-can interface for a channel backend
+    period: float | None = None  # s; None: the shortest the bus budget allows (CAN) or DEFAULT_PERIOD (twin)
+    velocity_feedback: bool | None = None
+    max_bus_load: float | None = None  # fraction of the bitrate
+    trace: Path | None = None  # candump .log / .asc / .blf file of the bus
+    plant: str | None = None  # vcan: motor or twin
+    scene: Any = None  # twin scene: a built-in name, a scene file, or a built drma_sim Scene
+    seed: int | None = None  # twin scene seed
+    emulator_offset: float | None = None  # rad, vcan: where the emulated joints power up from home
+    realtime_off: bool | None = None  # simulated backends: the loop runs without sleeping
+    rt_priority: int | None = None  # SCHED_FIFO priority of the loop's thread
+
+    @classmethod
+    def of(cls, args: argparse.Namespace | BackendOptions) -> BackendOptions:
+        """The options of parsed arguments (those of :func:`add_backend_arguments`)."""
+        if isinstance(args, BackendOptions):
+            return args
+        return cls(name=args.backend, **{f.name: getattr(args, f.name, None) for f in fields(cls) if f.name != "name"})
+
+
+def add_backend_arguments(p: argparse.ArgumentParser, *, mujoco: bool = True, symbolic: bool = False) -> None:
     g = p.add_argument_group("backend")
     g.add_argument("--backend", default="vcan", metavar="NAME",
                    help="vcan (emulated drives on a virtual bus)" + (", mujoco (the twin)" if mujoco else "")
-                   + " or a CAN channel such as can0 (default: vcan)")
+                   + (", symbolic (planning only, nothing moves)" if symbolic else "")
+                   + " or a CAN channel such as can0 (default: " + ("mujoco" if symbolic else "vcan") + ")")
     g.add_argument("--can-interface", default=None, metavar="IF",
                    help="python-can interface for a channel backend: socketcan (default), pcan, kvaser, slcan, ...; "
                         "python-can's config file and environment variables apply when omitted")
@@ -46,7 +77,7 @@ def add_backend_arguments(p: argparse.ArgumentParser, *, mujoco: bool = True) ->
     g.add_argument("--velocity-feedback", action="store_true", default=None, help="map velocity actual 0x606C into a second TPDO")
     g.add_argument("--max-bus-load", type=float, default=None, metavar="FRACTION", help="bus budget (default 0.75)")
     g.add_argument("--trace", type=Path, default=None, metavar="FILE", help="record the bus to a candump .log / .asc / .blf file")
-    g.add_argument("--plant", choices=("motor", "twin"), default=None, help="vcan: what the emulated drives move (default: motor model)")
+    g.add_argument("--plant", choices=("motor", "twin"), default=None, help="vcan: what the emulated drives move (default: motor model; run and bench: the twin)")
     g.add_argument("--scene", default=None, metavar="NAME|FILE",
                    help="twin scene for --backend mujoco or --plant twin: a built-in name or a scene file (default: bottles-1)")
     g.add_argument("--seed", type=int, default=None, help="twin scene seed (default 0)")
@@ -68,21 +99,32 @@ def _millis(text: str) -> float:
     return v / 1e3
 
 
-def is_can(args: argparse.Namespace) -> bool:
-    return args.backend != "mujoco"
-
-
-def control_period(args: argparse.Namespace, desc: RobotDescription) -> float:
-    """--period, or the shortest round period the bus budget allows (CAN), or 4 ms (twin)."""
-    if args.max_bus_load is not None and not 0 < args.max_bus_load <= 1:
-        raise DrmaError(f"--max-bus-load is a fraction of the bitrate in (0, 1], got {args.max_bus_load}")
-    if args.period is not None:
-        return args.period
-    if not is_can(args):
-        return 0.004
+def control_period(options: argparse.Namespace | BackendOptions, desc: RobotDescription) -> float:
+    """--period, or the shortest round period the bus budget allows (CAN), or DEFAULT_PERIOD (twin)."""
+    opts = BackendOptions.of(options)
+    if opts.max_bus_load is not None and not 0 < opts.max_bus_load <= 1:
+        raise DrmaError(f"--max-bus-load is a fraction of the bitrate in (0, 1], got {opts.max_bus_load}")
+    if opts.period is not None:
+        return opts.period
+    if opts.name in ("mujoco", "symbolic"):
+        return DEFAULT_PERIOD
     from ..can.budget import DEFAULT_MAX_LOAD, TrafficLayout, default_period
 
-    return default_period(desc, TrafficLayout.with_velocity(args.velocity_feedback), args.max_bus_load or DEFAULT_MAX_LOAD)
+    return default_period(desc, TrafficLayout.with_velocity(opts.velocity_feedback), opts.max_bus_load or DEFAULT_MAX_LOAD)
+
+
+def control_loop(backend: Backend, desc: RobotDescription, period: float, options: argparse.Namespace | BackendOptions,
+                 **loop_options: Any) -> Any:
+    """The shared control loop on ``backend`` behind the robot's safety supervisor, timed as
+    the options say (``--realtime-off``, ``--rt-priority``); ``loop_options`` go to
+    :class:`~drma_hw.loop.ControlLoop` (``handle_signals``, ``settle_tolerance``, ...). Every
+    command that moves the robot builds its loop here."""
+    from ..loop import ControlLoop
+    from ..safety import SafetySupervisor
+
+    opts = BackendOptions.of(options)
+    return ControlLoop(backend, SafetySupervisor.for_robot(desc, period), period, realtime=not opts.realtime_off,
+                       rt_priority=opts.rt_priority, **loop_options)
 
 
 def emulator_start(desc: RobotDescription, offset: float) -> np.ndarray:
@@ -90,7 +132,7 @@ def emulator_start(desc: RobotDescription, offset: float) -> np.ndarray:
     return np.clip(desc.home + offset, desc.lower + 1e-3, desc.upper - 1e-3)
 
 
-def backend_spec(args: argparse.Namespace, desc: RobotDescription, period: float, *, inject: bool = False,
+def backend_spec(options: argparse.Namespace | BackendOptions, desc: RobotDescription, period: float, *, inject: bool = False,
                  wait_for_feedback: bool | None = None, **overrides: object) -> BackendSpec:
     """The arguments as a :class:`BackendSpec` — checked here, before any bus is opened:
     options that do not apply to the chosen backend, or are unsafe on a real bus
@@ -98,28 +140,29 @@ def backend_spec(args: argparse.Namespace, desc: RobotDescription, period: float
     (default: on for vcan, off for real channels): each SYNC waits for the drives' TPDOs —
     on the virtual bus the emulated drives share the CPU with the loop. ``overrides``: spec
     fields a command sets itself (``run`` puts the task's scene behind the backend)."""
-    kind = args.backend if args.backend in ("mujoco", "vcan") else "can"
+    opts = BackendOptions.of(options)
+    kind = opts.name if opts.name in ("mujoco", "vcan") else "can"
     if wait_for_feedback is None:
         wait_for_feedback = kind == "vcan"
-    offset = args.emulator_offset
+    offset = opts.emulator_offset
     if kind == "vcan":
         q0 = emulator_start(desc, EMULATOR_OFFSET if offset is None else offset)
     else:
         q0 = None if offset is None else np.asarray([offset])  # given where it does not apply: refused
     fields: dict = dict(
-        channel=args.backend if kind == "can" else None, interface=args.can_interface,
-        velocity_feedback=args.velocity_feedback, max_load=args.max_bus_load, trace=args.trace, plant=args.plant,
-        scene=args.scene, seed=args.seed, q0=q0,
+        channel=opts.name if kind == "can" else None, interface=opts.can_interface,
+        velocity_feedback=opts.velocity_feedback, max_load=opts.max_bus_load, trace=opts.trace, plant=opts.plant,
+        scene=opts.scene, seed=opts.seed, q0=q0,
         wait_for_feedback=LOCKSTEP_PERIODS * period if wait_for_feedback and kind != "mujoco" else None,
-        simulated_time=True if getattr(args, "realtime_off", None) else None, fault_injection=True if inject else None)
+        simulated_time=True if opts.realtime_off else None, fault_injection=True if inject else None)
     fields.update(overrides)
     return BackendSpec(kind, period, option_names=OPTION_NAMES, **fields)
 
 
-def open_backend(args: argparse.Namespace, desc: RobotDescription, period: float, *, inject: bool = False,
+def open_backend(options: argparse.Namespace | BackendOptions, desc: RobotDescription, period: float, *, inject: bool = False,
                  wait_for_feedback: bool | None = None, **overrides: object) -> Backend:
     """The backend the arguments select, not yet connected (see :func:`backend_spec`)."""
-    return make_backend(backend_spec(args, desc, period, inject=inject, wait_for_feedback=wait_for_feedback, **overrides), desc)
+    return make_backend(backend_spec(options, desc, period, inject=inject, wait_for_feedback=wait_for_feedback, **overrides), desc)
 
 
 def parse_injection(text: str, desc: RobotDescription) -> tuple[str, int | None, float]:

@@ -11,10 +11,13 @@ import argparse
 from pathlib import Path
 from typing import Any
 
+from drma_sim.names import FAMILIES, SCENE_NAMES
+
 from ..description import RobotDescription
 from ..errors import DrmaError
 
-SCENES = ("bottles-1", "bottles-2", "rope", "blocks")  # = drma_sim.scenes.SCENE_NAMES (checked by the tests)
+SCENES = SCENE_NAMES
+__all__ = ["FAMILIES", "SCENES", "SCENE_HELP", "is_file_ref", "scene_ref", "check_ref", "load_scene", "scene_meta", "scene_label"]
 SCENE_HELP = f"a built-in scene ({', '.join(SCENES)}) or a scene FILE (.toml, docs/scenes.md)"
 
 

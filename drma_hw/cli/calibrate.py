@@ -1,6 +1,6 @@
 """``drma-hw calibrate kinematics|synthesize|joints``: calibrate the robot from measurements.
 
-Results always go to a NEW calibration file next to the current one (or ``--output``);
+Results always go to a NEW calibration file next to the current one (or ``--out``);
 ``--write`` replaces the current file after copying it to a timestamped backup. The diff of
 what changed is printed either way; ``--dry-run`` only prints it.
 """
@@ -40,7 +40,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     jnt.set_defaults(func=cmd_joints)
 
     syn = csub.add_parser("synthesize", help="write rehearsal data: a perturbed robot measured with noise")
-    syn.add_argument("output", type=Path, metavar="OUT.csv")
+    syn.add_argument("out", type=Path, metavar="OUT.csv")
     syn.add_argument("--samples", type=int, default=60, help="samples per measured arm (default 60)")
     syn.add_argument("--sides", default="left,right", help="arms to measure (default left,right)")
     syn.add_argument("--noise-mm", type=float, default=0.5, help="measurement noise per coordinate, mm (default 0.5)")
@@ -53,7 +53,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _output_args(p: argparse.ArgumentParser) -> None:
     g = p.add_mutually_exclusive_group()
-    g.add_argument("-o", "--output", type=Path, metavar="FILE", help="new calibration file (default: <current>.calibrated-<UTC>.toml)")
+    g.add_argument("-o", "--out", type=Path, metavar="FILE", help="new calibration file (default: <current>.calibrated-<UTC>.toml)")
     g.add_argument("--write", action="store_true", help="replace the current calibration file (a timestamped backup is kept)")
     g.add_argument("--dry-run", action="store_true", help="only print the diff; write nothing")
 
@@ -67,7 +67,7 @@ def _save(args: argparse.Namespace, desc, update) -> dict:  # type: ignore[no-un
     rendered = render_update(desc.path, update)
     out = {"changed": True, "diff": rendered.diff, "written": None, "backup": None}
     if not args.dry_run:
-        saved = save_calibration(rendered, output=args.output, write=args.write)
+        saved = save_calibration(rendered, output=args.out, write=args.write)
         out["written"], out["backup"] = str(saved.path), (str(saved.backup) if saved.backup else None)
     return out
 
@@ -178,18 +178,18 @@ def cmd_synthesize(args: argparse.Namespace) -> int:
         raise CalibrationError(f"--sides: {', '.join(bad) or 'nothing'} is not a list of {', '.join(SIDES)}")
     if args.samples < 1 or args.noise_mm < 0 or args.offset_deg < 0 or args.length_mm < 0:
         raise CalibrationError("--samples must be ≥ 1 and --noise-mm, --offset-deg, --length-mm ≥ 0")
-    if args.output.exists():
-        raise CalibrationError(f"{args.output} already exists; not overwriting it")
+    if args.out.exists():
+        raise CalibrationError(f"{args.out} already exists; not overwriting it")
     rng = np.random.default_rng(args.seed)
     errors = random_errors(desc, rng, sides=sides, offset_sigma=math.radians(args.offset_deg),
                            length_sigma=args.length_mm * 1e-3, dh=args.length_mm > 0)
     data = synthesize(desc, errors, rng, n_per_side=args.samples, sides=sides, noise=args.noise_mm * 1e-3)
-    write_csv(args.output, desc, data, comment=f"synthetic: drma-hw calibrate synthesize --seed {args.seed} --noise-mm {args.noise_mm} "
+    write_csv(args.out, desc, data, comment=f"synthetic: drma-hw calibrate synthesize --seed {args.seed} --noise-mm {args.noise_mm} "
               f"--offset-deg {args.offset_deg} --length-mm {args.length_mm}\nreadings through {desc.path}")
     if args.truth:
         args.truth.write_text(json.dumps(errors.as_dict(), indent=2) + "\n", encoding="utf-8")
-    emit(args, {"output": str(args.output), "samples": len(data), "truth": errors.as_dict()},
-         f"wrote {len(data)} synthetic measurements to {args.output}" + (f", true errors to {args.truth}" if args.truth else ""))
+    emit(args, {"output": str(args.out), "samples": len(data), "truth": errors.as_dict()},
+         f"wrote {len(data)} synthetic measurements to {args.out}" + (f", true errors to {args.truth}" if args.truth else ""))
     return 0
 
 

@@ -12,7 +12,7 @@ import numpy as np
 
 from ..errors import DrmaError, PlanningError
 from ._common import emit, robot_description, table
-from ._hardware import add_backend_arguments, apply_injection, control_period, open_backend, parse_injection, write_run_log
+from ._hardware import add_backend_arguments, apply_injection, control_loop, control_period, open_backend, parse_injection, write_run_log
 
 log = logging.getLogger("drma_hw.cli")
 
@@ -76,12 +76,9 @@ def cmd_enable(args: argparse.Namespace) -> int:
         rows = _node_rows(be, wait=True)
         enabled = [r["role"] for r in rows if r["state"] == "operation_enabled"]
         if args.hold > 0:
-            from ..loop import ControlLoop
-            from ..safety import SafetySupervisor
             from ..trajectory import JointTrajectory
 
-            loop = ControlLoop(be, SafetySupervisor.for_robot(desc, period), period, realtime=not args.realtime_off,
-                               rt_priority=args.rt_priority)
+            loop = control_loop(be, desc, period, args)
             res = loop.execute(JointTrajectory.hold(state.q, period, args.hold))
             if not res.ok and res.fault is not None:
                 raise DrmaError(f"while holding: {res.fault.source}: {res.fault.message} ({res.fault.code})")
@@ -209,9 +206,6 @@ def _cartesian_move(desc, q0: np.ndarray, goals: dict, period: float):
 
 
 def _run_motion(args: argparse.Namespace, desc, make_trajectory, what: str) -> int:
-    from ..loop import ControlLoop
-    from ..safety import SafetySupervisor
-
     period = control_period(args, desc)
     injections = [parse_injection(t, desc) for t in args.inject]
     with open_backend(args, desc, period, inject=bool(injections)) as be:  # --inject off vcan: refused before the bus opens
@@ -219,9 +213,7 @@ def _run_motion(args: argparse.Namespace, desc, make_trajectory, what: str) -> i
         state = be.read()
         enabled = [r["role"] for r in _node_rows(be) if r["state"] == "operation_enabled"]
         traj = make_trajectory(state.q, period)
-        sup = SafetySupervisor.for_robot(desc, period)
-        loop = ControlLoop(be, sup, period, realtime=not args.realtime_off, settle_tolerance=args.tolerance,
-                           rt_priority=args.rt_priority)
+        loop = control_loop(be, desc, period, args, settle_tolerance=args.tolerance)
         pending = sorted((round(t / period), kind, node) for kind, node, t in injections)
 
         def on_tick(tick: int, st, verdict) -> None:

@@ -16,7 +16,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     show.set_defaults(func=cmd_show)
     exp = msub.add_parser("export", help="write the robot as URDF or MJCF")
     exp.add_argument("--format", choices=("urdf", "mjcf"), required=True)
-    exp.add_argument("-o", "--output", metavar="FILE", required=True, type=Path)
+    exp.add_argument("-o", "--out", metavar="FILE", required=True, type=Path)
     exp.set_defaults(func=cmd_export)
 
 
@@ -67,7 +67,7 @@ def cmd_export(args: argparse.Namespace) -> int:
         from ..mjcf import robot_mjcf
 
         text = robot_mjcf(desc)
-    out: Path = args.output
+    out: Path = args.out
     if out.parent and not out.parent.exists():
         raise OSError(f"cannot write {out}: directory {out.parent} does not exist")
     out.write_text(text, encoding="utf-8")

@@ -35,7 +35,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     cmp_.add_argument("--bound", action="store_true",
                       help="also the time-optimal duration of each attractor path under the velocity and acceleration limits (TOPP-RA; "
                            "needs the optional toppra: pip install 'drma[bench]')")
-    cmp_.add_argument("-o", "--output", type=Path, metavar="DIR", help="write the PNG figures (Fig. 10-13 style) into DIR")
+    cmp_.add_argument("-o", "--out", type=Path, metavar="DIR", help="write the PNG figures (Fig. 10-13 style) into DIR")
     cmp_.set_defaults(func=cmd_compare)
 
 
@@ -97,10 +97,10 @@ def cmd_compare(args: argparse.Namespace) -> int:
                 data[name]["time_optimal_bound"] = bound
                 data[name]["duration_over_bound"] = run.trajectory.duration / bound
     figures = []
-    if args.output:
+    if args.out:
         from ..motion import plots
 
-        out: Path = args.output
+        out: Path = args.out
         out.mkdir(parents=True, exist_ok=True)
         trajs = {n: r.trajectory for n, r in runs.items() if r.trajectory is not None}
         if trajs:

@@ -15,9 +15,7 @@ from pathlib import Path
 
 from ..errors import DrmaError
 from ._common import emit, robot_description, seed_arg, table
-from ._scenes import SCENES
-
-FAMILIES = ("bottles", "blocks", "rope")  # = drma_sim.families.FAMILIES (checked by the tests; drma_sim is imported only when used)
+from ._scenes import FAMILIES, SCENES
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -26,7 +24,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     exp = ssub.add_parser("export", help="write a built-in scene as a scene file")
     exp.add_argument("name", choices=SCENES)
     exp.add_argument("--seed", type=seed_arg, default=0, help="object placement seed (default 0)")
-    exp.add_argument("-o", "--output", type=Path, required=True, metavar="TOML")
+    exp.add_argument("-o", "--out", type=Path, required=True, metavar="TOML")
     exp.set_defaults(func=cmd_export)
     gen = ssub.add_parser("generate", help="write one generated scene of a task family",
                           description="Draw one scene of a task family from a seed (seeds 0-999 may train, seeds >= 1000 only "
@@ -36,7 +34,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     gen.add_argument("--bottles", type=int, default=None, metavar="K", help="bottles: number of bottles, 1-6 (default: drawn, 1-4)")
     gen.add_argument("--kinds", type=int, default=None, metavar="K", help="bottles: number of kinds (trays), 1-3 (default: drawn)")
     gen.add_argument("--blocks", type=int, default=None, metavar="K", help="blocks: number of blocks, 2-5 (default: drawn, 2-4)")
-    gen.add_argument("-o", "--output", type=Path, required=True, metavar="TOML")
+    gen.add_argument("-o", "--out", type=Path, required=True, metavar="TOML")
     gen.set_defaults(func=cmd_generate)
     chk = ssub.add_parser("check", help="read, check and solve a scene file; print its objects, reach and optimum")
     chk.add_argument("file", type=Path)
@@ -63,9 +61,9 @@ def cmd_export(args: argparse.Namespace) -> int:
     from drma_sim.scenes import build_scene
 
     scene = build_scene(args.name, robot_description(args), args.seed)
-    save_scene_file(scene, args.output)
+    save_scene_file(scene, args.out)
     data, text = _summary(scene, None)
-    emit(args, {**data, "output": str(args.output)}, f"wrote {args.output}\n{text}")
+    emit(args, {**data, "output": str(args.out)}, f"wrote {args.out}\n{text}")
     return 0
 
 
@@ -78,9 +76,9 @@ def cmd_generate(args: argparse.Namespace) -> int:
     if given:
         raise DrmaError(f"--{given[0]} is not an option of the {args.family} family")
     scene = generate_scene(args.family, args.seed, robot_description(args), **options)
-    save_scene_file(scene, args.output)
+    save_scene_file(scene, args.out)
     data, text = _summary(scene, scene.spec.extra["source"].get("optimum") if scene.spec else None)
-    emit(args, {**data, "output": str(args.output)}, f"wrote {args.output}\n{text}")
+    emit(args, {**data, "output": str(args.out)}, f"wrote {args.out}\n{text}")
     return 0
 
 

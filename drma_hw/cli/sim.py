@@ -10,7 +10,7 @@ import os
 from pathlib import Path
 
 from ._common import emit, robot_description, seed_arg, table
-from ._scenes import SCENE_HELP, SCENES, load_scene, scene_label, scene_ref  # SCENES = drma_sim.scenes.SCENE_NAMES (checked by the tests)
+from ._scenes import SCENE_HELP, SCENES, load_scene, scene_label, scene_ref
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -25,7 +25,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     show.add_argument("name", nargs="?", default=None, metavar="SCENE", help=SCENE_HELP)
     show.add_argument("--scene", default=None, metavar="FILE", help="a scene file (instead of the positional name)")
     show.add_argument("--seed", type=seed_arg, default=0, help="object placement seed (default 0)")
-    show.add_argument("-o", "--output", type=Path, required=True, metavar="PNG")
+    show.add_argument("-o", "--out", type=Path, required=True, metavar="PNG")
     show.add_argument("--camera", choices=("overview", "top"), default="overview")
     show.set_defaults(func=cmd_show)
 
@@ -33,14 +33,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     exp.add_argument("name", nargs="?", default=None, metavar="SCENE", help=SCENE_HELP)
     exp.add_argument("--scene", default=None, metavar="FILE", help="a scene file (instead of the positional name)")
     exp.add_argument("--seed", type=seed_arg, default=0)
-    exp.add_argument("-o", "--output", type=Path, required=True, metavar="XML")
+    exp.add_argument("-o", "--out", type=Path, required=True, metavar="XML")
     exp.set_defaults(func=cmd_export)
 
     demo = ssub.add_parser("demo", help="scripted pick-and-place through the planner and the control loop, with video")
     demo.add_argument("name", nargs="?", default=None, metavar="SCENE", help=SCENE_HELP)
     demo.add_argument("--scene", default=None, metavar="FILE", help="a scene file (instead of the positional name)")
     demo.add_argument("--seed", type=seed_arg, default=0)
-    demo.add_argument("-o", "--output", type=Path, default=None, metavar="MP4", help="video file (default: demo-<scene>.mp4)")
+    demo.add_argument("-o", "--out", type=Path, default=None, metavar="MP4", help="video file (default: demo-<scene>.mp4)")
     demo.add_argument("--no-video", action="store_true", help="do not record a video")
     demo.add_argument("--realtime", action="store_true", help="pace the loop on the wall clock (default: as fast as possible)")
     demo.set_defaults(func=cmd_demo)
@@ -94,28 +94,28 @@ def cmd_show(args: argparse.Namespace) -> int:
     from drma_sim.render import snapshot
     from drma_sim.twin import Twin
 
-    _check_dir(args.output)
+    _check_dir(args.out)
     scene = _scene(args)
     tw = Twin(scene)
-    snapshot(tw.model, tw.data, args.output, camera=args.camera)
-    emit(args, {"scene": scene.name, "seed": scene.seed, "output": str(args.output), "camera": args.camera},
-         f"wrote {args.output} ({scene.name}, seed {scene.seed}, camera {args.camera})")
+    snapshot(tw.model, tw.data, args.out, camera=args.camera)
+    emit(args, {"scene": scene.name, "seed": scene.seed, "output": str(args.out), "camera": args.camera},
+         f"wrote {args.out} ({scene.name}, seed {scene.seed}, camera {args.camera})")
     return 0
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    _check_dir(args.output)
+    _check_dir(args.out)
     scene = _scene(args)
-    args.output.write_text(scene.mjcf_xml, encoding="utf-8")
-    emit(args, {"scene": scene.name, "seed": scene.seed, "output": str(args.output), "bytes": len(scene.mjcf_xml)},
-         f"wrote MJCF of {scene.name} (seed {scene.seed}) to {args.output}")
+    args.out.write_text(scene.mjcf_xml, encoding="utf-8")
+    emit(args, {"scene": scene.name, "seed": scene.seed, "output": str(args.out), "bytes": len(scene.mjcf_xml)},
+         f"wrote MJCF of {scene.name} (seed {scene.seed}) to {args.out}")
     return 0
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
     from drma_sim.demo import run_demo
 
-    video = None if args.no_video else (args.output or Path(f"demo-{scene_label(scene_ref(args, 'name'))}.mp4"))
+    video = None if args.no_video else (args.out or Path(f"demo-{scene_label(scene_ref(args, 'name'))}.mp4"))
     if video is not None:
         _check_dir(video)
     scene = _scene(args)
