@@ -30,7 +30,7 @@ from drma_hw.description import RobotDescription
 
 from .dialogue import LLMSettings
 from .environment import StepOutcome
-from .errors import TranscriptError
+from .errors import ProviderError, TranscriptError
 from .planners import DRMAPlanner, SingleAgentPlanner
 from .providers.script import ScriptReplies
 from .runner import RunConfig, TrialResult, run_task
@@ -154,6 +154,8 @@ def replay(path: str | Path, desc: RobotDescription, output: str | Path | None =
     tr = Transcript(output)
     try:
         result = run_task(layout, planner, validator, env, config, tr, meta={**meta, "replay_of": str(path)})
+    except ProviderError as exc:  # the recorded replies ran out or came in another order: the dialogue went elsewhere
+        raise TranscriptError(f"replay diverged: {exc}") from None
     finally:
         tr.close()
     compared = 0

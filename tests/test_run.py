@@ -58,8 +58,12 @@ def test_script_plan_on_the_twin_places_both_bottles(tmp_path, capsys) -> None:
     for words in ("round 1", "left_arm speaks", "verdict: valid", "motion 1/3", "step done", "SUCCESS"):
         assert words in progress
     assert "\r" not in progress  # not a TTY: plain lines for CI logs
-    # the physical run's planning replays exactly on the symbolic world
+    # AET as the paper defines it: planning wall time + robot motion time (not the wall clock of a --realtime-off run)
+    assert m["execution_time_s"] == pytest.approx(m["planning_time_s"] + m["motion_time_s"], abs=2e-3)
+    # the physical run replays exactly, against what the twin reported
+    capsys.readouterr()
     assert main(["replay", str(out / "transcript.jsonl")]) == 0
+    assert "against the recorded observations: identical" in capsys.readouterr().out
 
 
 def test_one_arm_resets_while_the_other_places(tmp_path, capsys) -> None:
@@ -116,6 +120,22 @@ def test_timing_flags_are_recorded_and_checked(tmp_path, capsys) -> None:
 
 def test_bad_llm_spec_is_a_clear_error(tmp_path, capsys) -> None:
     assert main(["run", "bottles-1", "--llm", "gpt:x", "--out", str(tmp_path / "r")]) == 2
-    assert "expected embedded, ollama:MODEL, script:FILE or search" in capsys.readouterr().err
+    assert "expected embedded[:FILE.gguf], ollama:MODEL, script:FILE or search" in capsys.readouterr().err
     assert main(["run", "bottles-1", "--llm", "script:/nonexistent.jsonl", "--out", str(tmp_path / "r")]) == 2
     assert "no such file" in capsys.readouterr().err
+
+
+def test_run_refuses_a_folder_that_holds_an_earlier_run_unless_overwrite(tmp_path, capsys) -> None:
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "metrics.json").write_text('{"earlier": true}')
+    argv = ["run", "bottles-1", "--backend", "symbolic", "--llm", "search", "--quiet", "--out", str(out)]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "already holds an earlier run (metrics.json" in err and "--overwrite" in err
+    assert (out / "metrics.json").read_text() == '{"earlier": true}' and not (out / "transcript.jsonl").exists()  # nothing lost
+    assert main(["--json", *argv, "--overwrite"]) == 0
+    assert json.loads((out / "metrics.json").read_text())["success"] is True
+    (tmp_path / "file").write_text("x")
+    assert main([*argv[:-1], str(tmp_path / "file")]) == 2
+    assert "is a file, not a folder" in capsys.readouterr().err

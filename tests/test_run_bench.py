@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import json
+import shlex
 from pathlib import Path
 
 import pytest
@@ -12,7 +13,6 @@ from hypothesis import given, strategies as st
 
 from drma_agents.benchmark import TrialLog, seed_ranges, summarise, wilson_interval
 from drma_hw.cli import main
-from drma_hw.cli.bench import FAMILIES
 
 SCRIPT = Path(__file__).parent / "data" / "bottles-1-drma-optimal.jsonl"
 
@@ -59,6 +59,14 @@ def test_a_generated_family_is_benchmarked_on_held_out_seeds_and_the_oracle_is_o
     assert sorted(p.name for p in (out / "scenes").iterdir()) == ["bottles-1000.toml", "bottles-1001.toml"]  # each trial reruns on its file
     records = TrialLog(out / "trials.jsonl").read()
     assert all(r["argv"].startswith(f"drma-hw run {out / 'scenes'}") for r in records)
+    # the recorded command repeats the trial: same scene, same planning, same verdicts
+    rec = records[0]
+    argv = shlex.split(rec["argv"])[1:]
+    argv[argv.index("--out") + 1] = str(tmp_path / "again")
+    capsys.readouterr()
+    assert main(["--json", *argv]) == 0
+    again = json.loads(capsys.readouterr().out)
+    assert (again["success"], again["steps"], again["planning_iterations"]) == (rec["success"], rec["steps"], rec["planning_iterations"])
 
 
 def test_a_trial_that_raises_is_a_failed_trial_with_its_error(tmp_path, capsys) -> None:
@@ -87,12 +95,6 @@ def test_bench_rejects_an_unknown_task(capsys) -> None:
         main(["bench", "--tasks", "bottles-3"])
     assert exc.value.code == 2
     assert "choose from bottles-1, bottles-2, rope, blocks" in capsys.readouterr().err
-
-
-def test_the_bench_knows_every_task_family() -> None:
-    from drma_sim.families import FAMILIES as GENERATED
-
-    assert FAMILIES == GENERATED
 
 
 @given(n=st.integers(1, 500), data=st.data())
@@ -129,14 +131,27 @@ def test_bench_on_a_local_ray_instance_gives_the_same_trials(tmp_path, capsys) -
 
 
 def test_scored_decoding_and_the_adapter_go_to_the_embedded_trials_only() -> None:
-    import argparse
+    from drma_agents.benchmark import TrialSpec
+    from drma_hw.cli import build_parser
+    from drma_hw.cli.bench import trial_config
 
-    from drma_hw.cli.bench import TrialSpec, trial_argv
-
-    args = argparse.Namespace(backend="symbolic", replans=2, turns=2, max_tokens=64, temperature=0.0, host=None, rounds=None,
-                              masked=False, decoding="score", adapter="none")
+    args = build_parser().parse_args(["bench", "--replans", "2", "--turns", "2", "--max-tokens", "64", "--decoding", "score", "--adapter", "none"])
     spec = dict(group="bottles", scene="s.toml", seed=1000, optimum=7, mode="drma", feedback=True, out="o")
-    embedded = trial_argv(args, TrialSpec(llm="embedded", **spec), 1)
-    oracle = trial_argv(args, TrialSpec(llm="search", **spec), 1)
-    assert embedded[-4:] == ["--decoding", "score", "--adapter", "none"]
-    assert "--decoding" not in oracle and "--adapter" not in oracle  # the oracle has no log-probabilities to score
+    embedded = trial_config(args, TrialSpec(llm="embedded", **spec), 1)
+    oracle = trial_config(args, TrialSpec(llm="search", **spec), 1)
+    assert (embedded.decoding, embedded.adapter, embedded.replans, embedded.turns, embedded.max_tokens) == ("score", "none", 2, 2, 64)
+    assert (oracle.decoding, oracle.adapter) == ("free", None)  # the oracle has no log-probabilities to score
+    assert "--decoding score --adapter none" not in oracle.command_line() and "--decoding score" in embedded.command_line()
+
+
+def test_bench_refuses_a_folder_that_holds_an_earlier_bench_unless_overwrite(tmp_path, capsys) -> None:
+    out = tmp_path / "bench"
+    out.mkdir()
+    (out / "bench.md").write_text("an earlier table")
+    argv = ["--tasks", "bottles-1", "--trials", "1", "--modes", "drma", "--feedback", "on", "--llm", "search", "--no-oracle", "--out", str(out)]
+    assert main(["bench", *argv]) == 2
+    err = capsys.readouterr().err
+    assert "already holds an earlier run (bench.md" in err and "add --overwrite" in err
+    assert (out / "bench.md").read_text() == "an earlier table"  # nothing lost
+    code, data = _bench(capsys, *argv, "--overwrite")
+    assert code == 0 and data["groups"][0]["asr"] == 1.0
