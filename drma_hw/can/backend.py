@@ -33,7 +33,7 @@ from ..errors import BackendError
 from .budget import DEFAULT_MAX_LOAD, BusLoad, check_budget
 from .cia402 import Command, State, decode_statusword
 from .driver import CanopenMaster, DriverConfig, NodeInfo, suction_outputs, vacuum_inputs
-from .trace import BusTrace
+from .trace import BusTrace, bus_channel_id
 
 log = logging.getLogger(__name__)
 
@@ -53,7 +53,7 @@ class CanBackend(Backend):
         self.buses = buses
         self.emulator = emulator  # a DriveEmulator this backend started (vcan) and stops on close
         self.loads: list[BusLoad] = []
-        self._trace = BusTrace(trace) if trace else None
+        self._trace = BusTrace(trace, _trace_names(buses, virtual=emulator is not None)) if trace else None
         self.master = CanopenMaster(description, buses, config, trace=self._trace)
         cans = [j.can for j in description.joints]
         self._zero = np.array([c.zero_offset for c in cans], dtype=float)
@@ -210,6 +210,18 @@ class CanBackend(Backend):
 
 
 # ---------------------------------------------------------------------- factories
+def _trace_names(buses: dict[str, can.BusABC], *, virtual: bool) -> dict[str, str]:
+    """One name per bus in a trace: the description's channel on the virtual bus (its own ids
+    are private to this process), the interface's channel on a real one (what ``candump``
+    shows and ``canplayer`` replays onto)."""
+    names: dict[str, str] = {}
+    for ch, bus in buses.items():
+        opened = bus_channel_id(bus) or ch
+        name = ch if virtual else opened
+        names[ch] = names[opened] = name
+    return names
+
+
 def open_bus(channel: str, interface: str | None = None, bitrate: int | None = None) -> can.BusABC:
     """A python-can bus on ``channel``. Without ``interface``, python-can's configuration
     (``~/.canrc``, ``CAN_INTERFACE`` …) decides and SocketCAN is the fallback."""

@@ -2,12 +2,17 @@
 (and whatever else ``can.Logger`` picks by suffix: ``.csv``, ``.trc``, ``.txt``).
 
 The master records what it receives (as a Notifier listener) and what it sends (from the
-loop's thread), so the trace holds both directions in the order they happened.
+loop's thread), so the trace holds both directions in the order they happened. Each bus has
+one name in the file, whichever direction a frame went: received frames carry the name the
+interface gave the bus (a private ``drma-vcan-<pid>-…`` id on the virtual bus), sent ones the
+description's channel, and both are written under the bus's one trace name, so ``canplayer``
+replays one bus onto one interface.
 """
 
 from __future__ import annotations
 
 import threading
+from collections.abc import Mapping
 from pathlib import Path
 
 import can
@@ -27,17 +32,31 @@ def check_trace_path(path: str | Path) -> Path:
     return path
 
 
-class BusTrace(can.Listener):
-    """One trace file for one or more channels; thread-safe."""
+def bus_channel_id(bus: can.BusABC) -> str | None:
+    """The channel name an interface writes into the frames it receives (``msg.channel``):
+    the virtual bus's channel id, a SocketCAN interface name, ..."""
+    ident = getattr(bus, "channel_id", None)
+    if ident is None and isinstance(getattr(bus, "channel", None), str):
+        ident = bus.channel
+    return None if ident is None else str(ident)
 
-    def __init__(self, path: str | Path) -> None:
+
+class BusTrace(can.Listener):
+    """One trace file for one or more channels; thread-safe. ``names``: every name a bus is
+    known by (its description channel, the interface's channel id) → the one name the file
+    gives that bus."""
+
+    def __init__(self, path: str | Path, names: Mapping[str, str] | None = None) -> None:
         self.path = check_trace_path(path)
+        self.names = dict(names or {})
         self._lock = threading.Lock()
         self._writer = can.Logger(str(self.path))
         self.frames = 0
         self._closed = False
 
     def on_message_received(self, msg: can.Message) -> None:
+        if msg.channel is not None:
+            msg.channel = self.names.get(str(msg.channel), msg.channel)
         with self._lock:
             if not self._closed:
                 self._writer.on_message_received(msg)
