@@ -10,7 +10,6 @@ Joint order everywhere (the 15-vector ``q``): ``torso, left_1..left_7, right_1..
 from __future__ import annotations
 
 import math
-import tomllib
 from collections.abc import Iterable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -19,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from .errors import DescriptionError
+from .toml_table import TomlTable, read_toml
 
 DEFAULT_DESCRIPTION = Path(__file__).resolve().parent.parent / "calibration" / "nursing_robot.toml"
 SIDES = ("left", "right")
@@ -255,6 +255,11 @@ class RobotDescription:
     def n_joints(self) -> int:
         return len(self.joints)
 
+    @property
+    def channels(self) -> tuple[str, ...]:
+        """The CAN channels the nodes are on (drives and suction I/O), sorted."""
+        return _channels(self.joints, self.suction)
+
     def joint(self, name: str) -> JointSpec:
         for j in self.joints:
             if j.name == name:
@@ -303,105 +308,13 @@ class RobotDescription:
 
 
 # --------------------------------------------------------------------------- loading
-class _Table:
-    """A TOML table with its dotted key path, so every error names file and key."""
-
-    def __init__(self, path: Path, key: str, data: Any) -> None:
-        self.path, self.key = path, key
-        if not isinstance(data, dict):
-            raise DescriptionError(path, key or "<top>", f"expected a table, got {_describe(data)}")
-        self.data: dict[str, Any] = data
-        self.used: set[str] = set()
-
-    def _k(self, name: str) -> str:
-        return f"{self.key}.{name}" if self.key else name
-
-    def error(self, name: str, problem: str) -> DescriptionError:
-        return DescriptionError(self.path, self._k(name), problem)
-
-    def raw(self, name: str) -> Any:
-        self.used.add(name)
-        if name not in self.data:
-            raise self.error(name, "missing key")
-        return self.data[name]
-
-    def has(self, name: str) -> bool:
-        return name in self.data
-
-    def table(self, name: str) -> "_Table":
-        return _Table(self.path, self._k(name), self.raw(name))
-
-    def number(self, name: str, *, positive: bool = False, nonnegative: bool = False) -> float:
-        value = self.raw(name)
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise self.error(name, f"expected a number, got {_describe(value)}")
-        value = float(value)
-        if not math.isfinite(value):
-            raise self.error(name, f"expected a finite number, got {value}")
-        if positive and value <= 0.0:
-            raise self.error(name, f"must be > 0, got {value}")
-        if nonnegative and value < 0.0:
-            raise self.error(name, f"must be >= 0, got {value}")
-        return value
-
-    def integer(self, name: str, lo: int | None = None, hi: int | None = None) -> int:
-        value = self.raw(name)
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise self.error(name, f"expected an integer, got {_describe(value)}")
-        if (lo is not None and value < lo) or (hi is not None and value > hi):
-            raise self.error(name, f"must be in [{lo}, {hi}], got {value}")
-        return value
-
-    def string(self, name: str) -> str:
-        value = self.raw(name)
-        if not isinstance(value, str) or not value:
-            raise self.error(name, f"expected a non-empty string, got {_describe(value)}")
-        return value
-
-    def vector(self, name: str, n: int | None = None, *, positive: bool = False) -> tuple[float, ...]:
-        value = self.raw(name)
-        if not isinstance(value, list):
-            raise self.error(name, f"expected a list of numbers, got {_describe(value)}")
-        if n is not None and len(value) != n:
-            raise self.error(name, f"expected {n} numbers, got {len(value)}")
-        out = []
-        for i, v in enumerate(value):
-            if isinstance(v, bool) or not isinstance(v, (int, float)):
-                raise self.error(f"{name}[{i}]", f"expected a number, got {_describe(v)}")
-            if not math.isfinite(float(v)):
-                raise self.error(f"{name}[{i}]", f"expected a finite number, got {v}")
-            if positive and v <= 0:
-                raise self.error(f"{name}[{i}]", f"must be > 0, got {v}")
-            out.append(float(v))
-        return tuple(out)
-
-    def tables(self, name: str) -> list["_Table"]:
-        value = self.raw(name)
-        if not isinstance(value, list) or not value:
-            raise self.error(name, f"expected a non-empty list of tables, got {_describe(value)}")
-        return [_Table(self.path, f"{self._k(name)}[{i}]", v) for i, v in enumerate(value)]
-
-    def done(self) -> None:
-        """Reject keys nobody read: a misspelt key must not be silently ignored."""
-        unknown = sorted(set(self.data) - self.used)
-        if unknown:
-            raise self.error(unknown[0], f"unknown key (known here: {', '.join(sorted(self.used))})")
-
-
-def _describe(value: Any) -> str:
-    text = repr(value)
-    if len(text) > 40:
-        text = text[:37] + "..."
-    return f"{type(value).__name__} {text}"
-
-
-def _pose(t: _Table) -> Pose:
+def _pose(t: TomlTable) -> Pose:
     pose = Pose(xyz=t.vector("xyz", 3), rpy=t.vector("rpy", 3))  # type: ignore[arg-type]
     t.done()
     return pose
 
 
-def _box(t: _Table) -> Box:
+def _box(t: TomlTable) -> Box:
     box = Box(center=t.vector("center", 3), size=t.vector("size", 3, positive=True))  # type: ignore[arg-type]
     t.done()
     return box
@@ -415,23 +328,13 @@ def load_description(path: str | Path | None = None) -> RobotDescription:
             mistyped, non-finite or inconsistent.
     """
     path = Path(path) if path is not None else DEFAULT_DESCRIPTION
-    try:
-        raw = tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise DescriptionError(path, "", "file not found") from None
-    except OSError as exc:
-        raise DescriptionError(path, "", f"cannot read file: {exc.strerror}") from None
-    except UnicodeDecodeError:
-        raise DescriptionError(path, "", "not a UTF-8 text file") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise DescriptionError(path, "", f"not valid TOML: {exc}") from None
-    return parse_description(raw, path)
+    return parse_description(read_toml(path, DescriptionError), path)
 
 
 def parse_description(raw: dict[str, Any], path: str | Path = "<memory>") -> RobotDescription:
     """Validate an already-parsed TOML document (see :func:`load_description`)."""
     path = Path(path)
-    top = _Table(path, "", raw)
+    top = TomlTable(path, "", raw, DescriptionError)
     schema = top.integer("schema")
     if schema != 1:
         raise top.error("schema", f"unsupported schema version {schema} (this program reads 1)")
@@ -541,16 +444,7 @@ def parse_description(raw: dict[str, Any], path: str | Path = "<memory>") -> Rob
         raise suction_t.error("right.output_bit", "both cups use the same output bit")
     suction_t.done()
 
-    # Node ids must be unique per channel, suction I/O node included.
-    owners: dict[tuple[str, int], str] = {}
-    for j in joints:
-        key = (j.can.channel, j.can.node_id)
-        if key in owners:
-            raise DescriptionError(path, f"joints.{j.name}.can.node_id", f"node id {j.can.node_id} on {j.can.channel} is already used by {owners[key]}")
-        owners[key] = f"joints.{j.name}"
-    skey = (suction.channel, suction.node_id)
-    if skey in owners:
-        raise DescriptionError(path, "suction.node_id", f"node id {suction.node_id} on {suction.channel} is already used by {owners[skey]}")
+    check_node_ids(path, joints, suction)
 
     buses_t = top.table("buses")
     buses: dict[str, int] = {}
@@ -560,7 +454,7 @@ def parse_description(raw: dict[str, Any], path: str | Path = "<memory>") -> Rob
         bt.done()
     buses_t.used.update(buses)
     buses_t.done()
-    for ch in sorted({j.can.channel for j in joints} | {suction.channel}):
+    for ch in _channels(joints, suction):
         if ch not in buses:
             raise DescriptionError(path, "buses", f"channel {ch!r} is used by a node but has no [buses.{ch}] table")
 
@@ -628,6 +522,24 @@ def parse_description(raw: dict[str, Any], path: str | Path = "<memory>") -> Rob
     )
 
 
+def _channels(joints: Iterable[JointSpec], suction: SuctionSpec) -> tuple[str, ...]:
+    return tuple(sorted({j.can.channel for j in joints} | {suction.channel}))
+
+
+def check_node_ids(path: str | Path, joints: Iterable[JointSpec], suction: SuctionSpec) -> None:
+    """Node ids must be unique per channel, the suction I/O node included: the one check, for
+    a loaded file and for a description whose drives were moved (:func:`with_channel`)."""
+    owners: dict[tuple[str, int], str] = {}
+    for j in joints:
+        key = (j.can.channel, j.can.node_id)
+        if key in owners:
+            raise DescriptionError(str(path), f"joints.{j.name}.can.node_id", f"node id {j.can.node_id} on {j.can.channel} is already used by {owners[key]}")
+        owners[key] = f"joints.{j.name}"
+    skey = (suction.channel, suction.node_id)
+    if skey in owners:
+        raise DescriptionError(str(path), "suction.node_id", f"node id {suction.node_id} on {suction.channel} is already used by {owners[skey]}")
+
+
 def with_channel(desc: RobotDescription, joints: Iterable[str], channel: str, bitrate: int | None = None) -> RobotDescription:
     """A copy of ``desc`` with the drives of ``joints`` moved to CAN ``channel`` (e.g. the right
     arm on a second bus to reach 250 Hz). ``bitrate`` defaults to that of the joints' old bus.
@@ -640,14 +552,7 @@ def with_channel(desc: RobotDescription, joints: Iterable[str], channel: str, bi
     if unknown:
         raise DescriptionError(desc.path, "joints", f"unknown joint {unknown[0]!r}")
     new_joints = tuple(replace(j, can=replace(j.can, channel=channel)) if j.name in moving else j for j in desc.joints)
-    taken: dict[int, str] = {}
-    for j in new_joints:
-        if j.can.channel == channel:
-            if j.can.node_id in taken:
-                raise DescriptionError(desc.path, f"joints.{j.name}.can.node_id", f"node id {j.can.node_id} is already used on {channel} by {taken[j.can.node_id]}")
-            taken[j.can.node_id] = f"joints.{j.name}"
-    if desc.suction.channel == channel and desc.suction.node_id in taken:
-        raise DescriptionError(desc.path, "suction.node_id", f"node id {desc.suction.node_id} is already used on {channel} by {taken[desc.suction.node_id]}")
+    check_node_ids(desc.path, new_joints, desc.suction)
     buses = dict(desc.buses)
     if channel not in buses:
         old = next(j.can.channel for j in desc.joints if j.name in moving) if moving else next(iter(buses))

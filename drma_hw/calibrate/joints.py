@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import logging
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal, Protocol
@@ -32,6 +31,7 @@ from typing import Literal, Protocol
 import numpy as np
 
 from ..description import RobotDescription
+from ..toml_table import TomlTable, read_toml
 from .errors import CalibrationError, UnsafeCalibrationError
 from .writer import CalibrationUpdate
 
@@ -97,51 +97,44 @@ def load_references(desc: RobotDescription, path: str | Path | None = None) -> R
             two marks, marks closer than 0.2 rad, or a mark outside the joint's limits.
     """
     path = Path(path) if path is not None else DEFAULT_REFERENCES
-    try:
-        raw = tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise CalibrationError(f"{path}: reference marks file not found") from None
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
-        raise CalibrationError(f"{path}: cannot read: {exc}") from None
-    known = {"schema", "reads", "still_counts", "mark_tolerance", "stop_margin", "record_stops", "marks"}
-    unknown = sorted(set(raw) - known)
-    if unknown:
-        raise CalibrationError(f"{path}: {unknown[0]}: unknown key (known: {', '.join(sorted(known))})")
-    if raw.get("schema") != 1:
-        raise CalibrationError(f"{path}: schema: expected 1, got {raw.get('schema')!r}")
-    marks_raw = raw.get("marks")
-    if not isinstance(marks_raw, dict):
-        raise CalibrationError(f"{path}: marks: missing [marks] table")
-    extra = sorted(set(marks_raw) - set(desc.joint_names))
+    top = TomlTable(path, "", read_toml(path, _error), _error)
+    if top.integer("schema") != 1:
+        raise top.error("schema", f"expected 1, got {top.raw('schema')!r}")
+    marks_t = top.table("marks")
+    extra = sorted(set(marks_t.data) - set(desc.joint_names))
     if extra:
-        raise CalibrationError(f"{path}: marks.{extra[0]}: no such joint (joints: {', '.join(desc.joint_names)})")
+        raise marks_t.error(extra[0], f"no such joint (joints: {', '.join(desc.joint_names)})")
     marks: dict[str, tuple[float, ...]] = {}
     for jspec in desc.joints:
-        value = marks_raw.get(jspec.name)
-        key = f"{path}: marks.{jspec.name}"
-        if value is None:
-            raise CalibrationError(f"{key}: missing (every joint needs at least two marks)")
-        if not isinstance(value, list) or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value):
-            raise CalibrationError(f"{key}: expected a list of angles (rad)")
+        if not marks_t.has(jspec.name):
+            raise marks_t.error(jspec.name, "missing (every joint needs at least two marks)")
+        value = marks_t.vector(jspec.name)
         if len(value) < 2 or max(value) - min(value) < MIN_MARK_SPREAD:
-            raise CalibrationError(f"{key}: needs at least two marks at least {MIN_MARK_SPREAD} rad apart to fit a sign and an offset")
+            raise marks_t.error(jspec.name, f"needs at least two marks at least {MIN_MARK_SPREAD} rad apart to fit a sign and an offset")
         for v in value:
             if not jspec.lower <= v <= jspec.upper:
-                raise CalibrationError(f"{key}: mark {v} rad is outside the joint limits [{jspec.lower}, {jspec.upper}]")
-        marks[jspec.name] = tuple(float(v) for v in value)
+                raise marks_t.error(jspec.name, f"mark {v} rad is outside the joint limits [{jspec.lower}, {jspec.upper}]")
+        marks[jspec.name] = value
+    marks_t.done()
 
     def number(name: str, default: float, positive: bool = True) -> float:
-        v = raw.get(name, default)
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or (positive and v <= 0):
-            raise CalibrationError(f"{path}: {name}: expected a positive number, got {v!r}")
-        return float(v)
+        return top.number(name, positive=positive, nonnegative=not positive) if top.has(name) else default
 
-    record_stops = raw.get("record_stops", True)
+    def integer(name: str, default: int) -> int:
+        return top.integer(name, 1) if top.has(name) else default
+
+    record_stops = top.raw("record_stops") if top.has("record_stops") else True
     if not isinstance(record_stops, bool):
-        raise CalibrationError(f"{path}: record_stops: expected true or false")
-    return References(path=path, marks=marks, reads=int(number("reads", 20)), still_counts=int(number("still_counts", 200)),
+        raise top.error("record_stops", "expected true or false")
+    refs = References(path=path, marks=marks, reads=integer("reads", 20), still_counts=integer("still_counts", 200),
                       mark_tolerance=number("mark_tolerance", 0.01), stop_margin=number("stop_margin", 0.02, positive=False),
                       record_stops=record_stops)
+    top.done()
+    return refs
+
+
+def _error(path: Path, key: str, problem: str) -> CalibrationError:
+    return CalibrationError(f"{path}: {key}: {problem}" if key else f"{path}: {problem}")
 
 
 @dataclass(frozen=True)

@@ -247,7 +247,7 @@ def hardware_backend(desc: RobotDescription, channel: str, config: DriverConfig,
     """The real robot. ``channel``: if it is one of the description's channel names, every
     channel of the description is opened under its own name; otherwise the description
     must use a single channel, which is opened as ``channel``."""
-    names = sorted({j.can.channel for j in desc.joints} | {desc.suction.channel})
+    names = list(desc.channels)
     if channel in names:
         mapping = {ch: ch for ch in names}
     elif len(names) == 1:
@@ -296,7 +296,7 @@ def virtual_backend(desc: RobotDescription, config: DriverConfig, *, plant=None,
     description, private to this backend), and the master on the same channels."""
     from .emulator import DriveEmulator
 
-    names = sorted({j.can.channel for j in desc.joints} | {desc.suction.channel})
+    names = list(desc.channels)
     run = f"drma-vcan-{os.getpid()}-{next(_virtual_ids)}"
     os_names = {ch: f"{run}-{ch}" for ch in names}
     emu_buses = {ch: can.Bus(interface="virtual", channel=os_names[ch]) for ch in names}

@@ -25,6 +25,17 @@ def seed_arg(text: str) -> int:
     return value
 
 
+def millis(text: str) -> float:
+    """argparse type of a control period given in milliseconds (``--period 4``): seconds."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"period must be a number of milliseconds, got {text!r}") from None
+    if not 0.1 <= v <= 1000:
+        raise argparse.ArgumentTypeError(f"period must be between 0.1 and 1000 ms, got {v}")
+    return v / 1e3
+
+
 def comma_list(choices: tuple[str, ...]) -> Any:
     """argparse type of a comma-separated list of names from ``choices`` (``--tasks rope,blocks``)."""
     def parse(text: str) -> list[str]:

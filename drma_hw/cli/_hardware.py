@@ -24,6 +24,7 @@ from ..can.driver import LOCKSTEP_PERIODS
 from ..description import RobotDescription
 from ..errors import DrmaError
 from ..motion.limits import DEFAULT_PERIOD
+from ._common import millis
 
 log = logging.getLogger("drma_hw.cli")
 
@@ -72,7 +73,7 @@ def add_backend_arguments(p: argparse.ArgumentParser, *, mujoco: bool = True, sy
     g.add_argument("--can-interface", default=None, metavar="IF",
                    help="python-can interface for a channel backend: socketcan (default), pcan, kvaser, slcan, ...; "
                         "python-can's config file and environment variables apply when omitted")
-    g.add_argument("--period", type=_millis, default=None, metavar="MS",
+    g.add_argument("--period", type=millis, default=None, metavar="MS",
                    help="control period in ms (default: the shortest the bus budget allows)")
     g.add_argument("--velocity-feedback", action="store_true", default=None, help="map velocity actual 0x606C into a second TPDO")
     g.add_argument("--max-bus-load", type=float, default=None, metavar="FRACTION", help="bus budget (default 0.75)")
@@ -87,16 +88,6 @@ def add_backend_arguments(p: argparse.ArgumentParser, *, mujoco: bool = True, sy
                    help="run the loop as fast as possible (simulated backends, tests; refused on a real bus)")
     g.add_argument("--rt-priority", type=int, default=None, metavar="N",
                    help="run the control loop's thread with SCHED_FIFO priority N (1-99; needs CAP_SYS_NICE)")
-
-
-def _millis(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"period must be a number of milliseconds, got {text!r}") from None
-    if not 0.1 <= v <= 1000:
-        raise argparse.ArgumentTypeError(f"period must be between 0.1 and 1000 ms, got {v}")
-    return v / 1e3
 
 
 def control_period(options: argparse.Namespace | BackendOptions, desc: RobotDescription) -> float:

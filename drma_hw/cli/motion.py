@@ -6,7 +6,8 @@ import argparse
 import math
 from pathlib import Path
 
-from ._common import add_timing_arguments, emit, robot_description, table
+from ..motion.limits import DEFAULT_PERIOD
+from ._common import add_timing_arguments, emit, millis, robot_description, table
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -29,7 +30,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     cmp_.add_argument("--down", type=float, default=0.10, help="goal offset below the home tool pose [m] (default 0.10)")
     cmp_.add_argument("--arms", choices=("both", "left", "right"), default="both", help="which arms get a goal (default both)")
     cmp_.add_argument("--orientation", choices=("full", "axis", "none"), default="full", help="orientation matching (default full)")
-    cmp_.add_argument("--period", type=float, default=0.004, help="control period of the limited trajectories [s] (default 0.004)")
+    cmp_.add_argument("--period", type=millis, default=DEFAULT_PERIOD, metavar="MS",
+                      help=f"control period of the limited trajectories in ms (default {DEFAULT_PERIOD * 1e3:g})")
     cmp_.add_argument("--seed", type=int, default=0, help="RRT seed (default 0)")
     add_timing_arguments(cmp_)
     cmp_.add_argument("--bound", action="store_true",
