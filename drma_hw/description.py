@@ -20,7 +20,17 @@ import numpy as np
 from .errors import DescriptionError
 from .toml_table import TomlTable, read_toml
 
-DEFAULT_DESCRIPTION = Path(__file__).resolve().parent.parent / "calibration" / "nursing_robot.toml"
+def shipped_calibration(name: str) -> Path:
+    """A file of the repository's ``calibration/`` folder: there in a checkout (and an editable
+    install), in ``drma_hw/calibration/`` in an installed wheel (setup.py copies it there)."""
+    here = Path(__file__).resolve().parent
+    for folder in (here.parent / "calibration", here / "calibration"):
+        if (folder / name).is_file():
+            return folder / name
+    return here.parent / "calibration" / name  # missing everywhere: the error names the checkout's path
+
+
+DEFAULT_DESCRIPTION = shipped_calibration("nursing_robot.toml")
 SIDES = ("left", "right")
 
 

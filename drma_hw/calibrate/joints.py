@@ -30,14 +30,14 @@ from typing import Literal, Protocol
 
 import numpy as np
 
-from ..description import RobotDescription
+from ..description import RobotDescription, shipped_calibration
 from ..toml_table import TomlTable, read_toml
 from .errors import CalibrationError, UnsafeCalibrationError
 from .writer import CalibrationUpdate
 
 log = logging.getLogger(__name__)
 
-DEFAULT_REFERENCES = Path(__file__).resolve().parent.parent.parent / "calibration" / "joint_references.toml"
+DEFAULT_REFERENCES = shipped_calibration("joint_references.toml")
 SLOPE_TOLERANCE = 0.02  # |measured counts/rad| may differ from the file's k by 2 %
 MIN_MARK_SPREAD = 0.2  # rad between the outermost marks of a joint
 
