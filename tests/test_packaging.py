@@ -12,7 +12,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 def test_the_build_ships_the_calibration_files_where_the_loader_looks(tmp_path) -> None:
     build = tmp_path / "lib"
-    subprocess.run([sys.executable, "setup.py", "-q", "build_py", "--build-lib", str(build)], cwd=ROOT, check=True,
+    subprocess.run([sys.executable, "setup.py", "-q", "egg_info", "--egg-base", str(tmp_path), "build_py", "--build-lib", str(build)], cwd=ROOT, check=True,
                    capture_output=True, env={**os.environ, "SETUPTOOLS_USE_DISTUTILS": "local"})
     shipped = sorted(p.name for p in (build / "drma_hw" / "calibration").glob("*.toml"))
     assert shipped == sorted(p.name for p in (ROOT / "calibration").glob("*.toml"))
