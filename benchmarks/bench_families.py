@@ -51,7 +51,7 @@ def main() -> None:
             t0 = time.perf_counter()
             try:
                 scene = generate_scene(family, seed, desc, reach=reach)
-            except Exception as exc:  # a seed that does not generate is a finding, not a crash
+            except Exception as exc:  # noqa: BLE001 — a seed that does not generate is a finding, not a crash
                 failed.append((seed, f"generation: {exc}"))
                 continue
             t1 = time.perf_counter()

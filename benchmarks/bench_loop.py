@@ -109,7 +109,7 @@ def bench(name: str, desc, period: float, seconds: float, repeats: int, wait: bo
     be = virtual_backend(desc, cfg, max_load=max_load)
     with be:
         be.enable()
-        for r in range(repeats):
+        for _ in range(repeats):
             for kind, fn in (("control_loop", run_control_loop), ("sleep_loop", run_plain_sleep_loop)):
                 if be.lifecycle.value != "active":
                     be.reset()

@@ -63,7 +63,7 @@ def load_planner_at(rev: str) -> ModuleType:
     return module
 
 
-def goal_sets(robot, desc, n: int, seed: int = 7) -> list[tuple[str, dict]]:  # noqa: ANN001
+def goal_sets(robot, desc, n: int, seed: int = 7) -> list[tuple[str, dict]]:
     sets = [("paper grasp", grasp_goals(robot, desc.home))]
     rng = np.random.default_rng(seed)
     data = robot.create_data()
@@ -73,7 +73,7 @@ def goal_sets(robot, desc, n: int, seed: int = 7) -> list[tuple[str, dict]]:  # 
     return sets
 
 
-def timing_row(desc, robot, q, dt, timing: TimeScaling, goals=None) -> dict:  # noqa: ANN001
+def timing_row(desc, robot, q, dt, timing: TimeScaling, goals=None) -> dict:
     """Stream of path ``q`` under ``timing`` and its metrics, with the TOPP-RA bound of the path."""
     traj = timed_trajectory(desc, q, dt, timing)
     m = trajectory_metrics(traj, robot, goals).as_dict()
@@ -82,13 +82,13 @@ def timing_row(desc, robot, q, dt, timing: TimeScaling, goals=None) -> dict:  # 
             "rms_jerk": m["rms_jerk"], "sparc": m["sparc"], "traj": traj}
 
 
-def moving_duration(traj) -> float:  # noqa: ANN001
+def moving_duration(traj) -> float:
     """Duration up to the last sample that still moves (a segment may end with a settle hold)."""
     moving = np.flatnonzero(np.any(np.abs(traj.q - traj.q[-1]) > 1e-9, axis=1))
     return float((moving[-1] + 1) * traj.dt) if moving.size else 0.0
 
 
-def bottles_task(desc, timing: TimeScaling) -> list[tuple[str, object]]:  # noqa: ANN001
+def bottles_task(desc, timing: TimeScaling) -> list[tuple[str, object]]:
     """Every move of bottles-1 (seed 0) on its optimal plan, as the validator builds and
     checks it and the executor plays it (``build_step``), timed by ``timing``: (label, stream)."""
     from drma_agents.search import fewest_steps
@@ -112,7 +112,7 @@ def bottles_task(desc, timing: TimeScaling) -> list[tuple[str, object]]:  # noqa
     return moves
 
 
-def stream_row(desc, traj) -> dict:  # noqa: ANN001
+def stream_row(desc, traj) -> dict:
     """Metrics of a streamed move and the TOPP-RA bound of its path."""
     m = trajectory_metrics(traj).as_dict()
     duration = moving_duration(traj)
@@ -144,8 +144,8 @@ def main() -> int:
         times: dict[str, list[float]] = {"before": [], "after": []}
         plans = {}
         for _ in range(args.reps):  # interleaved: both see the same machine load
-            for key, fn in (("before", lambda: before.plan_cartesian(robot, desc.home, goals, orientation=args.orientation)),
-                            ("after", lambda: plan_cartesian(robot, desc.home, goals, orientation=args.orientation))):
+            for key, fn in (("before", lambda goals=goals: before.plan_cartesian(robot, desc.home, goals, orientation=args.orientation)),
+                            ("after", lambda goals=goals: plan_cartesian(robot, desc.home, goals, orientation=args.orientation))):
                 t = clock()
                 plans[key] = fn()
                 times[key].append(clock() - t)

@@ -56,7 +56,8 @@ def main() -> None:
             print(f"{case} seed {seed}: optimum {res.steps} steps, {res.expanded} states expanded, {times[-1]:.2f} s", flush=True)
         out["cases"][case] = {"n": len(times), "median_s": median(times), "max_s": max(times), "optimum_steps": steps, "expanded": expanded,
                               "not_generated": skipped}
-        print(f"== {case}: N {len(times)}, median {median(times):.2f} s, max {max(times):.2f} s, optimum {min(s or 0 for s in steps)}-{max(s or 0 for s in steps)} steps")
+        print(f"== {case}: N {len(times)}, median {median(times):.2f} s, max {max(times):.2f} s, "
+              f"optimum {min(s or 0 for s in steps)}-{max(s or 0 for s in steps)} steps")
     print(out["machine"])
     if args.json:
         with open(args.json, "w", encoding="utf-8") as f:

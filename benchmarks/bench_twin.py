@@ -32,21 +32,21 @@ from unittest import mock
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from drma_hw.description import load_description  # noqa: E402
-from drma_hw.loop import ControlLoop  # noqa: E402
-from drma_hw.safety import SafetySupervisor  # noqa: E402
-from drma_sim.backend import DEFAULT_PERIOD, MujocoBackend  # noqa: E402
-from drma_sim.demo import choose_picks, plan_demo  # noqa: E402
-from drma_sim.render import VideoRecorder  # noqa: E402
-import drma_sim.scenes as scenes  # noqa: E402
-from drma_sim.scenes import SCENE_NAMES, build_scene  # noqa: E402
-from drma_sim.twin import Twin  # noqa: E402
+from drma_hw.description import load_description
+from drma_hw.loop import ControlLoop
+from drma_hw.safety import SafetySupervisor
+from drma_sim.backend import DEFAULT_PERIOD, MujocoBackend
+from drma_sim.demo import choose_picks, plan_demo
+from drma_sim.render import VideoRecorder
+import drma_sim.scenes as scenes
+from drma_sim.scenes import SCENE_NAMES, build_scene
+from drma_sim.twin import Twin
 
 clock = time.perf_counter  # --clock cpu: time.process_time
 BEFORE_ROPE_SEGMENTS = 12  # the rope's chain before issue 13
 
 
-def build_variant(name: str, desc, seed: int = 0):  # noqa: ANN001, ANN201
+def build_variant(name: str, desc, seed: int = 0):
     """``rope@12``: the rope scene with the chain it had before; anything else as built today."""
     if name == "rope@12":
         with mock.patch.object(scenes, "ROPE_SEGMENTS", BEFORE_ROPE_SEGMENTS):

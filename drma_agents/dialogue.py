@@ -182,7 +182,8 @@ def dialogue_round(
         if turn.plan is not None and both_spoke:
             return Proposal(turn.plan, None, agent.name, turns)
         if final:
-            return Proposal(None, Failure("format", f"{agent.name} was the last speaker of round {round_no} but gave no plan; "
-                                                    f'the last speaker must give "plan": {{"round": {round_no}, "left_arm": ..., "right_arm": ...}}'), agent.name, turns)
+            reason = (f"{agent.name} was the last speaker of round {round_no} but gave no plan; "
+                      f'the last speaker must give "plan": {{"round": {round_no}, "left_arm": ..., "right_arm": ...}}')
+            return Proposal(None, Failure("format", reason), agent.name, turns)
         asked_to_summarise = turn.next == "summarize"
     raise AssertionError("unreachable: the last turn always returns")  # pragma: no cover

@@ -156,7 +156,7 @@ class PhysicalEnvironment:
             # itself, but in the phase after a release it poses the object at its recorded
             # position — the measured one (right under the lifting cup) would be a phantom
             # collision with the arm's own links.
-            for side, name in holding.items():
+            for name in holding.values():
                 if name is not None and name in objects:
                     objects[name] = self.state.obj(name).position
         else:

@@ -119,7 +119,7 @@ def load_examples(path: str | Path) -> list[dict[str, Any]]:
                 continue
             try:
                 row = json.loads(line)
-                row["messages"], row["reply"]  # noqa: B018 - both keys must be there
+                row["messages"], row["reply"]
             except (json.JSONDecodeError, KeyError, TypeError):
                 raise TrainingError(f"{path}:{i}: not a dataset example (a JSON object with messages and reply)") from None
             rows.append(row)

@@ -153,7 +153,8 @@ def parse_plan(plan: dict[str, Any] | None, round_no: int) -> StepPlan:
     current round.
     """
     if not plan:
-        raise FormatError('the reply gives no plan; the last speaker must write "plan": {"round": %d, "left_arm": "<action>", "right_arm": "<action>"}' % round_no)
+        raise FormatError(f'the reply gives no plan; the last speaker must write "plan": {{"round": {round_no}, '
+                          '"left_arm": "<action>", "right_arm": "<action>"}')
     missing = [k for k in ("left_arm", "right_arm") if k not in plan]
     if missing:
         raise FormatError(f"the plan has no {' and no '.join(missing)} action; it needs exactly one action for each arm")

@@ -103,7 +103,8 @@ def make_planner(mode: str, choice: ProviderChoice, settings: LLMSettings | None
     raise AgentError(f"unknown planning mode {mode!r}; choose {' or '.join(MODES)}")
 
 
-def symbolic_world(desc: RobotDescription, layout: SceneLayout, motion_check: MotionCheckFactory | None = attractor_motion_check) -> tuple[Validator, SymbolicEnvironment]:
+def symbolic_world(desc: RobotDescription, layout: SceneLayout,
+                   motion_check: MotionCheckFactory | None = attractor_motion_check) -> tuple[Validator, SymbolicEnvironment]:
     """A validator with kinematics and a symbolic environment whose safety layer is a second,
     independent validator (so the ablation's unvalidated steps are still refused).
     ``motion_check``: how motions between key configurations are checked (default: along the

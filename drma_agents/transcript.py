@@ -105,8 +105,10 @@ def layout_to_dict(layout: SceneLayout) -> dict[str, Any]:
 def layout_from_dict(d: dict[str, Any]) -> SceneLayout:
     """Inverse of :func:`layout_to_dict` (tuples restored)."""
     try:
-        objs = tuple(SceneObject(**{**o, "size": tuple(o["size"]), "position": tuple(o["position"]), "handled_by": tuple(o["handled_by"])}) for o in d["objects"])
-        locs = tuple(Location(**{**lc, "center": tuple(lc["center"]), "size": tuple(lc["size"]), "reachable_by": tuple(lc["reachable_by"])}) for lc in d["locations"])
+        objs = tuple(SceneObject(**{**o, "size": tuple(o["size"]), "position": tuple(o["position"]), "handled_by": tuple(o["handled_by"])})
+                     for o in d["objects"])
+        locs = tuple(Location(**{**lc, "center": tuple(lc["center"]), "size": tuple(lc["size"]), "reachable_by": tuple(lc["reachable_by"])})
+                     for lc in d["locations"])
         return SceneLayout(
             name=d["name"], task=d["task"], objects=objs, locations=locs, goal=dict(d["goal"]),
             coupled=tuple(tuple(g) for g in d.get("coupled", ())), constraints=tuple(d.get("constraints", ())),

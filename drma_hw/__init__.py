@@ -7,7 +7,7 @@ from .errors import DrmaError
 __all__ = ["RobotDescription", "load_description", "DrmaError", "emulate_drives"]
 
 
-def emulate_drives(bus, robot=None, **kwargs):  # noqa: ANN001, ANN201 - typed in drma_hw.can.emulator
+def emulate_drives(bus, robot=None, **kwargs):
     """Start the robot's emulated CiA 402 drives and suction I/O node on a python-can bus;
     returns the running emulator (``.stop()`` when done). See
     :func:`drma_hw.can.emulator.emulate_drives` (imported lazily: python-can only when used)."""

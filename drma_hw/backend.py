@@ -255,13 +255,13 @@ class Backend(ABC):
     def _estop(self) -> None:
         """Quick stop every drive now."""
 
-    def _reset(self) -> None:
+    def _reset(self) -> None:  # noqa: B027 — an optional hook: a backend without faults to clear keeps this
         """Clear faults; raise if they persist. Default: nothing to clear."""
 
-    def _sync(self) -> None:
+    def _sync(self) -> None:  # noqa: B027 — an optional hook: a backend without a clock of its own keeps this
         """Advance time / send SYNC. Default: nothing."""
 
-    def _shutdown(self) -> None:
+    def _shutdown(self) -> None:  # noqa: B027 — an optional hook: a backend holding nothing keeps this
         """Release resources (bus, threads, renderer). Called once by close()."""
 
     def __enter__(self) -> "Backend":

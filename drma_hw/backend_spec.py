@@ -78,7 +78,7 @@ class BackendSpec:
             raise BackendError(f"control period must be a positive number of seconds, got {self.period!r}")
         allowed = BACKENDS[self.kind][2]
         names = dict(self.option_names)
-        for name, value in self.given().items():
+        for name in self.given():
             if name not in allowed:
                 label = names.get(name, name)
                 why = _WHY.get((self.kind, name), f"it does not apply to the {self.kind} backend")

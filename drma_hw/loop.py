@@ -288,7 +288,7 @@ class ControlLoop:
                         break
                     if self._guarded_tick(run):
                         break
-        except BaseException as exc:  # noqa: BLE001 — the hold's start failed: nothing streams, e-stop
+        except BaseException as exc:
             log.exception("hold between motions could not start: e-stop")
             self._safe_estop(Fault("loop", "hold_failed", f"{type(exc).__name__}: {exc}", time.monotonic()))
         if run.ending is not None:
@@ -578,7 +578,7 @@ class ControlLoop:
         final = run.state
         try:
             final = self.backend.read()
-        except Exception:  # the reading of a dead bus: keep the last one
+        except Exception:  # noqa: BLE001 — the reading of a dead bus: keep the last one
             pass
         res.final_state = final
         if run.traj is not None and final is not None:

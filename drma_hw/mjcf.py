@@ -57,9 +57,9 @@ def robot_mjcf_element(desc: RobotDescription) -> ET.Element:
         body = ET.SubElement(parent, "body", name=link.name, pos=_f(T[:3, 3]), quat=_quat(T[:3, :3]))
         bodies[link.name] = body
         if link.mass > 0:
-            com, I = capsule_inertia(link.capsule, link.mass)
+            com, inertia = capsule_inertia(link.capsule, link.mass)
             ET.SubElement(body, "inertial", pos=_f(com), mass=repr(link.mass),
-                          fullinertia=_f((I[0, 0], I[1, 1], I[2, 2], I[0, 1], I[0, 2], I[1, 2])))
+                          fullinertia=_f((inertia[0, 0], inertia[1, 1], inertia[2, 2], inertia[0, 1], inertia[0, 2], inertia[1, 2])))
         if link.joint is not None:
             j = link.joint
             ET.SubElement(body, "joint", name=j.name, type="hinge", axis="0 0 1", range=_f((j.lower, j.upper)))

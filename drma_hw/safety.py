@@ -256,7 +256,7 @@ class SafetySupervisor:
             return Verdict(None, self._fault or Fault("supervisor", "not_seeded", "supervisor not seeded from measured positions", time.monotonic()))
         if self._fault is not None or self._stopping or q_wanted is None:
             return self._ramp_down()
-        lim, dt = self.limits, self.period
+        lim = self.limits
         wanted = np.asarray(q_wanted, dtype=float)
         if wanted.shape != self._q.shape:
             self.latch(Fault("supervisor", "invalid_setpoint", f"setpoint has shape {wanted.shape}, expected {self._q.shape}", time.monotonic()),

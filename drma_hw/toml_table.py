@@ -43,7 +43,7 @@ class TomlTable:
     def _k(self, name: str) -> str:
         return f"{self.key}.{name}" if self.key else name
 
-    def error(self, name: str, problem: str) -> DescriptionError:
+    def error(self, name: str, problem: str) -> Exception:
         return self._error(self.path, self._k(name), problem)
 
     def raw(self, name: str) -> Any:

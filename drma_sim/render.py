@@ -44,7 +44,7 @@ class Camera:
             if fast:
                 model.vis.quality.offsamples = 0  # read once, when the GL context is made
             self._renderer = mujoco.Renderer(model, height, width)
-        except Exception as exc:  # GL context creation failures come as several types
+        except Exception as exc:  # noqa: BLE001 — GL context creation failures come as several types
             raise TwinError(f"cannot create an offscreen OpenGL context (MUJOCO_GL={os.environ.get('MUJOCO_GL')}): {exc}; "
                             "on Debian install libegl1 and libgl1 (or libosmesa6 with MUJOCO_GL=osmesa)") from None
         finally:

@@ -30,7 +30,7 @@ from drma_hw.scene import SceneLayout
 from . import scene_model as sm
 from .errors import InvalidSceneError, SceneError
 from .names import SCENE_NAMES
-from .scene_spec import (PLACE_CLEARANCE, FixtureSpec, LocationSpec, ObjectSpec, Reach, RopeModel, SceneSpec, check_physical,
+from .scene_spec import (FixtureSpec, LocationSpec, ObjectSpec, Reach, RopeModel, SceneSpec, check_physical,
                          layout_of, mjcf_of)
 
 if TYPE_CHECKING:
@@ -210,8 +210,8 @@ def _rope(b: _Builder, rng: np.random.Generator) -> Scene:
     start, end = centre - half * direction, centre + half * direction
     span = ROPE_LENGTH + 2 * ROPE_END[0]
     rope_loc = b.location("rope_start", ROPE_X, 0.0, (0.08, span + 0.06), "area", "where the rope lies at the start")
-    groove = b.location("groove", GROOVE_X, 0.0, (GROOVE_WIDTH, span + 0.02), "groove",
-                        "the groove: a channel between two rails, parallel to the rope")
+    b.location("groove", GROOVE_X, 0.0, (GROOVE_WIDTH, span + 0.02), "groove",
+               "the groove: a channel between two rails, parallel to the rope")
     for sign in (1, -1):
         x = GROOVE_X + sign * (GROOVE_WIDTH + RAIL[0]) / 2
         b.statics.append(FixtureSpec(f"groove_rail_{'far' if sign > 0 else 'near'}", (x, 0.0, top + RAIL[1] / 2), (RAIL[0], span + 0.02, RAIL[1]),

@@ -25,7 +25,7 @@ def test_ollama_server_down_says_to_run_ollama_serve() -> None:
 class _Fake(BaseHTTPRequestHandler):
     """An Ollama server that knows one model."""
 
-    def do_POST(self) -> None:  # noqa: N802 (http.server API)
+    def do_POST(self) -> None:
         body = json.loads(self.rfile.read(int(self.headers["Content-Length"])))
         if body["model"] == "dies:1b":  # the server process dies half way through its reply
             self.send_response(200)

@@ -59,7 +59,8 @@ def test_sdo_server_answers_any_request_without_crashing(data):
 def test_hostile_pdo_configuration_is_refused_not_fatal(writes, rpdo):
     node = EmulatedDrive(3, "can0", 2, DESC)
     for index, sub, value in writes:
-        raw = struct.pack("<B" if sub == 0 and index in (od.RPDO_MAP, od.TPDO_MAP) else "<I", value & (0xFF if sub == 0 and index in (od.RPDO_MAP, od.TPDO_MAP) else 0xFFFFFFFF))
+        count = sub == 0 and index in (od.RPDO_MAP, od.TPDO_MAP)  # a mapping's entry count is one byte
+        raw = struct.pack("<B" if count else "<I", value & (0xFF if count else 0xFFFFFFFF))
         req = bytes([0x23 | ((4 - len(raw)) << 2)]) + struct.pack("<HB", index, sub) + raw.ljust(4, b"\0")
         resp = node.handle_sdo(req)
         assert len(resp) == 8

@@ -163,7 +163,8 @@ def test_jump_in_the_trajectory_is_refused_and_stopped_under_control(desc):
 def test_realtime_loop_keeps_absolute_deadlines(desc):
     q0 = desc.home.copy()
     be = PlantBackend(desc, q0)
-    be.connect(); be.enable()
+    be.connect()
+    be.enable()
     sup = SafetySupervisor.for_robot(desc, PERIOD)
     loop = ControlLoop(be, sup, PERIOD, realtime=True)
     traj = JointTrajectory.hold(q0, PERIOD, 0.1)
@@ -220,7 +221,8 @@ def test_rt_priority_is_restored_after_the_run(desc):
 
     q0 = desc.home.copy()
     be = PlantBackend(desc, q0)
-    be.connect(); be.enable()
+    be.connect()
+    be.enable()
     before = os.sched_getscheduler(0)
     loop = ControlLoop(be, SafetySupervisor.for_robot(desc, PERIOD), PERIOD, realtime=True, rt_priority=10)
     res = loop.execute(JointTrajectory.hold(q0, PERIOD, 0.02))

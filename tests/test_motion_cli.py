@@ -14,7 +14,7 @@ def _strict_json(text: str) -> dict:
     return json.loads(text, parse_constant=refuse)
 
 
-def test_attractor_1d_json_reports_the_paper_numbers(capsys, tmp_path) -> None:  # noqa: ANN001
+def test_attractor_1d_json_reports_the_paper_numbers(capsys, tmp_path) -> None:
     png = tmp_path / "fig5.png"
     assert main(["--json", "motion", "attractor-1d", "--plot", str(png)]) == 0
     data = _strict_json(capsys.readouterr().out)
@@ -25,13 +25,13 @@ def test_attractor_1d_json_reports_the_paper_numbers(capsys, tmp_path) -> None: 
     assert png.stat().st_size > 10_000
 
 
-def test_attractor_1d_text_table(capsys) -> None:  # noqa: ANN001
+def test_attractor_1d_text_table(capsys) -> None:
     assert main(["motion", "attractor-1d"]) == 0
     out = capsys.readouterr().out
     assert "plain" in out and "tanh" in out and "arctan" in out and "2.5 m/s" in out
 
 
-def test_compare_writes_metrics_and_figures(capsys, tmp_path) -> None:  # noqa: ANN001
+def test_compare_writes_metrics_and_figures(capsys, tmp_path) -> None:
     assert main(["--json", "motion", "compare", "-o", str(tmp_path)]) == 0
     data = _strict_json(capsys.readouterr().out)
     for name in ("improved", "attractor", "rrt"):
@@ -49,7 +49,7 @@ def test_compare_writes_metrics_and_figures(capsys, tmp_path) -> None:  # noqa: 
         assert (tmp_path / fig).stat().st_size > 10_000
 
 
-def test_compare_on_the_papers_timing_keeps_the_papers_comparison(capsys) -> None:  # noqa: ANN001
+def test_compare_on_the_papers_timing_keeps_the_papers_comparison(capsys) -> None:
     assert main(["--json", "motion", "compare", "--timing", "paper", "--arms", "left"]) == 0
     data = _strict_json(capsys.readouterr().out)
     assert data["improved"]["timing"] == "paper"
@@ -57,7 +57,7 @@ def test_compare_on_the_papers_timing_keeps_the_papers_comparison(capsys) -> Non
     assert data["improved"]["duration"] > 10 * data["rrt"]["duration"]  # the paper's slow, gentle motion
 
 
-def test_bad_arguments_get_a_clear_error(capsys, tmp_path) -> None:  # noqa: ANN001
+def test_bad_arguments_get_a_clear_error(capsys, tmp_path) -> None:
     assert main(["motion", "attractor-1d", "--duration", "-1"]) == 2
     assert "--duration" in capsys.readouterr().err
     assert main(["motion", "attractor-1d", "--plot", str(tmp_path / "missing" / "x.png")]) == 2

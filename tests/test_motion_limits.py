@@ -12,7 +12,7 @@ from drma_hw.motion import DEFAULT_PERIOD, limit_trajectory, plan_joint_move
 REL = 1e-6  # float noise allowed on a limit
 
 
-def assert_within_limits(desc, traj) -> None:  # noqa: ANN001
+def assert_within_limits(desc, traj) -> None:
     q, dt = traj.q, traj.dt
     assert np.all(np.isfinite(q)) and np.all(np.isfinite(traj.dq))
     assert np.all(q >= desc.lower - 1e-9) and np.all(q <= desc.upper + 1e-9)
@@ -29,7 +29,7 @@ def assert_within_limits(desc, traj) -> None:  # noqa: ANN001
 
 
 @st.composite
-def joint_paths(draw, desc):  # noqa: ANN001, ANN201
+def joint_paths(draw, desc):
     """A few waypoints anywhere inside the limits, sampled at a random rate: anything from a
     gentle path to one jumping across the whole joint range in one sample."""
     n_points = draw(st.integers(1, 5))
@@ -45,7 +45,7 @@ def joint_paths(draw, desc):  # noqa: ANN001, ANN201
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 @given(data=st.data())
-def test_limit_stage_never_exceeds_a_limit(desc, data) -> None:  # noqa: ANN001
+def test_limit_stage_never_exceeds_a_limit(desc, data) -> None:
     q, dt_in = data.draw(joint_paths(desc))
     traj = limit_trajectory(desc, q, dt_in, DEFAULT_PERIOD)
     assert traj.dt == DEFAULT_PERIOD
@@ -58,7 +58,7 @@ def test_limit_stage_never_exceeds_a_limit(desc, data) -> None:  # noqa: ANN001
 
 @settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(data=st.data())
-def test_joint_move_is_within_limits_and_exact(desc, data) -> None:  # noqa: ANN001
+def test_joint_move_is_within_limits_and_exact(desc, data) -> None:
     u = np.array(data.draw(st.lists(st.floats(0.0, 1.0), min_size=2 * desc.n_joints, max_size=2 * desc.n_joints)))
     a = desc.lower + u[: desc.n_joints] * (desc.upper - desc.lower)
     b = desc.lower + u[desc.n_joints :] * (desc.upper - desc.lower)
@@ -73,7 +73,7 @@ def test_joint_move_is_within_limits_and_exact(desc, data) -> None:  # noqa: ANN
         np.testing.assert_allclose(traj.q, a + s[:, None] * d, atol=1e-7)
 
 
-def test_feasible_smooth_path_is_followed_closely(desc) -> None:  # noqa: ANN001
+def test_feasible_smooth_path_is_followed_closely(desc) -> None:
     t = np.arange(0, 4.0, 0.01)
     shape = 0.5 * (1 - np.cos(np.pi * t / t[-1]))  # rest to rest, gentle
     q = desc.home + shape[:, None] * 0.3 * np.sign(desc.upper - desc.home - 0.3)[None, :] * 0 + shape[:, None] * 0.2
@@ -85,14 +85,14 @@ def test_feasible_smooth_path_is_followed_closely(desc) -> None:  # noqa: ANN001
     assert np.abs(traj.q - ref).max() < 0.01  # rad
 
 
-def test_home_move_from_anywhere(desc) -> None:  # noqa: ANN001
+def test_home_move_from_anywhere(desc) -> None:
     start = np.clip(desc.home + 0.4, desc.lower, desc.upper)
     traj = plan_joint_move(desc, start, desc.home)
     np.testing.assert_array_equal(traj.q[-1], desc.home)
     assert traj.dt == DEFAULT_PERIOD
 
 
-def test_bad_paths_are_refused_with_the_joint_named(desc) -> None:  # noqa: ANN001
+def test_bad_paths_are_refused_with_the_joint_named(desc) -> None:
     q = np.repeat(desc.home[None, :], 3, axis=0)
     q[1, 4] = desc.upper[4] + 0.1
     with pytest.raises(PlanningError, match=desc.joint_names[4]):
@@ -108,7 +108,7 @@ def test_bad_paths_are_refused_with_the_joint_named(desc) -> None:  # noqa: ANN0
         plan_joint_move(desc, desc.home, desc.upper + 1.0)
 
 
-def test_joint_move_on_a_ruckig_profile_boundary(desc) -> None:  # noqa: ANN001
+def test_joint_move_on_a_ruckig_profile_boundary(desc) -> None:
     """A 0.1 rad move of left_3 from home + 0.15 made ruckig's step 1 raise; it must plan."""
     q0 = np.clip(desc.home + 0.15, desc.lower + 1e-3, desc.upper - 1e-3)
     q1 = q0.copy()

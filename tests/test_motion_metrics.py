@@ -32,7 +32,7 @@ def test_sparc_ranks_a_jerky_motion_below_a_smooth_one() -> None:
     assert sparc(np.zeros(50), 100.0) == 0.0
 
 
-def test_trajectory_metrics_on_a_known_motion(desc) -> None:  # noqa: ANN001
+def test_trajectory_metrics_on_a_known_motion(desc) -> None:
     dt = 0.004
     t, pos = _min_jerk(2.0, 1 / dt)
     q = desc.home + np.outer(pos, np.full(desc.n_joints, 0.1))

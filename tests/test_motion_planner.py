@@ -15,7 +15,7 @@ from drma_hw.motion.compare import grasp_goals
 from drma_hw.motion.planner import pose_deviation
 
 
-def _random_goal_pairs(robot, desc, n: int, seed: int, spread: float = 0.3):  # noqa: ANN001, ANN202
+def _random_goal_pairs(robot, desc, n: int, seed: int, spread: float = 0.3):
     """Reachable by construction: both tool poses of a random configuration near home."""
     rng = np.random.default_rng(seed)
     data = robot.create_data()
@@ -24,7 +24,7 @@ def _random_goal_pairs(robot, desc, n: int, seed: int, spread: float = 0.3):  # 
         yield tool_poses(robot, data, q_goal)
 
 
-def test_100_random_goal_pairs_converge_inside_limits_and_improved_is_slower(robot, desc) -> None:  # noqa: ANN001
+def test_100_random_goal_pairs_converge_inside_limits_and_improved_is_slower(robot, desc) -> None:
     plain_params = AttractorParams.plain()
     for goals in _random_goal_pairs(robot, desc, 100, seed=1):
         improved = plan_cartesian(robot, desc.home, goals)
@@ -38,7 +38,7 @@ def test_100_random_goal_pairs_converge_inside_limits_and_improved_is_slower(rob
         assert np.abs(improved.dq).max() < np.abs(plain.dq).max()
 
 
-def test_paper_grasp_converges_and_streams_within_limits(robot, desc) -> None:  # noqa: ANN001
+def test_paper_grasp_converges_and_streams_within_limits(robot, desc) -> None:
     goals = grasp_goals(robot, desc.home)
     plan = plan_cartesian(robot, desc.home, goals)
     assert plan and "converged" in plan.reason
@@ -53,7 +53,7 @@ def test_paper_grasp_converges_and_streams_within_limits(robot, desc) -> None:  
 
 
 @pytest.mark.parametrize(("constraint", "model"), [("tanh", "tanh"), ("none", "plain"), ("arctan", "arctan")])
-def test_tool_moves_like_the_papers_virtual_mass(robot, desc, constraint, model) -> None:  # noqa: ANN001
+def test_tool_moves_like_the_papers_virtual_mass(robot, desc, constraint, model) -> None:
     # A pure 0.12 m forward goal: q̈ = J⁺(p̈ − J̇q̇) realises p̈ = M⁻¹f_a exactly, so each tool
     # coordinate follows the 1-D attractor with the paper's Cartesian parameters.
     from drma_hw.motion import attractor_1d
@@ -69,7 +69,7 @@ def test_tool_moves_like_the_papers_virtual_mass(robot, desc, constraint, model)
     assert np.abs(yz).max() < 1e-4  # the other coordinates stay put
 
 
-def test_an_arm_without_a_goal_holds_its_pose(robot, desc) -> None:  # noqa: ANN001
+def test_an_arm_without_a_goal_holds_its_pose(robot, desc) -> None:
     goals = grasp_goals(robot, desc.home, sides=("left",))
     plan = plan_cartesian(robot, desc.home, goals)
     assert plan.success
@@ -80,7 +80,7 @@ def test_an_arm_without_a_goal_holds_its_pose(robot, desc) -> None:  # noqa: ANN
 
 
 @pytest.mark.parametrize("orientation", ["axis", "none"])
-def test_relaxed_orientation_modes_converge(robot, desc, orientation) -> None:  # noqa: ANN001
+def test_relaxed_orientation_modes_converge(robot, desc, orientation) -> None:
     goals = grasp_goals(robot, desc.home)
     for G in goals.values():  # a large yaw about the cup axis, which "axis" and "none" ignore, and a tilt
         c, s = math.cos(2.5), math.sin(2.5)
@@ -95,7 +95,7 @@ def test_relaxed_orientation_modes_converge(robot, desc, orientation) -> None:  
             assert final[side][:3, 2] @ goals[side][:3, 2] > math.cos(1e-2)
 
 
-def test_unreachable_goal_returns_a_clear_failure_inside_limits(robot, desc) -> None:  # noqa: ANN001
+def test_unreachable_goal_returns_a_clear_failure_inside_limits(robot, desc) -> None:
     goals = grasp_goals(robot, desc.home, forward=1.5, down=0.0)  # 1.5 m beyond the reach
     plan = plan_cartesian(robot, desc.home, goals, AttractorParams(time_limit=30.0))
     assert not plan and "did not converge" in plan.reason and "mm" in plan.reason
@@ -105,7 +105,7 @@ def test_unreachable_goal_returns_a_clear_failure_inside_limits(robot, desc) -> 
         plan.trajectory()
 
 
-def test_goal_past_a_joint_limit_is_approached_without_leaving_the_limits(robot, desc) -> None:  # noqa: ANN001
+def test_goal_past_a_joint_limit_is_approached_without_leaving_the_limits(robot, desc) -> None:
     # Goals from configurations with joints beyond their limits: pulls joints into the limits.
     j = desc.index("left_4")
     for extra in (0.3, 0.8):
@@ -121,7 +121,7 @@ def test_goal_past_a_joint_limit_is_approached_without_leaving_the_limits(robot,
         assert plan.success or "did not converge" in plan.reason
 
 
-def test_singular_stretched_arm_stays_finite(robot, desc) -> None:  # noqa: ANN001
+def test_singular_stretched_arm_stays_finite(robot, desc) -> None:
     # Straight down from the shoulder, at the edge of the reach: the arm Jacobian loses rank.
     goals = grasp_goals(robot, desc.home, forward=0.0, down=0.6)
     plan = plan_cartesian(robot, desc.home, goals, AttractorParams(time_limit=20.0))
@@ -141,7 +141,7 @@ def test_pose_deviation_is_the_paper_zyx_error() -> None:
     np.testing.assert_allclose(W, [0.0, 0.0, yaw], atol=1e-12)  # (γ, β, α) about (x, y, z)
 
 
-def test_bad_input_is_refused(robot, desc) -> None:  # noqa: ANN001
+def test_bad_input_is_refused(robot, desc) -> None:
     goals = grasp_goals(robot, desc.home)
     with pytest.raises(PlanningError, match="unknown arm"):
         plan_cartesian(robot, desc.home, {"middle": goals["left"]})

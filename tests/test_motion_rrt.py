@@ -13,7 +13,7 @@ from drma_hw.motion import plan_rrt
 from drma_hw.motion.compare import grasp_goals
 
 
-def test_rrt_grasp_is_collision_free_timed_and_on_goal(robot, desc) -> None:  # noqa: ANN001
+def test_rrt_grasp_is_collision_free_timed_and_on_goal(robot, desc) -> None:
     goals = grasp_goals(robot, desc.home)
     checker = CollisionChecker(robot)
     plan = plan_rrt(robot, desc.home, goals, checker=checker, seed=3)
@@ -30,7 +30,7 @@ def test_rrt_grasp_is_collision_free_timed_and_on_goal(robot, desc) -> None:  # 
         assert np.linalg.norm(final[side][:3, 3] - goals[side][:3, 3]) < 1e-3
 
 
-def test_rrt_goes_around_an_obstacle(robot, desc) -> None:  # noqa: ANN001
+def test_rrt_goes_around_an_obstacle(robot, desc) -> None:
     # Swing the left upper arm (left_2 by 0.6 rad); a ball halfway along the cup's way.
     q_goal = desc.home.copy()
     q_goal[desc.index("left_2")] += 0.6
@@ -46,7 +46,7 @@ def test_rrt_goes_around_an_obstacle(robot, desc) -> None:  # noqa: ANN001
     assert checker.check_path(plan.trajectory.q[::5]) is None
 
 
-def test_goal_in_collision_is_refused(robot, desc) -> None:  # noqa: ANN001
+def test_goal_in_collision_is_refused(robot, desc) -> None:
     # Into the table top.
     goals = grasp_goals(robot, desc.home, sides=("left",), forward=0.1, down=0.25)
     with pytest.raises(PlanningError, match="collision|IK"):

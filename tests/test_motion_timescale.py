@@ -22,7 +22,7 @@ PERIOD = 0.004
 
 
 @pytest.fixture(scope="module")
-def grasp(robot, desc):  # noqa: ANN001, ANN201
+def grasp(robot, desc):
     return plan_cartesian(robot, desc.home, grasp_goals(robot, desc.home))
 
 
@@ -34,7 +34,7 @@ def _distance_to_path(q_path: np.ndarray, q: np.ndarray) -> float:
     return float(np.linalg.norm(a[None] + t[..., None] * d[None] - q[:, None, :], axis=2).min(axis=1).max())
 
 
-def test_grasp_is_timed_to_the_chosen_fraction_on_the_same_path(robot, desc, grasp) -> None:  # noqa: ANN001
+def test_grasp_is_timed_to_the_chosen_fraction_on_the_same_path(robot, desc, grasp) -> None:
     scaled = time_scale_path(desc, grasp.q, grasp.dt, 0.6, PERIOD, jerk=0.3)
     ratios = _peak_ratios(desc, scaled.q, PERIOD)
     # The tightest joint reaches the fraction of one limit (here velocity, acceleration or
@@ -47,7 +47,7 @@ def test_grasp_is_timed_to_the_chosen_fraction_on_the_same_path(robot, desc, gra
     assert _distance_to_path(grasp.q, scaled.q) < 1e-4
 
 
-def test_faster_fraction_means_a_shorter_motion_and_paper_timing_is_the_planners(desc, grasp) -> None:  # noqa: ANN001
+def test_faster_fraction_means_a_shorter_motion_and_paper_timing_is_the_planners(desc, grasp) -> None:
     slow = timed_trajectory(desc, grasp.q, grasp.dt, TimeScaling("limits", 0.3), PERIOD)
     fast = timed_trajectory(desc, grasp.q, grasp.dt, TimeScaling("limits", 0.85), PERIOD)
     paper = timed_trajectory(desc, grasp.q, grasp.dt, TimeScaling("paper"), PERIOD)
@@ -60,7 +60,7 @@ def test_faster_fraction_means_a_shorter_motion_and_paper_timing_is_the_planners
     assert fast.meta["timing"] == "limits" and paper.meta["timing"] == "paper"
 
 
-def test_plan_trajectory_follows_the_calibration_files_motion_table(robot, desc, grasp) -> None:  # noqa: ANN001
+def test_plan_trajectory_follows_the_calibration_files_motion_table(robot, desc, grasp) -> None:
     paper_desc = dataclasses.replace(desc, motion=dataclasses.replace(desc.motion, timing="paper"))
     plan_paper = dataclasses.replace(grasp, description=paper_desc)
     assert grasp.trajectory(PERIOD).duration < 0.2 * plan_paper.trajectory(PERIOD).duration
@@ -72,7 +72,7 @@ def test_plan_trajectory_follows_the_calibration_files_motion_table(robot, desc,
 
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(seed=st.integers(0, 10_000), speed=st.floats(0.05, 0.85), jerk_ratio=st.floats(0.05, 1.0))
-def test_random_paths_stay_inside_the_fraction_and_the_limits(desc, seed, speed, jerk_ratio) -> None:  # noqa: ANN001
+def test_random_paths_stay_inside_the_fraction_and_the_limits(desc, seed, speed, jerk_ratio) -> None:
     rng = np.random.default_rng(seed)
     # A smooth random path: a few waypoints in the joint ranges, cubic between them.
     centre = (desc.lower + desc.upper) / 2
@@ -89,7 +89,7 @@ def test_random_paths_stay_inside_the_fraction_and_the_limits(desc, seed, speed,
     assert_within_limits(desc, timed_trajectory(desc, q, 0.01, timing, PERIOD))
 
 
-def test_time_optimal_bound_of_a_one_joint_move_is_the_trapezoid(desc) -> None:  # noqa: ANN001
+def test_time_optimal_bound_of_a_one_joint_move_is_the_trapezoid(desc) -> None:
     pytest.importorskip("toppra")  # optional (extras "test" and "bench")
     from drma_hw.motion.timescale import time_optimal_duration
 
@@ -104,19 +104,19 @@ def test_time_optimal_bound_of_a_one_joint_move_is_the_trapezoid(desc) -> None: 
     assert trapezoid < traj.duration < 1.5 * trapezoid
 
 
-def test_a_path_that_does_not_move_is_one_sample(desc) -> None:  # noqa: ANN001
+def test_a_path_that_does_not_move_is_one_sample(desc) -> None:
     q = np.repeat(desc.home[None, :], 5, axis=0)
     assert len(time_scale_path(desc, q, 0.01, 0.5, PERIOD).q) == 1
 
 
 @pytest.mark.parametrize(("timing", "match"), [(TimeScaling("fast"), "timing must be"), (TimeScaling("limits", 0.0), "speed"),  # type: ignore[arg-type]
                                                (TimeScaling("limits", 0.9), "speed"), (TimeScaling("limits", 0.5, 1.5), "jerk_ratio")])
-def test_bad_timing_is_refused(desc, grasp, timing, match) -> None:  # noqa: ANN001
+def test_bad_timing_is_refused(desc, grasp, timing, match) -> None:
     with pytest.raises(PlanningError, match=match):
         timed_trajectory(desc, grasp.q, grasp.dt, timing, PERIOD)
 
 
-def _raw_with_motion(desc, **motion):  # noqa: ANN001, ANN003, ANN202
+def _raw_with_motion(desc, **motion):
     import tomllib
 
     raw = tomllib.loads(desc.path.read_text(encoding="utf-8"))
@@ -126,12 +126,12 @@ def _raw_with_motion(desc, **motion):  # noqa: ANN001, ANN003, ANN202
 
 @pytest.mark.parametrize(("motion", "match"), [({"timing": "quick"}, "motion.timing"), ({"speed": 0.95}, "motion.speed"),
                                                ({"speed": -1.0}, "motion.speed"), ({"jerk_ratio": 2.0}, "motion.jerk_ratio")])
-def test_calibration_motion_table_is_validated(desc, motion, match) -> None:  # noqa: ANN001
+def test_calibration_motion_table_is_validated(desc, motion, match) -> None:
     with pytest.raises(DescriptionError, match=match):
         parse_description(_raw_with_motion(desc, **motion), desc.path)
 
 
-def test_calibration_motion_table_is_read(desc) -> None:  # noqa: ANN001
+def test_calibration_motion_table_is_read(desc) -> None:
     assert desc.motion.timing == "limits" and 0 < desc.motion.speed <= 0.85
     other = parse_description(_raw_with_motion(desc, timing="paper", speed=0.5), desc.path)
     assert TimeScaling.of(other) == TimeScaling("paper", 0.5, desc.motion.jerk_ratio)

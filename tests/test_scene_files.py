@@ -90,7 +90,8 @@ BROKEN = {
                                     InvalidSceneError, r"location 'bed_2_tray': it holds at most 1 objects .* puts 2 there"),
     "goal location too small": (_edit("capacity = 2\n", "", _edit("size = [0.08, 0.14]", "size = [0.07, 0.07]")), InvalidSceneError,
                                 r"location 'bed_1_tray': it has room for 1 object"),
-    "partly overlapping locations": (_edit("center = [0.47, -0.31]", "center = [0.44, -0.12]").replace("position = [0.468, -0.312]", "position = [0.44, -0.125]"),
+    "partly overlapping locations": (_edit("center = [0.47, -0.31]", "center = [0.44, -0.12]")
+                                     .replace("position = [0.468, -0.312]", "position = [0.44, -0.125]"),
                                      InvalidSceneError, r"location 'shelf_front': it partly overlaps location 'central_area'"),
     "floating location": (_edit('capacity = 1\n', 'capacity = 1\nsurface = 0.05\n'), InvalidSceneError,
                           r"location 'bed_2_tray': its surface is 0.050 m above the table but no fixture"),

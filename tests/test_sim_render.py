@@ -7,14 +7,14 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # before MuJoCo is imported
 
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
+import numpy as np
+import pytest
 
-from drma_hw.cli import main  # noqa: E402
-from drma_hw.description import load_description  # noqa: E402
-from drma_sim.render import Camera, VideoRecorder  # noqa: E402
-from drma_sim.scenes import build_scene  # noqa: E402
-from drma_sim.twin import Twin  # noqa: E402
+from drma_hw.cli import main
+from drma_hw.description import load_description
+from drma_sim.render import Camera, VideoRecorder
+from drma_sim.scenes import build_scene
+from drma_sim.twin import Twin
 
 
 @pytest.fixture(scope="module")

@@ -135,4 +135,5 @@ def single_system(layout: SceneLayout) -> str:
 
 def single_turn(layout: SceneLayout, state: WorldState, round_no: int, feedback: list[str]) -> str:
     """Turn prompt of the single planner (elements 3, 5)."""
-    return template("single_turn").substitute(round=round_no, max_rounds=layout.max_steps, observation=observation_text(layout, state), feedback=feedback_text(feedback))
+    return template("single_turn").substitute(round=round_no, max_rounds=layout.max_steps, observation=observation_text(layout, state),
+                                              feedback=feedback_text(feedback))

@@ -22,7 +22,7 @@ def chat_formatter(llm: Any) -> Any:
     template = llm.metadata.get("tokenizer.chat_template")
     if not template:
         raise ValueError("the GGUF has no tokenizer.chat_template; cannot render chats for it")
-    model = llm._model  # noqa: SLF001 - the same fields Llama.__init__ reads for its own formatter
+    model = llm._model
     eos, bos = model.token_eos(), model.token_bos()
     return llama_chat_format.Jinja2ChatFormatter(
         template=template, eos_token=model.token_get_text(eos) if eos != -1 else "",

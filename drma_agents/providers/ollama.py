@@ -29,7 +29,8 @@ class OllamaClient:
         self.name = f"ollama:{model}@{self.host}"
         self._client = ollama.Client(host=self.host, timeout=timeout_s)
 
-    def complete(self, messages: list[Message], schema: dict[str, Any] | None = None, *, seed: int = 0, temperature: float = 0.0, max_tokens: int = 256) -> Reply:
+    def complete(self, messages: list[Message], schema: dict[str, Any] | None = None, *, seed: int = 0, temperature: float = 0.0,
+                 max_tokens: int = 256) -> Reply:
         t0 = time.perf_counter()
         try:
             resp = self._client.chat(

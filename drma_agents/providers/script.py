@@ -87,7 +87,8 @@ class ScriptClient:
     def name(self) -> str:
         return f"script:{self.replies.source}"
 
-    def complete(self, messages: list[Message], schema: dict[str, Any] | None = None, *, seed: int = 0, temperature: float = 0.0, max_tokens: int = 256) -> Reply:
+    def complete(self, messages: list[Message], schema: dict[str, Any] | None = None, *, seed: int = 0, temperature: float = 0.0,
+                 max_tokens: int = 256) -> Reply:
         t0 = time.perf_counter()
         content = self.replies.next_for(self.agent)
         # Word counts stand in for tokens: a script has no tokenizer.

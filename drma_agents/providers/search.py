@@ -123,7 +123,8 @@ class SearchOracle:
                 if o.held_by == holder:
                     return o
                 continue
-            if o.held_by is None and (o.location == where or (where in self.layout.location_names and self.layout.location(where).contains(o.position[0], o.position[1]))):
+            inside = where in self.layout.location_names and self.layout.location(where).contains(o.position[0], o.position[1])
+            if o.held_by is None and (o.location == where or inside):
                 return ObjectState(name, where or o.location, o.position)
         last = history[0].obj(name)
         if holder is not None:
@@ -172,7 +173,7 @@ class SearchOracle:
             words = "No sequence of steps reaches the goal from here."
         else:
             plan = {"round": p.round_no, **step.as_dict()}
-            words = (f"The goal is reached; nothing to do." if total == 0 else
+            words = ("The goal is reached; nothing to do." if total == 0 else
                      f"Round {p.round_no}: left_arm {step.left}, right_arm {step.right}; {total} steps to the goal from here.")
         if p.final:
             return json.dumps({"plan": plan, "message": words})
@@ -191,7 +192,8 @@ class SearchClient:
     def name(self) -> str:
         return f"search:{self.oracle.heuristic}"
 
-    def complete(self, messages: list[Message], schema: dict[str, Any] | None = None, *, seed: int = 0, temperature: float = 0.0, max_tokens: int = 256) -> Reply:
+    def complete(self, messages: list[Message], schema: dict[str, Any] | None = None, *, seed: int = 0, temperature: float = 0.0,
+                 max_tokens: int = 256) -> Reply:
         t0 = time.perf_counter()
         content = self.oracle.reply(messages, self.agent)
         # Word counts stand in for tokens, as for the script provider: no tokenizer here.

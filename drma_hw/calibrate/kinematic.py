@@ -515,7 +515,8 @@ def calibrate_kinematics(
         R, t = model.frame(x)
         frame = np.eye(4)
         frame[:3, :3], frame[:3, 3] = R, t
-    log.info("kinematic calibration: %d samples, %d parameters, RMS %.3g -> %.3g m", len(data), len(active), math.sqrt(np.mean(r0**2)), math.sqrt(np.mean(r**2)))
+    log.info("kinematic calibration: %d samples, %d parameters, RMS %.3g -> %.3g m", len(data), len(active),
+             math.sqrt(np.mean(r0**2)), math.sqrt(np.mean(r**2)))
     return KinematicCalibration(
         description=desc,
         parameters=fitted,

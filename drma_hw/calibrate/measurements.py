@@ -123,7 +123,7 @@ def read_csv(path: str | Path, desc: RobotDescription) -> MeasurementSet:
         if side not in SIDES:
             raise MeasurementFileError(f"{path}:{lineno}: column side: {side!r} is not one of {', '.join(SIDES)}")
 
-        def number(name: str) -> float:
+        def number(name: str, row: list[str] = row, lineno: int = lineno) -> float:  # bound to this line
             cell = row[col[name]]
             try:
                 value = float(cell)

@@ -229,7 +229,7 @@ def open_bus(channel: str, interface: str | None = None, bitrate: int | None = N
     if interface is None:
         try:
             cfg = can.util.load_config()
-        except Exception:  # a broken config file: fall back, python-can logs it
+        except Exception:  # noqa: BLE001 — a broken config file: fall back, python-can logs it
             cfg = {}
         interface = cfg.get("interface") or "socketcan"
     kwargs["interface"] = interface

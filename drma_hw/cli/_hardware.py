@@ -78,7 +78,8 @@ def add_backend_arguments(p: argparse.ArgumentParser, *, mujoco: bool = True, sy
     g.add_argument("--velocity-feedback", action="store_true", default=None, help="map velocity actual 0x606C into a second TPDO")
     g.add_argument("--max-bus-load", type=float, default=None, metavar="FRACTION", help="bus budget (default 0.75)")
     g.add_argument("--trace", type=Path, default=None, metavar="FILE", help="record the bus to a candump .log / .asc / .blf file")
-    g.add_argument("--plant", choices=("motor", "twin"), default=None, help="vcan: what the emulated drives move (default: motor model; run and bench: the twin)")
+    g.add_argument("--plant", choices=("motor", "twin"), default=None,
+                   help="vcan: what the emulated drives move (default: motor model; run and bench: the twin)")
     g.add_argument("--scene", default=None, metavar="NAME|FILE",
                    help="twin scene for --backend mujoco or --plant twin: a built-in name or a scene file (default: bottles-1)")
     g.add_argument("--seed", type=int, default=None, help="twin scene seed (default 0)")

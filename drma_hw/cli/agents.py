@@ -68,7 +68,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--group", type=int, default=8, help="examples per optimiser step (default 8)")
     t.add_argument("--epochs", type=float, default=1.0)
     t.add_argument("--max-steps", type=int, default=None)
-    t.add_argument("--time-budget", type=float, default=None, metavar="MIN", help="stop after MIN minutes; without --max-steps the run is sized from its first steps' speed")
+    t.add_argument("--time-budget", type=float, default=None, metavar="MIN",
+                   help="stop after MIN minutes; without --max-steps the run is sized from its first steps' speed")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--threads", type=int, default=2)
     t.add_argument("--ckpt-every", type=float, default=10.0, metavar="MIN", help="minutes between checkpoints (default 10)")
@@ -172,7 +173,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     cfg = TrainConfig(
         [str(p) for p in dataset], str(args.out), str(args.ckpt_dir or args.out / "ckpt"), args.base_model,
         rank=4 if args.smoke else args.rank, alpha=8 if args.smoke else args.alpha, top_layers=2 if args.smoke else args.top_layers,
-        lr=args.lr, warmup=1 if args.smoke else args.warmup, group=2 if args.smoke else args.group, epochs=args.epochs, max_steps=2 if args.smoke else args.max_steps,
+        lr=args.lr, warmup=1 if args.smoke else args.warmup, group=2 if args.smoke else args.group, epochs=args.epochs,
+        max_steps=2 if args.smoke else args.max_steps,
         seed=args.seed, threads=args.threads, ckpt_every_s=args.ckpt_every * 60.0, prefix_cache=not args.no_prefix_cache,
         time_budget_s=args.time_budget * 60.0 if args.time_budget else None, log_every=1 if args.smoke else 5,
         llama_cpp_src=args.llama_cpp_src,

@@ -267,7 +267,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     errors: list[str] = []
     t0 = time.perf_counter()
     results = ray_results(calls, args.ray) if args.ray else local_results(calls, args.jobs)
-    for n, (call, rec) in enumerate(results, 1):
+    for n, (_call, rec) in enumerate(results, 1):
         trials_log.append(rec)
         records.append(rec)
         if rec.get("error"):

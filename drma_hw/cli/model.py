@@ -48,7 +48,7 @@ def cmd_show(args: argparse.Namespace) -> int:
     text = [f"robot {desc.name} from {desc.path}", "",
             table(rows, ["joint", "lower", "upper", "home", "vel", "acc", "jerk", "node"]), "",
             "frames: " + ", ".join(data["frames"]), "", "home pose FK (world frame, m / rad roll-pitch-yaw):"]
-    for side, fk in home_fk.items():
+    for fk in home_fk.values():
         x, y, z = fk["xyz"]
         r, p, yw = fk["rpy"]
         text.append(f"  {fk['frame']:<11} xyz = ({x:+.4f}, {y:+.4f}, {z:+.4f})  rpy = ({r:+.4f}, {p:+.4f}, {yw:+.4f})")

@@ -52,8 +52,8 @@ def cmd_attractor_1d(args: argparse.Namespace) -> int:
     _check_positive("duration", args.duration)
     series = compare_1d(y0=args.y0, g=args.goal, alpha=args.alpha, beta=args.beta, mu=args.mu, c=args.c, duration=args.duration)
     data = {
-        name: {"peak_velocity": s.peak_velocity, "converged": s.converged, "time_to_converge": s.time_to_converge if math.isfinite(s.time_to_converge) else None,
-               "final_position": float(s.y[-1])}
+        name: {"peak_velocity": s.peak_velocity, "converged": s.converged,
+               "time_to_converge": s.time_to_converge if math.isfinite(s.time_to_converge) else None, "final_position": float(s.y[-1])}
         for name, s in series.items()
     }
     if args.plot:

@@ -10,7 +10,7 @@ import os
 from pathlib import Path
 
 from ._common import emit, robot_description, seed_arg, table
-from ._scenes import SCENE_HELP, SCENES, load_scene, scene_label, scene_ref
+from ._scenes import SCENE_HELP, load_scene, scene_label, scene_ref
 
 
 def register(sub: argparse._SubParsersAction) -> None:

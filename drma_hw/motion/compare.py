@@ -71,7 +71,7 @@ class ModelRun:
         return _finite_or_none(out)
 
 
-def _finite_or_none(value):  # noqa: ANN001, ANN202 - JSON has no inf/nan: they become null
+def _finite_or_none(value):
     if isinstance(value, dict):
         return {k: _finite_or_none(v) for k, v in value.items()}
     if isinstance(value, float) and not math.isfinite(value):

@@ -267,13 +267,12 @@ def plan_cartesian(
     rot = {s: np.empty((n_max, 3, 3)) for s in SIDES}
     pos = {s: np.empty((n_max, 3)) for s in SIDES}
     errs: dict[str, list[tuple[float, float]]] = {s: [] for s in SIDES}
-    goal_R = {s: goal[s][:3, :3] for s in SIDES}
     goal_p = {s: goal[s][:3, 3] for s in SIDES}
     goal_cols = {s: goal[s][:3, :3].T.tolist() for s in SIDES}
     goal_z = {s: tuple(goal_cols[s][2]) for s in SIDES}
     inv_vmax = 1.0 / vmax
     two_amax = 2.0 * amax
-    alpha, beta, mu, c, kind = p.alpha, p.beta, p.mu, p.c, p.constraint
+    mu, c, kind = p.mu, p.c, p.constraint
     inv_eps_p, inv_eps_r = 1.0 / p.position_tolerance, 1.0 / p.rotation_tolerance
     # The planner's hot loop runs thousands of times per plan on 12×15 matrices: its cost is
     # numpy's per-call overhead, not arithmetic, so it works in preallocated arrays and skips
@@ -301,7 +300,7 @@ def plan_cartesian(
         # --- pose deviation of each tool, task Jacobian rows (world axes; axis mode: tool x, y)
         score = 0.0  # worst error relative to its tolerance, for convergence and stall checks
         for i, side in enumerate(SIDES):
-            Rs, Rg = R[side], goal_R[side]
+            Rs = R[side]
             r0 = i * rows
             # R_p X_c^p: the goal position relative to the current pose, back in world axes.
             dp = goal_p[side] - P[side]

@@ -127,14 +127,14 @@ def plan_rrt(
     checks = [0]
     faults: list[BaseException] = []
 
-    def valid(state) -> bool:  # noqa: ANN001 - an OMPL state
+    def valid(state) -> bool:
         if faults:
             return False
         try:
             checks[0] += 1
             q = lo + span * np.array(state[0:nq])
             return checker.check(q).collision_free
-        except Exception as exc:  # an exception must not unwind through OMPL's C++ frames
+        except Exception as exc:  # noqa: BLE001 — an exception must not unwind through OMPL's C++ frames
             faults.append(exc)
             return False
 
