@@ -129,7 +129,8 @@ def seed_ranges(seeds: Iterable[int], eval_from: int = 1000) -> str:
     if not ss:
         return ""
     parts, start, prev = [], ss[0], ss[0]
-    for s in ss[1:] + [None]:  # type: ignore[list-item]
+    ends: list[int | None] = [*ss[1:], None]  # None closes the last range
+    for s in ends:
         if s is not None and s == prev + 1:
             prev = s
             continue

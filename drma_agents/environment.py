@@ -59,7 +59,7 @@ class SymbolicEnvironment:
     layout: SceneLayout
     safety: Validator
     q: np.ndarray
-    state: WorldState = None  # type: ignore[assignment]
+    state: WorldState = None  # type: ignore[assignment]  # None: the initial state, set in __post_init__
     executed: list[tuple[StepPlan, Keyframes]] = field(default_factory=list)
     refused: list[tuple[StepPlan, str]] = field(default_factory=list)
 

@@ -186,9 +186,9 @@ class PhysicalEnvironment:
                     return StepOutcome(False, f"refused by the safety layer: {reason}", time.perf_counter() - t0)
                 keyframes = verdict.keyframes
             motion0 = self.motion_time_s
-            self.checked.append(keyframes.motion)  # type: ignore[arg-type]
+            self.checked.append(keyframes.motion)  # type: ignore[arg-type]  # validated keyframes carry their checked motion
             try:
-                self._run_checked(keyframes, keyframes.motion, before)  # type: ignore[arg-type]
+                self._run_checked(keyframes, keyframes.motion, before)  # type: ignore[arg-type]  # (as above)
             except StepFailed as exc:
                 self._track_after_failure(before)
                 self._emit("step", ok=False, reason=str(exc))

@@ -409,13 +409,13 @@ class SceneKinematics:
                 if wp is not None and wp.contact and wp.attached == wp.contact:
                     suction[s] = False
             dwell = tuple(suction[s] for s in SIDES)
-        return PhaseSpec(label, {s: poses[s].copy() for s in cartesian}, joints, tuple(resting) if cartesian else (), during, dwell)  # type: ignore[arg-type]
+        return PhaseSpec(label, {s: poses[s].copy() for s in cartesian}, joints, tuple(resting) if cartesian else (), during, dwell)  # type: ignore[arg-type]  # joints is set for a joint phase
 
     def _checked_motion(self, phases: list[PhaseSpec], checks: list[Callable[[np.ndarray], CollisionReport]], q_start: np.ndarray,
                         first_phase: int) -> tuple[CheckedMotion | None, Failure | None]:
         """Build the step from ``q_start`` (from phase ``first_phase`` on) and check every
         segment densely against its phase's scene; the checked motion or the failure."""
-        timing = self.motion_check.timing  # type: ignore[union-attr]
+        timing = self.motion_check.timing  # type: ignore[union-attr]  # only a StepTrajectoryCheck gets here
         try:
             step = build_step(self.robot, q_start, phases, timing, first_phase=first_phase)
         except PhasePlanningError as exc:

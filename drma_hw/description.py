@@ -319,13 +319,13 @@ class RobotDescription:
 
 # --------------------------------------------------------------------------- loading
 def _pose(t: TomlTable) -> Pose:
-    pose = Pose(xyz=t.vector("xyz", 3), rpy=t.vector("rpy", 3))  # type: ignore[arg-type]
+    pose = Pose(xyz=t.vector3("xyz"), rpy=t.vector3("rpy"))
     t.done()
     return pose
 
 
 def _box(t: TomlTable) -> Box:
-    box = Box(center=t.vector("center", 3), size=t.vector("size", 3, positive=True))  # type: ignore[arg-type]
+    box = Box(center=t.vector3("center"), size=t.vector3("size", positive=True))
     t.done()
     return box
 
@@ -355,7 +355,7 @@ def parse_description(raw: dict[str, Any], path: str | Path = "<memory>") -> Rob
     torso_t = top.table("torso")
     torso_joint = torso_t.string("joint")
     cap_t = torso_t.table("capsule")
-    torso_capsule = Capsule(cap_t.vector("from", 3), cap_t.vector("to", 3), cap_t.number("radius", positive=True))  # type: ignore[arg-type]
+    torso_capsule = Capsule(cap_t.vector3("from"), cap_t.vector3("to"), cap_t.number("radius", positive=True))
     cap_t.done()
     torso_mass = torso_t.number("mass", positive=True)
     torso_t.done()

@@ -89,7 +89,7 @@ def link_tree(desc: RobotDescription) -> tuple[Link, ...]:
                 tip = tool[:3, 3]
                 n = np.linalg.norm(tip)
                 end = tip * max(0.0, 1.0 - row.radius / n) if n > 0 else tip
-            capsule = Capsule((0.0, 0.0, 0.0), tuple(float(v) for v in end), row.radius)  # type: ignore[arg-type]
+            capsule = Capsule((0.0, 0.0, 0.0), (float(end[0]), float(end[1]), float(end[2])), row.radius)
             name = arm.link_names[k]
             links.append(Link(name, parent, desc.joint(row.joint), placements[k], capsule, row.mass))
             parent = name

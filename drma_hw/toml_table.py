@@ -102,6 +102,11 @@ class TomlTable:
             out.append(float(v))
         return tuple(out)
 
+    def vector3(self, name: str, *, positive: bool = False) -> tuple[float, float, float]:
+        """Three numbers (a point, a size, angles)."""
+        v = self.vector(name, 3, positive=positive)
+        return v[0], v[1], v[2]
+
     def tables(self, name: str) -> list["TomlTable"]:
         value = self.raw(name)
         if not isinstance(value, list) or not value:

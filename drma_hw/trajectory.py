@@ -80,7 +80,7 @@ class JointTrajectory:
         if any(abs(p.dt - dt) > 1e-12 for p in parts):
             raise ValueError("all parts must share one dt")
         q = np.concatenate([p.q for p in parts])
-        dq = None if any(p.dq is None for p in parts) else np.concatenate([p.dq for p in parts])  # type: ignore[misc]
+        dq = None if any(p.dq is None for p in parts) else np.concatenate([p.dq for p in parts])  # type: ignore[misc]  # no dq is None here
         if all(p.suction is None for p in parts):
             s = None
         else:

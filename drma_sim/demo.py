@@ -158,7 +158,7 @@ def run_demo(scene: Scene, *, period: float = DEFAULT_PERIOD, video: str | None 
         if video is not None:
             from .render import VideoRecorder
 
-            recorder = VideoRecorder(be.twin.model, video)  # type: ignore[union-attr]
+            recorder = VideoRecorder(be.twin.model, video)  # type: ignore[union-attr]  # a MujocoBackend always has its twin
             be.add_observer(recorder.maybe_capture)
         try:
             be.enable()

@@ -204,8 +204,8 @@ def _extent(o: ObjectSpec) -> np.ndarray:
     """Corners (or a bounding square) of an object's outline, for the on-the-table check."""
     kind, g = _outline(o)
     if kind == "poly":
-        return g  # type: ignore[return-value]
-    return _corners(o.position[0], o.position[1], 2 * g, 2 * g)  # type: ignore[operator]
+        return g  # type: ignore[return-value]  # "poly": g is the corner array
+    return _corners(o.position[0], o.position[1], 2 * g, 2 * g)  # type: ignore[operator]  # otherwise g is the half width (a float)
 
 
 def _rect_inside(corners: np.ndarray, cx: float, cy: float, sx: float, sy: float, tol: float = 1e-9) -> bool:

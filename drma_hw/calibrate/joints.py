@@ -65,7 +65,7 @@ class Target:
 
     def describe(self) -> str:
         if self.kind == "mark":
-            return f"{self.joint}: hold at the mark q = {self.q:+.4f} rad ({math.degrees(self.q):+.1f}°) [{self.index}/{self.total}]"  # type: ignore[arg-type]
+            return f"{self.joint}: hold at the mark q = {self.q:+.4f} rad ({math.degrees(self.q):+.1f}°) [{self.index}/{self.total}]"  # type: ignore[arg-type]  # a mark has q
         end = "lower (negative)" if self.kind == "lower_stop" else "upper (positive)"
         return f"{self.joint}: push gently against the {end} hard stop [{self.index}/{self.total}]"
 

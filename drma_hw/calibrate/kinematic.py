@@ -152,7 +152,7 @@ class KinematicCalibration:
 
     def offsets(self) -> dict[str, float]:
         """Joint -> fitted offset (true angle − reading, rad) of the fitted offsets."""
-        return {p.parameter.joint: p.correction for p in self.parameters if p.parameter.kind == "offset"}  # type: ignore[misc]
+        return {p.parameter.joint: p.correction for p in self.parameters if p.parameter.kind == "offset"}  # type: ignore[misc]  # offset and length parameters name a joint
 
     def update(self, note: str = "") -> CalibrationUpdate:
         """The calibration-file changes: new encoder zero offsets and D-H lengths."""
@@ -161,11 +161,11 @@ class KinematicCalibration:
         for fp in self.parameters:
             par = fp.parameter
             if par.kind == "offset":
-                can = self.description.joint(par.joint).can  # type: ignore[arg-type]
+                can = self.description.joint(par.joint).can  # type: ignore[arg-type]  # offset and length parameters name a joint
                 # q_new(c) = sign (c − z_new) / k must equal q_old(c) + δ  ⇒  z_new = z_old − sign δ k
-                zero[par.joint] = int(round(can.zero_offset - can.sign * fp.correction * can.counts_per_rad))  # type: ignore[index]
+                zero[par.joint] = int(round(can.zero_offset - can.sign * fp.correction * can.counts_per_rad))  # type: ignore[index]  # offset and length parameters name a joint
             elif par.kind in ("a", "d"):
-                dh.setdefault(par.joint, {})[par.kind] = round(fp.value, 7)  # type: ignore[arg-type]
+                dh.setdefault(par.joint, {})[par.kind] = round(fp.value, 7)  # type: ignore[arg-type]  # offset and length parameters name a joint
         zero = {j: z for j, z in zero.items() if z != self.description.joint(j).can.zero_offset}
         return CalibrationUpdate(zero_offsets=zero, dh=dh, note=note)
 
@@ -232,7 +232,7 @@ class _Model:
         self.n = len(params)
         self.names = desc.joint_names
         self.index = {name: i for i, name in enumerate(self.names)}
-        self.offset_cols = [(k, desc.index(p.joint)) for k, p in enumerate(params) if p.kind == "offset"]  # type: ignore[arg-type]
+        self.offset_cols = [(k, desc.index(p.joint)) for k, p in enumerate(params) if p.kind == "offset"]  # type: ignore[arg-type]  # offset and length parameters name a joint
         self.length_cols = [(k, p) for k, p in enumerate(params) if p.kind in ("a", "d")]
         self.frame_cols = [k for k, p in enumerate(params) if p.kind == "frame"]
         if self.frame_cols and frame0 is None:
@@ -252,13 +252,13 @@ class _Model:
     def _robot(self, x: np.ndarray) -> RobotModel:
         lengths: dict[str, dict[str, float]] = {}
         for k, p in self.length_cols:
-            lengths.setdefault(p.joint, {})[p.kind] = p.nominal + float(x[k])  # type: ignore[index]
+            lengths.setdefault(p.joint, {})[p.kind] = p.nominal + float(x[k])  # type: ignore[index]  # offset and length parameters name a joint
         return build_model(with_dh_lengths(self.desc, lengths) if lengths else self.desc)
 
     def frame(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if not self.frame_cols:
             return np.eye(3), np.zeros(3)
-        R0, t0 = self.frame0  # type: ignore[misc]
+        R0, t0 = self.frame0  # type: ignore[misc]  # set by the constructor before any fit
         f = x[self.frame_cols]
         return R0 @ pin.exp3(f[3:]), t0 + f[:3]
 
@@ -286,12 +286,12 @@ class _Model:
                     z, v = M.rotation[:, 2], p - M.translation
                     J[i, :, k] = (z[1] * v[2] - z[2] * v[1], z[2] * v[0] - z[0] * v[2], z[0] * v[1] - z[1] * v[0])  # z × v
             for k, par in self.length_cols:
-                if self.index[par.joint] not in self.chain[side]:  # type: ignore[index]
+                if self.index[par.joint] not in self.chain[side]:  # type: ignore[index]  # offset and length parameters name a joint
                     continue
                 if par.kind == "d":
-                    J[i, :, k] = data.oMi[jid[par.joint]].rotation[:, 2]  # type: ignore[index]
+                    J[i, :, k] = data.oMi[jid[par.joint]].rotation[:, 2]  # type: ignore[index]  # offset and length parameters name a joint
                 else:
-                    parent, R_fixed = self.row_info[par.joint]  # type: ignore[index]
+                    parent, R_fixed = self.row_info[par.joint]  # type: ignore[index]  # offset and length parameters name a joint
                     J[i, :, k] = data.oMi[jid[parent]].rotation @ R_fixed[:, 0]
         R, t = self.frame(x)
         r = p_model - (self.p_meas @ R.T + t)

@@ -40,7 +40,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         gone = asub.add_parser(old, add_help=False)
         # Whatever options follow, the answer is the new spelling: the parser takes them all
         # instead of refusing the first one it does not know.
-        gone.parse_known_args = _refusing_parser(_moved(f"agents {old}", new))  # type: ignore[method-assign]
+        gone.parse_known_args = _refusing_parser(_moved(f"agents {old}", new))  # type: ignore[method-assign]  # (see the comment above)
     d = asub.add_parser("dataset", help="training examples from the search optimum, rendered with the agents' prompts (seeds 0-999 only)")
     d.add_argument("--tasks", type=comma_list(SCENES), default=None, metavar="A,B", help="built-in tasks, comma-separated (default: all four unless --family)")
     d.add_argument("--family", type=comma_list(FAMILIES), default=[], metavar="A,B", help="task families, comma-separated (generated scenes)")

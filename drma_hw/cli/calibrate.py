@@ -11,6 +11,11 @@ import argparse
 import json
 import math
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from ..calibrate.writer import CalibrationUpdate
+    from ..description import RobotDescription
 
 from ._common import emit, robot_description, table
 
@@ -58,7 +63,7 @@ def _output_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--dry-run", action="store_true", help="only print the diff; write nothing")
 
 
-def _save(args: argparse.Namespace, desc, update) -> dict:  # type: ignore[no-untyped-def]
+def _save(args: argparse.Namespace, desc: RobotDescription, update: CalibrationUpdate) -> dict:
     """Render, diff and (unless --dry-run) save an update; returns what happened."""
     from ..calibrate.writer import render_update, save_calibration
 
@@ -196,7 +201,7 @@ def cmd_synthesize(args: argparse.Namespace) -> int:
 class _PromptOperator:
     """A person at the robot, prompted on the terminal (the only place that reads stdin)."""
 
-    def place(self, target) -> None:  # type: ignore[no-untyped-def]
+    def place(self, target: Any) -> None:
         import sys
 
         sys.stderr.write(target.describe() + " — press Enter when it is there, Ctrl-C to abort: ")

@@ -95,7 +95,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
             data[name]["timing"] = run.trajectory.meta.get("timing")
             data[name]["speed"] = run.trajectory.meta.get("speed")
             if args.bound:
-                bound = time_optimal_duration(desc, run.plan.q)  # type: ignore[union-attr]
+                bound = time_optimal_duration(desc, run.plan.q)  # type: ignore[union-attr]  # an attractor run has its plan
                 data[name]["time_optimal_bound"] = bound
                 data[name]["duration_over_bound"] = run.trajectory.duration / bound
     figures = []
