@@ -11,7 +11,7 @@ Configurations:
   one-bus 250 Hz (no budget)  software only: the budget lifted (the virtual bus has no bitrate).
   ... FIFO   the control loop's thread at SCHED_FIFO priority 20 (ControlLoop(rt_priority=20)).
 
-Run:  /work/venv/bin/python benchmarks/bench_loop.py [--seconds 4] [--repeats 3] [--json out.json]
+Run:  .venv/bin/python benchmarks/bench_loop.py [--seconds 4] [--repeats 3] [--json out.json]
 Medians over the repeats are printed; figures go to docs/can.md by hand.
 """
 

@@ -4,7 +4,7 @@ Per step: wall time of ``Validator.validate_plan`` (IK + motion check) and how m
 configurations the collision checker was asked about. Works on any revision that has
 ``drma_agents.session.symbolic_world`` (run it with PYTHONPATH on an old tree to compare).
 
-Run:  PYTHONPATH=$PWD /work/main/.venv/bin/python benchmarks/bench_validation.py [--repeats 3]
+Run:  .venv/bin/python benchmarks/bench_validation.py [--repeats 3]
 Medians over the repeats are printed; figures go to docs/motion.md by hand.
 """
 

@@ -33,7 +33,7 @@ def test_evaluation_seeds_are_refused_with_a_clear_error(desc) -> None:
 
 def test_cli_refuses_evaluation_seeds_and_writes_nothing(tmp_path, capsys) -> None:
     out = tmp_path / "d.jsonl"
-    assert main(["agents", "dataset", "--scenes", "bottles-1", "--seeds", "998-1001", "--out", str(out)]) == 2
+    assert main(["agents", "dataset", "--tasks", "bottles-1", "--seeds", "998-1001", "--out", str(out)]) == 2
     assert "not training seeds" in capsys.readouterr().err
     assert not out.exists()
 
@@ -42,7 +42,7 @@ def test_dataset_is_deterministic_and_recorded_with_its_spec(tmp_path, capsys) -
     files = []
     for name in ("a", "b"):
         out = tmp_path / f"{name}.jsonl"
-        assert main(["agents", "dataset", "--scenes", "bottles-1", "--seeds", "0-1", "--seed", "3", "--out", str(out)]) == 0
+        assert main(["agents", "dataset", "--tasks", "bottles-1", "--seeds", "0-1", "--seed", "3", "--out", str(out)]) == 0
         files.append(out)
     assert files[0].read_bytes() == files[1].read_bytes()
     spec = json.loads((tmp_path / "a.jsonl.spec.json").read_text())
