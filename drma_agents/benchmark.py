@@ -22,6 +22,9 @@ from pathlib import Path
 from statistics import mean
 from typing import Any
 
+from .errors import AgentError
+from .jsonl import read_objects
+
 STAGES = ("format", "capability", "safety", "execution")
 GROUP_KEYS = ("group", "llm", "mode", "feedback")  # a row of the table
 ORACLE = "search"  # the provider of the oracle row: the search optimum spoken through the same dialogue
@@ -182,4 +185,4 @@ class TrialLog:
     def read(self) -> list[dict[str, Any]]:
         if not self.path.is_file():
             return []
-        return [json.loads(line) for line in self.path.read_text(encoding="utf-8").splitlines() if line.strip()]
+        return [rec for _, rec in read_objects(self.path, AgentError, "the trial log")]

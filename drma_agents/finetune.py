@@ -33,6 +33,7 @@ from pathlib import Path
 from typing import Any
 
 from .errors import AgentError
+from .jsonl import read_objects
 
 log = logging.getLogger(__name__)
 
@@ -113,16 +114,10 @@ def sha256_file(path: str | Path) -> str:
 
 def load_examples(path: str | Path) -> list[dict[str, Any]]:
     rows = []
-    with open(path, encoding="utf-8") as f:
-        for i, line in enumerate(f, 1):
-            if not line.strip():
-                continue
-            try:
-                row = json.loads(line)
-                row["messages"], row["reply"]
-            except (json.JSONDecodeError, KeyError, TypeError):
-                raise TrainingError(f"{path}:{i}: not a dataset example (a JSON object with messages and reply)") from None
-            rows.append(row)
+    for i, row in read_objects(path, TrainingError, "the dataset"):
+        if "messages" not in row or "reply" not in row:
+            raise TrainingError(f"{path}:{i}: not a dataset example (a JSON object with messages and reply)")
+        rows.append(row)
     if not rows:
         raise TrainingError(f"{path} holds no examples")
     return rows

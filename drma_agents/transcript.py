@@ -22,6 +22,7 @@ import numpy as np
 from drma_hw.scene import Location, SceneLayout, SceneObject
 
 from .errors import TranscriptError
+from .jsonl import read_objects
 
 
 def _jsonable(value: Any) -> Any:
@@ -76,20 +77,8 @@ class Transcript:
 def read_transcript(path: str | Path) -> list[dict[str, Any]]:
     """All records of a transcript file."""
     p = Path(path)
-    try:
-        lines = p.read_text(encoding="utf-8").splitlines()
-    except OSError as exc:
-        raise TranscriptError(f"cannot read the transcript {p}: {exc.strerror or exc}") from None
     out = []
-    for n, line in enumerate(lines, 1):
-        if not line.strip():
-            continue
-        try:
-            rec = json.loads(line)
-        except json.JSONDecodeError as exc:
-            raise TranscriptError(f"{p}:{n}: not a JSON line ({exc.msg})") from None
-        if not isinstance(rec, dict):
-            raise TranscriptError(f"{p}:{n}: a record must be a JSON object, not {type(rec).__name__}")
+    for n, rec in read_objects(p, TranscriptError, "the transcript"):
         if not isinstance(rec.get("type"), str):
             raise TranscriptError(f"{p}:{n}: the record has no \"type\" field (run_start, llm_call, verdict, step, ...)")
         out.append(rec)

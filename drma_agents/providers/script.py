@@ -8,13 +8,13 @@ the dialogue got out of step), and so is running out of lines — never a hang.
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from ..errors import ProviderError, ScriptExhaustedError
+from ..jsonl import read_objects
 from ..llm import Message, Reply
 
 
@@ -31,19 +31,9 @@ class ScriptReplies:
     @classmethod
     def load(cls, path: str | Path) -> "ScriptReplies":
         p = Path(path)
-        try:
-            text = p.read_text(encoding="utf-8")
-        except OSError as exc:
-            raise ProviderError(f"cannot read the script file {p}: {exc.strerror or exc}") from None
         lines = []
-        for n, raw in enumerate(text.splitlines(), 1):
-            if not raw.strip():
-                continue
-            try:
-                obj = json.loads(raw)
-            except json.JSONDecodeError as exc:
-                raise ProviderError(f"{p}:{n}: not a JSON line ({exc.msg}); each line must be {{\"content\": \"...\"}}") from None
-            if not isinstance(obj, dict) or not isinstance(obj.get("content"), str):
+        for n, obj in read_objects(p, ProviderError, "the script file"):
+            if not isinstance(obj.get("content"), str):
                 raise ProviderError(f'{p}:{n}: each line must be an object with a string "content" (and optionally "agent")')
             lines.append(obj)
         return cls(lines, str(p))
