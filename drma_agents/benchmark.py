@@ -131,6 +131,15 @@ def seed_ranges(seeds: Iterable[int], eval_from: int = 1000) -> str:
     ss = sorted(set(seeds))
     if not ss:
         return ""
+    split = "evaluation" if ss[0] >= eval_from else ("training" if ss[-1] < eval_from else "training and evaluation")
+    return f"{compact_seeds(ss)} ({split})"
+
+
+def compact_seeds(seeds: Iterable[int]) -> str:
+    """``"1000-1001, 1005"``: the seeds as ranges."""
+    ss = sorted(set(seeds))
+    if not ss:
+        return ""
     parts, start, prev = [], ss[0], ss[0]
     ends: list[int | None] = [*ss[1:], None]  # None closes the last range
     for s in ends:
@@ -140,8 +149,7 @@ def seed_ranges(seeds: Iterable[int], eval_from: int = 1000) -> str:
         parts.append(str(start) if start == prev else f"{start}-{prev}")
         if s is not None:
             start = prev = s
-    split = "evaluation" if ss[0] >= eval_from else ("training" if ss[-1] < eval_from else "training and evaluation")
-    return f"{', '.join(parts)} ({split})"
+    return ", ".join(parts)
 
 
 def summarise(records: Iterable[dict[str, Any]]) -> list[GroupRow]:

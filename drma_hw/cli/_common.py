@@ -36,6 +36,22 @@ def millis(text: str) -> float:
     return v / 1e3
 
 
+def seed_list(text: str) -> list[int]:
+    """argparse type of scene seeds: a range ``0-99`` (inclusive), a list ``3,5,8``, or both
+    (``0-9,20``); every seed a non-negative integer."""
+    out: list[int] = []
+    try:
+        for part in text.split(","):
+            a, sep, b = part.strip().partition("-")
+            lo, hi = int(a), int(b) if sep else int(a)
+            if lo < 0 or hi < lo:
+                raise ValueError
+            out += range(lo, hi + 1)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"seeds {text!r}: write a range like 1000-1099 or a list like 3,5,8 (non-negative, A <= B)") from None
+    return out
+
+
 def comma_list(choices: tuple[str, ...]) -> Any:
     """argparse type of a comma-separated list of names from ``choices`` (``--tasks rope,blocks``)."""
     def parse(text: str) -> list[str]:

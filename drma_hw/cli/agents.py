@@ -16,7 +16,7 @@ import json
 from pathlib import Path
 
 from ..errors import DrmaError
-from ._common import comma_list, emit, renamed, robot_description, table
+from ._common import comma_list, emit, renamed, robot_description, seed_list, table
 from ._scenes import FAMILIES, SCENE_HELP, SCENES, is_file_ref, load_scene, scene_ref
 
 
@@ -45,7 +45,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--tasks", type=comma_list(SCENES), default=None, metavar="A,B", help="built-in tasks, comma-separated (default: all four unless --family)")
     d.add_argument("--family", type=comma_list(FAMILIES), default=[], metavar="A,B", help="task families, comma-separated (generated scenes)")
     renamed(d, "--scenes", "--tasks A,B (built-in) and --family A,B (generated)", takes_value=True)
-    d.add_argument("--seeds", default="0-99", help="scene seeds, e.g. 0-199 or 3,5,8 (0-999 only: seeds >= 1000 are evaluation only)")
+    d.add_argument("--seeds", type=seed_list, default=seed_list("0-99"), metavar="A-B|A,B,...",
+                   help="scene seeds, e.g. 0-199 or 3,5,8 (0-999 only: seeds >= 1000 are evaluation only)")
     d.add_argument("--seed", type=int, default=0, help="the generator's own seed (detours, feedback, wrong proposals)")
     d.add_argument("--off-path", type=float, default=0.3, help="probability of a random feasible detour per step (default 0.3)")
     d.add_argument("--feedback-rate", type=float, default=0.25, help="probability of a refusal-feedback example per state (default 0.25)")
@@ -112,18 +113,6 @@ def _moved(old: str, new: str):
     return refuse
 
 
-def parse_seeds(text: str) -> list[int]:
-    """``"0-99"`` or ``"3,5,8"`` or ``"0-9,20"`` -> the list of seeds."""
-    out: list[int] = []
-    try:
-        for part in text.split(","):
-            a, _, b = part.strip().partition("-")
-            out += list(range(int(a), int(b) + 1)) if b else [int(a)]
-    except ValueError:
-        raise ValueError(f"seeds {text!r}: write a range like 0-99 or a list like 3,5,8") from None
-    return out
-
-
 def layout_factory(args: argparse.Namespace):
     """``(scene, seed) -> SceneLayout`` for paper scenes and ``family:NAME`` generated ones."""
     desc = robot_description(args)
@@ -144,7 +133,7 @@ def cmd_dataset(args: argparse.Namespace) -> int:
     from drma_agents.dataset import DatasetSpec, generate, write_jsonl
 
     scenes = (args.tasks if args.tasks is not None else [] if args.family else list(SCENES)) + [f"family:{f}" for f in args.family]
-    spec = DatasetSpec(scenes, parse_seeds(args.seeds), args.seed, args.off_path, args.feedback_rate, args.wrong_proposal,
+    spec = DatasetSpec(scenes, list(args.seeds), args.seed, args.off_path, args.feedback_rate, args.wrong_proposal,
                        list(args.modes), args.rollouts)
     n, digest = write_jsonl(generate(spec, layout_factory(args)), args.out)
     meta = {"spec": spec.as_dict(), "examples": n, "sha256": digest, "file": str(args.out)}

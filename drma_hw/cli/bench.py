@@ -42,25 +42,14 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from drma_agents.benchmark import SceneCase, TrialSpec, trial_specs
+from drma_agents.benchmark import SceneCase, TrialSpec, compact_seeds, trial_specs
 
 from ..errors import DrmaError
-from ._common import comma_list, emit, robot_description, table
+from ._common import comma_list, emit, robot_description, seed_list, table
 from ._hardware import BackendOptions
 from ._scenes import FAMILIES, SCENES
 from .run import LLM_HELP, add_planning_arguments
 from .trial import TrialConfig, prepare_out
-
-
-def _seed_range(text: str) -> range:
-    lo, sep, hi = text.partition("-")
-    try:
-        a, b = int(lo), int(hi) if sep else int(lo)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected seeds as A-B (inclusive), e.g. 1000-1099") from None
-    if a < 0 or b < a:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected 0 <= A <= B")
-    return range(a, b + 1)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -69,7 +58,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     src.add_argument("--tasks", type=comma_list(SCENES), default=None, help="built-in tasks, comma-separated (default: all four)")
     src.add_argument("--scenes", default=None, metavar="GLOB", help="scene files (quote the pattern, e.g. 'scenes/*.toml')")
     src.add_argument("--family", choices=FAMILIES, default=None, help="a task family generated on the fly (with --seeds)")
-    src.add_argument("--seeds", type=_seed_range, default=None, metavar="A-B", help="--family: scene seeds (>= 1000: evaluation only)")
+    src.add_argument("--seeds", type=seed_list, default=None, metavar="A-B|A,B,...", help="--family: scene seeds (>= 1000: evaluation only)")
     src.add_argument("--bottles", type=int, default=None, help="--family bottles: bottles per scene (1-6; default: drawn)")
     src.add_argument("--kinds", type=int, default=None, help="--family bottles: kinds per scene (1-3; default: drawn)")
     src.add_argument("--blocks", type=int, default=None, help="--family blocks: blocks per scene (2-5; default: drawn)")
@@ -290,7 +279,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 def _command(args: argparse.Namespace) -> str:
     if args.family:
-        parts = ["drma-hw bench", "--family", args.family, "--seeds", f"{args.seeds.start}-{args.seeds.stop - 1}"]
+        parts = ["drma-hw bench", "--family", args.family, "--seeds", compact_seeds(args.seeds).replace(" ", "")]
         parts += [f"--{k} {getattr(args, k)}" for k in ("bottles", "kinds", "blocks") if getattr(args, k) is not None]
     elif args.scenes:
         parts = ["drma-hw bench", "--scenes", f"'{args.scenes}'"]
