@@ -51,7 +51,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--off-path", type=float, default=0.3, help="probability of a random feasible detour per step (default 0.3)")
     d.add_argument("--feedback-rate", type=float, default=0.25, help="probability of a refusal-feedback example per state (default 0.25)")
     d.add_argument("--wrong-proposal", type=float, default=0.15, help="probability that the DRMA opener proposes a wrong step (default 0.15)")
-    d.add_argument("--modes", type=comma_list(("drma", "single")), default=["drma", "single"], metavar="drma,single", help="comma-separated (default: drma,single)")
+    d.add_argument("--modes", type=comma_list(("drma", "single")), default=["drma", "single"], metavar="drma,single",
+                   help="comma-separated (default: drma,single)")
     d.add_argument("--rollouts", type=int, default=1, help="rollouts per scene and seed")
     d.add_argument("--out", type=Path, required=True, help="JSONL file to write (its spec goes beside it as FILE.spec.json)")
     d.set_defaults(func=cmd_dataset)

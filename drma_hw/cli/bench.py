@@ -62,7 +62,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     src.add_argument("--bottles", type=int, default=None, help="--family bottles: bottles per scene (1-6; default: drawn)")
     src.add_argument("--kinds", type=int, default=None, help="--family bottles: kinds per scene (1-3; default: drawn)")
     src.add_argument("--blocks", type=int, default=None, help="--family blocks: blocks per scene (2-5; default: drawn)")
-    p.add_argument("--modes", type=comma_list(("drma", "single")), default=["drma", "single"], metavar="drma,single", help="comma-separated (default: drma,single)")
+    p.add_argument("--modes", type=comma_list(("drma", "single")), default=["drma", "single"], metavar="drma,single",
+                   help="comma-separated (default: drma,single)")
     p.add_argument("--feedback", type=comma_list(("on", "off")), default=["on", "off"], metavar="on,off", help="comma-separated on,off (default: both)")
     p.add_argument("--trials", type=int, default=3, help="--tasks: trials per group (seeds --seed .. --seed + N - 1)")
     p.add_argument("--seed", type=int, default=0, help="--tasks: first seed (scene placement and LLM)")
