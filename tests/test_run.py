@@ -139,3 +139,10 @@ def test_run_refuses_a_folder_that_holds_an_earlier_run_unless_overwrite(tmp_pat
     (tmp_path / "file").write_text("x")
     assert main([*argv[:-1], str(tmp_path / "file")]) == 2
     assert "is a file, not a folder" in capsys.readouterr().err
+
+
+def test_a_hardware_option_on_the_symbolic_backend_is_refused_not_ignored(tmp_path, capsys) -> None:
+    for flag in (["--trace", "bus.log"], ["--period", "4"], ["--plant", "motor"]):
+        assert main(["run", "bottles-1", "--backend", "symbolic", "--llm", "search", "--out", str(tmp_path / "r"), *flag]) == 2
+        assert f"{flag[0]} does not apply to --backend symbolic" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()  # refused before anything was written

@@ -36,6 +36,9 @@ from ._progress import Progress, progress_transcript
 log = logging.getLogger("drma_hw.cli")
 
 SIMULATED = ("mujoco", "vcan", "symbolic")  # backends on which time may run faster than the wall clock
+HARDWARE_OPTIONS = (("can_interface", "--can-interface"), ("period", "--period"), ("velocity_feedback", "--velocity-feedback"),
+                    ("max_bus_load", "--max-bus-load"), ("trace", "--trace"), ("plant", "--plant"), ("emulator_offset", "--emulator-offset"),
+                    ("rt_priority", "--rt-priority"))
 
 
 @dataclass(frozen=True)
@@ -85,6 +88,10 @@ class TrialConfig:
                 raise DrmaError(f"--{name.replace('_', '-')} must be at least 1, got {v}")
         if self.mode not in ("drma", "single"):
             raise DrmaError(f"mode {self.mode!r}: expected drma or single")
+        if self.backend.name == "symbolic":  # nothing is driven: a hardware option would be silently ignored
+            given = [flag for name, flag in HARDWARE_OPTIONS if getattr(self.backend, name) is not None]
+            if given:
+                raise DrmaError(f"{given[0]} does not apply to --backend symbolic (nothing moves there); leave it out or choose mujoco or vcan")
 
     def command_line(self) -> str:
         """The ``drma-hw run`` command that runs this trial again (recorded with each bench trial)."""
