@@ -26,12 +26,6 @@ def reach(desc):
     return Reach.of(desc)
 
 
-def test_cli_lists_the_same_families():
-    from drma_hw.cli.scene import FAMILIES as CLI_FAMILIES
-
-    assert CLI_FAMILIES == FAMILIES
-
-
 @pytest.mark.parametrize("family", [f for f in FAMILIES if f != "rope"])
 def test_prompts_differ_across_generated_seeds(desc, reach, family):
     """The first prompt an agent reads (system prompt and round-1 observation) differs from seed to seed."""

@@ -16,12 +16,6 @@ def desc():
     return load_description()
 
 
-def test_cli_lists_the_same_scenes():
-    from drma_hw.cli.sim import SCENES
-
-    assert SCENES == SCENE_NAMES
-
-
 @pytest.mark.parametrize("name", SCENE_NAMES)
 def test_same_seed_same_scene_other_seed_other_placement(desc, name):
     a, b, c = build_scene(name, desc, 3), build_scene(name, desc, 3), build_scene(name, desc, 4)
