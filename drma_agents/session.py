@@ -40,7 +40,8 @@ class ProviderChoice:
     def parse(cls, spec: str | None, *, host: str | None = None, n_ctx: int = 2048, n_threads: int = 2,
               adapter: str | None = None) -> ProviderChoice:
         """``--llm PROVIDER[:MODEL]`` → the choice: ``embedded`` (or ``embedded:FILE.gguf``),
-        ``ollama:MODEL`` (or ``ollama`` with ``OLLAMA_MODEL`` set), ``script:FILE``, ``search``.
+        ``ollama:MODEL`` (or ``ollama`` with ``OLLAMA_MODEL`` set), ``script:FILE``, ``search``,
+        ``random`` (the random-feasible floor, with scored decoding).
         ``None``: :func:`~drma_agents.llm.default_provider`. The one parser of the spelling:
         ``run``, ``bench`` and every other command that takes ``--llm`` use it."""
         spec = spec or default_provider()
@@ -58,9 +59,9 @@ class ProviderChoice:
             if not Path(arg).is_file():
                 raise AgentError(f"--llm script:{arg}: no such file")
             return cls("script", script=Path(arg))
-        if kind == "search" and not arg:
-            return cls("search")
-        raise AgentError(f"--llm {spec!r}: expected embedded[:FILE.gguf], ollama:MODEL, script:FILE or search")
+        if kind in ("search", "random") and not arg:
+            return cls(kind)
+        raise AgentError(f"--llm {spec!r}: expected embedded[:FILE.gguf], ollama:MODEL, script:FILE, search or random")
 
     def as_dict(self) -> dict[str, Any]:
         return {"provider": self.provider, "model": self.model, "host": self.host,

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from drma_hw.can.backend import virtual_backend
-from drma_hw.can.driver import LOCKSTEP_PERIODS, DriverConfig
+from drma_hw.can.config import LOCKSTEP_PERIODS, DriverConfig
 from drma_hw.can.trace import read_trace
 from drma_hw.loop import ControlLoop
 from drma_hw.safety import SafetySupervisor

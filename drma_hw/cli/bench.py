@@ -139,14 +139,17 @@ def grid(args: argparse.Namespace, cases: list[SceneCase], out: Path) -> list[Tr
 
 def trial_config(args: argparse.Namespace, spec: TrialSpec, threads: int) -> TrialConfig:
     """One trial of the grid as the configuration ``drma-hw run`` would build: quiet, no
-    video, simulated time on the twin. Scored decoding and the adapter are the embedded
-    model's; the oracle and the other providers keep their own."""
-    embedded = spec.llm.partition(":")[0] == "embedded"
+    video, simulated time on the twin. Scored decoding goes to the providers that choose
+    among the feasible steps (embedded, random), the adapter to the embedded model; the
+    oracle and the other providers keep their own."""
+    provider = spec.llm.partition(":")[0]
+    embedded = provider == "embedded"
+    scored = provider in ("embedded", "random")  # the providers that choose among the feasible steps
     backend = BackendOptions(name=args.backend, realtime_off=True if args.backend != "symbolic" else None)
     return TrialConfig(
         scene=spec.scene, backend=backend, seed=spec.seed, mode=spec.mode, feedback=spec.feedback, llm=spec.llm, host=args.host,
         threads=threads, adapter=args.adapter if embedded else None, rounds=args.rounds, replans=args.replans, turns=args.turns,
-        temperature=args.temperature, max_tokens=args.max_tokens, masked=args.masked, decoding=args.decoding if embedded else "free",
+        temperature=args.temperature, max_tokens=args.max_tokens, masked=args.masked, decoding=args.decoding if scored else "free",
         out=Path(spec.out), overwrite=args.overwrite, video=False, robot=args.robot)
 
 

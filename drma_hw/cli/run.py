@@ -18,7 +18,8 @@ from ._scenes import SCENE_HELP, scene_ref
 from .trial import TrialConfig, run_trial
 
 LLM_HELP = ("PROVIDER[:MODEL]: embedded (SmolLM2 in-process, the default; embedded:FILE.gguf for another model), ollama:MODEL, "
-            "script:FILE (JSONL replies), or search (the oracle: the search optimum as replies)")
+            "script:FILE (JSONL replies), search (the oracle: the search optimum as replies), or random (a random feasible step; "
+            "with --decoding score)")
 
 
 def add_planning_arguments(p: argparse.ArgumentParser) -> None:
