@@ -76,11 +76,11 @@ def codec(cycles: int, repeats: int) -> dict:
             cb(0x180 + nids[j], frames[j], 0.0)
 
     def with_canopen() -> None:
-        for j, (node, rp, tp, cw_var, target_var) in enumerate(nodes):
+        for j, (_node, rp, _tp, cw_var, target_var) in enumerate(nodes):
             cw_var.raw = 0x000F
             target_var.raw = int(master.targets[j])
             bytes(rp.data)  # the frame canopen's transmit() would send
-        for j, (node, rp, tp, *_rest) in enumerate(nodes):
+        for j, (_node, _rp, tp, *_rest) in enumerate(nodes):
             tp.on_message(tp.cob_id, bytearray(frames[j]), 0.0)
 
     # the two must agree on the bytes before their cost is compared

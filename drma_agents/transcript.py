@@ -3,8 +3,10 @@ step and timing, one JSON object per line, written as it happens (a crash keeps 
 
 Record types (field ``type``): ``run_start`` (config, scene layout), ``llm_call`` (agent,
 round, attempt, turn, messages, schema, reply, tokens, latency, seed, temperature),
-``proposal`` (the plan fields a planner returned), ``verdict`` (stage, reason, keyframes),
-``step`` (executed plan and outcome), ``round_end``, ``run_end`` (result).
+``observation`` (what the environment reported at the start of a round: object centres, what
+each cup holds, joint configuration), ``proposal`` (the plan fields a planner returned),
+``verdict`` (stage, reason, keyframes), ``step`` (executed plan and outcome), ``round_end``
+(with the environment's success verdict), ``run_end`` (result).
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import numpy as np
 from drma_hw.scene import Location, SceneLayout, SceneObject
 
 from .errors import TranscriptError
+from .jsonl import read_objects
 
 
 def _jsonable(value: Any) -> Any:
@@ -74,19 +77,12 @@ class Transcript:
 def read_transcript(path: str | Path) -> list[dict[str, Any]]:
     """All records of a transcript file."""
     p = Path(path)
-    try:
-        lines = p.read_text(encoding="utf-8").splitlines()
-    except OSError as exc:
-        raise TranscriptError(f"cannot read the transcript {p}: {exc.strerror or exc}") from None
     out = []
-    for n, line in enumerate(lines, 1):
-        if not line.strip():
-            continue
-        try:
-            out.append(json.loads(line))
-        except json.JSONDecodeError as exc:
-            raise TranscriptError(f"{p}:{n}: not a JSON line ({exc.msg})") from None
-    if not out or out[0].get("type") != "run_start":
+    for n, rec in read_objects(p, TranscriptError, "the transcript"):
+        if not isinstance(rec.get("type"), str):
+            raise TranscriptError(f"{p}:{n}: the record has no \"type\" field (run_start, llm_call, verdict, step, ...)")
+        out.append(rec)
+    if not out or out[0]["type"] != "run_start":
         raise TranscriptError(f"{p} is not a drma agents transcript (it does not begin with a run_start record)")
     return out
 
@@ -98,8 +94,10 @@ def layout_to_dict(layout: SceneLayout) -> dict[str, Any]:
 def layout_from_dict(d: dict[str, Any]) -> SceneLayout:
     """Inverse of :func:`layout_to_dict` (tuples restored)."""
     try:
-        objs = tuple(SceneObject(**{**o, "size": tuple(o["size"]), "position": tuple(o["position"]), "handled_by": tuple(o["handled_by"])}) for o in d["objects"])
-        locs = tuple(Location(**{**lc, "center": tuple(lc["center"]), "size": tuple(lc["size"]), "reachable_by": tuple(lc["reachable_by"])}) for lc in d["locations"])
+        objs = tuple(SceneObject(**{**o, "size": tuple(o["size"]), "position": tuple(o["position"]), "handled_by": tuple(o["handled_by"])})
+                     for o in d["objects"])
+        locs = tuple(Location(**{**lc, "center": tuple(lc["center"]), "size": tuple(lc["size"]), "reachable_by": tuple(lc["reachable_by"])})
+                     for lc in d["locations"])
         return SceneLayout(
             name=d["name"], task=d["task"], objects=objs, locations=locs, goal=dict(d["goal"]),
             coupled=tuple(tuple(g) for g in d.get("coupled", ())), constraints=tuple(d.get("constraints", ())),

@@ -90,7 +90,8 @@ BROKEN = {
                                     InvalidSceneError, r"location 'bed_2_tray': it holds at most 1 objects .* puts 2 there"),
     "goal location too small": (_edit("capacity = 2\n", "", _edit("size = [0.08, 0.14]", "size = [0.07, 0.07]")), InvalidSceneError,
                                 r"location 'bed_1_tray': it has room for 1 object"),
-    "partly overlapping locations": (_edit("center = [0.47, -0.31]", "center = [0.44, -0.12]").replace("position = [0.468, -0.312]", "position = [0.44, -0.125]"),
+    "partly overlapping locations": (_edit("center = [0.47, -0.31]", "center = [0.44, -0.12]")
+                                     .replace("position = [0.468, -0.312]", "position = [0.44, -0.125]"),
                                      InvalidSceneError, r"location 'shelf_front': it partly overlaps location 'central_area'"),
     "floating location": (_edit('capacity = 1\n', 'capacity = 1\nsurface = 0.05\n'), InvalidSceneError,
                           r"location 'bed_2_tray': its surface is 0.050 m above the table but no fixture"),
@@ -145,8 +146,8 @@ def test_commands_take_a_scene_file_and_a_run_on_a_file_replays(tmp_path, capsys
     assert main(["scene", "export", "bottles-2", "--seed", "3", "-o", str(out)]) == 0
     assert main(["--json", "agents", "optimum", "--scene", str(out)]) == 0
     capsys.readouterr()
-    transcript = tmp_path / "t.jsonl"
-    assert main(["--json", "agents", "run", "--scene", str(out), "--provider", "search", "--transcript", str(transcript)]) == 0
+    transcript = tmp_path / "run" / "transcript.jsonl"
+    assert main(["--json", "run", "--scene", str(out), "--backend", "symbolic", "--llm", "search", "--out", str(tmp_path / "run"), "--quiet"]) == 0
     result = json.loads(capsys.readouterr().out)
     assert result["success"] is True
     start = json.loads(transcript.read_text().splitlines()[0])

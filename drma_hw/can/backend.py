@@ -35,7 +35,7 @@ from .cia402 import Command, State, decode_statusword
 from .bringup import CanopenMaster, NodeInfo
 from .config import DriverConfig
 from .cyclic import suction_outputs, vacuum_inputs
-from .trace import BusTrace
+from .trace import BusTrace, bus_channel_id
 
 log = logging.getLogger(__name__)
 
@@ -55,7 +55,7 @@ class CanBackend(Backend):
         self.buses = buses
         self.emulator = emulator  # a DriveEmulator this backend started (vcan) and stops on close
         self.loads: list[BusLoad] = []
-        self._trace = BusTrace(trace) if trace else None
+        self._trace = BusTrace(trace, _trace_names(buses, virtual=emulator is not None)) if trace else None
         self.master = CanopenMaster(description, buses, config, trace=self._trace)
         cans = [j.can for j in description.joints]
         self._zero = np.array([c.zero_offset for c in cans], dtype=float)
@@ -212,6 +212,18 @@ class CanBackend(Backend):
 
 
 # ---------------------------------------------------------------------- factories
+def _trace_names(buses: dict[str, can.BusABC], *, virtual: bool) -> dict[str, str]:
+    """One name per bus in a trace: the description's channel on the virtual bus (its own ids
+    are private to this process), the interface's channel on a real one (what ``candump``
+    shows and ``canplayer`` replays onto)."""
+    names: dict[str, str] = {}
+    for ch, bus in buses.items():
+        opened = bus_channel_id(bus) or ch
+        name = ch if virtual else opened
+        names[ch] = names[opened] = name
+    return names
+
+
 def open_bus(channel: str, interface: str | None = None, bitrate: int | None = None) -> can.BusABC:
     """A python-can bus on ``channel``. Without ``interface``, python-can's configuration
     (``~/.canrc``, ``CAN_INTERFACE`` …) decides and SocketCAN is the fallback."""
@@ -219,7 +231,7 @@ def open_bus(channel: str, interface: str | None = None, bitrate: int | None = N
     if interface is None:
         try:
             cfg = can.util.load_config()
-        except Exception:  # a broken config file: fall back, python-can logs it
+        except Exception:  # noqa: BLE001 — a broken config file: fall back, python-can logs it
             cfg = {}
         interface = cfg.get("interface") or "socketcan"
     kwargs["interface"] = interface
@@ -237,7 +249,7 @@ def hardware_backend(desc: RobotDescription, channel: str, config: DriverConfig,
     """The real robot. ``channel``: if it is one of the description's channel names, every
     channel of the description is opened under its own name; otherwise the description
     must use a single channel, which is opened as ``channel``."""
-    names = sorted({j.can.channel for j in desc.joints} | {desc.suction.channel})
+    names = list(desc.channels)
     if channel in names:
         mapping = {ch: ch for ch in names}
     elif len(names) == 1:
@@ -286,7 +298,7 @@ def virtual_backend(desc: RobotDescription, config: DriverConfig, *, plant=None,
     description, private to this backend), and the master on the same channels."""
     from .emulator import DriveEmulator
 
-    names = sorted({j.can.channel for j in desc.joints} | {desc.suction.channel})
+    names = list(desc.channels)
     run = f"drma-vcan-{os.getpid()}-{next(_virtual_ids)}"
     os_names = {ch: f"{run}-{ch}" for ch in names}
     emu_buses = {ch: can.Bus(interface="virtual", channel=os_names[ch]) for ch in names}

@@ -136,13 +136,13 @@ class CanopenMaster(CyclicMaster):
         for task in self._heartbeat_tasks:
             try:
                 task.stop()
-            except Exception:  # a bus already gone
+            except Exception:  # noqa: BLE001 — a bus already gone: closing goes on
                 pass
         self._heartbeat_tasks = []
         for net in self.networks.values():
             try:
                 net.disconnect()
-            except Exception as exc:
+            except Exception as exc:  # noqa: BLE001 — closing goes on whatever one network's disconnect raises
                 log.debug("disconnect: %s", exc)
         self.networks = {}
         for bus in self.buses.values():
@@ -274,7 +274,7 @@ class CanopenMaster(CyclicMaster):
         hb_ms = int(round(cfg.heartbeat_period * 1e3))
         consumer = (od.MASTER_NODE_ID << 16) | int(round(cfg.heartbeat_timeout * 1e3))
         for (ch, nid), info in self.nodes.items():
-            w = lambda idx, sub, v: self.sdo_write(ch, nid, idx, sub, v)  # noqa: E731 - one node's writes below
+            w = lambda idx, sub, v, ch=ch, nid=nid: self.sdo_write(ch, nid, idx, sub, v)  # noqa: E731 - one node's writes below
             self._identify(ch, nid, info)
             if (ch, nid) in self._joint_of:
                 j = self._joint_of[(ch, nid)]

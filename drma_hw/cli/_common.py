@@ -25,9 +25,65 @@ def seed_arg(text: str) -> int:
     return value
 
 
-def robot_description(args: argparse.Namespace) -> RobotDescription:
+def millis(text: str) -> float:
+    """argparse type of a control period given in milliseconds (``--period 4``): seconds."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"period must be a number of milliseconds, got {text!r}") from None
+    if not 0.1 <= v <= 1000:
+        raise argparse.ArgumentTypeError(f"period must be between 0.1 and 1000 ms, got {v}")
+    return v / 1e3
+
+
+def seed_list(text: str) -> list[int]:
+    """argparse type of scene seeds: a range ``0-99`` (inclusive), a list ``3,5,8``, or both
+    (``0-9,20``); every seed a non-negative integer."""
+    out: list[int] = []
+    try:
+        for part in text.split(","):
+            a, sep, b = part.strip().partition("-")
+            lo, hi = int(a), int(b) if sep else int(a)
+            if lo < 0 or hi < lo:
+                raise ValueError
+            out += range(lo, hi + 1)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"seeds {text!r}: write a range like 1000-1099 or a list like 3,5,8 (non-negative, A <= B)") from None
+    return out
+
+
+def comma_list(choices: tuple[str, ...]) -> Any:
+    """argparse type of a comma-separated list of names from ``choices`` (``--tasks rope,blocks``)."""
+    def parse(text: str) -> list[str]:
+        items = [t.strip() for t in text.split(",") if t.strip()]
+        bad = [t for t in items if t not in choices]
+        if bad or not items:
+            raise argparse.ArgumentTypeError(f"{text!r}: choose from {', '.join(choices)} (comma-separated)")
+        return items
+    return parse
+
+
+class _Renamed(argparse.Action):
+    """A flag that was renamed: using it is one error naming the new spelling."""
+
+    def __init__(self, option_strings: list[str], dest: str, new: str = "", **kwargs: Any) -> None:
+        self.new = new
+        super().__init__(option_strings, dest, nargs=kwargs.pop("nargs", 0), help=argparse.SUPPRESS, default=argparse.SUPPRESS)
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: Any, option_string: str | None = None) -> None:
+        parser.error(f"{option_string} is now spelled {self.new}")
+
+
+def renamed(p: argparse.ArgumentParser, old: str, new: str, *, takes_value: bool = False) -> None:
+    """Keep ``old`` as a hidden flag whose use is refused naming ``new`` (``--no-feedback`` →
+    ``--feedback off``): a script written for the old spelling fails with the fix in the message."""
+    p.add_argument(old, action=_Renamed, new=new, nargs=1 if takes_value else 0, dest=f"_renamed_{old.lstrip('-')}")
+
+
+def robot_description(args: Any) -> RobotDescription:
     """The description selected by ``--robot`` (validated), its ``[motion]`` timing replaced
-    by ``--timing`` / ``--speed`` where the command has them and they are given."""
+    by ``--timing`` / ``--speed`` where the command has them and they are given. ``args``:
+    parsed arguments or a :class:`~drma_hw.cli.trial.TrialConfig` (the same fields)."""
     desc = load_description(args.robot)
     timing, speed = getattr(args, "timing", None), getattr(args, "speed", None)
     if timing is None and speed is None:
@@ -38,7 +94,7 @@ def robot_description(args: argparse.Namespace) -> RobotDescription:
 
     motion = replace(desc.motion, **({"timing": timing} if timing else {}), **({"speed": speed} if speed is not None else {}))
     try:
-        TimeScaling(motion.timing, motion.speed, motion.jerk_ratio).validate()  # type: ignore[arg-type]
+        TimeScaling(motion.timing, motion.speed, motion.jerk_ratio).validate()  # type: ignore[arg-type]  # validate() refuses a timing that is not one of the modes
     except DrmaError as exc:
         raise ValueError(f"--speed/--timing: {exc}") from None
     return replace(desc, motion=motion)

@@ -6,7 +6,8 @@ import argparse
 import math
 from pathlib import Path
 
-from ._common import add_timing_arguments, emit, robot_description, table
+from ..motion.limits import DEFAULT_PERIOD
+from ._common import add_timing_arguments, emit, millis, robot_description, table
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -29,13 +30,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     cmp_.add_argument("--down", type=float, default=0.10, help="goal offset below the home tool pose [m] (default 0.10)")
     cmp_.add_argument("--arms", choices=("both", "left", "right"), default="both", help="which arms get a goal (default both)")
     cmp_.add_argument("--orientation", choices=("full", "axis", "none"), default="full", help="orientation matching (default full)")
-    cmp_.add_argument("--period", type=float, default=0.004, help="control period of the limited trajectories [s] (default 0.004)")
+    cmp_.add_argument("--period", type=millis, default=DEFAULT_PERIOD, metavar="MS",
+                      help=f"control period of the limited trajectories in ms (default {DEFAULT_PERIOD * 1e3:g})")
     cmp_.add_argument("--seed", type=int, default=0, help="RRT seed (default 0)")
     add_timing_arguments(cmp_)
     cmp_.add_argument("--bound", action="store_true",
                       help="also the time-optimal duration of each attractor path under the velocity and acceleration limits (TOPP-RA; "
                            "needs the optional toppra: pip install 'drma[bench]')")
-    cmp_.add_argument("-o", "--output", type=Path, metavar="DIR", help="write the PNG figures (Fig. 10-13 style) into DIR")
+    cmp_.add_argument("-o", "--out", type=Path, metavar="DIR", help="write the PNG figures (Fig. 10-13 style) into DIR")
     cmp_.set_defaults(func=cmd_compare)
 
 
@@ -50,8 +52,8 @@ def cmd_attractor_1d(args: argparse.Namespace) -> int:
     _check_positive("duration", args.duration)
     series = compare_1d(y0=args.y0, g=args.goal, alpha=args.alpha, beta=args.beta, mu=args.mu, c=args.c, duration=args.duration)
     data = {
-        name: {"peak_velocity": s.peak_velocity, "converged": s.converged, "time_to_converge": s.time_to_converge if math.isfinite(s.time_to_converge) else None,
-               "final_position": float(s.y[-1])}
+        name: {"peak_velocity": s.peak_velocity, "converged": s.converged,
+               "time_to_converge": s.time_to_converge if math.isfinite(s.time_to_converge) else None, "final_position": float(s.y[-1])}
         for name, s in series.items()
     }
     if args.plot:
@@ -93,14 +95,14 @@ def cmd_compare(args: argparse.Namespace) -> int:
             data[name]["timing"] = run.trajectory.meta.get("timing")
             data[name]["speed"] = run.trajectory.meta.get("speed")
             if args.bound:
-                bound = time_optimal_duration(desc, run.plan.q)  # type: ignore[union-attr]
+                bound = time_optimal_duration(desc, run.plan.q)  # type: ignore[union-attr]  # an attractor run has its plan
                 data[name]["time_optimal_bound"] = bound
                 data[name]["duration_over_bound"] = run.trajectory.duration / bound
     figures = []
-    if args.output:
+    if args.out:
         from ..motion import plots
 
-        out: Path = args.output
+        out: Path = args.out
         out.mkdir(parents=True, exist_ok=True)
         trajs = {n: r.trajectory for n, r in runs.items() if r.trajectory is not None}
         if trajs:
