@@ -65,6 +65,16 @@ class LLMClient(Protocol):
 
 
 PROVIDERS = ("embedded", "ollama", "script", "search", "random")
+SCORING_PROVIDERS = ("embedded", "random")  # they can choose among the feasible steps (scored decoding)
+
+
+def resolve_decoding(requested: str, provider: str) -> str:
+    """``--decoding auto`` (the default): ``score`` for the providers that can choose among the
+    feasible steps — for the small embedded model that is what makes it plan at all
+    (docs/benchmark.md) — and ``free`` generation for the others; ``free``/``score`` as given."""
+    if requested == "auto":
+        return "score" if provider in SCORING_PROVIDERS else "free"
+    return requested
 
 
 def default_provider() -> str:

@@ -53,3 +53,14 @@ def test_random_policy_never_proposes_a_refused_step_and_repeats_itself(desc, tm
 def test_random_policy_refuses_free_generation() -> None:
     with pytest.raises(ProviderError, match="--decoding score"):
         make_client("random").complete([{"role": "user", "content": "plan"}])
+
+
+@pytest.mark.parametrize(("llm", "decoding"), [("random", "score"), ("embedded", "score"), ("search", "free"), (None, "score")])
+def test_run_scores_by_default_where_the_provider_can_choose(llm, decoding, monkeypatch) -> None:
+    from drma_hw.cli import build_parser
+    from drma_hw.cli.run import trial_config
+
+    monkeypatch.delenv("OLLAMA_HOST", raising=False)
+    argv = ["run", "bottles-1", "--backend", "symbolic"] + (["--llm", llm] if llm else [])
+    assert trial_config(build_parser().parse_args(argv)).decoding == decoding
+    assert trial_config(build_parser().parse_args([*argv, "--decoding", "free"])).decoding == "free"

@@ -43,6 +43,7 @@ from pathlib import Path
 from typing import Any
 
 from drma_agents.benchmark import SceneCase, TrialSpec, compact_seeds, trial_specs
+from drma_agents.llm import SCORING_PROVIDERS, resolve_decoding
 
 from ..errors import DrmaError
 from ._common import comma_list, emit, robot_description, seed_list, table
@@ -144,12 +145,12 @@ def trial_config(args: argparse.Namespace, spec: TrialSpec, threads: int) -> Tri
     oracle and the other providers keep their own."""
     provider = spec.llm.partition(":")[0]
     embedded = provider == "embedded"
-    scored = provider in ("embedded", "random")  # the providers that choose among the feasible steps
+    scored = provider in SCORING_PROVIDERS  # the providers that choose among the feasible steps
     backend = BackendOptions(name=args.backend, realtime_off=True if args.backend != "symbolic" else None)
     return TrialConfig(
         scene=spec.scene, backend=backend, seed=spec.seed, mode=spec.mode, feedback=spec.feedback, llm=spec.llm, host=args.host,
         threads=threads, adapter=args.adapter if embedded else None, rounds=args.rounds, replans=args.replans, turns=args.turns,
-        temperature=args.temperature, max_tokens=args.max_tokens, masked=args.masked, decoding=args.decoding if scored else "free",
+        temperature=args.temperature, max_tokens=args.max_tokens, masked=args.masked, decoding=resolve_decoding(args.decoding, provider) if scored else "free",
         out=Path(spec.out), overwrite=args.overwrite, video=False, robot=args.robot)
 
 
@@ -302,7 +303,7 @@ def _command(args: argparse.Namespace) -> str:
         parts += ["--rounds", str(args.rounds)]
     if args.masked:
         parts.append("--masked")
-    if args.decoding != "free":
+    if args.decoding != "auto":
         parts += ["--decoding", args.decoding]
     if args.adapter:
         parts += ["--adapter", args.adapter]

@@ -30,8 +30,9 @@ def add_planning_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--temperature", type=float, default=0.0)
     p.add_argument("--max-tokens", type=int, default=160, help="completion tokens per LLM call (default 160)")
     p.add_argument("--masked", action="store_true", help="feasibility-masked decoding")
-    p.add_argument("--decoding", choices=("free", "score"), default="free",
-                   help="free: generate the reply; score: pick the likeliest feasible step by log-probability (embedded only)")
+    p.add_argument("--decoding", choices=("auto", "free", "score"), default="auto",
+                   help="free: generate the reply; score: pick the likeliest feasible step by log-probability (embedded, random); "
+                        "auto (default): score where the provider can, else free")
     p.add_argument("--adapter", default=None, metavar="FILE|none",
                    help="embedded: GGUF LoRA adapter (default: the one shipped for the default model; none: the bare model)")
     p.add_argument("--host", default=None, help="Ollama server URL (default: OLLAMA_HOST or http://127.0.0.1:11434)")
@@ -66,11 +67,14 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def trial_config(args: argparse.Namespace) -> TrialConfig:
     """The arguments of ``drma-hw run`` as a trial configuration."""
+    from drma_agents.llm import resolve_decoding
+    from drma_agents.session import ProviderChoice
+
     return TrialConfig(
         scene=scene_ref(args, "task"), backend=BackendOptions.of(args), seed=0 if args.seed is None else args.seed, mode=args.mode,
         feedback=args.feedback == "on", llm=args.llm, host=args.host, n_ctx=args.n_ctx, threads=args.threads, adapter=args.adapter,
         rounds=args.rounds, replans=args.replans, turns=args.turns, temperature=args.temperature, max_tokens=args.max_tokens,
-        masked=args.masked, decoding=args.decoding, out=args.out, overwrite=args.overwrite, video=not args.no_video,
+        masked=args.masked, decoding=resolve_decoding(args.decoding, ProviderChoice.parse(args.llm).provider), out=args.out, overwrite=args.overwrite, video=not args.no_video,
         video_fps=args.video_fps, plots=not args.no_plots, robot=args.robot, timing=args.timing, speed=args.speed)
 
 
