@@ -74,7 +74,8 @@ def trial_config(args: argparse.Namespace) -> TrialConfig:
         scene=scene_ref(args, "task"), backend=BackendOptions.of(args), seed=0 if args.seed is None else args.seed, mode=args.mode,
         feedback=args.feedback == "on", llm=args.llm, host=args.host, n_ctx=args.n_ctx, threads=args.threads, adapter=args.adapter,
         rounds=args.rounds, replans=args.replans, turns=args.turns, temperature=args.temperature, max_tokens=args.max_tokens,
-        masked=args.masked, decoding=resolve_decoding(args.decoding, ProviderChoice.parse(args.llm).provider), out=args.out, overwrite=args.overwrite, video=not args.no_video,
+        masked=args.masked, decoding=resolve_decoding(args.decoding, ProviderChoice.parse(args.llm).provider), out=args.out,
+        overwrite=args.overwrite, video=not args.no_video,
         video_fps=args.video_fps, plots=not args.no_plots, robot=args.robot, timing=args.timing, speed=args.speed)
 
 
