@@ -20,13 +20,13 @@ reference the tests compare against.
 from __future__ import annotations
 
 import heapq
-from dataclasses import dataclass
-from itertools import product
+from dataclasses import dataclass, field
+from itertools import combinations, product
 
-from drma_hw.scene import SceneLayout
+from drma_hw.scene import Location, SceneLayout, footprint, slot_candidates
 
 from .skills import Action, Skill, StepPlan, apply_step, candidate_actions, check_arm, joint_failures, place_slots
-from .world import HOME, WorldState, goal_reached, initial_state
+from .world import HOME, ObjectState, WorldState, clear_cells, goal_reached, initial_state
 
 
 @dataclass(frozen=True)
@@ -83,20 +83,22 @@ def _apart(layout: SceneLayout, state: WorldState, step: StepPlan) -> bool:
     return a != b or a == HOME or _roomy(layout, a)
 
 
-def _simple_remaining(layout: SceneLayout, state: WorldState, require_home: bool) -> int:
+def _simple_remaining(layout: SceneLayout, reach: "_Reach", state: WorldState, require_home: bool) -> int:
     """The first, loose admissible bound (kept for comparison, ``heuristic="simple"``).
 
-    An object not held needs Grasp, Move To, Place (3); a held one Move To and Place (2), or
-    just Place (1) above its goal. One step lowers the total by at most 2 (one action per
-    arm), and the arm that places last still needs a Reset afterwards.
+    An object not held needs Grasp, Move To, Place (3; 2 where a Place can already leave it
+    inside its goal); a held one Move To and Place (2), or just Place (1) above a location
+    that finishes it. One step lowers the total by at most 2 (one action per arm), and the
+    arm that places last still needs a Reset afterwards.
     """
     total = 0
     for name, goal in layout.goal.items():
         o = state.obj(name)
+        into = reach.into_goal[name]
         if o.held_by is None:
-            total += 0 if _at_goal(layout, o.location, o.position, goal) else 3
+            total += 0 if _at_goal(layout, o.location, o.position, goal) else 2 if o.location in into else 3
         else:
-            total += 1 if state.arm(o.held_by).at == goal else 2
+            total += 1 if state.arm(o.held_by).at in into else 2
     if total == 0:
         return int(require_home and any(a.at != HOME or a.holding is not None for a in state.arms))
     return -(-total // 2) + int(require_home)
@@ -106,95 +108,249 @@ def _at_goal(layout: SceneLayout, location: str, position: tuple[float, float, f
     return location == goal or layout.location(goal).contains(position[0], position[1])
 
 
+OTHER = {"left": "right", "right": "left"}
+
+
 @dataclass(frozen=True)
 class _Reach:
-    """Who may do what, precomputed once per search: arms reaching each location and arms
-    allowed to handle each object."""
+    """Who may do what, precomputed once per search: arms reaching each location, arms allowed
+    to handle each object, and per goal object where a Place can leave it inside its goal."""
 
     locations: dict[str, frozenset[str]]
     handlers: dict[str, frozenset[str]]
+    into_goal: dict[str, frozenset[str]]  # object -> locations whose Place can leave it inside its goal (the goal, its slots, a location around it)
+    goal_reach: dict[str, frozenset[str]]  # object -> arms reaching one of those locations (handling rule aside)
     bottleneck: str | None = None  # the one place of every hand-over, if the arms cannot both be above it
+    rooms: dict[str, tuple[str, ...]] = field(default_factory=dict)  # goal location (no other location overlaps it) -> objects only it finishes
+    widths: dict[str, float] = field(default_factory=dict)  # object -> footprint (m)
+    room_cache: dict = field(default_factory=dict, compare=False)  # (location, still to come, resting objects) -> (moves, culprits, movers)
 
     @classmethod
     def of(cls, layout: SceneLayout, apart: bool = True) -> "_Reach":
         shared = [loc.name for loc in layout.locations if {"left", "right"} <= set(loc.reachable_by)]
         one = shared[0] if apart and len(shared) == 1 and not _roomy(layout, shared[0]) else None
-        return cls({loc.name: frozenset(loc.reachable_by) for loc in layout.locations},
-                   {o.name: frozenset(o.handled_by) for o in layout.objects}, one)
+        locations = {loc.name: frozenset(loc.reachable_by) for loc in layout.locations}
+        into, goal_reach = {}, {}
+        for name, goal in layout.goal.items():
+            # A Place sets the object down at one of the location's slot candidates
+            # (world.free_slot), so these are exactly the locations a Place can finish it in.
+            target, width = layout.location(goal), footprint(layout.object(name))
+            into[name] = frozenset(loc.name for loc in layout.locations
+                                   if loc.name == goal or any(target.contains(x, y) for x, y in slot_candidates(layout, loc, width)))
+            goal_reach[name] = frozenset().union(*(locations[n] for n in into[name]))
+        alone = {loc.name for loc in layout.locations if not any(o.name != loc.name and _overlap(o, loc) for o in layout.locations)}
+        rooms: dict[str, list[str]] = {}
+        for name, goal in layout.goal.items():
+            if goal in alone and into[name] == {goal}:
+                rooms.setdefault(goal, []).append(name)
+        return cls(locations, {o.name: frozenset(o.handled_by) for o in layout.objects}, into, goal_reach, one,
+                   {k: tuple(v) for k, v in rooms.items()}, {o.name: footprint(o) for o in layout.objects})
 
     def at(self, location: str) -> frozenset[str]:
-        return self.locations.get(location, frozenset())  # "table": outside every location, no arm reaches it
+        return self.locations.get(location, frozenset())  # "table" or home: outside every location, no arm reaches it
+
+    def finishers(self, name: str) -> frozenset[str]:
+        """Arms that may pick ``name`` up and set it down inside its goal."""
+        return self.handlers[name] & self.goal_reach[name]
+
+
+def _overlap(a: Location, b: Location) -> bool:
+    return abs(a.center[0] - b.center[0]) < (a.size[0] + b.size[0]) / 2 and abs(a.center[1] - b.center[1]) < (a.size[1] + b.size[1]) / 2
 
 
 DEAD = 10**6  # heuristic of a state from which the goal cannot be reached
+ROOM_SEARCH = 3  # most objects the room bound tries to take away from one location
+
+
+def _room_moves(layout: SceneLayout, reach: _Reach, location: str, coming: tuple[str, ...], staying: tuple[ObjectState, ...]) -> tuple[int, frozenset[str], frozenset[str]]:
+    """Fewest resting objects that must be picked up (and set down again) before the objects
+    still ``coming`` to ``location`` (its only finishing place) find room there: with the
+    ``staying`` objects (resting and needing no move of their own) where they are, the
+    coming ones must each take a distinct clear slot candidate (:func:`world.clear_cells`,
+    the cells :func:`world.free_slot` chooses from; equal-width grid cells never crowd each
+    other, and for mixed widths the count per width is still necessary), and the location's
+    capacity must hold them. Taking a staying object away frees its cells; one whose goal is
+    this location must come back and needs a cell too. Returns (moves, the objects that may
+    have to move, the arms that may move them); moves is a lower bound, ``ROOM_SEARCH`` at most
+    checked (more if even that many cannot make room, which the caller still counts as that many)."""
+    key = (location, coming, staying)
+    hit = reach.room_cache.get(key)
+    if hit is not None:
+        return hit
+    loc = layout.location(location)
+    width_of = reach.widths
+    need: dict[float, int] = {}
+    for name in coming:
+        need[width_of[name]] = need.get(width_of[name], 0) + 1
+
+    def movers(o: ObjectState) -> frozenset[str]:
+        return reach.handlers.get(o.name, frozenset()) & reach.at(o.location)
+
+    def fits(gone: frozenset[str]) -> bool:
+        rest = [o for o in staying if o.name not in gone]
+        back = [n for n in gone if layout.goal.get(n) == location]
+        if loc.capacity is not None and sum(loc.contains(o.position[0], o.position[1]) for o in rest) + len(coming) + len(back) > loc.capacity:
+            return False
+        extra = dict(need)
+        for n in back:
+            extra[width_of[n]] = extra.get(width_of[n], 0) + 1
+        others = [(o.position[0], o.position[1], width_of[o.name]) for o in rest]
+        return all(len(clear_cells(layout, location, w, others)) >= k for w, k in extra.items())
+
+    result: tuple[int, frozenset[str], frozenset[str]] = (0, frozenset(), frozenset())
+    if not fits(frozenset()):
+        # Only an object that crowds a cell or fills the capacity can help, and only if an arm may move it.
+        widths = set(need) | {width_of[o.name] for o in staying if layout.goal.get(o.name) == location}
+        crowding = [o for o in staying if movers(o) and (loc.contains(o.position[0], o.position[1]) or any(
+            len(clear_cells(layout, location, w, [(o.position[0], o.position[1], width_of[o.name])])) < len(clear_cells(layout, location, w, ()))
+            for w in widths))]
+        names = [o.name for o in crowding]
+        moves = min(ROOM_SEARCH, len(names)) + 1 if names else 0
+        for k in range(1, min(ROOM_SEARCH, len(names)) + 1):
+            if any(fits(frozenset(gone)) for gone in combinations(names, k)):
+                moves = k
+                break
+        moves = min(moves, len(names))
+        result = (moves, frozenset(names), frozenset().union(*(movers(o) for o in crowding)))
+    reach.room_cache[key] = result
+    return result
+
+
+def _room(layout: SceneLayout, reach: _Reach, state: WorldState, objects: dict[str, ObjectState]) -> dict[str, int]:
+    """Objects that must be moved out of the way (the room bound of :func:`_remaining`):
+    side -> moves only that arm can make, ``"either"`` -> moves either arm may make. Moves for
+    different locations add up only when no object could serve two of them; else the largest."""
+    found = []
+    for location, names in reach.rooms.items():
+        coming = tuple(n for n in names if not _at_goal(layout, objects[n].location, objects[n].position, location))
+        if not coming:
+            continue
+        staying = tuple(o for o in state.objects if o.held_by is None and (
+            o.name not in layout.goal or _at_goal(layout, o.location, o.position, layout.goal[o.name])))
+        moves, culprits, movers = _room_moves(layout, reach, location, coming, staying)
+        if moves:
+            found.append((moves, culprits, next(iter(movers)) if len(movers) == 1 else "either"))
+    if not found:
+        return {}
+    disjoint = sum(len(c) for _, c, _ in found) == len(frozenset().union(*(c for _, c, _ in found)))
+    out: dict[str, int] = {}
+    for moves, _, who in (found if disjoint else [max(found)]):
+        out[who] = out.get(who, 0) + moves
+    return out
 
 
 def _remaining(layout: SceneLayout, reach: _Reach, state: WorldState, require_home: bool) -> int:
-    """Admissible lower bound on the steps left (A* heuristic), the largest of three bounds.
+    """Admissible lower bound on the steps left (A* heuristic): the largest of four bounds.
 
-    Per object still away from its goal, the arm actions any plan must still spend on it:
-    resting where an allowed arm reaching its goal can pick it up, Grasp + Move To + Place (3);
-    else a hand-over, twice that (6). Held by an arm that reaches the goal, Move To + Place (2,
-    or 1 above the goal); held by one that does not, a Place and the other arm's three (4).
-    When only one arm can pick an object up (or only one can set it down in its goal), those
-    three actions are that arm's. With Resets for the arms that end away from home:
+    Why each is a lower bound. The facts used: an arm does one action per step; an object
+    changes place only by a Place, which leaves it in the placing arm's location at one of its
+    slot candidates, and it is inside its goal only if that location is in ``into_goal``
+    (computed from the same slot candidates); after a Grasp the arm is above the object's
+    location, so a Place elsewhere needs a Move To in between; an object held by one arm
+    cannot be grasped by the other (a hand-over is Place, then the other arm's Grasp in a
+    later step); only a Place frees a cup and only a Reset brings an arm home. Per object
+    away from its goal, the arm actions any plan must still spend on it (``n``):
 
-    1. all actions, two per step (one per arm);
-    2. the actions one arm must do itself, one per step;
-    3. the longest chain of one object's actions, which follow each other, then a Reset;
-    4. when every hand-over must pass one location that only one arm can be above at a time
-       (the blocks' central area): each hand-over still to come keeps one arm above it for
-       three steps (the giver's Move To and Place, the receiver's Grasp; fewer once under
-       way), no two at once, and the last of them (a Grasp) is followed by Move To, Place
-       and Reset.
+    - resting where a Grasp and a Place can already finish it (its location is in
+      ``into_goal``): 2;
+    - resting elsewhere, with an arm that may pick it up here and set it down in its goal: 3
+      (Grasp, Move To, Place); with none, every plan hands it over: the first arm's Grasp,
+      Move To, Place into a location the second reaches, the second's Grasp, Move To, Place
+      (that location is not in ``into_goal``: the first arm reaches it and cannot finish) = 6;
+    - held above a finishing location: 1 (Place); held by an arm that can reach one: 2
+      (Move To, Place; handing it over costs more); held by one that cannot: 4 (Place, then
+      the other arm's 3).
 
-    A state whose goal cannot be reached (an object no allowed arm can pick up or set down
-    in its goal) gets :data:`DEAD`.
+    The actions one arm must do itself (``forced``): if only one arm may pick a resting object
+    up here, it does the Grasp and the Move To and Place that first take the object away
+    (2 if it can finish where it is, else 3); if only one arm can set it down in its goal, it
+    does the final Place, a Grasp before it and the Move To that first brings it into a
+    finishing location (same counts). A holder must Place (1), and also Move To (2) unless
+    the other arm could take it over from where it is. Different objects' actions are
+    different actions, so per arm they add up. With ``require_home``, an arm that acts or is
+    away from home needs one Reset after its last object action (``resets``).
+
+    1. All actions, at most two per step: ``ceil((total + resets) / 2)``; and the last object
+       action (a Place) comes at step ``ceil(total / 2)`` at the earliest, its arm's Reset after.
+    2. One arm's forced actions and its Reset, one per step.
+    3. One object's actions follow each other in distinct steps (two arms never act on one
+       object in the same step, :func:`check_arm` refuses it), then its placer's Reset.
+    4. When every hand-over must pass one location the two arms cannot be above in the same
+       step (:attr:`_Reach.bottleneck`, the blocks' central area, with ``apart``): count the
+       actions above it that are still certain (``occupancy``): per hand-over to come the
+       giver's Move To there (unless it holds the object there already) and Place, and the
+       receiver's Grasp; per object resting there (not in its goal) its Grasp. At most one per
+       step, so the last of them comes no earlier than step ``occupancy`` (``+1`` when none can
+       be the first step: all are hand-overs of resting objects, whose first action is a
+       Grasp elsewhere). The last of them is a Grasp there, and that object still needs a
+       Move To and a Place (and a Reset) in later steps.
+
+    Every bound is a lower bound on the steps of every plan from ``state``, so their maximum
+    is too. A state from which the goal cannot be reached (an object no allowed arm can pick
+    up, or none can set down in its goal) gets :data:`DEAD`; an object already inside its
+    goal adds nothing (whoever may handle it), so it never makes a state dead.
     """
     total = chain = 0
     forced = {"left": 0, "right": 0}
     hub = reach.bottleneck
-    occupancy, lead = 0, 1  # steps an arm must spend above the hub; whether the first of them needs a Grasp before it
+    occupancy, lead = 0, 1
+    objects = {o.name: o for o in state.objects}
     for name, goal in layout.goal.items():
-        o = state.obj(name)
-        handlers = reach.handlers[name]
-        finish = handlers & reach.at(goal)
-        if not finish:
-            return DEAD
+        o = objects[name]
+        into = reach.into_goal[name]
+        finish = reach.finishers(name)
         if o.held_by is None:
             if _at_goal(layout, o.location, o.position, goal):
                 continue
-            start = handlers & reach.at(o.location)
-            if not start:
+            start = reach.handlers[name] & reach.at(o.location)
+            if not start or not finish:
                 return DEAD
-            n = 3 if start & finish else 6
-            if hub is not None and o.location == hub:
-                occupancy, lead = occupancy + 1, 0
-            elif hub is not None and n == 6:
-                occupancy += 3
-            for side in forced:
-                if (start == {side}) or (finish == {side}):
-                    forced[side] += 3
-        else:
-            holder = o.held_by
-            if holder in finish:
-                n = 1 if state.arm(holder).at == goal else 2
-                forced[holder] += n
+            if o.location in into:
+                n = own = 2
+            elif start & finish:
+                n = own = 3
             else:
+                n, own = 6, 3
+                if hub is not None:
+                    occupancy += 3
+            if hub is not None and o.location == hub and hub not in into:
+                occupancy, lead = occupancy + 1, 0
+            for side in forced:
+                if start == {side} or finish == {side}:
+                    forced[side] += own
+        else:
+            holder, other = o.held_by, OTHER[o.held_by]
+            at = state.arm(holder).at
+            if at in into:
+                n = 1
+                forced[holder] += 1
+            elif holder in reach.goal_reach[name]:
+                n = 2
+                forced[holder] += 1 if other in finish and other in reach.at(at) else 2
+            else:
+                if other not in finish:
+                    return DEAD
                 n = 4
                 forced[holder] += 1
+                forced[other] += 3
                 if hub is not None:
-                    occupancy, lead = occupancy + (2 if state.arm(holder).at == hub else 3), 0
-                if len(finish) == 1:
-                    forced[next(iter(finish))] += 3
+                    occupancy, lead = occupancy + (2 if at == hub else 3), 0
         total += n
         chain = max(chain, n)
+    moves = _room(layout, reach, state, objects)
+    total += 2 * sum(moves.values())
+    for side, k in moves.items():
+        if side in forced:
+            forced[side] += 2 * k
+    if moves:
+        chain = max(chain, 2)
     through_hub = lead + occupancy + 2 + int(require_home) if occupancy else 0
     if not require_home:
         return max(-(-total // 2), max(forced.values()), chain, through_hub)
     resets = {s: int(forced[s] > 0 or state.arm(s).at != HOME or state.arm(s).holding is not None) for s in forced}
     n_resets = max(sum(resets.values()), int(total > 0))
-    return max(-(-(total + n_resets) // 2), max(forced[s] + resets[s] for s in forced), chain + int(chain > 0), through_hub)
+    last_place = -(-total // 2) + 1 if total else 0
+    return max(-(-(total + n_resets) // 2), last_place, max(forced[s] + resets[s] for s in forced), chain + int(chain > 0), through_hub)
 
 
 HEURISTICS = ("tight", "simple", "none")
@@ -243,7 +399,7 @@ def fewest_steps(layout: SceneLayout, start: WorldState | None = None, max_steps
         if heuristic == "tight":
             return _remaining(layout, reach, state, require_home)
         if heuristic == "simple":
-            return _simple_remaining(layout, state, require_home)
+            return _simple_remaining(layout, reach, state, require_home)
         return 0
 
     start = start if start is not None else initial_state(layout)

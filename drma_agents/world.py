@@ -164,12 +164,20 @@ def free_slot(
     width = footprint(obj)
     others = [(o.position[0], o.position[1], footprint(layout.object(o.name))) for o in state.objects if o.held_by is None and o.name != obj_name]
     others += [(x, y, width) for x, y in taken]
-    free = [
-        (x, y) for x, y in slot_candidates(layout, loc, width)
-        if all(np.hypot(x - ox, y - oy) >= (width + ow) / 2 + SLOT_GAP / 2 for ox, oy, ow in others)
-    ]
+    free = clear_cells(layout, location, width, others)
     if not free:
         return None
     sign = 1.0 if side == "left" else -1.0  # world y points to the robot's left
     x, y = max(free, key=lambda p: (round(sign * p[1], 6), -p[0]))  # own side first, then nearest the robot
     return (float(x), float(y), float(loc.center[2] + obj.height / 2))
+
+
+def clear_cells(layout: SceneLayout, location: str, width: float, others: Iterable[tuple[float, float, float]]) -> list[tuple[float, float]]:
+    """The slot candidates of ``location`` where an object ``width`` wide fits beside the
+    objects ``others`` (``(x, y, width)`` each, resting), in candidate order. What
+    :func:`free_slot` chooses from; the search's room bound counts them."""
+    others = list(others)
+    return [
+        (x, y) for x, y in slot_candidates(layout, layout.location(location), width)
+        if all(np.hypot(x - ox, y - oy) >= (width + ow) / 2 + SLOT_GAP / 2 for ox, oy, ow in others)
+    ]

@@ -8,9 +8,9 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 from drma_hw.description import load_description
 from drma_sim.scenes import build_scene
 
-from drma_agents.search import fewest_steps
+from drma_agents.search import DEAD, HEURISTICS, _Reach, _remaining, fewest_steps
 from drma_agents.session import symbolic_world
-from drma_agents.skills import Action, Skill, StepPlan, apply_step, check_step, parse_action
+from drma_agents.skills import Action, Skill, StepPlan, apply_step, check_step, feasible_steps, parse_action
 from drma_agents.world import HOME, Observation, goal_reached, initial_state, state_from_observation
 
 
@@ -121,10 +121,52 @@ def test_heuristic_search_finds_the_old_optimum_on_blocks_with_far_fewer_states(
     assert new.expanded * 10 < old.expanded
 
 
+def test_an_object_already_in_its_goal_does_not_make_the_state_dead(desc) -> None:
+    # The counterexample hypothesis found: block_2 already rests in its goal on the right,
+    # where its only allowed arm (the left) cannot reach; the tight heuristic used to call
+    # that state dead and found no plan where the exhaustive search finds 3 steps.
+    layout = regions_scene(desc, {"block_1": "left_of_platform_1", "block_2": "left_of_platform_2"},
+                           {"block_1": "platform_1", "block_2": "left_of_platform_2"}, {"block_1": ("left",), "block_2": ("left",)}, max_steps=9)
+    assert fewest_steps(layout, require_home=False, heuristic="none").steps == 3
+    assert fewest_steps(layout, require_home=False).steps == 3
+    assert fewest_steps(layout, require_home=False, heuristic="simple").steps == 3
+
+
+def test_a_bottle_held_above_a_slot_inside_its_goal_needs_only_a_place(desc) -> None:
+    # bottles-2: the goal is the central area, and its two marked slots lie inside it. Held
+    # above a slot, each bottle needs one Place (then both Reset): 2 steps. The tight bound
+    # used to count Move To + Place (only an arm above the goal's own name needed one action).
+    layout = build_scene("bottles-2", desc, 0).layout
+    state = initial_state(layout)
+    for step in (StepPlan(Action(Skill.GRASP, "bottle_1"), Action(Skill.GRASP, "bottle_2")),
+                 StepPlan(Action(Skill.MOVE_TO, "central_slot_left"), Action(Skill.MOVE_TO, "central_slot_right"))):
+        assert check_step(layout, state, step) == []
+        state = apply_step(layout, state, step)
+    assert _remaining(layout, _Reach.of(layout), state, True) <= 2  # was 3: an estimate above the truth
+    for heuristic in HEURISTICS:
+        assert fewest_steps(layout, start=state, heuristic=heuristic).steps == 2, heuristic
+
+
 _SIDES = st.sampled_from([("left",), ("right",), ("left", "right")])
 
 
-@settings(max_examples=25, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+def _admissible_along(layout, require_home: bool, walk: list[int], max_steps: int) -> None:
+    """The tight bound never exceeds the exhaustive optimum, in every state of a random walk
+    of feasible steps from the start (the claim of the heuristic's docstring, checked)."""
+    reach = _Reach.of(layout)
+    state = initial_state(layout)
+    for k in [None, *walk]:
+        if k is not None:
+            options = feasible_steps(layout, state)
+            if not options:
+                return
+            state = apply_step(layout, state, options[k % len(options)])
+        best = fewest_steps(layout, start=state, max_steps=max_steps, require_home=require_home, heuristic="none").steps
+        bound = _remaining(layout, reach, state, require_home)
+        assert bound <= (DEAD if best is None else best), (state, bound, best)
+
+
+@settings(max_examples=25, suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 @given(starts=st.lists(st.sampled_from(REGIONS), min_size=1, max_size=2), goals=st.lists(st.sampled_from(REGIONS), min_size=2, max_size=2),
        handlers=st.lists(_SIDES, min_size=2, max_size=2), require_home=st.booleans())
 def test_heuristic_search_equals_exhaustive_search_on_generated_scenes(desc, starts, goals, handlers, require_home) -> None:
@@ -139,6 +181,15 @@ def test_heuristic_search_equals_exhaustive_search_on_generated_scenes(desc, sta
             assert check_step(layout, state, step) == []
             state = apply_step(layout, state, step)
         assert goal_reached(layout, state, require_home)
+
+
+@settings(max_examples=15, suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@given(starts=st.lists(st.sampled_from(REGIONS), min_size=1, max_size=2), goals=st.lists(st.sampled_from(REGIONS), min_size=2, max_size=2),
+       handlers=st.lists(_SIDES, min_size=2, max_size=2), require_home=st.booleans(), walk=st.lists(st.integers(0, 10**6), max_size=4))
+def test_tight_bound_is_admissible_in_states_off_the_start(desc, starts, goals, handlers, require_home, walk) -> None:
+    names = [f"block_{i + 1}" for i in range(len(starts))]
+    layout = regions_scene(desc, dict(zip(names, starts)), dict(zip(names, goals)), dict(zip(names, handlers)), max_steps=9)
+    _admissible_along(layout, require_home, walk, max_steps=9)
 
 
 @pytest.mark.parametrize(("family", "options"), [("bottles", {"bottles": 2}), ("blocks", {"blocks": 2}), ("rope", {})])
