@@ -7,14 +7,17 @@ state graph is small (a few objects, a few locations) and must use our own rules
 a general planner (PDDL) would restate them.
 
 What makes it scale to six bottles or five blocks (``benchmarks/bench_search.py``,
-``docs/agents.md``): the heuristic (:func:`_remaining`) counts the arm actions each object
-still needs, hand-overs included, and bounds the steps by the busier arm and by the longest
-chain of one object's actions, not only by all actions over two arms; and among equal
-estimates the deepest node is expanded first, so the search runs down a plateau instead of
-across it. Moves that can never shorten a plan are pruned: both arms waiting, ``Reset`` at
-home, an empty-handed ``Move To`` (``Grasp`` approaches on its own) and a ``Move To`` the
-arm's current location. ``heuristic="none"`` keeps the exhaustive uniform-cost search as the
-reference the tests compare against.
+``docs/scenes.md``): the heuristic (:func:`_remaining`, its admissibility argued in its
+docstring) counts the arm actions each object still needs, hand-overs included, the objects
+that must first be moved out of the way on a full goal location (:func:`_room`), and bounds
+the steps by the busier arm, by the longest chain of one object's actions and by the one
+shared hand-over area, not only by all actions over two arms; among equal estimates the
+deepest node is expanded first, so the search runs down a plateau instead of across it; and
+states that differ only by swapping interchangeable objects are one node. Moves that can
+never shorten a plan are pruned: both arms waiting, ``Reset`` at home, an empty-handed
+``Move To`` (``Grasp`` approaches on its own) and a ``Move To`` the arm's current location.
+``heuristic="none"`` keeps the exhaustive uniform-cost search as the reference the tests
+compare against.
 """
 
 from __future__ import annotations
@@ -74,13 +77,13 @@ def _roomy(layout: SceneLayout, name: str) -> bool:
                for o in layout.locations)
 
 
-def _apart(layout: SceneLayout, state: WorldState, step: StepPlan) -> bool:
+def _apart(roomy: frozenset[str], state: WorldState, step: StepPlan) -> bool:
     """Conservative rule of the search: the two arms never end a step above the same location
-    unless it has room for both (:func:`_roomy`). Two arms over one small area collide (the
-    safety validation shows it, e.g. the blocks' central area); with this rule the optimum is
-    also a plan that passes validation."""
+    unless it has room for both (``roomy``: the locations :func:`_roomy` accepts). Two arms
+    over one small area collide (the safety validation shows it, e.g. the blocks' central
+    area); with this rule the optimum is also a plan that passes validation."""
     a, b = _work_location(state, "left", step.left), _work_location(state, "right", step.right)
-    return a != b or a == HOME or _roomy(layout, a)
+    return a != b or a == HOME or a in roomy
 
 
 def _simple_remaining(layout: SceneLayout, reach: "_Reach", state: WorldState, require_home: bool) -> int:
@@ -221,12 +224,14 @@ def _room(layout: SceneLayout, reach: _Reach, state: WorldState, objects: dict[s
     side -> moves only that arm can make, ``"either"`` -> moves either arm may make. Moves for
     different locations add up only when no object could serve two of them; else the largest."""
     found = []
+    staying = None
     for location, names in reach.rooms.items():
         coming = tuple(n for n in names if not _at_goal(layout, objects[n].location, objects[n].position, location))
         if not coming:
             continue
-        staying = tuple(o for o in state.objects if o.held_by is None and (
-            o.name not in layout.goal or _at_goal(layout, o.location, o.position, layout.goal[o.name])))
+        if staying is None:
+            staying = tuple(o for o in state.objects if o.held_by is None and (
+                o.name not in layout.goal or _at_goal(layout, o.location, o.position, layout.goal[o.name])))
         moves, culprits, movers = _room_moves(layout, reach, location, coming, staying)
         if moves:
             found.append((moves, culprits, next(iter(movers)) if len(movers) == 1 else "either"))
@@ -234,7 +239,7 @@ def _room(layout: SceneLayout, reach: _Reach, state: WorldState, objects: dict[s
         return {}
     disjoint = sum(len(c) for _, c, _ in found) == len(frozenset().union(*(c for _, c, _ in found)))
     out: dict[str, int] = {}
-    for moves, _, who in (found if disjoint else [max(found)]):
+    for moves, _, who in (found if disjoint else [max(found, key=lambda f: f[0])]):
         out[who] = out.get(who, 0) + moves
     return out
 
@@ -267,11 +272,16 @@ def _remaining(layout: SceneLayout, reach: _Reach, state: WorldState, require_ho
     does the final Place, a Grasp before it and the Move To that first brings it into a
     finishing location (same counts). A holder must Place (1), and also Move To (2) unless
     the other arm could take it over from where it is. Different objects' actions are
-    different actions, so per arm they add up. With ``require_home``, an arm that acts or is
-    away from home needs one Reset after its last object action (``resets``).
+    different actions, so per arm they add up. Room (:func:`_room`): when the objects still
+    coming to a goal location cannot all find a clear cell there (or its capacity) while the
+    objects resting for good stay put, some of those must be grasped and set down again: two
+    actions each on objects counted nowhere else, the arm's own if only it can move them.
+    With ``require_home``, an arm that acts or is away from home needs one Reset after its
+    last object action (``resets``).
 
     1. All actions, at most two per step: ``ceil((total + resets) / 2)``; and the last object
-       action (a Place) comes at step ``ceil(total / 2)`` at the earliest, its arm's Reset after.
+       action (always a Place: every count above ends with one) comes at step
+       ``ceil(total / 2)`` at the earliest, its arm's Reset after.
     2. One arm's forced actions and its Reset, one per step.
     3. One object's actions follow each other in distinct steps (two arms never act on one
        object in the same step, :func:`check_arm` refuses it), then its placer's Reset.
@@ -394,13 +404,36 @@ def fewest_steps(layout: SceneLayout, start: WorldState | None = None, max_steps
         raise ValueError(f"unknown heuristic {heuristic!r}; choose one of {', '.join(HEURISTICS)}")
     reach = _Reach.of(layout, apart)
     classes = _twin_classes(layout)
+    roomy = frozenset(loc.name for loc in layout.locations if _roomy(layout, loc.name))
+    # Memos for this search only (no state outlives the call). Twin states have the same
+    # bound, and an arm's own rules depend only on the arm and, for a Grasp, on where the
+    # object is and who holds it; both are recomputed thousands of times otherwise.
+    h_memo: dict[tuple, int] = {}
+    arm_memo: dict[tuple, bool] = {}
 
-    def h_of(state: WorldState) -> int:
-        if heuristic == "tight":
-            return _remaining(layout, reach, state, require_home)
-        if heuristic == "simple":
-            return _simple_remaining(layout, reach, state, require_home)
-        return 0
+    def h_of(state: WorldState, key: tuple) -> int:
+        h = h_memo.get(key)
+        if h is None:
+            if heuristic == "tight":
+                h = _remaining(layout, reach, state, require_home)
+            elif heuristic == "simple":
+                h = _simple_remaining(layout, reach, state, require_home)
+            else:
+                h = 0
+            h_memo[key] = h
+        return h
+
+    def arm_ok(state: WorldState, side: str, action: Action) -> bool:
+        arm = state.arm(side)
+        if action.skill is Skill.GRASP:
+            o = state.obj(action.target)
+            key = (side, action, arm, o.location, o.held_by)
+        else:
+            key = (side, action, arm)
+        ok = arm_memo.get(key)
+        if ok is None:
+            ok = arm_memo[key] = not check_arm(layout, state, side, action)
+        return ok
 
     start = start if start is not None else initial_state(layout)
     limit = layout.max_steps if max_steps is None else max_steps
@@ -410,30 +443,31 @@ def fewest_steps(layout: SceneLayout, start: WorldState | None = None, max_steps
     # Cost is (steps, arm actions other than Wait), compared lexicographically: among the
     # fewest-steps plans, the one that moves the arms least (no idle arm grasping and
     # re-placing an object just because it has nothing else to do).
-    best_g: dict[tuple, tuple[int, int]] = {_canonical_key(start, classes): (0, 0)}
+    k0 = _canonical_key(start, classes)
+    best_g: dict[tuple, tuple[int, int]] = {k0: (0, 0)}
     counter = 0  # FIFO tie-break keeps the search deterministic
-    h0 = h_of(start)
+    h0 = h_of(start, k0)
     if h0 > limit:
         return SearchResult(None, 0)
-    heap: list[tuple[int, int, int, int, WorldState, tuple[StepPlan, ...]]] = [(h0, 0, 0, counter, start, ())]
+    heap: list[tuple[int, int, int, int, WorldState, tuple[StepPlan, ...], tuple]] = [(h0, 0, 0, counter, start, (), k0)]
     expanded = 0
     while heap:
-        f, neg_g, moves, _, state, path = heapq.heappop(heap)
+        f, neg_g, moves, _, state, path, key = heapq.heappop(heap)
         g = -neg_g
-        if (g, moves) > best_g.get(_canonical_key(state, classes), (g, moves)):
+        if (g, moves) > best_g.get(key, (g, moves)):
             continue
         if goal_reached(layout, state, require_home):
             return SearchResult(path, expanded)
         if g >= limit:
             continue
         expanded += 1
-        own = {side: [a for a in actions if _useful(state, side, a) and not check_arm(layout, state, side, a)] for side in ("left", "right")}
+        own = {side: [a for a in actions if _useful(state, side, a) and arm_ok(state, side, a)] for side in ("left", "right")}
         slots_by_placers: dict[tuple[bool, bool], dict] = {}  # where the placing arms set down, per which arms place
         for la, ra in product(own["left"], own["right"]):
             if la.skill is Skill.WAIT and ra.skill is Skill.WAIT:
                 continue
             step = StepPlan(la, ra)
-            if (not path and step in exclude_first) or (apart and not _apart(layout, state, step)):
+            if (not path and step in exclude_first) or (apart and not _apart(roomy, state, step)):
                 continue
             placers = (la.skill is Skill.PLACE, ra.skill is Skill.PLACE)
             if placers not in slots_by_placers:
@@ -446,10 +480,10 @@ def fewest_steps(layout: SceneLayout, start: WorldState | None = None, max_steps
             cost = (g + 1, moves + (la.skill is not Skill.WAIT) + (ra.skill is not Skill.WAIT))
             if best_g.get(k, (limit + 1, 0)) <= cost:
                 continue
-            h = h_of(nxt)
+            h = h_of(nxt, k)
             if g + 1 + h > limit:
                 continue
             best_g[k] = cost
             counter += 1
-            heapq.heappush(heap, (g + 1 + h, -cost[0], cost[1], counter, nxt, path + (step,)))
+            heapq.heappush(heap, (g + 1 + h, -cost[0], cost[1], counter, nxt, path + (step,), k))
     return SearchResult(None, expanded)

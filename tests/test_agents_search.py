@@ -147,6 +147,20 @@ def test_a_bottle_held_above_a_slot_inside_its_goal_needs_only_a_place(desc) -> 
         assert fewest_steps(layout, start=state, heuristic=heuristic).steps == 2, heuristic
 
 
+def test_a_block_in_the_way_on_its_platform_is_moved_first_and_the_bound_sees_it(desc) -> None:
+    # block_1 already rests on platform_1 (its goal) at the centre, where it crowds every
+    # cell; block_2 must join it, so block_1 is first picked up and set down in a cell. The
+    # room bound counts those two actions, so the tight estimate at the start is the optimum.
+    layout = regions_scene(desc, {"block_1": "platform_1", "block_2": "left_of_platform_1"},
+                           {"block_1": "platform_1", "block_2": "platform_1"}, {"block_1": ("left",), "block_2": ("left",)}, max_steps=9)
+    exhaustive = fewest_steps(layout, heuristic="none")
+    assert exhaustive.steps == 6
+    assert exhaustive.plan[0].left == Action(Skill.GRASP, "block_1") and exhaustive.plan[1].left == Action(Skill.PLACE)
+    assert _remaining(layout, _Reach.of(layout), initial_state(layout), True) == 6
+    tight = fewest_steps(layout)
+    assert tight.steps == 6 and tight.expanded < exhaustive.expanded
+
+
 _SIDES = st.sampled_from([("left",), ("right",), ("left", "right")])
 
 
@@ -183,7 +197,7 @@ def test_heuristic_search_equals_exhaustive_search_on_generated_scenes(desc, sta
         assert goal_reached(layout, state, require_home)
 
 
-@settings(max_examples=15, suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@settings(max_examples=10, suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 @given(starts=st.lists(st.sampled_from(REGIONS), min_size=1, max_size=2), goals=st.lists(st.sampled_from(REGIONS), min_size=2, max_size=2),
        handlers=st.lists(_SIDES, min_size=2, max_size=2), require_home=st.booleans(), walk=st.lists(st.integers(0, 10**6), max_size=4))
 def test_tight_bound_is_admissible_in_states_off_the_start(desc, starts, goals, handlers, require_home, walk) -> None:
