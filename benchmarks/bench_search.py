@@ -3,7 +3,7 @@ each family (6 bottles of 3 kinds, 5 blocks), over many seeds.
 
     PYTHONPATH=$PWD python benchmarks/bench_search.py --seeds 1000-1059 [--heuristic tight] [--json out.json]
     git show main:drma_agents/search.py > /tmp/search_main.py
-    PYTHONPATH=$PWD python benchmarks/bench_search.py --seeds 1000-1059 --baseline /tmp/search_main.py
+    PYTHONPATH=$PWD python benchmarks/bench_search.py --seeds 1000-1059 --baseline /tmp/search_main.py --cache /tmp/scenes.pkl
 
 Scenes are generated without their own solvability search (``solve=False``) so that only the
 search being measured runs; the search limit is the generators' (40 steps). Reports per
@@ -11,7 +11,9 @@ family the median and the maximum wall time, how many scenes took over ``--budge
 N, the optimum lengths and states expanded, and the load average before and after.
 ``--baseline FILE``: another version of ``drma_agents/search.py`` run on the same scenes right
 after this one (side by side, so the ratio holds on a shared machine); the report says per
-scene whether both found the same number of steps and the same plan.
+scene whether both found the same number of steps and the same plan. ``--cache FILE``: keep
+the generated scenes in a pickle and reuse them (a 6-bottle seed can take the generator a
+minute of draws on a loaded machine; the search is what is measured).
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import argparse
 import importlib.util
 import json
 import os
+import pickle
 import platform
 import sys
 import time
@@ -64,23 +67,35 @@ def main() -> None:
     ap.add_argument("--cases", default=",".join(CASES))
     ap.add_argument("--budget", type=float, default=5.0, help="s; scenes slower than this are counted")
     ap.add_argument("--baseline", default=None, help="another drma_agents/search.py to time on the same scenes")
+    ap.add_argument("--cache", default=None, help="pickle of generated scenes, read if present and extended")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     lo, hi = (int(x) for x in args.seeds.split("-"))
     desc = load_description()
     reach = Reach.of(desc)
     baseline = _load_baseline(args.baseline) if args.baseline else None
+    cache: dict[tuple[str, int], object] = {}
+    if args.cache and os.path.exists(args.cache):
+        with open(args.cache, "rb") as f:
+            cache = pickle.load(f)
     out = {"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}",
            "heuristic": args.heuristic, "seeds": args.seeds, "baseline": args.baseline, "load_before": os.getloadavg(), "cases": {}}
     for case in args.cases.split(","):
         family, options = CASES[case]
         rows, skipped = [], []
         for seed in range(lo, hi + 1):
-            try:
-                layout = generate_scene(family, seed, desc, solve=False, reach=reach, **options).layout
-            except SceneError as exc:  # the generator found no draw for this seed: not a search case
+            if (case, seed) not in cache:
+                try:
+                    cache[case, seed] = generate_scene(family, seed, desc, solve=False, reach=reach, **options).layout
+                except SceneError as exc:  # the generator found no draw for this seed: not a search case
+                    cache[case, seed] = str(exc)
+                if args.cache:
+                    with open(args.cache, "wb") as f:
+                        pickle.dump(cache, f)
+            layout = cache[case, seed]
+            if isinstance(layout, str):
                 skipped.append(seed)
-                print(f"{case} seed {seed}: not generated ({exc})", flush=True)
+                print(f"{case} seed {seed}: not generated ({layout})", flush=True)
                 continue
             dt, res = _timed(fewest_steps, layout, args.heuristic)
             row = {"seed": seed, "s": dt, "steps": res.steps, "expanded": res.expanded}
