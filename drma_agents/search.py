@@ -440,9 +440,10 @@ def fewest_steps(layout: SceneLayout, start: WorldState | None = None, max_steps
     if goal_reached(layout, start, require_home):
         return SearchResult((), 0)
     actions = candidate_actions(layout)
-    # Cost is (steps, arm actions other than Wait), compared lexicographically: among the
-    # fewest-steps plans, the one that moves the arms least (no idle arm grasping and
-    # re-placing an object just because it has nothing else to do).
+    # Cost is (steps, arm actions other than Wait), compared lexicographically: a state
+    # reached again in as many steps with fewer arm actions replaces the other (no idle arm
+    # grasping and re-placing an object just because it has nothing else to do). The queue
+    # orders by steps only, so this prefers, but does not guarantee, the plan that moves least.
     k0 = _canonical_key(start, classes)
     best_g: dict[tuple, tuple[int, int]] = {k0: (0, 0)}
     counter = 0  # FIFO tie-break keeps the search deterministic
