@@ -89,9 +89,11 @@ def test_state_from_observation_reads_positions_and_suction(desc) -> None:
 REGIONS = ("left_of_platform_1", "platform_1", "right_of_platform_1", "central_area", "left_of_platform_2", "platform_2", "right_of_platform_2")
 
 
-def regions_scene(desc, starts: dict[str, str], goal: dict[str, str], handlers: dict[str, tuple[str, ...]], max_steps: int = 12):
+def regions_scene(desc, starts: dict[str, str], goal: dict[str, str], handlers: dict[str, tuple[str, ...]], max_steps: int = 12,
+                  offsets: dict[str, tuple[float, float]] | None = None):
     """The blocks table (seven regions, each arm reaching its side and the centre) with other
-    blocks, start regions, goals and handling rules: a small generated scene for the search."""
+    blocks, start regions, goals and handling rules: a small generated scene for the search.
+    ``offsets``: a block's (x, y) offset from its region's centre (m), as the family jitters them."""
     import dataclasses
 
     base = build_scene("blocks", desc, 0).layout
@@ -99,7 +101,8 @@ def regions_scene(desc, starts: dict[str, str], goal: dict[str, str], handlers: 
     objs = []
     for name, where in starts.items():
         c = base.location(where).center
-        objs.append(dataclasses.replace(proto, name=name, location=where, position=(c[0], c[1], proto.position[2]), handled_by=handlers[name]))
+        dx, dy = (offsets or {}).get(name, (0.0, 0.0))
+        objs.append(dataclasses.replace(proto, name=name, location=where, position=(c[0] + dx, c[1] + dy, proto.position[2]), handled_by=handlers[name]))
     return dataclasses.replace(base, objects=tuple(objs), goal=goal, max_steps=max_steps)
 
 
@@ -199,10 +202,13 @@ def test_heuristic_search_equals_exhaustive_search_on_generated_scenes(desc, sta
 
 @settings(max_examples=10, suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 @given(starts=st.lists(st.sampled_from(REGIONS), min_size=1, max_size=2), goals=st.lists(st.sampled_from(REGIONS), min_size=2, max_size=2),
-       handlers=st.lists(_SIDES, min_size=2, max_size=2), require_home=st.booleans(), walk=st.lists(st.integers(0, 10**6), max_size=4))
-def test_tight_bound_is_admissible_in_states_off_the_start(desc, starts, goals, handlers, require_home, walk) -> None:
+       handlers=st.lists(_SIDES, min_size=2, max_size=2), require_home=st.booleans(), walk=st.lists(st.integers(0, 10**6), max_size=4),
+       offsets=st.lists(st.tuples(st.sampled_from([0.0, 0.02, -0.025]), st.sampled_from([0.0, 0.02, -0.025])), min_size=2, max_size=2))
+def test_tight_bound_is_admissible_in_states_off_the_start(desc, starts, goals, handlers, require_home, walk, offsets) -> None:
+    # Off-centre blocks crowd a platform's cells (the room bound's case), as generated scenes do.
     names = [f"block_{i + 1}" for i in range(len(starts))]
-    layout = regions_scene(desc, dict(zip(names, starts)), dict(zip(names, goals)), dict(zip(names, handlers)), max_steps=9)
+    layout = regions_scene(desc, dict(zip(names, starts)), dict(zip(names, goals)), dict(zip(names, handlers)), max_steps=9,
+                           offsets=dict(zip(names, offsets)))
     _admissible_along(layout, require_home, walk, max_steps=9)
 
 
