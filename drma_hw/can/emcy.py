@@ -1,7 +1,8 @@
 """Emergency messages and CAN error frames decoded into named faults.
 
 EMCY (CiA 301 §7.2.7): 8 bytes — error code (u16), error register (u8), 5 manufacturer
-bytes. Codes from CiA 301 table 21 and the CiA 402 drive additions; unknown codes keep
+bytes. canopen's ``EmcyConsumer`` receives and unpacks them; :func:`emergency` names the
+code. Codes from CiA 301 table 21 and the CiA 402 drive additions; unknown codes keep
 their class (the high byte) so the name is still useful.
 
 Error frames (SocketCAN ``linux/can/error.h``, which python-can passes through on every
@@ -58,19 +59,18 @@ class Emergency:
         return self.code == 0x0000
 
 
-def decode_emcy(data: bytes) -> Emergency:
-    """Decode an EMCY payload. Short payloads raise ValueError (a malformed frame)."""
-    if len(data) < 3:
-        raise ValueError(f"EMCY payload has {len(data)} bytes, at least 3 expected")
-    code, register = struct.unpack_from("<HB", bytes(data))
+def emergency(code: int, register: int = 0, manufacturer: bytes = b"") -> Emergency:
+    """The named emergency of an error code (canopen's ``EmcyError`` carries the code, this
+    adds the stable name the faults use)."""
     name, text = EMCY_CODES.get(code) or EMCY_CODES.get(code & 0xFFF0) or (None, None)  # type: ignore[misc]
     if name is None:
         cls = _CLASSES.get(code >> 8) or _CLASSES.get((code >> 8) & 0xF0, "unknown")
         name, text = f"{cls}_{code:04x}", f"{cls.replace('_', ' ')} error 0x{code:04X}"
-    return Emergency(code, register, bytes(data[3:8]), name, text)
+    return Emergency(code, register, bytes(manufacturer), name, text)
 
 
 def encode_emcy(code: int, register: int = 0x01, manufacturer: bytes = b"") -> bytes:
+    """The 8-byte EMCY payload an emulated drive sends."""
     return struct.pack("<HB", code, register) + bytes(manufacturer).ljust(5, b"\0")[:5]
 
 
