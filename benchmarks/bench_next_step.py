@@ -3,6 +3,10 @@ scenes, how often the model's choice among the feasible steps is an optimal next
 
     PYTHONPATH=$PWD python benchmarks/bench_next_step.py --family bottles --seeds 1000-1004 --adapter none
     PYTHONPATH=$PWD python benchmarks/bench_next_step.py --family bottles --seeds 1000-1004   # the shipped adapter
+    PYTHONPATH=$PWD python benchmarks/bench_next_step.py --family bottles --seeds 1000-1004 --random   # the floor
+
+``--random``: the random-feasible policy's expected accuracy, exactly (the share of the offered
+steps that are optimal, per state; no model is loaded).
 
 Single-agent prompts (round r of the scene's limit, no feedback). A choice counts as optimal
 when the fewest-steps plan from the state after it is one step shorter than from the state
@@ -33,10 +37,11 @@ def main() -> None:
     ap.add_argument("--seeds", default="1000-1004")
     ap.add_argument("--adapter", default=None, help="GGUF LoRA, none, or the shipped one (default)")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--random", action="store_true", help="the random-feasible policy's expected accuracy instead of a model's")
     args = ap.parse_args()
     a, _, b = args.seeds.partition("-")
     desc = load_description(None)
-    client = EmbeddedClient(adapter=args.adapter, n_threads=args.threads)
+    client = None if args.random else EmbeddedClient(adapter=args.adapter, n_threads=args.threads)
     hits = n = 0
     lat = []
     for seed in range(int(a), int(b or a) + 1):
@@ -44,21 +49,31 @@ def main() -> None:
         state = initial_state(layout)
         plan = fewest_steps(layout, start=state, max_steps=max(layout.max_steps, 16)).plan or ()
         for r, best in enumerate(plan, 1):
-            left = len(fewest_steps(layout, start=state, max_steps=max(layout.max_steps, 16)).plan or ())
+            limit = max(layout.max_steps, 16)
+            left = len(fewest_steps(layout, start=state, max_steps=limit).plan or ())
+            options = scored_options(layout, state, r, True)
+            if client is None:  # every option checked: the chance that a uniform pick is optimal
+                good = [fewest_steps(layout, start=apply_step(layout, state, parse_plan(parse_turn(o).plan, r)), max_steps=limit).plan
+                        for o in options]
+                share = sum(g is not None and len(g) == left - 1 for g in good) / len(options)
+                hits, n = hits + share, n + 1
+                print(json.dumps({"seed": seed, "round": r, "options": len(options), "optimal_share": round(share, 3)}), flush=True)
+                state = apply_step(layout, state, best)
+                continue
             msgs = [{"role": "system", "content": prompts.single_system(layout)},
                     {"role": "user", "content": prompts.single_turn(layout, state, r, [])}]
             t0 = time.perf_counter()
-            reply = client.choose(msgs, scored_options(layout, state, r, True))
+            reply = client.choose(msgs, options)
             lat.append(time.perf_counter() - t0)
             step = parse_plan(parse_turn(reply.content).plan, r)
-            after = fewest_steps(layout, start=apply_step(layout, state, step), max_steps=max(layout.max_steps, 16)).plan
+            after = fewest_steps(layout, start=apply_step(layout, state, step), max_steps=limit).plan
             ok = after is not None and len(after) == left - 1
             hits, n = hits + ok, n + 1
             print(json.dumps({"seed": seed, "round": r, "chosen": str(step), "optimum": str(best), "optimal": ok, "latency_s": round(lat[-1], 2)}), flush=True)
             state = apply_step(layout, state, best)
     lat.sort()
-    print(json.dumps({"adapter": str(client.adapter), "states": n, "optimal": hits, "accuracy": round(hits / max(n, 1), 3),
-                      "median_latency_s": round(lat[len(lat) // 2], 2) if lat else None}))
+    print(json.dumps({"adapter": "random" if client is None else str(client.adapter), "states": n, "optimal": round(hits, 2),
+                      "accuracy": round(hits / max(n, 1), 3), "median_latency_s": round(lat[len(lat) // 2], 2) if lat else None}))
 
 
 if __name__ == "__main__":
