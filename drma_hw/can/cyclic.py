@@ -104,6 +104,8 @@ class CyclicMaster:
                 raise BackendError(f"joint {spec.name} is on channel {spec.can.channel!r} but no bus is open for it")
             self.joint_channel[j] = ch
             self.node_of_joint.append(spec.can.node_id)
+            # The description checks ids per channel (check_node_ids); here the channels may have
+            # been merged onto one open bus, where ids must be unique across all of them.
             if (ch, spec.can.node_id) in self._joint_of:
                 raise BackendError(f"node id {spec.can.node_id} is used twice on channel {ch}")
             self._joint_of[(ch, spec.can.node_id)] = j

@@ -30,6 +30,7 @@ import can
 import numpy as np
 
 from ..description import SIDES, RobotDescription, load_description
+from ..motion.limits import DEFAULT_PERIOD
 from . import objects as od
 from .cia402 import State
 from .emcy import CAN_ERR_BUSOFF, encode_emcy
@@ -258,7 +259,7 @@ class DriveEmulator:
 
     def _step_plant(self) -> None:
         """Advance the plant one interpolation period (caller holds the lock)."""
-        dt = self.drives[0].interpolation_period() if self.drives else 0.004
+        dt = self.drives[0].interpolation_period() if self.drives else DEFAULT_PERIOD  # no drive: only the I/O node, any period
         for d in self.drives:
             code = self.inject.take_drive_fault(d.node_id)
             if code is not None:
