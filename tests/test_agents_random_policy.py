@@ -44,8 +44,9 @@ def test_random_policy_never_proposes_a_refused_step_and_repeats_itself(desc, tm
         settings = LLMSettings(seed=3, decoding="score")
         planner = DRMAPlanner(policy, policy, settings) if mode == "drma" else SingleAgentPlanner(policy, settings)
         results.append(_run(desc, planner, tmp_path / f"{k}.jsonl"))
-    # Feasible steps only: nothing the symbolic rules refuse is ever offered to it.
-    assert not any(f.startswith("rule") for f in results[0].failures), results[0].failures
+    # Feasible steps only: it never writes a malformed plan or one the symbolic rules refuse.
+    assert results[0].plans > 0
+    assert "format" not in results[0].failures and "capability" not in results[0].failures, results[0].failures
     assert _choices(tmp_path / "0.jsonl") == _choices(tmp_path / "1.jsonl")  # seeded: the same trial twice
     assert len(set(_choices(tmp_path / "0.jsonl"))) > 1
 

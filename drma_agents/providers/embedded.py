@@ -46,7 +46,7 @@ def default_model_path(package: str = DEFAULT_PACKAGE) -> Path:
             path = Path(f.locate())
             if path.is_file():
                 return path
-    raise ProviderError(f"the package {package!r} lists no GGUF file that exists on disk; reinstall it, or pass a GGUF path with --model")
+    raise ProviderError(f"the package {package!r} lists no GGUF file that exists on disk; reinstall it, or pass a GGUF path with --llm embedded:FILE")
 
 
 def default_adapter_path() -> Path | None:
