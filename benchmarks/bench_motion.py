@@ -140,28 +140,79 @@ def same_duration_peaks(robot, desc, goals) -> dict:
     return out
 
 
-def jerk_table(ratios: list[float]) -> int:
-    """Grasp and bottles-1 task per jerk_ratio: duration ÷ TOPP-RA bound, RMS jerk, SPARC range
-    over the task's moves (a SPARC or bound that moves means the limit stage re-timed the path)."""
+def load_timing_at(rev: str) -> ModuleType:
+    """The time scaling as it was at git revision ``rev`` (timescale.py with the limit stage it
+    imported, both from ``rev``), importable next to today's: the previous time law, measured
+    in the same process."""
+    mods = {}
+    for name in ("limits", "timescale"):
+        src = subprocess.run(["git", "-C", str(ROOT), "show", f"{rev}:drma_hw/motion/{name}.py"], check=True, capture_output=True,
+                             text=True).stdout
+        src = src.replace("from .limits import", "from ._limits_before import")
+        path = Path(tempfile.mkdtemp()) / f"{name}_before.py"
+        path.write_text(src, encoding="utf-8")
+        spec = importlib.util.spec_from_file_location(f"drma_hw.motion._{name}_before", path)
+        module = importlib.util.module_from_spec(spec)  # type: ignore[arg-type]
+        sys.modules[spec.name] = module  # type: ignore[union-attr]
+        spec.loader.exec_module(module)  # type: ignore[union-attr]
+        mods[name] = module
+    return mods["timescale"]
+
+
+def timing_law(before: ModuleType | None, timing: TimeScaling):
+    """``timed_trajectory`` of the law to measure: today's, or ``before``'s fed the same fields."""
+    if before is None:
+        return lambda desc, q, dt, period=0.004, label="": timed_trajectory(desc, q, dt, timing, period, label=label)
+    old = before.TimeScaling(timing.mode, timing.speed, timing.jerk_ratio)
+    return lambda desc, q, dt, period=0.004, label="": before.timed_trajectory(desc, q, dt, old, period, label=label)
+
+
+def law_task(desc, law, timing: TimeScaling) -> list[tuple[str, object]]:
+    """bottles_task with every attractor path timed by ``law`` (the planner looks
+    ``timed_trajectory`` up in drma_hw.motion.timescale when it times a plan)."""
+    import drma_hw.motion.timescale as ts
+
+    saved = ts.timed_trajectory
+    ts.timed_trajectory = lambda desc_, q, dt, timing_=None, period=0.004, *, label="": law(desc_, q, dt, period, label)
+    try:
+        return bottles_task(desc, timing)
+    finally:
+        ts.timed_trajectory = saved
+
+
+def timing_table(settings: list[tuple[str, TimeScaling]], before_rev: str) -> int:
+    """Grasp and bottles-1 task per time law: duration ÷ TOPP-RA bound, RMS jerk, SPARC range
+    over the task's moves (a SPARC or bound that moves means the limit stage re-timed the path),
+    and the timing stage's own CPU time per path. ``settings``: (law, timing), law "before" =
+    the time law at ``before_rev``, "now" = this tree's."""
     desc = load_description()
     robot = build_model(desc)
     goals = grasp_goals(robot, desc.home)
     plan = plan_cartesian(robot, desc.home, goals)
-    print("| speed, jerk_ratio | grasp [s] | grasp / bound | grasp RMS jerk | grasp SPARC | task moves [s] | task bound [s] | "
-          "task / bound | move ratios | move RMS jerk | move SPARC |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
-    for r in ratios:
-        timing = TimeScaling("limits", 0.85, r)
-        g = timing_row(desc, robot, plan.q, plan.dt, timing, goals)
-        moves = [stream_row(desc, traj) for _, traj in bottles_task(desc, timing)]
-        dur, bound = sum(m["duration"] for m in moves), sum(m["bound"] for m in moves)
+    before = load_timing_at(before_rev)
+    print("| law | speed, jerk_ratio, jerk_slack | grasp [s] | grasp / bound | grasp jerk fraction | grasp RMS jerk | grasp SPARC | "
+          "task moves [s] | task bound [s] | task / bound | move ratios | move RMS jerk | move SPARC | timing [ms/path] |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for name, timing in settings:
+        law = timing_law(before if name == "before" else None, timing)
+        t0 = time.process_time()
+        traj = law(desc, plan.q, plan.dt)
+        cost = time.process_time() - t0
+        m = trajectory_metrics(traj, robot, goals).as_dict()
+        g_bound = time_optimal_duration(desc, plan.q)
+        streams = law_task(desc, law, timing)
+        moves = [stream_row(desc, tr) for _, tr in streams]
+        dur, bound = sum(r["duration"] for r in moves), sum(r["bound"] for r in moves)
 
         def span(key: str, fmt: str, moves: list[dict] = moves) -> str:
-            vals = [m[key] for m in moves]
+            vals = [r[key] for r in moves]
             return f"{min(vals):{fmt}}–{max(vals):{fmt}}"
 
-        print(f"| 0.85, {r:g} | {g['duration']:.2f} | {g['ratio']:.2f} | {g['rms_jerk']:.1f} | {g['sparc']:.3f} | {dur:.2f} | "
-              f"{bound:.2f} | {dur / bound:.3f} | {span('ratio', '.2f')} | {span('rms_jerk', '.0f')} | {span('sparc', '.3f')} |", flush=True)
+        jf = traj.meta.get("jerk_fraction")
+        slack = f"{timing.jerk_slack:g}" if name != "before" else "—"
+        print(f"| {name} | {timing.speed:g}, {timing.jerk_ratio:g}, {slack} | {traj.duration:.2f} | {traj.duration / g_bound:.3f} | "
+              f"{jf:.3f} | {m['rms_jerk']:.1f} | {m['sparc']:.3f} | {dur:.2f} | {bound:.2f} | {dur / bound:.3f} | {span('ratio', '.2f')} | "
+              f"{span('rms_jerk', '.0f')} | {span('sparc', '.3f')} | {cost * 1e3:.0f} |", flush=True)
     return 0
 
 
@@ -176,12 +227,25 @@ def main() -> int:
     ap.add_argument("--task", action="store_true", help="also time every motion of a bottles-1 task (slow)")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--jerk-ratios", type=float, nargs="+", metavar="R",
-                    help="instead: the grasp and the whole bottles-1 task timed at speed 0.85 with each jerk_ratio (where the time goes)")
+                    help="instead: the grasp and the whole bottles-1 task timed by the previous time law (--before-timing) "
+                         "and by today's, at speed 0.85, with each jerk_ratio and jerk_slack 0 / [motion]'s (where the time goes)")
+    ap.add_argument("--jerk-slacks", type=float, nargs="+", metavar="S", default=None,
+                    help="with --jerk-ratios: the jerk_slack values of today's law (default: 0 and [motion]'s)")
+    ap.add_argument("--before-timing", default="8ba01d7", metavar="REV",
+                    help="git revision of the previous time law for --jerk-ratios (default 8ba01d7)")
     args = ap.parse_args()
     clock = time.perf_counter if args.clock == "wall" else time.process_time
     load0 = os.getloadavg()
     if args.jerk_ratios:
-        return jerk_table(args.jerk_ratios)
+        default = TimeScaling.of(load_description())
+        slacks = args.jerk_slacks if args.jerk_slacks is not None else sorted({0.0, default.jerk_slack})
+        settings = [("before", TimeScaling("limits", 0.85, r)) for r in args.jerk_ratios]
+        settings += [("now", TimeScaling("limits", 0.85, r, sl)) for sl in slacks for r in args.jerk_ratios]
+        print(f"load average {load0[0]:.1f}; default [motion]: speed {default.speed:g}, jerk_ratio {default.jerk_ratio:g}, "
+              f"jerk_slack {default.jerk_slack:g}; previous law at {args.before_timing}\n")
+        code = timing_table(settings, args.before_timing)
+        print(f"\nload average at the end {os.getloadavg()[0]:.1f}")
+        return code
 
     desc = load_description()
     robot = build_model(desc)

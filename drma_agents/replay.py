@@ -109,7 +109,8 @@ def _motion_check(meta: dict[str, Any]) -> MotionCheckFactory:
     from drma_hw.motion.step import MotionTiming
     from drma_hw.motion.timescale import TimeScaling
 
-    scaling = TimeScaling(timing["timing"], float(timing["speed"]), float(timing["jerk_ratio"])).validate()
+    # A transcript from before jerk_slack existed was timed with the fixed jerk fraction (slack 0).
+    scaling = TimeScaling(timing["timing"], float(timing["speed"]), float(timing["jerk_ratio"]), float(timing.get("jerk_slack", 0.0))).validate()
     return with_timing(MotionTiming(period=float(meta["period_s"]), dwell_s=float(meta.get("dwell_s", 0.3)), scaling=scaling))
 
 

@@ -228,7 +228,8 @@ class MotionSpec:
 
     timing: str  # "limits": time-scaled to `speed` × the joint limits; "paper": the paper's gains and timing
     speed: float  # fraction of the velocity and acceleration limits the tightest joint reaches, (0, 0.85]
-    jerk_ratio: float  # the jerk limit's fraction is speed × jerk_ratio, (0, 1]: a lower jerk is a smoother start and stop
+    jerk_ratio: float  # the least jerk fraction is speed × jerk_ratio, (0, 1]: a lower jerk is a smoother start and stop
+    jerk_slack: float  # [0, 1]: more jerk (up to speed) where the least would lengthen a move by more than this fraction
 
 
 MOTION_TIMINGS = ("limits", "paper")
@@ -254,7 +255,7 @@ class RobotDescription:
     buses: dict[str, int]  # channel -> bitrate (bit/s)
     twin: TwinSpec
     safety: SafetySpec
-    motion: MotionSpec = MotionSpec("limits", 0.85, 0.3)
+    motion: MotionSpec = MotionSpec("limits", 0.85, 0.3, 0.05)
 
     # -- joint bookkeeping -------------------------------------------------------------
     @property
@@ -494,13 +495,16 @@ def parse_description(raw: dict[str, Any], path: str | Path = "<memory>") -> Rob
 
     motion_t = top.table("motion")
     motion = MotionSpec(timing=motion_t.string("timing"), speed=motion_t.number("speed", positive=True),
-                        jerk_ratio=motion_t.number("jerk_ratio", positive=True))
+                        jerk_ratio=motion_t.number("jerk_ratio", positive=True),
+                        jerk_slack=motion_t.number("jerk_slack", nonnegative=True))
     if motion.timing not in MOTION_TIMINGS:
         raise motion_t.error("timing", f"must be one of {', '.join(MOTION_TIMINGS)}, got {motion.timing!r}")
     if motion.speed > MAX_MOTION_SPEED:
         raise motion_t.error("speed", f"must be at most {MAX_MOTION_SPEED} (the limit stage keeps the rest as headroom), got {motion.speed}")
     if motion.jerk_ratio > 1.0:
         raise motion_t.error("jerk_ratio", f"must be at most 1 (the jerk fraction is speed × jerk_ratio), got {motion.jerk_ratio}")
+    if motion.jerk_slack > 1.0:
+        raise motion_t.error("jerk_slack", f"must be at most 1 (a fraction of a move's duration), got {motion.jerk_slack}")
     motion_t.done()
 
     home_t = top.table("home")

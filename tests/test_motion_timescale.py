@@ -14,7 +14,8 @@ from drma_hw.errors import PlanningError
 from drma_hw.kinematics import tool_poses
 from drma_hw.motion import plan_cartesian
 from drma_hw.motion.compare import grasp_goals
-from drma_hw.motion.timescale import TimeScaling, _peak_ratios, time_scale_path, timed_trajectory
+from drma_hw.motion.limits import limit_trajectory
+from drma_hw.motion.timescale import TimeScaling, _peak_ratios, time_scale_path, time_scale_path_adapted, timed_trajectory
 
 from test_motion_limits import assert_within_limits
 
@@ -70,9 +71,52 @@ def test_plan_trajectory_follows_the_calibration_files_motion_table(robot, desc,
         assert np.linalg.norm(final[side][:3, 3] - G[:3, 3]) <= 1e-3
 
 
+def _short_move(robot, desc):
+    """A 10 cm downward move of both cups from home, as the bottles tasks make them (a path whose
+    time is mostly jerk ramps)."""
+    from drma_hw.kinematics import tool_poses
+
+    goals = {side: T.copy() for side, T in tool_poses(robot, robot.create_data(), desc.home).items()}
+    for T in goals.values():
+        T[2, 3] -= 0.10
+    return plan_cartesian(robot, desc.home, goals, orientation="axis")
+
+
+def test_a_short_move_gets_more_jerk_than_the_long_grasp_and_each_stays_within_the_slack(robot, desc, grasp) -> None:
+    speed, floor, slack = 0.85, 0.85 * 0.3, 0.05
+    short = _short_move(robot, desc)
+    used = {}
+    for name, plan in (("grasp", grasp), ("short", short)):
+        fastest = time_scale_path(desc, plan.q, plan.dt, speed, PERIOD, jerk=speed)
+        least = time_scale_path(desc, plan.q, plan.dt, speed, PERIOD, jerk=floor)
+        adapted = time_scale_path_adapted(desc, plan.q, plan.dt, speed, PERIOD, jerk=floor, slack=slack)
+        assert floor <= adapted.jerk <= speed
+        assert fastest.duration <= adapted.duration <= (1 + slack) * fastest.duration + 1e-9
+        assert adapted.duration <= least.duration
+        # The fractions hold at the jerk it chose; slack 0 is the fixed least jerk.
+        assert np.all(_peak_ratios(desc, adapted.q, PERIOD) <= np.array([speed, speed, adapted.jerk]) * (1 + 1e-9))
+        fixed = time_scale_path_adapted(desc, plan.q, plan.dt, speed, PERIOD, jerk=floor, slack=0.0)
+        np.testing.assert_array_equal(fixed.q, least.q)
+        used[name] = adapted.jerk
+    # The short move's time is mostly the jerk ramps, the grasp's is not: the short one needs more.
+    assert used["short"] > used["grasp"]
+
+
+def test_the_limit_stage_keeps_a_time_scaled_path_at_the_full_jerk_fraction(robot, desc) -> None:
+    # The stream follows the timed reference tick by tick (no chase off the path): the ruckig
+    # targets are consistent with one constant-jerk piece per tick.
+    short = _short_move(robot, desc)
+    scaled = time_scale_path(desc, short.q, short.dt, 0.99 * 0.85, PERIOD, jerk=0.99 * 0.85)
+    traj = limit_trajectory(desc, scaled.q, PERIOD, PERIOD)
+    assert abs(len(traj.q) - len(scaled.q)) <= 1
+    n = min(len(traj.q), len(scaled.q))
+    assert float(np.abs(traj.q[:n] - scaled.q[:n]).max()) < 1e-5
+    assert_within_limits(desc, traj)
+
+
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(seed=st.integers(0, 10_000), speed=st.floats(0.05, 0.85), jerk_ratio=st.floats(0.05, 1.0))
-def test_random_paths_stay_inside_the_fraction_and_the_limits(desc, seed, speed, jerk_ratio) -> None:
+@given(seed=st.integers(0, 10_000), speed=st.floats(0.05, 0.85), jerk_ratio=st.floats(0.05, 1.0), slack=st.sampled_from([0.0, 0.05, 0.3]))
+def test_random_paths_stay_inside_the_fraction_and_the_limits(desc, seed, speed, jerk_ratio, slack) -> None:
     rng = np.random.default_rng(seed)
     # A smooth random path: a few waypoints in the joint ranges, cubic between them.
     centre = (desc.lower + desc.upper) / 2
@@ -82,9 +126,10 @@ def test_random_paths_stay_inside_the_fraction_and_the_limits(desc, seed, speed,
     from scipy.interpolate import CubicSpline
 
     q = np.clip(CubicSpline(np.arange(4), pts, axis=0)(u), desc.lower, desc.upper)
-    timing = TimeScaling("limits", speed, jerk_ratio)
-    scaled = time_scale_path(desc, q, 0.01, speed, PERIOD, jerk=timing.jerk)
-    assert np.all(_peak_ratios(desc, scaled.q, PERIOD) <= np.array([speed, speed, timing.jerk]) * (1 + 1e-9))
+    timing = TimeScaling("limits", speed, jerk_ratio, slack)
+    scaled = time_scale_path_adapted(desc, q, 0.01, speed, PERIOD, jerk=timing.jerk, slack=slack)
+    assert timing.jerk <= scaled.jerk <= speed
+    assert np.all(_peak_ratios(desc, scaled.q, PERIOD) <= np.array([speed, speed, scaled.jerk]) * (1 + 1e-9))
     assert np.all(scaled.q >= desc.lower) and np.all(scaled.q <= desc.upper)
     assert_within_limits(desc, timed_trajectory(desc, q, 0.01, timing, PERIOD))
 
@@ -110,7 +155,8 @@ def test_a_path_that_does_not_move_is_one_sample(desc) -> None:
 
 
 @pytest.mark.parametrize(("timing", "match"), [(TimeScaling("fast"), "timing must be"), (TimeScaling("limits", 0.0), "speed"),  # type: ignore[arg-type]
-                                               (TimeScaling("limits", 0.9), "speed"), (TimeScaling("limits", 0.5, 1.5), "jerk_ratio")])
+                                               (TimeScaling("limits", 0.9), "speed"), (TimeScaling("limits", 0.5, 1.5), "jerk_ratio"),
+                                               (TimeScaling("limits", 0.5, 0.3, -0.1), "jerk_slack")])
 def test_bad_timing_is_refused(desc, grasp, timing, match) -> None:
     with pytest.raises(PlanningError, match=match):
         timed_trajectory(desc, grasp.q, grasp.dt, timing, PERIOD)
@@ -125,7 +171,8 @@ def _raw_with_motion(desc, **motion):
 
 
 @pytest.mark.parametrize(("motion", "match"), [({"timing": "quick"}, "motion.timing"), ({"speed": 0.95}, "motion.speed"),
-                                               ({"speed": -1.0}, "motion.speed"), ({"jerk_ratio": 2.0}, "motion.jerk_ratio")])
+                                               ({"speed": -1.0}, "motion.speed"), ({"jerk_ratio": 2.0}, "motion.jerk_ratio"),
+                                               ({"jerk_slack": -0.1}, "motion.jerk_slack"), ({"jerk_slack": 1.5}, "motion.jerk_slack")])
 def test_calibration_motion_table_is_validated(desc, motion, match) -> None:
     with pytest.raises(DescriptionError, match=match):
         parse_description(_raw_with_motion(desc, **motion), desc.path)
@@ -134,4 +181,4 @@ def test_calibration_motion_table_is_validated(desc, motion, match) -> None:
 def test_calibration_motion_table_is_read(desc) -> None:
     assert desc.motion.timing == "limits" and 0 < desc.motion.speed <= 0.85
     other = parse_description(_raw_with_motion(desc, timing="paper", speed=0.5), desc.path)
-    assert TimeScaling.of(other) == TimeScaling("paper", 0.5, desc.motion.jerk_ratio)
+    assert TimeScaling.of(other) == TimeScaling("paper", 0.5, desc.motion.jerk_ratio, desc.motion.jerk_slack)

@@ -113,7 +113,7 @@ def test_embedded_model_round_completes_cleanly(tmp_path, capsys) -> None:
 def test_timing_flags_are_recorded_and_checked(tmp_path, capsys) -> None:
     m, _ = _run(tmp_path, capsys, "--backend", "symbolic", "--timing", "paper", "--speed", "0.5")
     start = next(r for r in _records(tmp_path / "run" / "transcript.jsonl") if r["type"] == "run_start")
-    assert start["meta"]["motion_timing"] == {"timing": "paper", "speed": 0.5, "jerk_ratio": 0.3}
+    assert start["meta"]["motion_timing"] == {"timing": "paper", "speed": 0.5, "jerk_ratio": 0.3, "jerk_slack": 0.05}
     assert main(["run", "bottles-1", "--llm", f"script:{SCRIPT}", "--speed", "0.95", "--out", str(tmp_path / "r")]) == 2
     assert "--speed" in capsys.readouterr().err
 

@@ -94,7 +94,7 @@ def robot_description(args: Any) -> RobotDescription:
 
     motion = replace(desc.motion, **({"timing": timing} if timing else {}), **({"speed": speed} if speed is not None else {}))
     try:
-        TimeScaling(motion.timing, motion.speed, motion.jerk_ratio).validate()  # type: ignore[arg-type]  # validate() refuses a timing that is not one of the modes
+        TimeScaling(motion.timing, motion.speed, motion.jerk_ratio, motion.jerk_slack).validate()  # type: ignore[arg-type]  # validate() refuses a timing that is not one of the modes
     except DrmaError as exc:
         raise ValueError(f"--speed/--timing: {exc}") from None
     return replace(desc, motion=motion)

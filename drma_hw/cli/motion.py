@@ -94,6 +94,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
         if name != "rrt" and run.trajectory is not None:
             data[name]["timing"] = run.trajectory.meta.get("timing")
             data[name]["speed"] = run.trajectory.meta.get("speed")
+            data[name]["jerk_fraction"] = run.trajectory.meta.get("jerk_fraction")
             if args.bound:
                 bound = time_optimal_duration(desc, run.plan.q)  # type: ignore[union-attr]  # an attractor run has its plan
                 data[name]["time_optimal_bound"] = bound
@@ -126,7 +127,9 @@ def cmd_compare(args: argparse.Namespace) -> int:
                      " / ".join(_fmt(v, ".3f") for v in d["tool_path_length"].values())])
     header = ["model", "plan [ms]", "RTF", "duration [s]", "converge [s]", "peak q̇ [rad/s]", "RMS jerk [rad/s³]", "SPARC",
               "joint path [rad]", "tool path L/R [m]"]
-    timed = (f"timing: limits, speed {timing.speed:g} (jerk {timing.jerk:.3g})" if timing.mode == "limits"
+    used = data.get("improved", {}).get("jerk_fraction")
+    timed = (f"timing: limits, speed {timing.speed:g} (jerk {timing.jerk:.3g} to {timing.speed:g}, slack {timing.jerk_slack:g}"
+             + (f"; the improved grasp's: {used:.3g})" if used is not None else ")") if timing.mode == "limits"
              else "timing: paper (the paper's gains)")
     text = [f"grasp from home: {args.forward:g} m forward, {args.down:g} m down, arms: {args.arms}, orientation: {args.orientation}; "
             f"attractors' {timed}", "",

@@ -193,6 +193,7 @@ def run_trial(cfg: TrialConfig, stream: TextIO | None = None) -> Metrics:
     from drma_agents.runner import RunConfig, run_task
     from drma_agents.session import ProviderChoice, make_planner, symbolic_world
 
+    from ..motion.timescale import TimeScaling
     from ._scenes import check_ref, is_file_ref, load_scene, scene_label, scene_meta
 
     cfg.check()
@@ -216,7 +217,7 @@ def run_trial(cfg: TrialConfig, stream: TextIO | None = None) -> Metrics:
     progress = Progress(stream)
     meta = {"provider": choice.as_dict(), "scene_seed": layout.seed if scene_file else cfg.seed, "backend": hw.name,
             "command": cfg.command_line(),
-            "motion_timing": {"timing": desc.motion.timing, "speed": desc.motion.speed, "jerk_ratio": desc.motion.jerk_ratio},
+            "motion_timing": TimeScaling.of(desc).as_dict(),
             **scene_meta(scene)}
     task = scene.name if scene_file else cfg.scene
     t_start = time.perf_counter()

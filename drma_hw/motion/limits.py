@@ -218,14 +218,18 @@ def limit_trajectory(
         x = moving_average(x, length)
         lengths.append(length)
     x = _keep_off_limits(desc, x)
-    # Targets for ruckig: the smoothed path and its central-difference velocity and (compact,
-    # three-point) acceleration. Targets consistent to O(p²) matter: with the wider stencil of
-    # a twice-applied gradient, ruckig sometimes finds no profile of exactly one period, falls
-    # behind and catches up at full jerk.
+    # Targets for ruckig: the smoothed path and the velocity and acceleration of the C² cubic
+    # spline through its ticks (at rest at both ends). Why that spline: between two ticks it is
+    # one cubic, i.e. one constant-jerk piece that starts in the state of the previous target and
+    # ends in the next, so ruckig can follow it exactly whenever that jerk is under the limit.
+    # Finite-difference targets are inconsistent by O(j·p²) (a central difference of a cubic is
+    # off by j p²/6), and reaching such a target in one period takes extra jerk pulses: a
+    # time-scaled reference above ≈ 0.7 × the jerk limit was then chased, i.e. left its path
+    # (measured on the bottles-1 moves: up to 0.2 rad), and below it the pulses added 2–15 % RMS jerk.
     if len(x) >= 2:
-        xv = np.gradient(x, period, axis=0)
-        xa = np.zeros_like(x)
-        xa[1:-1] = (x[2:] - 2 * x[1:-1] + x[:-2]) / period**2
+        ticks = np.arange(len(x)) * period
+        spline = CubicSpline(ticks, x, axis=0, bc_type="clamped")
+        xv, xa = spline(ticks, 1), spline(ticks, 2)
     else:
         xv = xa = np.zeros_like(x)
     target_q, target_v, target_a = x[1:], xv[1:], xa[1:]

@@ -47,9 +47,12 @@ from .limits import DEFAULT_PERIOD, SCALE_HEADROOM, limit_trajectory
 TimingMode = Literal["limits", "paper"]
 TIMING_MODES: tuple[str, ...] = ("limits", "paper")
 MAX_SPEED = SCALE_HEADROOM  # above this the limit stage would stretch the path again
+DEFAULT_JERK_SLACK = 0.05  # the calibration file's default; see TimeScaling
+MAX_JERK_SLACK = 1.0
 TRACKING_MARGIN = 0.99  # timed_trajectory aims 1 % under the fractions (see there)
 _KNOTS = 400  # resampled knots of the path curve (the planner's samples cluster at the goal)
 _ITERATIONS = 4  # fixed-point passes adjusting the 1-D limits to the path (then one exact stretch)
+_JERK_BISECTIONS = 4  # resolution of the per-path jerk fraction: (speed − floor) / 16
 
 
 @dataclass(frozen=True)
@@ -60,15 +63,19 @@ class TimeScaling:
     × its velocity/acceleration/jerk limit; ``"paper"`` — the planner's own timing (the
     paper's gains), only slowed where it would exceed the limits.
     ``speed``: fraction of the velocity and acceleration limits, 0 < speed ≤ 0.85 (the limit
-    stage keeps the rest as headroom for ruckig). ``jerk_ratio``: the jerk limit's fraction is
-    ``speed × jerk_ratio``, 0 < jerk_ratio ≤ 1. Why not the same fraction: a jerk-limited
-    profile that is time-optimal spends most of its rise and fall at the jerk limit (RMS jerk
-    of the paper grasp 37 rad/s³ at 1, 24 at 0.3, for 13 % more time).
+    stage keeps the rest as headroom for ruckig). ``jerk_ratio``: the least jerk fraction is
+    ``speed × jerk_ratio``, 0 < jerk_ratio ≤ 1; ``jerk_slack`` ≥ 0: a path is timed with a
+    higher one (up to ``speed``) where the least would make it more than ``1 + jerk_slack``
+    times as long as at ``speed`` (:func:`time_scale_path_adapted`; 0: always the least). Why
+    not simply ``speed``: a time-optimal jerk-limited profile spends most of its rise and fall
+    at the jerk limit, so the jerk fraction is the RMS jerk of the motion; long moves barely
+    get faster with more of it, short ones do.
     """
 
     mode: TimingMode = "limits"
     speed: float = 0.85
     jerk_ratio: float = 0.3
+    jerk_slack: float = DEFAULT_JERK_SLACK
 
     def validate(self) -> "TimeScaling":
         """Return self, or raise :class:`PlanningError` naming the bad field."""
@@ -78,17 +85,24 @@ class TimeScaling:
             raise PlanningError(f"speed must be a fraction of the joint limits in (0, {MAX_SPEED}], got {self.speed!r}")
         if not (isinstance(self.jerk_ratio, (int, float)) and math.isfinite(self.jerk_ratio) and 0 < self.jerk_ratio <= 1):
             raise PlanningError(f"jerk_ratio must be in (0, 1], got {self.jerk_ratio!r}")
+        if not (isinstance(self.jerk_slack, (int, float)) and math.isfinite(self.jerk_slack) and 0 <= self.jerk_slack <= MAX_JERK_SLACK):
+            raise PlanningError(f"jerk_slack must be in [0, {MAX_JERK_SLACK}] (a fraction of the motion's duration), got {self.jerk_slack!r}")
         return self
 
     @property
     def jerk(self) -> float:
-        """Fraction of the jerk limit the tightest joint reaches."""
+        """The least fraction of the jerk limit a path is timed with."""
         return self.speed * self.jerk_ratio
 
     @staticmethod
     def of(desc: RobotDescription) -> "TimeScaling":
         """The timing the calibration file's ``[motion]`` table asks for."""
-        return TimeScaling(desc.motion.timing, desc.motion.speed, desc.motion.jerk_ratio).validate()  # type: ignore[arg-type]
+        m = desc.motion
+        return TimeScaling(m.timing, m.speed, m.jerk_ratio, m.jerk_slack).validate()  # type: ignore[arg-type]
+
+    def as_dict(self) -> dict:
+        """The fields as a transcript records them."""
+        return {"timing": self.mode, "speed": self.speed, "jerk_ratio": self.jerk_ratio, "jerk_slack": self.jerk_slack}
 
 
 @dataclass(frozen=True)
@@ -98,6 +112,7 @@ class TimeScaled:
     period: float
     q: np.ndarray
     stretch: float  # the final uniform stretch of the 1-D profile (1: the profile was exact)
+    jerk: float  # the fraction of the jerk limit the path was timed with
 
     @property
     def duration(self) -> float:
@@ -161,27 +176,25 @@ def _peak_ratios(desc: RobotDescription, q: np.ndarray, period: float) -> np.nda
     return out
 
 
-def time_scale_path(desc: RobotDescription, q_path: np.ndarray, dt_in: float, speed: float,
-                    period: float = DEFAULT_PERIOD, *, jerk: float | None = None) -> TimeScaled:
-    """Retime the planned joint path ``q_path`` (N×nq, one sample per ``dt_in`` s) along the
-    same path: rest to rest, sampled every ``period`` s, the tightest joint at exactly
-    ``speed`` × its velocity or acceleration limit or ``jerk`` × its jerk limit (default
-    ``speed``), as finite differences of the samples measure them; none above.
-
-    The first and last samples are ``q_path[0]`` and ``q_path[-1]``. Raises
-    :class:`PlanningError` for a bad ``speed``, ``dt_in`` or ``period``.
-    """
-    TimeScaling("limits", speed, 1.0 if jerk is None else jerk / speed).validate()
-    fractions = np.array([speed, speed, speed if jerk is None else jerk])
+def _check_path(desc: RobotDescription, q_path: np.ndarray, dt_in: float, period: float) -> np.ndarray:
     for name, value in (("input sample time", dt_in), ("control period", period)):
         if not (value > 0 and math.isfinite(value)):
             raise PlanningError(f"{name} must be a positive number of seconds, got {value}")
     q = np.asarray(q_path, dtype=float)
     if q.ndim != 2 or q.shape[1] != desc.n_joints or not np.all(np.isfinite(q)):
         raise PlanningError(f"joint path must be a finite N×{desc.n_joints} array, got shape {q.shape}")
-    if len(q) < 2 or float(np.ptp(q, axis=0).max()) < 1e-12:  # nothing moves
-        return TimeScaled(period, q[:1].copy(), 1.0)
-    curve, grid, length = _path_curve(desc, q)
+    return q
+
+
+def _still(q: np.ndarray) -> bool:
+    return len(q) < 2 or float(np.ptp(q, axis=0).max()) < 1e-12
+
+
+def _scale(desc: RobotDescription, q: np.ndarray, path: tuple[CubicSpline, np.ndarray, float], fractions: np.ndarray,
+           period: float) -> TimeScaled:
+    """The 1-D time law along the curve ``path`` (from :func:`_path_curve`), stretched so the
+    tightest joint reaches exactly ``fractions`` (velocity, acceleration, jerk) of its limits."""
+    curve, grid, length = path
     # First guess of the 1-D limits from the path's direction alone (|q'_j| ≤ v_max_j by the
     # normalisation); the passes below correct them for what the curve really does.
     d1 = np.abs(curve(grid, 1))
@@ -204,29 +217,90 @@ def time_scale_path(desc: RobotDescription, q_path: np.ndarray, dt_in: float, sp
     while np.max(ratios) > 1.0:
         stretch *= 1.0 + 2.0 * float(np.max(ratios) - 1.0)
         ratios = _peak_ratios(desc, curve(_sample(profile, stretch, period)), period) / fractions
-    s = _sample(profile, stretch, period)
-    x = curve(s)
+    x = curve(_sample(profile, stretch, period))
     x[0], x[-1] = q[0], q[-1]
     x = np.clip(x, np.minimum(desc.lower, q.min(axis=0)), np.maximum(desc.upper, q.max(axis=0)))
-    return TimeScaled(period, x, stretch)
+    return TimeScaled(period, x, stretch, float(fractions[2]))
+
+
+def time_scale_path(desc: RobotDescription, q_path: np.ndarray, dt_in: float, speed: float,
+                    period: float = DEFAULT_PERIOD, *, jerk: float | None = None) -> TimeScaled:
+    """Retime the planned joint path ``q_path`` (N×nq, one sample per ``dt_in`` s) along the
+    same path: rest to rest, sampled every ``period`` s, the tightest joint at exactly
+    ``speed`` × its velocity or acceleration limit or ``jerk`` × its jerk limit (default
+    ``speed``), as finite differences of the samples measure them; none above.
+
+    The first and last samples are ``q_path[0]`` and ``q_path[-1]``. Raises
+    :class:`PlanningError` for a bad ``speed``, ``dt_in`` or ``period``.
+    """
+    TimeScaling("limits", speed, 1.0 if jerk is None else jerk / speed).validate()
+    q = _check_path(desc, q_path, dt_in, period)
+    if _still(q):  # nothing moves
+        return TimeScaled(period, q[:1].copy(), 1.0, speed if jerk is None else jerk)
+    fractions = np.array([speed, speed, speed if jerk is None else jerk])
+    return _scale(desc, q, _path_curve(desc, q), fractions, period)
+
+
+def time_scale_path_adapted(desc: RobotDescription, q_path: np.ndarray, dt_in: float, speed: float,
+                            period: float = DEFAULT_PERIOD, *, jerk: float, slack: float) -> TimeScaled:
+    """:func:`time_scale_path` with the jerk fraction chosen for this path: the lowest in
+    [``jerk``, ``speed``] at which the motion takes at most ``1 + slack`` times as long as at
+    ``speed`` × the jerk limit (``slack`` 0: always ``jerk``).
+
+    Why per path: how much a lower jerk costs depends on the path. A long move spends little of
+    its time on the jerk ramps (the paper grasp: 18 % longer at 0.3 × speed than at speed), a
+    short one mostly ramps (the bottles-1 moves of 8–16 cm: 50 %). One fixed fraction is either
+    slow on the short moves or needlessly jerky on the long ones; this keeps each move within
+    ``slack`` of its fastest jerk-limited timing at the least jerk that allows.
+    Bisection (the duration falls monotonically with the jerk fraction), ≤ 6 timings per path.
+    """
+    TimeScaling("limits", speed, jerk / speed, slack).validate()
+    q = _check_path(desc, q_path, dt_in, period)
+    if _still(q):
+        return TimeScaled(period, q[:1].copy(), 1.0, jerk)
+    path = _path_curve(desc, q)
+
+    def at(fraction: float) -> TimeScaled:
+        return _scale(desc, q, path, np.array([speed, speed, fraction]), period)
+
+    low = at(jerk)
+    if slack <= 0.0 or jerk >= speed:
+        return low
+    fastest = at(speed)
+    budget = (1.0 + slack) * fastest.duration
+    if low.duration <= budget:
+        return low
+    best, lo, hi = fastest, jerk, speed
+    for _ in range(_JERK_BISECTIONS):
+        mid = 0.5 * (lo + hi)
+        trial = at(mid)
+        if trial.duration <= budget:
+            best, hi = trial, mid
+        else:
+            lo = mid
+    return best
 
 
 def timed_trajectory(desc: RobotDescription, q_path: np.ndarray, dt_in: float, timing: TimeScaling | None = None,
                      period: float = DEFAULT_PERIOD, *, label: str = "") -> JointTrajectory:
     """A planned joint path as the stream the loop plays: timed by ``timing`` (None: the
     calibration file's ``[motion]``), then through the ruckig limit stage. ``meta`` records the
-    timing (``timing``, ``speed``) next to the limit stage's entries."""
+    timing (``timing``, ``speed``, ``jerk_fraction`` — the fraction of the jerk limit this path
+    was timed with) next to the limit stage's entries."""
     timing = (timing or TimeScaling.of(desc)).validate()
+    jerk = None
     if timing.mode == "paper":
         traj = limit_trajectory(desc, q_path, dt_in, period, label=label)
     else:
         # 1 % under the fractions: the limit stage's spline peaks a little between the samples,
         # and at the 0.85 headroom it would otherwise re-time or smooth the stream again.
-        scaled = time_scale_path(desc, q_path, dt_in, TRACKING_MARGIN * timing.speed, period, jerk=TRACKING_MARGIN * timing.jerk)
+        scaled = time_scale_path_adapted(desc, q_path, dt_in, TRACKING_MARGIN * timing.speed, period,
+                                         jerk=TRACKING_MARGIN * timing.jerk, slack=timing.jerk_slack)
         traj = limit_trajectory(desc, scaled.q, period, period, label=label)
         traj.meta["retime_stretch"] = scaled.stretch
+        jerk = scaled.jerk / TRACKING_MARGIN
     limits = timing.mode == "limits"
-    traj.meta.update(timing=timing.mode, speed=timing.speed if limits else None, jerk_fraction=timing.jerk if limits else None)
+    traj.meta.update(timing=timing.mode, speed=timing.speed if limits else None, jerk_fraction=jerk)
     return traj
 
 
