@@ -15,14 +15,28 @@ length with each joint divided by its velocity limit) follows a jerk-limited res
 profile from ruckig — a smooth rise, a bounded peak, a smooth fall, no sudden changes, which
 is what the paper's constraint term is for — and the profile is then stretched uniformly in
 time (velocity ∝ 1/k, acceleration ∝ 1/k², jerk ∝ 1/k³) by exactly the factor at which the
-tightest joint reaches ``speed`` × its velocity or acceleration limit or ``speed × jerk_ratio``
-× its jerk limit, whichever comes first. The result is meant for the limit stage (:func:`~drma_hw.motion.limits.limit_trajectory`),
-which then only tracks it (``speed`` ≤ its 0.85 headroom: no further stretching).
+tightest joint reaches ``speed`` × its velocity or acceleration limit or the jerk fraction
+× its jerk limit, whichever comes first. The jerk fraction is chosen per path
+(:func:`time_scale_path_adapted`): the least in [``speed × jerk_ratio``, ``speed``] that keeps
+the motion within ``jerk_slack`` of its duration at ``speed`` — short moves are mostly jerk
+ramps and get more, long ones barely gain from it and keep the gentle one. The result is meant
+for the limit stage (:func:`~drma_hw.motion.limits.limit_trajectory`), which then only tracks
+it (``speed`` ≤ its 0.85 headroom: no further stretching; its ruckig targets are the spline's
+own states, so it follows the reference exactly up to the full jerk fraction).
 
 Why hand-written: ruckig times a path's *parameter*, not a multi-joint path; TOPP-RA (toppra)
 does the latter time-optimally but without a jerk limit, and its bang-bang acceleration is
 exactly what a nursing robot should not do. It is used as the reference bound instead
-(:func:`time_optimal_duration`).
+(:func:`time_optimal_duration`). Measured and dropped (docs/motion.md, "Path-dependent time
+laws"): TOPP-RA's own timing at the fractions smoothed by moving averages of s(t) (the path
+kept, the jerk bounded) — 1.52–1.87× the bound on the bottles-1 moves where this law gives
+1.35–1.49 at the same jerk; a reparameterisation of the path by its per-joint velocity demand
+(a path-dependent speed limit under the 1-D profile) — slower, its changing density is jerk;
+a jerk-limited TOPP by sequential LPs (b = ṡ², the jerk linearised at the last b) — 0.2 s per
+LP, several per path, and stuck at the rest ends. On these short, curved moves the jerk, not the
+speed limit, is what binds (a third of it is the path's curvature, 3 q″ ṡ s̈), and among 1-D
+profiles the fixed-point limits below are already the fastest (a grid search over the three
+1-D limits found none shorter).
 
 ``TimeScaling`` is what callers pass around (``drma_hw.motion.step.MotionTiming.scaling``): ``"limits"`` (this module) or ``"paper"`` (the
 planner's own time, the paper's gains: the reference of the paper's comparison).
