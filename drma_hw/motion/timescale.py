@@ -200,6 +200,12 @@ def _check_path(desc: RobotDescription, q_path: np.ndarray, dt_in: float, period
     return q
 
 
+def _ratio(jerk: float, speed: float) -> float:
+    """jerk / speed as a jerk_ratio to validate; float noise at jerk = speed is not a bad input."""
+    r = jerk / speed
+    return 1.0 if 1.0 < r <= 1.0 + 1e-12 else r
+
+
 def _still(q: np.ndarray) -> bool:
     return len(q) < 2 or float(np.ptp(q, axis=0).max()) < 1e-12
 
@@ -247,7 +253,7 @@ def time_scale_path(desc: RobotDescription, q_path: np.ndarray, dt_in: float, sp
     The first and last samples are ``q_path[0]`` and ``q_path[-1]``. Raises
     :class:`PlanningError` for a bad ``speed``, ``dt_in`` or ``period``.
     """
-    TimeScaling("limits", speed, 1.0 if jerk is None else jerk / speed).validate()
+    TimeScaling("limits", speed, 1.0 if jerk is None else _ratio(jerk, speed)).validate()
     q = _check_path(desc, q_path, dt_in, period)
     if _still(q):  # nothing moves
         return TimeScaled(period, q[:1].copy(), 1.0, speed if jerk is None else jerk)
@@ -263,12 +269,12 @@ def time_scale_path_adapted(desc: RobotDescription, q_path: np.ndarray, dt_in: f
 
     Why per path: how much a lower jerk costs depends on the path. A long move spends little of
     its time on the jerk ramps (the paper grasp: 18 % longer at 0.3 × speed than at speed), a
-    short one mostly ramps (the bottles-1 moves of 8–16 cm: 50 %). One fixed fraction is either
+    short one mostly ramps (the bottles-1 moves of 8–16 cm: 45–48 %). One fixed fraction is either
     slow on the short moves or needlessly jerky on the long ones; this keeps each move within
     ``slack`` of its fastest jerk-limited timing at the least jerk that allows.
     Bisection (the duration falls monotonically with the jerk fraction), ≤ 6 timings per path.
     """
-    TimeScaling("limits", speed, jerk / speed, slack).validate()
+    TimeScaling("limits", speed, _ratio(jerk, speed), slack).validate()
     q = _check_path(desc, q_path, dt_in, period)
     if _still(q):
         return TimeScaled(period, q[:1].copy(), 1.0, jerk)
