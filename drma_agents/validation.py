@@ -312,15 +312,34 @@ class SceneKinematics:
 
         return collides
 
-    def keyframes(self, layout: SceneLayout, state: WorldState, plan: StepPlan, q: np.ndarray) -> tuple[Keyframes | None, Failure | None]:
-        """Key configurations of a step that passed the symbolic checks, or the IK/safety failure."""
-        wps = self.waypoints(layout, state, plan)
+    def _solve_sides(self, wps: dict[str, list[Waypoint]], q: np.ndarray) -> tuple[dict[str, list[np.ndarray]], Failure | None]:
         per_side: dict[str, list[np.ndarray]] = {}
         for side in SIDES:
             configs, fail = self.solve(side, wps[side], q)
             if fail:
-                return None, fail
+                return per_side, fail
             per_side[side] = configs
+        return per_side, None
+
+    def keyframes(self, layout: SceneLayout, state: WorldState, plan: StepPlan, q: np.ndarray) -> tuple[Keyframes | None, Failure | None]:
+        """Key configurations of a step that passed the symbolic checks, or the IK/safety failure."""
+        wps = self.waypoints(layout, state, plan)
+        key_q = q  # the IK seed; its torso angle is the key configurations' (the IK holds the torso)
+        per_side, fail = self._solve_sides(wps, key_q)
+        torso = self.desc.index(self.desc.torso_joint)
+        if fail and q[torso] != self.desc.home[torso]:
+            # The key configurations hold the torso where the last motion left it (the attractor
+            # turns it); turned towards one arm it can put a pose out of the other arm's reach
+            # that is reached with the torso at home (seen: a hand-over grasp in the central
+            # area 0.4 cm short; issue 15's oracle, seed 1059). Then every arm's keys are solved
+            # with the torso at home; the motion still starts at ``q`` and is checked as always.
+            key_q = q.copy()
+            key_q[torso] = self.desc.home[torso]
+            alt, alt_fail = self._solve_sides(wps, key_q)
+            if alt_fail is None:
+                per_side, fail = alt, None
+        if fail:
+            return None, fail
         n = max(1, max(len(c) for c in per_side.values()))
         whole_step = isinstance(self.motion_check, StepTrajectoryCheck)
         combined, labels = [], []
@@ -333,6 +352,7 @@ class SceneKinematics:
         q_prev = q
         for k in range(n):
             qk = q.copy()
+            qk[torso] = key_q[torso]
             phase_wp: dict[str, Waypoint | None] = {}
             words = []
             for side in SIDES:

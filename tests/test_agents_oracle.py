@@ -147,3 +147,19 @@ def test_oracle_is_deterministic_and_searches_once_per_run(desc) -> None:
         state = apply_step(layout, state, step)
     assert oracle.searches == 1  # each plan's tail is reused in the next round
     assert all(str(step.left) in r for step, r in zip(fewest_steps(layout).plan, replies))
+
+
+def test_oracle_hand_over_is_reachable_when_the_torso_was_left_turned(desc) -> None:
+    """Generated bottles seed 1059 (an evaluation seed; no training involved): the right arm sets
+    bottle_1 down in the central area while the torso is turned towards the left arm's tray;
+    with the torso held there the left arm's grasp of it is 0.4 cm out of reach. The key
+    configurations are then solved with the torso at home, so the optimum runs as planned."""
+    from drma_sim.families import generate_scene
+
+    layout = generate_scene("bottles", 1059, desc, solve=False).layout
+    v, e = symbolic_world(desc, layout)  # the attractor motion check, as the bench runs it
+    planner = make_planner("drma", SEARCH, LLMSettings(), 4, layout)
+    result = run_task(layout, planner, v, e, RunConfig(feedback=True), Transcript())
+    assert result.success
+    assert result.steps == result.plans == fewest_steps(layout).steps
+    assert result.failures == {}
