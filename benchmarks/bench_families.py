@@ -37,6 +37,7 @@ def main() -> None:
 
     from drma_agents.search import fewest_steps
     from drma_agents.session import symbolic_world
+    from drma_agents.solvable import ValidatedSearch
     from drma_agents.validation import attractor_motion_check
     from drma_hw.description import load_description
     from drma_sim.families import generate_scene, hand_overs
@@ -50,7 +51,7 @@ def main() -> None:
         for seed in args.seeds:
             t0 = time.perf_counter()
             try:
-                scene = generate_scene(family, seed, desc, reach=reach)
+                scene = generate_scene(family, seed, desc, solver=ValidatedSearch(desc), reach=reach)
             except Exception as exc:  # noqa: BLE001 — a seed that does not generate is a finding, not a crash
                 failed.append((seed, f"generation: {exc}"))
                 continue

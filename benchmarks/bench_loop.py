@@ -50,7 +50,7 @@ def frames_now(be) -> int:
 
 def run_control_loop(be, desc, period, traj, rt_priority=None) -> dict:
     # no hold afterwards: the plain loop that runs next must be the only one on the bus
-    loop = ControlLoop(be, SafetySupervisor.for_robot(desc, period), period, handle_signals=False, settle_timeout=0.0,
+    loop = ControlLoop.for_robot(be, desc, period, handle_signals=False, settle_timeout=0.0,
                        rt_priority=rt_priority, hold_when_idle=False)
     f0, t0, p0 = frames_now(be), time.monotonic(), time.process_time()
     res = loop.execute(traj)

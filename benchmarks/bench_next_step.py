@@ -27,6 +27,7 @@ from drma_agents.dialogue import scored_options
 from drma_agents.parse import parse_plan, parse_turn
 from drma_agents.providers.embedded import EmbeddedClient
 from drma_agents.search import fewest_steps
+from drma_agents.solvable import ValidatedSearch
 from drma_agents.skills import apply_step
 from drma_agents.world import initial_state
 
@@ -45,7 +46,7 @@ def main() -> None:
     hits = n = 0
     lat = []
     for seed in range(int(a), int(b or a) + 1):
-        layout = generate_scene(args.family, seed, desc).layout
+        layout = generate_scene(args.family, seed, desc, solver=ValidatedSearch(desc)).layout
         state = initial_state(layout)
         plan = fewest_steps(layout, start=state, max_steps=max(layout.max_steps, 16)).plan or ()
         for r, best in enumerate(plan, 1):

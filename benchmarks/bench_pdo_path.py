@@ -111,7 +111,6 @@ def loop_child(seconds: float) -> dict:
         from drma_hw.can.driver import DriverConfig
     from drma_hw.description import load_description
     from drma_hw.loop import ControlLoop
-    from drma_hw.safety import SafetySupervisor
     from drma_hw.trajectory import JointTrajectory
 
     desc, period = load_description(), 0.005
@@ -125,7 +124,7 @@ def loop_child(seconds: float) -> dict:
         q0 = be.read().q
         t = np.arange(int(seconds / period) + 1) * period
         q = q0[None, :] + 0.05 * (np.minimum(1.0, t) ** 3)[:, None] * np.sin(np.pi * t)[:, None]
-        loop = ControlLoop(be, SafetySupervisor.for_robot(desc, period), period, handle_signals=False, settle_timeout=0.0,
+        loop = ControlLoop.for_robot(be, desc, period, handle_signals=False, settle_timeout=0.0,
                            hold_when_idle=False)
         p0 = time.process_time()
         res = loop.execute(JointTrajectory(period, q))

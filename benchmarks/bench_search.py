@@ -5,7 +5,7 @@ each family (6 bottles of 3 kinds, 5 blocks), over many seeds.
     git show main:drma_agents/search.py > /tmp/search_main.py
     PYTHONPATH=$PWD python benchmarks/bench_search.py --seeds 1000-1059 --baseline /tmp/search_main.py --cache /tmp/scenes.pkl
 
-Scenes are generated without their own solvability search (``solve=False``) so that only the
+Scenes are generated without their own solvability search (``solver=None``) so that only the
 search being measured runs; the search limit is the generators' (40 steps). Reports per
 family the median and the maximum wall time, how many scenes took over ``--budget`` seconds,
 N, the optimum lengths and states expanded, and the load average before and after.
@@ -86,7 +86,7 @@ def main() -> None:
         for seed in range(lo, hi + 1):
             if (case, seed) not in cache:
                 try:
-                    cache[case, seed] = generate_scene(family, seed, desc, solve=False, reach=reach, **options).layout
+                    cache[case, seed] = generate_scene(family, seed, desc, solver=None, reach=reach, **options).layout
                 except SceneError as exc:  # the generator found no draw for this seed: not a search case
                     cache[case, seed] = str(exc)
                 if args.cache:

@@ -43,7 +43,6 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from drma_hw.description import load_description
 from drma_hw.loop import ControlLoop
-from drma_hw.safety import SafetySupervisor
 from drma_sim.backend import DEFAULT_PERIOD, MujocoBackend
 from drma_sim.demo import choose_picks, plan_demo
 from drma_sim.render import VideoRecorder
@@ -105,7 +104,7 @@ def run_loop(scene, traj, video_dir: Path | None) -> float:
             rec = VideoRecorder(be.twin.model, video_dir / f"{scene.name}.mp4")
             be.add_observer(rec.maybe_capture)
         be.enable()
-        loop = ControlLoop(be, SafetySupervisor.for_robot(desc, traj.dt), traj.dt, realtime=False, handle_signals=False)
+        loop = ControlLoop.for_robot(be, desc, traj.dt, realtime=False, handle_signals=False)
         t = clock()
         result = loop.execute(traj)
         if rec is not None:

@@ -28,6 +28,7 @@ def main() -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from drma_agents.solvable import ValidatedSearch
     from drma_hw.description import load_description
     from drma_sim.families import generate_scene, hand_overs
     from drma_sim.render import Camera
@@ -38,7 +39,7 @@ def main() -> None:
     reach = Reach.of(desc)
     fig, axes = plt.subplots(2, 4, figsize=(14, 8.4))
     for ax, (family, seed, options) in zip(axes.flat, TILES):
-        scene = generate_scene(family, seed, desc, reach=reach, **options)
+        scene = generate_scene(family, seed, desc, solver=ValidatedSearch(desc), reach=reach, **options)
         tw = Twin(scene)
         with Camera(tw.model, "top", (640, 400)) as cam:  # (height, width)
             image = cam.frame(tw.data)

@@ -50,6 +50,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -57,6 +58,9 @@ from .backend import Backend, Fault, Lifecycle, RobotState
 from .errors import BackendError, SafetyError
 from .safety import SafetySupervisor, Verdict
 from .trajectory import JointTrajectory
+
+if TYPE_CHECKING:
+    from .description import RobotDescription
 
 log = logging.getLogger(__name__)
 
@@ -223,6 +227,14 @@ class ControlLoop:
         self._holding = hold_when_idle
         self.idle_result: ExecutionResult | None = None  # how a hold ended, if it ended on its own
         self.hold_run: _Run | None = None  # the running (or last) hold, for diagnostics and tests
+
+    @classmethod
+    def for_robot(cls, backend: Backend, desc: RobotDescription, period: float, **options: Any) -> ControlLoop:
+        """The shared control loop of the robot: ``backend`` behind the robot's own safety
+        supervisor (:meth:`SafetySupervisor.for_robot`, its limits from the description) at
+        ``period``. Every command and the scripted demo build their loop here; ``options`` are
+        the constructor's (``realtime``, ``rt_priority``, ``handle_signals``, ...)."""
+        return cls(backend, SafetySupervisor.for_robot(desc, period), period, **options)
 
     # ------------------------------------------------------------------ control
     def request_stop(self, reason: str = "stop requested") -> None:

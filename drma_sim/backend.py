@@ -145,4 +145,7 @@ def backend_from_spec(description: RobotDescription, spec) -> MujocoBackend:
     """The ``mujoco`` backend of a :class:`drma_hw.backend_spec.BackendSpec`."""
     from .scene_file import resolve_scene
 
-    return MujocoBackend(description, resolve_scene(spec.scene or "bottles-1", description, spec.seed or 0), period=spec.period)
+    # A backend runs the scene it is given; whether its goal can be reached is the planner's
+    # question, asked by the composition root (the CLI loads a scene file with its solver).
+    scene = resolve_scene(spec.scene or "bottles-1", description, spec.seed or 0, solver=None)
+    return MujocoBackend(description, scene, period=spec.period)

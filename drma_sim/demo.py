@@ -147,7 +147,6 @@ def run_demo(scene: Scene, *, period: float = DEFAULT_PERIOD, video: str | None 
     """Plan and play the scripted pick-and-place on a fresh ``mujoco`` backend; record an
     MP4 to ``video`` if given. The success check runs after ``settle`` s of holding home."""
     from drma_hw.loop import ControlLoop
-    from drma_hw.safety import SafetySupervisor
 
     desc = scene.description
     picks = choose_picks(scene)
@@ -162,7 +161,7 @@ def run_demo(scene: Scene, *, period: float = DEFAULT_PERIOD, video: str | None 
             be.add_observer(recorder.maybe_capture)
         try:
             be.enable()
-            loop = ControlLoop(be, SafetySupervisor.for_robot(desc, period), period, realtime=realtime, handle_signals=realtime)
+            loop = ControlLoop.for_robot(be, desc, period, realtime=realtime, handle_signals=realtime)
             result = loop.execute(traj)
             if result.ok:
                 result_hold = loop.execute(JointTrajectory.hold(desc.home, period, settle, label="settle"))

@@ -7,10 +7,12 @@ other scene. What varies, and in which ranges, is stated per family below and in
 
 Every generated scene is checked twice: physically (:func:`drma_sim.scenes.realise`: nothing
 overlaps, everything on the table and in reach of an arm allowed to handle it, every tray cell
-reachable by the arms the tray is reachable by) and for solvability (``solver``, by default
-:class:`drma_sim.solvable.ValidatedSearch`: the fewest-steps search over the skill model, its
-optimal plan passed step by step through the agents' validator). Its step limit is the paper's 10 where the
-optimum fits, else the optimum plus :data:`STEP_MARGIN`, and is written in the scene.
+reachable by the arms the tray is reachable by) and for solvability by the ``solver`` the caller
+passes (:class:`~drma_sim.scene_file.Solver`; the composition root passes
+``drma_agents.solvable.ValidatedSearch``: the fewest-steps search over the skill model, its
+optimal plan passed step by step through the agents' validator — ``drma_sim`` does not import
+the agents, SPEC §2). Its step limit is the paper's 10 where the optimum fits, else the
+optimum plus :data:`STEP_MARGIN`, and is written in the scene.
 A draw that fails a check is thrown away and the generator draws again from the same stream,
 so a seed still gives one scene.
 
@@ -80,14 +82,14 @@ def _options(family: str, options: dict[str, Any], allowed: dict[str, tuple[int,
     return out
 
 
-def generate_scene(family: str, seed: int, desc: RobotDescription, *, solver: Solver | None = None, solve: bool = True,
-                   reach: Reach | None = None, **options: int | None) -> Scene:
+def generate_scene(family: str, seed: int, desc: RobotDescription, *, solver: Solver | None, reach: Reach | None = None,
+                   **options: int | None) -> Scene:
     """One scene of ``family`` (one of :data:`FAMILIES`) from ``seed``.
 
     Options: bottles ``bottles`` (1–6), ``kinds`` (1–3); blocks ``blocks`` (2–5); rope none.
-    ``solver(layout, limit) -> steps | None`` sets and checks the step limit (default:
-    :class:`drma_sim.solvable.ValidatedSearch`, the optimum whose every step passes the
-    validator); ``solve=False`` keeps the paper's 10 unchecked, for fast previews only.
+    ``solver(layout, limit) -> steps | None`` sets and checks the step limit (e.g.
+    ``drma_agents.solvable.ValidatedSearch(desc)``, the optimum whose every step passes the
+    validator); ``None`` keeps the paper's 10 unchecked, for fast previews only.
     ``reach`` reuses an IK model.
 
     Raises:
@@ -101,10 +103,6 @@ def generate_scene(family: str, seed: int, desc: RobotDescription, *, solver: So
     allowed = {"bottles": {"bottles": (1, 6), "kinds": (1, 3)}, "blocks": {"blocks": (2, 5)}, "rope": {}}[family]
     opts = _options(family, options, allowed)
     reach = reach or Reach.of(desc)
-    if solver is None:
-        from .solvable import ValidatedSearch
-
-        solver = ValidatedSearch(desc)
     rng = np.random.default_rng([_family_id(family), int(seed)])
     # The scene's size is drawn once per seed; only the placement is drawn again after a
     # failed check, so the checks do not bias the counts toward easy scenes.
@@ -130,7 +128,7 @@ def generate_scene(family: str, seed: int, desc: RobotDescription, *, solver: So
             why = str(exc)
             log.debug("%s seed %d draw %d refused: %s", family, seed, attempt, why)
             continue
-        if not solve:
+        if solver is None:
             return scene
         optimum = solver(scene.layout, SEARCH_LIMIT)
         if optimum is None:

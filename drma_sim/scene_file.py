@@ -11,6 +11,11 @@ Every problem is refused with :class:`~drma_sim.errors.SceneFileError` (reading:
 format or version, a missing, misspelt or mistyped field) or
 :class:`~drma_sim.errors.InvalidSceneError` (the table cannot exist or cannot be solved); the
 message starts with the file name and names the entry.
+
+Whether a goal can be reached is not this package's knowledge: the skill model and its
+search live in ``drma_agents``, which ``drma_sim`` does not import (SPEC §2). The caller
+passes a :class:`Solver` (the composition root passes ``drma_agents.solvable.search_optimum``)
+or ``None`` to skip the check.
 """
 
 from __future__ import annotations
@@ -18,9 +23,8 @@ from __future__ import annotations
 import hashlib
 import json
 import tomllib
-from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 from drma_hw.description import RobotDescription, SIDES
 from drma_hw.scene import SceneLayout
@@ -34,8 +38,14 @@ FORMAT = "drma-scene"
 VERSION = 1
 DIGITS = 6  # decimals written for lengths (1 µm) and angles
 
-#: ``solver(layout, limit) -> fewest steps to the goal, or None if none within limit``.
-Solver = Callable[[SceneLayout, int], "int | None"]
+
+
+class Solver(Protocol):
+    """How many steps a scene needs: ``solver(layout, limit) -> fewest steps to the goal, or
+    None if none within limit`` (e.g. ``drma_agents.solvable.search_optimum``, or
+    ``drma_agents.solvable.ValidatedSearch(desc)`` which also validates the optimal plan)."""
+
+    def __call__(self, layout: SceneLayout, limit: int, /) -> int | None: ...
 
 _TOP = ("format", "version", "name", "task", "seed", "max_steps", "step_limit", "rules", "coupled", "goal", "locations",
         "objects", "fixtures", "rope", "source")
@@ -46,13 +56,6 @@ _FIXTURE = {"name": str, "center": list, "size": list, "color": list}
 _ROPE = {"ends": list, "segments": int, "radius": float, "mass": float, "stiffness": float, "damping": float}
 _REQUIRED = {"location": ("name", "center", "size"), "object": ("name", "kind", "shape", "size", "position", "location"),
              "fixture": ("name", "center", "size"), "rope": ("ends",)}
-
-
-def search_solver(layout: SceneLayout, limit: int) -> int | None:
-    """The default check of a file: the fewest-steps search over the skill model."""
-    from .solvable import search_optimum
-
-    return search_optimum(layout, limit)
 
 
 def file_digest(text: str | bytes) -> str:
@@ -185,12 +188,11 @@ def parse_scene(text: str, desc: RobotDescription, source: str = "<scene>") -> S
     return SceneSpec(name, task, tuple(locations), tuple(objects), goal, coupled, rules, max_steps, tuple(fixtures), rope, seed, extra)
 
 
-def load_scene_file(path: str | Path, desc: RobotDescription, *, solver: Solver | None = search_solver,
-                    reach: Reach | None = None) -> Scene:
+def load_scene_file(path: str | Path, desc: RobotDescription, *, solver: Solver | None, reach: Reach | None = None) -> Scene:
     """Read, check and build the scene in ``path``.
 
-    ``solver``: checks that the goal is reachable within the file's ``max_steps`` (default:
-    the agents' search; ``None`` skips it, e.g. for a file whose optimum is known).
+    ``solver``: checks that the goal is reachable within the file's ``max_steps`` (a file
+    that is not is refused); ``None`` skips the check, e.g. for a file whose optimum is known.
 
     Raises:
         SceneFileError: the file cannot be read (not TOML, format, fields).
@@ -204,7 +206,7 @@ def load_scene_file(path: str | Path, desc: RobotDescription, *, solver: Solver 
     return scene_from_text(text, desc, str(path), solver=solver, reach=reach)
 
 
-def scene_from_text(text: str, desc: RobotDescription, source: str = "<scene>", *, solver: Solver | None = search_solver,
+def scene_from_text(text: str, desc: RobotDescription, source: str = "<scene>", *, solver: Solver | None,
                     reach: Reach | None = None) -> Scene:
     """:func:`load_scene_file` on a file's text (``source`` names it in messages)."""
     spec = parse_scene(text, desc, source)
@@ -229,16 +231,17 @@ def check_solvable(layout: SceneLayout, solver: Solver, source: str) -> int:
     return steps
 
 
-def resolve_scene(scene: "Scene | str | Path", desc: RobotDescription, seed: int = 0) -> Scene:
+def resolve_scene(scene: "Scene | str | Path", desc: RobotDescription, seed: int = 0, *, solver: Solver | None) -> Scene:
     """A scene reference as a built scene: a :class:`Scene` as it is, a built-in name (placed
-    by ``seed``), or the path of a scene file (checked and solved on loading)."""
+    by ``seed``), or the path of a scene file (checked on loading, by ``solver`` too unless
+    it is None)."""
     from .scenes import SCENE_NAMES, build_scene
 
     if isinstance(scene, Scene):
         return scene
     if str(scene) in SCENE_NAMES:
         return build_scene(str(scene), desc, seed)
-    return load_scene_file(scene, desc)
+    return load_scene_file(scene, desc, solver=solver)
 
 
 # --------------------------------------------------------------------------- writing

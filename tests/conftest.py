@@ -44,7 +44,6 @@ def twin_env(desc: RobotDescription):
     from drma_agents.validation import SceneKinematics, Validator, attractor_motion_check
     from drma_agents.world import Observation
     from drma_hw.loop import ControlLoop
-    from drma_hw.safety import SafetySupervisor
     from drma_sim.backend import MujocoBackend
     from drma_sim.observe import observe
     from drma_sim.scenes import build_scene
@@ -56,7 +55,7 @@ def twin_env(desc: RobotDescription):
     events: list[tuple[str, dict]] = []
     with MujocoBackend(desc, scene, period=period) as be:
         be.enable()
-        loop = ControlLoop(be, SafetySupervisor.for_robot(desc, period), period, realtime=False, handle_signals=False)
+        loop = ControlLoop.for_robot(be, desc, period, realtime=False, handle_signals=False)
         safety = Validator(layout, SceneKinematics(desc, layout, motion_check=attractor_motion_check))
 
         def observe_scene() -> Observation:

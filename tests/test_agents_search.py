@@ -219,5 +219,5 @@ def test_heuristic_search_equals_exhaustive_search_on_small_generated_family_sce
 
     reach = Reach.of(desc)
     for seed in range(4):
-        layout = generate_scene(family, seed, desc, solve=False, reach=reach, **options).layout
+        layout = generate_scene(family, seed, desc, solver=None, reach=reach, **options).layout
         assert fewest_steps(layout, max_steps=12).steps == fewest_steps(layout, max_steps=12, heuristic="none").steps, (family, seed)

@@ -19,7 +19,6 @@ from drma_hw.can.trace import read_trace
 from drma_hw.errors import BackendError, BackendTimeoutError
 from drma_hw.loop import COMPLETED, ControlLoop
 from drma_hw.motion import plan_joint_move
-from drma_hw.safety import SafetySupervisor
 from drma_hw.trajectory import JointTrajectory
 
 from test_can_budget import two_bus_description
@@ -52,7 +51,7 @@ def _targets(frames, desc):
 
 
 def _loop(be, desc, realtime=True):
-    return ControlLoop(be, SafetySupervisor.for_robot(desc, PERIOD), PERIOD, realtime=realtime, handle_signals=False)
+    return ControlLoop.for_robot(be, desc, PERIOD, realtime=realtime, handle_signals=False)
 
 
 def test_home_brings_every_drive_up_and_arrives_within_tolerance(desc):
@@ -126,7 +125,7 @@ def test_two_channels_carry_250_hz(desc):
         assert {ld.channel for ld in be.loads} == {"can0", "can1"}
         be.enable()
         traj = plan_joint_move(d2, be.read().q, d2.home, P)
-        loop = ControlLoop(be, SafetySupervisor.for_robot(d2, P), P, handle_signals=False)
+        loop = ControlLoop.for_robot(be, d2, P, handle_signals=False)
         res = loop.execute(traj)
         assert res.status == COMPLETED, res.summary()
         assert np.max(np.abs(be.read().q - d2.home)) < 1e-3
@@ -188,7 +187,7 @@ def test_no_setpoint_outside_the_limits_reaches_the_bus(rig, steps, cumulative):
     q = q0 + (np.cumsum(d, axis=0) if cumulative else d)
     q = np.vstack([q0, q])
     _drain(spy)
-    ControlLoop(be, SafetySupervisor.for_robot(desc, PERIOD), PERIOD, realtime=False, handle_signals=False).execute(
+    ControlLoop.for_robot(be, desc, PERIOD, realtime=False, handle_signals=False).execute(
         JointTrajectory(PERIOD, q))
     if be.lifecycle == Lifecycle.ACTIVE:
         be.disable()
@@ -213,7 +212,7 @@ def test_nan_smuggled_past_trajectory_validation_never_reaches_the_bus(rig):
     hostile[25:, 7] = np.inf
     object.__setattr__(traj, "q", hostile)  # what a buggy planner could hand over without the constructor
     _drain(spy)
-    res = ControlLoop(be, SafetySupervisor.for_robot(desc, PERIOD), PERIOD, realtime=False, handle_signals=False).execute(traj)
+    res = ControlLoop.for_robot(be, desc, PERIOD, realtime=False, handle_signals=False).execute(traj)
     assert res.fault is not None and res.fault.code == "invalid_setpoint" and res.fault.source == desc.joint_names[2]
     assert res.status == "stopped" and be.lifecycle == Lifecycle.INACTIVE
     sent = _targets(_drain(spy), desc)
@@ -242,7 +241,7 @@ def test_velocity_feedback_from_the_second_tpdo(desc):
         assert be.loads[0].frames_per_cycle == 48
         be.enable()
         traj = plan_joint_move(desc, be.read().q, desc.home, 0.008)
-        loop = ControlLoop(be, SafetySupervisor.for_robot(desc, 0.008), 0.008, realtime=False, handle_signals=False)
+        loop = ControlLoop.for_robot(be, desc, 0.008, realtime=False, handle_signals=False)
         res = loop.execute(traj, on_tick=lambda tick, st, v: speeds.append(st.dq.copy()))
         assert res.ok
     speeds = np.array(speeds)

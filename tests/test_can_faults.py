@@ -214,7 +214,7 @@ def test_bus_that_goes_away_mid_motion_is_a_named_fault(rig, desc):
 
 # ---------------------------------------------------------------- SYNC supervision and the hold between motions
 def _short_motion(be, desc, **kw):
-    loop = ControlLoop(be, SafetySupervisor.for_robot(desc, PERIOD), PERIOD, realtime=True, handle_signals=False, **kw)
+    loop = ControlLoop.for_robot(be, desc, PERIOD, realtime=True, handle_signals=False, **kw)
     res = loop.execute(plan_joint_move(desc, be.read().q, desc.home, PERIOD))
     assert res.status == COMPLETED, res.summary()
     return loop

@@ -6,7 +6,6 @@ from drma_hw.can.backend import virtual_backend
 from drma_hw.can.config import LOCKSTEP_PERIODS, DriverConfig
 from drma_hw.can.trace import read_trace
 from drma_hw.loop import ControlLoop
-from drma_hw.safety import SafetySupervisor
 from drma_hw.trajectory import JointTrajectory
 from test_can_budget import two_bus_description
 
@@ -19,7 +18,7 @@ def test_each_bus_has_one_channel_name_in_both_directions(tmp_path) -> None:
     be = virtual_backend(d2, DriverConfig.for_robot(d2, PERIOD, wait_for_feedback=LOCKSTEP_PERIODS * PERIOD), trace=path)
     with be:
         be.enable()
-        loop = ControlLoop(be, SafetySupervisor.for_robot(d2, PERIOD), PERIOD, realtime=False, handle_signals=False)
+        loop = ControlLoop.for_robot(be, d2, PERIOD, realtime=False, handle_signals=False)
         assert loop.execute(JointTrajectory.hold(be.read().q, PERIOD, 0.05)).ok
     frames = read_trace(path)
     assert {m.channel for m in frames} == {"can0", "can1"}  # the description's channels, not the private virtual ids

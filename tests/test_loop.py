@@ -224,7 +224,7 @@ def test_rt_priority_is_restored_after_the_run(desc):
     be.connect()
     be.enable()
     before = os.sched_getscheduler(0)
-    loop = ControlLoop(be, SafetySupervisor.for_robot(desc, PERIOD), PERIOD, realtime=True, rt_priority=10)
+    loop = ControlLoop.for_robot(be, desc, PERIOD, realtime=True, rt_priority=10)
     res = loop.execute(JointTrajectory.hold(q0, PERIOD, 0.02))
     assert res.status == COMPLETED  # with or without the privilege (a warning if refused)
     assert os.sched_getscheduler(0) == before

@@ -146,3 +146,17 @@ def test_a_hardware_option_on_the_symbolic_backend_is_refused_not_ignored(tmp_pa
         assert main(["run", "bottles-1", "--backend", "symbolic", "--llm", "search", "--out", str(tmp_path / "r"), *flag]) == 2
         assert f"{flag[0]} does not apply to --backend symbolic" in capsys.readouterr().err
     assert not (tmp_path / "r").exists()  # refused before anything was written
+
+
+def test_an_unsolvable_scene_file_is_refused_naming_it_by_run_bench_and_scene_check(tmp_path, capsys) -> None:
+    """The CLI passes the agents' search into drma_sim's file loading (drma_sim does not import it)."""
+    example = Path(__file__).resolve().parents[1] / "examples" / "scenes" / "bedside.toml"
+    path = tmp_path / "short.toml"
+    path.write_text(example.read_text().replace("max_steps = 12", "max_steps = 5"))
+    why = f"{path}: max_steps: the goal cannot be reached within max_steps = 5 steps"
+    for argv in (["run", str(path), "--backend", "symbolic", "--llm", "search", "--out", str(tmp_path / "r")],
+                 ["bench", "--scenes", str(path), "--llm", "search", "--out", str(tmp_path / "b")],
+                 ["scene", "check", str(path)]):
+        assert main(argv) == 2
+        assert why in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()  # refused before the run folder was made

@@ -12,6 +12,7 @@ import pytest
 from drma_agents.prompts import agent_system, agent_turn
 from drma_agents.search import fewest_steps
 from drma_agents.session import symbolic_world
+from drma_agents.solvable import ValidatedSearch, search_optimum
 from drma_agents.world import initial_state
 from drma_sim.errors import SceneError
 from drma_sim.families import FAMILIES, PAPER_STEP_LIMIT, STEP_MARGIN, generate_scene, hand_overs
@@ -26,38 +27,44 @@ def reach(desc):
     return Reach.of(desc)
 
 
+@pytest.fixture(scope="module")
+def solver(desc):
+    """What the CLI passes: the optimum, every step of it validated."""
+    return ValidatedSearch(desc)
+
+
 @pytest.mark.parametrize("family", [f for f in FAMILIES if f != "rope"])
-def test_prompts_differ_across_generated_seeds(desc, reach, family):
+def test_prompts_differ_across_generated_seeds(desc, reach, solver, family):
     """The first prompt an agent reads (system prompt and round-1 observation) differs from seed to seed."""
     prompts = []
     for seed in (0, 1, 2):
-        lay = generate_scene(family, seed, desc, reach=reach, **SMALL[family]).layout
+        lay = generate_scene(family, seed, desc, solver=solver, reach=reach, **SMALL[family]).layout
         prompts.append(agent_system(lay, "left") + agent_turn(lay, initial_state(lay), "left", 1, [], [], False))
     assert len(set(prompts)) == 3
 
 
-def test_rope_seeds_differ_in_geometry_not_in_the_compact_prompt(desc, reach):
+def test_rope_seeds_differ_in_geometry_not_in_the_compact_prompt(desc, reach, solver):
     """Every rope scene is the same symbolic task (both ends, the groove, Place): the compact
     prompt names locations without their geometry, so the seeds differ where it matters for
     them, in the motion layer (rope length, turn, groove distance)."""
-    scenes = [generate_scene("rope", seed, desc, reach=reach, **SMALL["rope"]) for seed in (0, 1, 2)]
+    scenes = [generate_scene("rope", seed, desc, solver=solver, reach=reach, **SMALL["rope"]) for seed in (0, 1, 2)]
     assert len({scene_text(s) for s in scenes}) == 3
     assert len({tuple(o.position for o in s.layout.objects) for s in scenes}) == 3
 
 
 @pytest.mark.parametrize("family", FAMILIES)
-def test_same_seed_same_scene_file(desc, reach, family):
-    a = scene_text(generate_scene(family, 4, desc, reach=reach, **SMALL[family]))
-    b = scene_text(generate_scene(family, 4, desc, reach=reach, **SMALL[family]))
+def test_same_seed_same_scene_file(desc, reach, solver, family):
+    a = scene_text(generate_scene(family, 4, desc, solver=solver, reach=reach, **SMALL[family]))
+    b = scene_text(generate_scene(family, 4, desc, solver=solver, reach=reach, **SMALL[family]))
     assert a == b
-    back = scene_from_text(a, desc, reach=reach)  # a generated file passes the file checks, solver included
+    back = scene_from_text(a, desc, solver=search_optimum, reach=reach)  # a generated file passes the file checks, solver included
     assert back.layout.max_steps >= PAPER_STEP_LIMIT
 
 
 @pytest.mark.parametrize("family", FAMILIES)
 @pytest.mark.parametrize("seed", range(4))
-def test_generated_scene_is_solvable_in_its_limit_and_its_optimum_passes_full_validation(desc, reach, family, seed):
-    scene = generate_scene(family, seed, desc, reach=reach, **SMALL[family])
+def test_generated_scene_is_solvable_in_its_limit_and_its_optimum_passes_full_validation(desc, reach, solver, family, seed):
+    scene = generate_scene(family, seed, desc, solver=solver, reach=reach, **SMALL[family])
     lay = scene.layout
     plan = fewest_steps(lay).plan
     assert plan is not None and len(plan) == scene.spec.extra["source"]["optimum"]
@@ -70,8 +77,8 @@ def test_generated_scene_is_solvable_in_its_limit_and_its_optimum_passes_full_va
     assert env.success()
 
 
-def test_bottle_options_set_counts_kinds_and_trays(desc, reach):
-    scene = generate_scene("bottles", 11, desc, reach=reach, bottles=3, kinds=3)
+def test_bottle_options_set_counts_kinds_and_trays(desc, reach, solver):
+    scene = generate_scene("bottles", 11, desc, solver=solver, reach=reach, bottles=3, kinds=3)
     lay = scene.layout
     bottles = [o for o in lay.objects if o.shape == "cylinder"]
     trays = [loc for loc in lay.locations if loc.kind == "tray"]
@@ -84,7 +91,7 @@ def test_bottle_options_set_counts_kinds_and_trays(desc, reach):
 def test_bottles_family_has_pre_placed_bottles_hand_overs_and_spare_slots(desc, reach):
     features = {"pre_placed": 0, "hand_over": 0, "spare_slot": 0, "central_tray": 0}
     for seed in range(12):
-        lay = generate_scene("bottles", seed, desc, reach=reach, solve=False, bottles=3).layout
+        lay = generate_scene("bottles", seed, desc, solver=None, reach=reach, bottles=3).layout
         features["pre_placed"] += any(o.location == lay.goal[o.name] for o in lay.objects)
         features["hand_over"] += bool(hand_overs(lay))
         features["spare_slot"] += any(loc.capacity and loc.capacity > list(lay.goal.values()).count(loc.name) for loc in lay.locations)
@@ -99,11 +106,11 @@ def test_bottles_family_has_pre_placed_bottles_hand_overs_and_spare_slots(desc, 
     ("blocks", {"bottles": 2}, "family 'blocks' has no option 'bottles'"),
     ("rope", {"blocks": 3}, "family 'rope' has no option 'blocks'"),
 ])
-def test_bad_family_or_option_is_refused(desc, reach, family, options, message):
+def test_bad_family_or_option_is_refused(desc, reach, solver, family, options, message):
     with pytest.raises(SceneError, match=message):
-        generate_scene(family, 0, desc, reach=reach, **options)
+        generate_scene(family, 0, desc, solver=solver, reach=reach, **options)
 
 
 def test_negative_seed_is_refused(desc):
     with pytest.raises(SceneError, match="non-negative"):
-        generate_scene("rope", -1, desc)
+        generate_scene("rope", -1, desc, solver=None)

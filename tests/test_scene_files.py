@@ -11,6 +11,7 @@ import pytest
 
 from drma_agents.search import fewest_steps
 from drma_agents.session import symbolic_world
+from drma_agents.solvable import search_optimum
 from drma_sim.errors import InvalidSceneError, SceneFileError
 from drma_sim.scene_file import load_scene_file, save_scene_file, scene_from_text, scene_text
 from drma_sim.scene_spec import Reach
@@ -108,19 +109,19 @@ def test_broken_scene_file_is_refused_naming_the_entry(desc, reach, tmp_path, ca
     path = tmp_path / "broken.toml"
     path.write_text(text)
     with pytest.raises(kind) as err:
-        load_scene_file(path, desc, reach=reach)
+        load_scene_file(path, desc, solver=search_optimum, reach=reach)  # the solver the CLI passes
     assert str(err.value).startswith(str(path)), err.value
     assert re.search(message, str(err.value)), err.value
 
 
 def test_missing_file_is_a_scene_file_error(desc, tmp_path):
     with pytest.raises(SceneFileError, match="cannot read scene file"):
-        load_scene_file(tmp_path / "nowhere.toml", desc)
+        load_scene_file(tmp_path / "nowhere.toml", desc, solver=search_optimum)
 
 
 # --------------------------------------------------------------------------- the hand-written scene
 def test_hand_written_scene_needs_a_hand_over_and_its_optimum_passes_full_validation(desc, reach):
-    scene = load_scene_file(EXAMPLE, desc, reach=reach)
+    scene = load_scene_file(EXAMPLE, desc, solver=search_optimum, reach=reach)
     lay = scene.layout
     assert lay.location("bed_1_tray").capacity == 2 and lay.location("bed_1_tray").reachable_by == ("left",)
     assert lay.extra["object_reachable_by"]["bottle_b"] == ("right",)  # only the other arm reaches bed 1's second bottle

@@ -10,7 +10,6 @@ from drma_hw.can.plant import Plant
 from drma_hw.description import load_description
 from drma_hw.loop import COMPLETED, FAULTED, ControlLoop
 from drma_hw.motion import plan_joint_move
-from drma_hw.safety import SafetySupervisor
 from drma_sim.backend import MujocoBackend
 from drma_sim.demo import run_demo
 from drma_sim.errors import TwinError
@@ -31,7 +30,7 @@ def scene(desc):
 
 
 def _loop(be, desc):
-    return ControlLoop(be, SafetySupervisor.for_robot(desc, PERIOD), PERIOD, realtime=False, handle_signals=False)
+    return ControlLoop.for_robot(be, desc, PERIOD, realtime=False, handle_signals=False)
 
 
 def test_lifecycle_rejects_commands_until_enabled_and_enabling_never_moves(desc, scene):

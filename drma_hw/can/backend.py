@@ -288,7 +288,8 @@ def backend_from_spec(desc: RobotDescription, spec) -> CanBackend:
 
         twin_plant = importlib.import_module("drma_sim.plant").TwinPlant
         resolve_scene = importlib.import_module("drma_sim.scene_file").resolve_scene  # a name, a scene file or a built scene
-        plant = twin_plant(resolve_scene(spec.scene or "bottles-1", desc, spec.seed or 0))
+        # solver=None: the drives move the scene they are given; solvability is the planner's question
+        plant = twin_plant(resolve_scene(spec.scene or "bottles-1", desc, spec.seed or 0, solver=None))
     return virtual_backend(desc, cfg, plant=plant, q0=spec.q0, trace=spec.trace, max_load=max_load)
 
 

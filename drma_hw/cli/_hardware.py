@@ -25,6 +25,7 @@ from ..description import RobotDescription
 from ..errors import DrmaError
 from ..motion.limits import DEFAULT_PERIOD
 from ._common import millis
+from ._scenes import is_file_ref, load_scene_file
 
 log = logging.getLogger("drma_hw.cli")
 
@@ -110,13 +111,11 @@ def control_loop(backend: Backend, desc: RobotDescription, period: float, option
     """The shared control loop on ``backend`` behind the robot's safety supervisor, timed as
     the options say (``--realtime-off``, ``--rt-priority``); ``loop_options`` go to
     :class:`~drma_hw.loop.ControlLoop` (``handle_signals``, ``settle_tolerance``, ...). Every
-    command that moves the robot builds its loop here."""
+    command that moves the robot builds its loop here, with :meth:`ControlLoop.for_robot`."""
     from ..loop import ControlLoop
-    from ..safety import SafetySupervisor
 
     opts = BackendOptions.of(options)
-    return ControlLoop(backend, SafetySupervisor.for_robot(desc, period), period, realtime=not opts.realtime_off,
-                       rt_priority=opts.rt_priority, **loop_options)
+    return ControlLoop.for_robot(backend, desc, period, realtime=not opts.realtime_off, rt_priority=opts.rt_priority, **loop_options)
 
 
 def emulator_start(desc: RobotDescription, offset: float) -> np.ndarray:
@@ -148,6 +147,10 @@ def backend_spec(options: argparse.Namespace | BackendOptions, desc: RobotDescri
         wait_for_feedback=LOCKSTEP_PERIODS * period if wait_for_feedback and kind != "mujoco" else None,
         simulated_time=True if opts.realtime_off else None, fault_injection=True if inject else None)
     fields.update(overrides)
+    if isinstance(fields["scene"], (str, Path)) and is_file_ref(str(fields["scene"])):
+        # a scene file is loaded here, checked by the agents' search as every command does;
+        # the backends below take scenes as they are (drma_sim does not import the search)
+        fields["scene"] = load_scene_file(fields["scene"], desc)
     return BackendSpec(kind, period, option_names=OPTION_NAMES, **fields)
 
 

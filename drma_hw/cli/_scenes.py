@@ -3,6 +3,10 @@
 A scene reference is a built-in name (``bottles-1``, ``bottles-2``, ``rope``, ``blocks``,
 placed by ``--seed``) or the path of a scene file (``.toml``, see ``docs/scenes.md``; its
 seed is in the file). ``drma_sim`` is imported inside the functions: the CLI composes it.
+
+The CLI is where ``drma_sim`` meets the agents' search: a scene file is checked with
+:func:`file_solver` (its goal reachable within its ``max_steps``), a generated scene with
+:func:`family_solver` (the optimum, every step of it validated).
 """
 
 from __future__ import annotations
@@ -17,7 +21,8 @@ from ..description import RobotDescription
 from ..errors import DrmaError
 
 SCENES = SCENE_NAMES
-__all__ = ["FAMILIES", "SCENES", "SCENE_HELP", "is_file_ref", "scene_ref", "check_ref", "load_scene", "scene_meta", "scene_label"]
+__all__ = ["FAMILIES", "SCENES", "SCENE_HELP", "is_file_ref", "scene_ref", "check_ref", "load_scene", "load_scene_file",
+           "generate_scene", "file_solver", "family_solver", "scene_meta", "scene_label"]
 SCENE_HELP = f"a built-in scene ({', '.join(SCENES)}) or a scene FILE (.toml, docs/scenes.md)"
 
 
@@ -43,12 +48,39 @@ def check_ref(ref: str) -> None:
         raise DrmaError(f"unknown scene {ref!r}: expected {SCENE_HELP}")
 
 
+def file_solver() -> Any:
+    """The check of a scene file: the fewest-steps search over the skill model within its ``max_steps``."""
+    from drma_agents.solvable import search_optimum
+
+    return search_optimum
+
+
+def family_solver(desc: RobotDescription) -> Any:
+    """The check of a generated scene: the search optimum, every step of it validated."""
+    from drma_agents.solvable import ValidatedSearch
+
+    return ValidatedSearch(desc)
+
+
+def load_scene_file(path: str | Path, desc: RobotDescription, **options: Any) -> Any:
+    """:func:`drma_sim.scene_file.load_scene_file` with the search as its solver: an
+    unsolvable file is refused, naming it."""
+    from drma_sim.scene_file import load_scene_file as load
+
+    return load(path, desc, solver=file_solver(), **options)
+
+
+def generate_scene(family: str, seed: int, desc: RobotDescription, **options: Any) -> Any:
+    """:func:`drma_sim.families.generate_scene` checked by :func:`family_solver`."""
+    from drma_sim.families import generate_scene as generate
+
+    return generate(family, seed, desc, solver=family_solver(desc), **options)
+
+
 def load_scene(ref: str, desc: RobotDescription, seed: int) -> Any:
     """The :class:`drma_sim.scenes.Scene` a reference names (a file is checked and solved on loading)."""
     check_ref(ref)
     if is_file_ref(ref):
-        from drma_sim.scene_file import load_scene_file
-
         return load_scene_file(ref, desc)
     from drma_sim.scenes import build_scene
 

@@ -120,7 +120,7 @@ def layout_factory(args: argparse.Namespace):
 
     def layout_of(scene: str, seed: int):
         if scene.startswith("family:"):
-            from drma_sim.families import generate_scene
+            from ._scenes import generate_scene
 
             return generate_scene(scene.split(":", 1)[1], seed, desc).layout
         if scene not in SCENES:

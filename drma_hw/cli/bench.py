@@ -82,9 +82,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 # --------------------------------------------------------------------------- what to run
 def _optimum(layout: Any) -> int | None:
-    from drma_agents.search import fewest_steps
+    """The fewest steps of a scene (the floor of ANS), searched past its step limit."""
+    from drma_agents.solvable import search_optimum
+    from drma_sim.families import SEARCH_LIMIT
 
-    return fewest_steps(layout, max_steps=max(layout.max_steps, 40)).steps
+    return search_optimum(layout, max(layout.max_steps, SEARCH_LIMIT))
 
 
 def scene_cases(args: argparse.Namespace, out: Path, log: Any) -> list[SceneCase]:
@@ -98,9 +100,10 @@ def scene_cases(args: argparse.Namespace, out: Path, log: Any) -> list[SceneCase
     if args.family:
         if args.seeds is None:
             raise DrmaError("--family needs --seeds A-B (e.g. --seeds 1000-1099; seeds >= 1000 are for evaluation)")
-        from drma_sim.families import generate_scene
         from drma_sim.scene_file import save_scene_file
         from drma_sim.scene_spec import Reach
+
+        from ._scenes import generate_scene
 
         options = {k: getattr(args, k) for k in ("bottles", "kinds", "blocks") if getattr(args, k) is not None}
         group = args.family + "".join(f" {k}={v}" for k, v in options.items())
@@ -115,7 +118,7 @@ def scene_cases(args: argparse.Namespace, out: Path, log: Any) -> list[SceneCase
             log.flush()
         return cases
     if args.scenes:
-        from drma_sim.scene_file import load_scene_file
+        from ._scenes import load_scene_file
 
         paths = sorted(glob.glob(args.scenes, recursive=True))
         if not paths:

@@ -68,8 +68,9 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 
 def cmd_generate(args: argparse.Namespace) -> int:
-    from drma_sim.families import generate_scene
     from drma_sim.scene_file import save_scene_file
+
+    from ._scenes import generate_scene
 
     options = {"bottles": {"bottles": args.bottles, "kinds": args.kinds}, "blocks": {"blocks": args.blocks}, "rope": {}}[args.family]
     given = [k for k, v in (("bottles", args.bottles), ("kinds", args.kinds), ("blocks", args.blocks)) if v is not None and k not in options]
@@ -83,11 +84,13 @@ def cmd_generate(args: argparse.Namespace) -> int:
 
 
 def cmd_check(args: argparse.Namespace) -> int:
-    from drma_sim.scene_file import check_solvable, load_scene_file, search_solver
+    from drma_sim.scene_file import check_solvable, load_scene_file
+
+    from ._scenes import file_solver
 
     desc = robot_description(args)
     scene = load_scene_file(args.file, desc, solver=None)
-    optimum = check_solvable(scene.layout, search_solver, str(args.file))
+    optimum = check_solvable(scene.layout, file_solver(), str(args.file))
     data, text = _summary(scene, optimum)
     emit(args, {**data, "file": str(args.file), "ok": True}, f"{args.file}: OK\n{text}")
     return 0

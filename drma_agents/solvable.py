@@ -1,9 +1,9 @@
 """Is a scene solvable? The optimum over the skill model, and whether that plan validates.
 
-The skill model, its search and the validator live in ``drma_agents``; ``drma_sim`` does not
-depend on them at import time (dependencies flow ``drma_agents -> drma_hw <- drma_sim``), so
-they are imported here, when a check is asked for. Callers that compose both packages
-themselves may pass any callable with the :data:`drma_sim.scene_file.Solver` signature.
+The solvers that ``drma_sim`` asks for when it loads a scene file or generates a task family
+(:class:`drma_sim.scene_file.Solver`: ``solver(layout, limit) -> fewest steps, or None``).
+``drma_sim`` does not import them (dependencies flow ``drma_agents -> drma_hw <- drma_sim``):
+the composition root (``drma_hw.cli``, the benchmarks, the tests) passes one in.
 """
 
 from __future__ import annotations
@@ -14,13 +14,16 @@ from dataclasses import dataclass
 from drma_hw.description import RobotDescription
 from drma_hw.scene import SceneLayout
 
+from .search import fewest_steps
+from .session import symbolic_world
+from .validation import attractor_motion_check
+
 log = logging.getLogger(__name__)
 
 
 def search_optimum(layout: SceneLayout, limit: int) -> int | None:
-    """Fewest steps to the goal (arms home at the end) within ``limit``, or None."""
-    from drma_agents.search import fewest_steps
-
+    """Fewest steps to the goal (arms home at the end) within ``limit``, or None: the check
+    of a scene file's ``max_steps``."""
     return fewest_steps(layout, max_steps=limit).steps
 
 
@@ -36,10 +39,6 @@ class ValidatedSearch:
     motion_check: str = "straight"
 
     def __call__(self, layout: SceneLayout, limit: int) -> int | None:
-        from drma_agents.search import fewest_steps
-        from drma_agents.session import symbolic_world
-        from drma_agents.validation import attractor_motion_check
-
         result = fewest_steps(layout, max_steps=limit)
         if result.plan is None:
             return None
