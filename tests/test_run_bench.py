@@ -155,3 +155,64 @@ def test_bench_refuses_a_folder_that_holds_an_earlier_bench_unless_overwrite(tmp
     assert (out / "bench.md").read_text() == "an earlier table"  # nothing lost
     code, data = _bench(capsys, *argv, "--overwrite")
     assert code == 0 and data["groups"][0]["asr"] == 1.0
+
+
+def _spawned_workers(pid: int) -> list[int]:
+    """The process-pool workers of process ``pid`` (multiprocessing's spawn children)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            ppid = int(stat.read_text().rsplit(")", 1)[1].split()[1])
+            cmd = (stat.parent / "cmdline").read_bytes()
+        except (OSError, ValueError, IndexError):
+            continue  # a process that ended while we looked
+        if ppid == pid and b"spawn_main" in cmd:
+            out.append(int(stat.parent.name))
+    return out
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads the process table from /proc")
+def test_sigterm_stops_the_workers_and_keeps_the_trials_already_written(tmp_path) -> None:
+    """One trial hangs (its Ollama server accepts the connection and never answers), the
+    oracle trial beside it finishes; SIGTERM then must stop both workers, keep the finished
+    trial in trials.jsonl and trials.csv, and say so in one line with exit code 143."""
+    import os
+    import signal
+    import socket
+    import subprocess
+    import sys
+    import time
+
+    silent = socket.socket()
+    silent.bind(("127.0.0.1", 0))
+    silent.listen(4)  # the kernel completes the handshake; nobody ever reads the request
+    out = tmp_path / "bench"
+    argv = [sys.executable, "-m", "drma_hw.cli", "bench", "--tasks", "bottles-1", "--trials", "1", "--modes", "drma", "--feedback", "on",
+            "--llm", "ollama:never", "--host", f"http://127.0.0.1:{silent.getsockname()[1]}", "--backend", "symbolic",
+            "--jobs", "2", "--out", str(out)]
+    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])})
+    try:
+        log = out / "trials.jsonl"
+        deadline = time.monotonic() + 300  # only a guard against a hang of the test itself, not a timed assertion
+        while not (log.is_file() and log.read_text().count("\n") >= 1):
+            assert proc.poll() is None, proc.stderr.read()
+            assert time.monotonic() < deadline, "the oracle trial never finished"
+            time.sleep(0.05)
+        workers = _spawned_workers(proc.pid)
+        assert len(workers) == 2  # the hung trial's worker is still there, and the oracle's
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        silent.close()
+    assert proc.returncode == 128 + signal.SIGTERM
+    lines = err.strip().splitlines()
+    assert lines == [f"drma-hw: bench stopped by SIGTERM: 1 of 2 trials finished and kept in {out} (trials.jsonl, trials.csv, bench.md); "
+                     "the worker processes were stopped"], err
+    assert not any(Path(f"/proc/{w}").exists() for w in workers)  # stopped and reaped before the bench exited
+    (rec,) = TrialLog(log).read()
+    assert rec["llm"] == "search" and rec["success"] is True
+    assert [r["llm"] for r in csv.DictReader((out / "trials.csv").open())] == ["search"]
+    assert "1 of 2 trials" in (out / "bench.md").read_text() and "(incomplete: the rows hold the trials that finished)" in (out / "bench.md").read_text()

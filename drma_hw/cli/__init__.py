@@ -19,6 +19,7 @@ import sys
 from collections.abc import Sequence
 
 from ..errors import DrmaError
+from ._common import Interrupted
 
 log = logging.getLogger("drma_hw.cli")
 
@@ -84,6 +85,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise
         print(f"drma-hw: error: {exc}", file=sys.stderr)
         return EXIT_ERROR
+    except Interrupted as exc:
+        print(f"drma-hw: {exc}", file=sys.stderr)
+        return 128 + exc.signum
     except KeyboardInterrupt:
         print("drma-hw: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED

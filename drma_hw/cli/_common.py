@@ -14,6 +14,16 @@ from ..description import RobotDescription, load_description
 from ..errors import DrmaError
 
 
+class Interrupted(Exception):
+    """A command stopped by SIGINT or SIGTERM after putting its work in order: :func:`main
+    <drma_hw.cli.main>` prints the message as one line and exits with 128 + the signal
+    number, the shell's convention (130 for Ctrl-C, 143 for SIGTERM)."""
+
+    def __init__(self, signum: int, message: str) -> None:
+        super().__init__(message)
+        self.signum = signum
+
+
 def seed_arg(text: str) -> int:
     """argparse type of a scene seed: a non-negative integer."""
     try:

@@ -11,7 +11,10 @@ with a :class:`~drma_hw.cli.trial.TrialConfig`, the same run folder — and reco
 run`` command that repeats it. Trials are independent of one another, so the grid runs on a local process pool (``--jobs N``, the default) or on a Ray
 cluster (``--ray ADDRESS``, the optional ``[ray]`` extra), with the same outputs. A trial
 that raises is a failed trial with its error. Each finished trial is appended to
-``trials.jsonl`` and the tables are rewritten, so an interrupted grid keeps what it did.
+``trials.jsonl`` and the tables are rewritten, so an interrupted grid keeps what it did:
+SIGTERM or Ctrl-C stops the worker processes (running trials included), keeps every trial
+written so far (a trial finishing while the signal comes is written whole first) and exits
+with one line saying what was kept, code 143 (SIGTERM) or 130 (SIGINT).
 
 Besides the LLMs asked for (``--llm``, comma-separated), every group gets the oracle row
 (``--llm search``: the search optimum spoken through the same dialogue and validation), the
@@ -34,10 +37,13 @@ import glob
 import multiprocessing
 import os
 import platform
+import signal
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from contextlib import closing, contextmanager
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -46,7 +52,7 @@ from drma_agents.benchmark import SceneCase, TrialSpec, compact_seeds, trial_spe
 from drma_agents.llm import SCORING_PROVIDERS, resolve_decoding
 
 from ..errors import DrmaError
-from ._common import comma_list, emit, robot_description, seed_list, table
+from ._common import Interrupted, comma_list, emit, robot_description, seed_list, table
 from ._hardware import BackendOptions
 from ._scenes import FAMILIES, SCENES
 from .run import LLM_HELP, add_planning_arguments
@@ -191,24 +197,105 @@ def refusals(transcript: Path, fallback: dict[str, int]) -> dict[str, int]:
     return out
 
 
+# --------------------------------------------------------------------------- stopping
+WORKER_GRACE_S = 5.0  # s a terminated worker gets to end (a trial on the twin stops its loop under control), then it is killed
+
+
+class _Stopped(BaseException):
+    """SIGINT/SIGTERM during the grid. A BaseException, as KeyboardInterrupt is, so that the
+    ``except Exception`` that turns a failed trial into a record does not swallow it."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signum)
+        self.signum = signum
+
+
+class _SignalStop:
+    """SIGINT and SIGTERM while the grid runs, raised as :class:`_Stopped` in the main thread
+    (where the pool is waited on) — except while a finished trial is being written
+    (:meth:`writing`): the signal then waits for the write, so no record is left half done."""
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self._writing = False
+
+    def _handler(self, signum: int, frame: object) -> None:
+        if self.signum is not None:
+            return  # the grid is already stopping: a second Ctrl-C must not cut the workers' shutdown short
+        self.signum = signum
+        if not self._writing:
+            raise _Stopped(signum)
+
+    @contextmanager
+    def installed(self) -> Iterator[None]:
+        if threading.current_thread() is not threading.main_thread():
+            yield  # Python runs signal handlers in the main thread only: a bench started from another keeps the defaults
+            return
+        old = {s: signal.signal(s, self._handler) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            yield
+        finally:
+            for s, h in old.items():
+                signal.signal(s, h)
+
+    @contextmanager
+    def writing(self) -> Iterator[None]:
+        self._writing = True
+        try:
+            yield
+        finally:
+            self._writing = False
+        if self.signum is not None:
+            raise _Stopped(self.signum)
+
+
+def _worker_init() -> None:
+    # Ctrl-C reaches the whole process group: the workers leave it to the bench process,
+    # which stops them (a worker would otherwise end its trial with a KeyboardInterrupt
+    # record and take the next one).
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _stop_workers(pool: ProcessPoolExecutor) -> None:
+    """End the pool's worker processes now, running trials included. Before Python 3.14
+    (``terminate_workers``) the executor has no public way to stop a call that is running, so
+    its process table is used; SIGTERM first, SIGKILL after :data:`WORKER_GRACE_S`."""
+    procs = list((getattr(pool, "_processes", None) or {}).values())
+    for p in procs:
+        p.terminate()
+    for p in procs:
+        p.join(WORKER_GRACE_S)
+        if p.is_alive():
+            p.kill()
+            p.join()
+
+
 # --------------------------------------------------------------------------- executors
 Call = tuple[TrialConfig, dict[str, Any]]
 
 
 def local_results(calls: list[Call], jobs: int) -> Iterator[tuple[Call, dict[str, Any]]]:
-    """Trials on a local process pool, yielded as they finish."""
+    """Trials on a local process pool, yielded as they finish. Closing the generator early
+    (or an exception while it waits, e.g. a signal) stops the workers, running trials included."""
     from drma_agents.benchmark import failed_record
 
     # Fresh interpreters, not forks: a fork of a process that has started BLAS/OpenMP threads
     # (numpy, pinocchio) can crash llama.cpp in the child.
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+    pool = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_init)
+    try:
         futures = {pool.submit(run_one, *c): c for c in calls}
         for fut in as_completed(futures):
             c = futures[fut]
             try:
-                yield c, fut.result()
+                result = fut.result()
             except Exception as exc:  # noqa: BLE001 — the worker process itself died (e.g. out of memory)
-                yield c, failed_record({**c[1], "argv": c[0].command_line()}, exc)
+                result = failed_record({**c[1], "argv": c[0].command_line()}, exc)
+            yield c, result
+    except BaseException:  # a signal, or the caller stopped consuming (GeneratorExit): no trial may go on running
+        _stop_workers(pool)
+        raise
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def ray_results(calls: list[Call], address: str) -> Iterator[tuple[Call, dict[str, Any]]]:
@@ -232,9 +319,14 @@ def ray_results(calls: list[Call], address: str) -> Iterator[tuple[Call, dict[st
             for ref in done:
                 c = pending.pop(ref)
                 try:
-                    yield c, ray.get(ref)
+                    result = ray.get(ref)
                 except Exception as exc:  # noqa: BLE001 — a lost worker or node fails its trial, not the grid
-                    yield c, failed_record({**c[1], "argv": c[0].command_line()}, exc)
+                    result = failed_record({**c[1], "argv": c[0].command_line()}, exc)
+                yield c, result
+    except BaseException:  # a signal, or the caller stopped consuming: cancel what still runs
+        for ref in pending:
+            ray.cancel(ref, force=True)
+        raise
     finally:
         if started:
             ray.shutdown()
@@ -242,40 +334,54 @@ def ray_results(calls: list[Call], address: str) -> Iterator[tuple[Call, dict[st
 
 # --------------------------------------------------------------------------- command
 def cmd_bench(args: argparse.Namespace) -> int:
-    from drma_agents.bench_report import HEADER, llm_label, markdown, plot, row_cells, write_tables
-    from drma_agents.benchmark import TrialLog, summarise
-
     if args.trials < 1 or args.jobs < 1:
         raise DrmaError("--trials and --jobs must be at least 1")
     out = prepare_out(args.out or Path("runs") / f"bench-{time.strftime('%Y%m%d-%H%M%S')}", args.overwrite, "bench folder")
+    stop = _SignalStop()
+    records: list[dict[str, Any]] = []
+    calls: list[Call] = []
+    try:
+        with stop.installed():
+            return _bench(args, out, stop, records, calls)
+    except _Stopped as s:
+        raise Interrupted(s.signum, f"bench stopped by {signal.Signals(s.signum).name}: {len(records)} of {len(calls) or '?'} trials "
+                                    f"finished and kept in {out} (trials.jsonl, trials.csv, bench.md); the worker processes were stopped") from None
+
+
+def _bench(args: argparse.Namespace, out: Path, stop: _SignalStop, records: list[dict[str, Any]], calls: list[Call]) -> int:
+    """The grid of :func:`cmd_bench`; ``records`` and ``calls`` fill as it goes (what an interruption reports)."""
+    from drma_agents.bench_report import HEADER, llm_label, markdown, plot, row_cells, write_tables
+    from drma_agents.benchmark import TrialLog, summarise
+
     log = sys.stderr if args.json else sys.stdout
     cases = scene_cases(args, out, log)
     specs = grid(args, cases, out)
     # llama.cpp threads per trial: jobs × threads ≤ cores. On a loaded machine 1 is faster
     # than 2 (the second thread's barrier waits cost more than it computes): --threads 1.
     threads = args.threads or (1 if (args.jobs > 1 or args.ray) else 2)
-    calls: list[Call] = [(trial_config(args, s, threads), asdict(s)) for s in specs]
+    calls += [(trial_config(args, s, threads), asdict(s)) for s in specs]
     trials_log = TrialLog(out / "trials.jsonl")
     trials_log.path.write_text("", encoding="utf-8")
     machine = (f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
                + (f"Ray cluster {args.ray}" if args.ray else f"{args.jobs} local job(s)") + f", load {os.getloadavg()[0]:.1f}")
     command = _command(args)
-    records: list[dict[str, Any]] = []
     errors: list[str] = []
     t0 = time.perf_counter()
     results = ray_results(calls, args.ray) if args.ray else local_results(calls, args.jobs)
-    for n, (_call, rec) in enumerate(results, 1):
-        trials_log.append(rec)
-        records.append(rec)
-        if rec.get("error"):
-            errors.append(f"`{rec['argv']}`: {rec['error']}")
-        log.write(f"[{n}/{len(calls)}] {rec['group']} seed {rec['seed']} {llm_label(rec['llm'])} {rec['mode']} feedback "
-                  f"{'on' if rec['feedback'] else 'off'}: " + (f"ERROR {rec['error']}" if rec.get("error") else
-                  f"{'success' if rec['success'] else 'failed'}, {rec['steps']} steps (optimum {rec['optimum']}), "
-                  f"{rec['planning_iterations']} plans, {rec['execution_time_s']:.1f} s") + "\n")
-        log.flush()
-        rows = summarise(records)
-        write_tables(out, rows, records, markdown(rows, command, machine, time.perf_counter() - t0, n, len(calls), errors))
+    with closing(results):  # leaving early (a signal, an error below) stops the workers
+        for n, (_call, rec) in enumerate(results, 1):
+            with stop.writing():
+                trials_log.append(rec)
+                records.append(rec)
+                if rec.get("error"):
+                    errors.append(f"`{rec['argv']}`: {rec['error']}")
+                log.write(f"[{n}/{len(calls)}] {rec['group']} seed {rec['seed']} {llm_label(rec['llm'])} {rec['mode']} feedback "
+                          f"{'on' if rec['feedback'] else 'off'}: " + (f"ERROR {rec['error']}" if rec.get("error") else
+                          f"{'success' if rec['success'] else 'failed'}, {rec['steps']} steps (optimum {rec['optimum']}), "
+                          f"{rec['planning_iterations']} plans, {rec['execution_time_s']:.1f} s") + "\n")
+                log.flush()
+                rows = summarise(records)
+                write_tables(out, rows, records, markdown(rows, command, machine, time.perf_counter() - t0, n, len(calls), errors))
     wall = time.perf_counter() - t0
     rows = summarise(records)
     plot(rows, out / "bench.png")
