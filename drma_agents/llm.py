@@ -30,6 +30,11 @@ class Reply:
     completion_tokens: int
     latency_s: float
 
+    @classmethod
+    def counted_in_words(cls, content: str, messages: list[Message], latency_s: float) -> Reply:
+        """A reply of a provider without a tokenizer (script, search): words stand in for tokens."""
+        return cls(content, sum(len(m.get("content", "").split()) for m in messages), len(content.split()), latency_s)
+
     @property
     def tokens_per_s(self) -> float:
         return self.completion_tokens / self.latency_s if self.latency_s > 0 else 0.0

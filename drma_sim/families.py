@@ -37,7 +37,7 @@ from .errors import InvalidSceneError, SceneError
 from .names import FAMILIES
 from .scene_file import Solver
 from .scene_spec import PLACE_CLEARANCE, FixtureSpec, LocationSpec, ObjectSpec, Reach, RopeModel, SceneSpec
-from .scenes import (BLOCK_MASS, BLOCK_SIZE, BLOCK_X, BOTTLE_HEIGHT, BOTTLE_MASS, BOTTLE_RADIUS, PLATFORM_HEIGHT, REGION_PITCH,
+from .scenes import (BLOCK_MASS, BLOCK_SIZE, BLOCK_X, BOTTLE_HEIGHT, BOTTLE_MASS, BOTTLE_RADIUS, HOME_RULE, PLATFORM_HEIGHT, REGION_PITCH,
                      REGION_SIZE, REGIONS, ROPE_END, Scene, realise)
 
 log = logging.getLogger(__name__)
@@ -286,7 +286,7 @@ def _draw_bottles(rng: np.random.Generator, desc: RobotDescription, reach: Reach
     rules = ("a bottle is placed when it stands upright, at rest, inside its tray, released",
              "a tray holds at most as many bottles as it has slots",
              "a bottle the other arm must bring to its tray is handed over through the central area: one arm puts it there, the other takes it",
-             "the task ends with both arms back in their initial posture")
+             HOME_RULE)
     source = {"family": "bottles", "seed": seed, "bottles": n, "kinds": k, "pre_placed": n - len(loose)}
     return SceneSpec(f"bottles-gen-{seed}", task, tuple(locations), tuple(objects), goal, (), rules, PAPER_STEP_LIMIT, (), None, seed,
                      {"source": source})
@@ -333,7 +333,7 @@ def _draw_blocks(rng: np.random.Generator, desc: RobotDescription, reach: Reach,
     rules = ("type 1 blocks go to platform 1, type 2 blocks to platform 2",
              "an arm can only reach the regions on its own side and the central area",
              "a block out of an arm's reach is handed over through the central area: one arm puts it there, the other takes it",
-             "the task ends with both arms back in their initial posture")
+             HOME_RULE)
     return SceneSpec(f"blocks-gen-{seed}", "sort the blocks: type 1 blocks onto platform 1, type 2 blocks onto platform 2",
                      tuple(locations), tuple(objects), goal, (), rules, PAPER_STEP_LIMIT, tuple(fixtures), None, seed,
                      {"source": {"family": "blocks", "seed": seed, "blocks": n, "type_1": n1, "type_2": n - n1},
@@ -376,7 +376,7 @@ def _draw_rope(rng: np.random.Generator, desc: RobotDescription, reach: Reach, s
     rules = ("the two rope ends must be grasped at the same time, one by each arm, moved together and placed together",
              "both arms must not grasp the same end",
              "the arms must not collide while carrying the rope",
-             "the task ends with both arms back in their initial posture")
+             HOME_RULE)
     return SceneSpec(f"rope-gen-{seed}", "lay the rope into the groove", (start, groove), objects,
                      {"rope_end_left": "groove", "rope_end_right": "groove"}, (("rope_end_left", "rope_end_right"),), rules,
                      PAPER_STEP_LIMIT, fixtures, RopeModel(("rope_end_left", "rope_end_right")), seed,

@@ -38,6 +38,11 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
+# Rules in words that several scenes state (the agents read them in the prompt; the search
+# and the success check enforce them in code: goal_reached(require_home=True), handled_by).
+HOME_RULE = "the task ends with both arms back in their initial posture"
+SIDE_RULE = "objects on the left side must be grasped by the left arm, objects on the right side by the right arm"
+
 
 
 # Medicine bottle: a 44 mm × 80 mm pill bottle with some pills in it.
@@ -163,9 +168,9 @@ def _bottles_1(b: _Builder, rng: np.random.Generator) -> Scene:
     return b.finish(
         "put each medicine bottle into the tray on its own side",
         {b1.name: "left_tray", b2.name: "right_tray"},
-        ("objects on the left side must be grasped by the left arm, objects on the right side by the right arm",
+        (SIDE_RULE,
          "a bottle is placed when it stands upright, at rest, inside its tray, released",
-         "the task ends with both arms back in their initial posture"),
+         HOME_RULE),
         {"placement_bounds": _bottle_bounds(b1, b2)},
     )
 
@@ -178,9 +183,9 @@ def _bottles_2(b: _Builder, rng: np.random.Generator) -> Scene:
     return b.finish(
         "put both medicine bottles into the central area",
         {b1.name: "central_area", b2.name: "central_area"},
-        ("objects on the left side must be grasped by the left arm, objects on the right side by the right arm",
+        (SIDE_RULE,
          "the central area has two slots; each arm places into its own slot so the arms never meet",
-         "the task ends with both arms back in their initial posture"),
+         HOME_RULE),
         {"placement_bounds": _bottle_bounds(b1, b2)},
     )
 
@@ -227,7 +232,7 @@ def _rope(b: _Builder, rng: np.random.Generator) -> Scene:
         ("the two rope ends must be grasped at the same time, one by each arm, moved together and placed together",
          "both arms must not grasp the same end",
          "the arms must not collide while carrying the rope",
-         "the task ends with both arms back in their initial posture"),
+         HOME_RULE),
         {"placement_bounds": {"rope": {"around": "rope_start", "dx": ROPE_JITTER[0], "dy": ROPE_JITTER[1], "yaw": ROPE_JITTER[2]}},
          "rope_length": ROPE_LENGTH},
         coupled=(("rope_end_left", "rope_end_right"),),
@@ -269,7 +274,7 @@ def _blocks(b: _Builder, rng: np.random.Generator) -> Scene:
         ("type 1 blocks go to platform 1 (left arm), the type 2 block to platform 2 (right arm)",
          "an arm can only reach the regions on its own side and the central area",
          "a block out of an arm's reach is handed over through the central area: one arm puts it there, the other takes it",
-         "the task ends with both arms back in their initial posture"),
+         HOME_RULE),
         {"placement_bounds": {n: {"around": w, "dx": BLOCK_JITTER[0], "dy": BLOCK_JITTER[1], "yaw": 0.4} for n, w in start.items()},
          "regions_left_to_right": list(REGIONS)},
     )

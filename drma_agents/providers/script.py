@@ -81,9 +81,7 @@ class ScriptClient:
                  max_tokens: int = 256) -> Reply:
         t0 = time.perf_counter()
         content = self.replies.next_for(self.agent)
-        # Word counts stand in for tokens: a script has no tokenizer.
-        prompt_words = sum(len(m.get("content", "").split()) for m in messages)
-        return Reply(content, prompt_words, len(content.split()), time.perf_counter() - t0)
+        return Reply.counted_in_words(content, messages, time.perf_counter() - t0)
 
     def choose(self, messages: list[Message], options: list[str], *, seed: int = 0) -> Reply:
         """The next scripted reply, which must be one of ``options`` (replaying a scored run)."""

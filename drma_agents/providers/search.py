@@ -196,6 +196,4 @@ class SearchClient:
                  max_tokens: int = 256) -> Reply:
         t0 = time.perf_counter()
         content = self.oracle.reply(messages, self.agent)
-        # Word counts stand in for tokens, as for the script provider: no tokenizer here.
-        prompt_words = sum(len(m.get("content", "").split()) for m in messages)
-        return Reply(content, prompt_words, len(content.split()), time.perf_counter() - t0)
+        return Reply.counted_in_words(content, messages, time.perf_counter() - t0)
