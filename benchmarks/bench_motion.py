@@ -27,25 +27,25 @@ import os
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")  # one core, as the target says
 
-import argparse  # noqa: E402
-import importlib.util  # noqa: E402
-import json  # noqa: E402
-import platform  # noqa: E402
-import statistics  # noqa: E402
-import subprocess  # noqa: E402
-import sys  # noqa: E402
-import tempfile  # noqa: E402
-import time  # noqa: E402
-from pathlib import Path  # noqa: E402
-from types import ModuleType  # noqa: E402
+import argparse
+import importlib.util
+import json
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from types import ModuleType
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from drma_hw.description import load_description  # noqa: E402
-from drma_hw.kinematics import build_model, tool_poses  # noqa: E402
-from drma_hw.motion import AttractorParams, plan_cartesian, plan_rrt, trajectory_metrics  # noqa: E402
-from drma_hw.motion.compare import grasp_goals  # noqa: E402
-from drma_hw.motion.timescale import TimeScaling, time_optimal_duration, timed_trajectory  # noqa: E402
+from drma_hw.description import load_description
+from drma_hw.kinematics import build_model, tool_poses
+from drma_hw.motion import AttractorParams, plan_cartesian, plan_rrt, trajectory_metrics
+from drma_hw.motion.compare import grasp_goals
+from drma_hw.motion.timescale import TimeScaling, time_optimal_duration, timed_trajectory
 
 ROOT = Path(__file__).resolve().parents[1]
 PLANNER = "drma_hw/motion/planner.py"
@@ -57,9 +57,11 @@ def load_planner_at(rev: str) -> ModuleType:
     path = Path(tempfile.mkdtemp()) / "planner_before.py"
     path.write_text(src, encoding="utf-8")
     spec = importlib.util.spec_from_file_location("drma_hw.motion._planner_before", path)
-    module = importlib.util.module_from_spec(spec)  # type: ignore[arg-type]
-    sys.modules[spec.name] = module  # type: ignore[union-attr]
-    spec.loader.exec_module(module)  # type: ignore[union-attr]
+    if spec is None or spec.loader is None:
+        raise ImportError(f"cannot load the planner of {rev} from {path}")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
     return module
 
 

@@ -22,6 +22,7 @@ continues from there bit for bit in the example order.
 from __future__ import annotations
 
 import hashlib
+import importlib
 import json
 import logging
 import os
@@ -97,9 +98,8 @@ class TrainState:
 
 def _need_train_extra() -> None:
     try:
-        import peft  # noqa: F401
-        import torch  # noqa: F401
-        import transformers  # noqa: F401
+        for name in ("peft", "torch", "transformers"):
+            importlib.import_module(name)
     except ImportError as exc:
         raise TrainingError(f"training needs the [train] extra ({exc}): {TRAIN_EXTRA}") from None
 

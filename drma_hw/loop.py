@@ -575,7 +575,7 @@ class ControlLoop:
                 if verdict.at_rest:
                     be.disable()
                     return
-            except BaseException as exc2:  # noqa: BLE001
+            except BaseException as exc2:  # noqa: BLE001 — whatever breaks the controlled stop, the drives end e-stopped
                 log.error("controlled stop failed at tick %d (%s): e-stop", run.tick, exc2)
                 self._safe_estop(ending.fault)
                 ending.status, ending.reaction = FAULTED, Reaction.ESTOP

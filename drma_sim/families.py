@@ -234,7 +234,9 @@ def _draw_bottles(rng: np.random.Generator, desc: RobotDescription, reach: Reach
                 return loc
         return None
 
-    both = lambda arms: len(arms) == 2  # noqa: E731
+    def both(arms: tuple[str, ...]) -> bool:
+        return len(arms) == 2
+
     shared = place("central_area", SHARED_SMALL if central_tray is not None else SHARED_SIZE, "shared",
                    "the shared central area, which both arms reach: put a bottle here to hand it over to the other arm",
                    (-0.10, 0.10), both, 2 * BOTTLE_RADIUS)

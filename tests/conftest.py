@@ -13,7 +13,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
-from hypothesis import settings  # noqa: E402
+from hypothesis import settings
 
 # Hypothesis explores for real but from a seed derived from each test's name, so every run of
 # the suite draws the same examples ("ci", the default); HYPOTHESIS_PROFILE=explore draws new
@@ -22,8 +22,8 @@ settings.register_profile("ci", derandomize=True, database=None, deadline=None, 
 settings.register_profile("explore", derandomize=False, deadline=None, print_blob=True)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
-from drma_hw.description import DEFAULT_DESCRIPTION, RobotDescription, load_description  # noqa: E402
-from drma_hw.kinematics import RobotModel, build_model  # noqa: E402
+from drma_hw.description import DEFAULT_DESCRIPTION, RobotDescription, load_description
+from drma_hw.kinematics import RobotModel, build_model
 
 
 @pytest.fixture(scope="session")

@@ -12,7 +12,7 @@ from drma_hw import load_description
 from drma_hw.backend import Backend, Fault, Lifecycle, RobotState
 from drma_hw.can.plant import MotorPlant
 from drma_hw.errors import SafetyError
-from drma_hw.loop import COMPLETED, FAULTED, STOPPED, ControlLoop
+from drma_hw.loop import COMPLETED, FAULTED, STOPPED, UNSETTLED, ControlLoop, Reaction
 from drma_hw.safety import SafetySupervisor
 from drma_hw.trajectory import JointTrajectory
 
@@ -231,7 +231,6 @@ def test_rt_priority_is_restored_after_the_run(desc):
 
 
 # ---------------------------------------------------------------- every failure ends in a safe state
-from drma_hw.loop import UNSETTLED, Reaction  # noqa: E402
 
 
 def _ramp_checks(desc, writes):

@@ -41,6 +41,6 @@ def test_plain_matches_critically_damped_closed_form() -> None:
 
 def test_bad_model_and_parameters_are_refused() -> None:
     with pytest.raises(PlanningError, match="unknown attractor model"):
-        attractor_1d("linear")  # type: ignore[arg-type]
+        attractor_1d("linear")  # type: ignore[arg-type]  # a model that does not exist, on purpose
     with pytest.raises(PlanningError, match="dt"):
         attractor_1d("plain", dt=0.0)

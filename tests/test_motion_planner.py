@@ -156,4 +156,4 @@ def test_bad_input_is_refused(robot, desc) -> None:
     with pytest.raises(PlanningError, match="alpha"):
         plan_cartesian(robot, desc.home, goals, AttractorParams(alpha=-1.0))
     with pytest.raises(PlanningError, match="orientation"):
-        plan_cartesian(robot, desc.home, goals, orientation="roll")  # type: ignore[arg-type]
+        plan_cartesian(robot, desc.home, goals, orientation="roll")  # type: ignore[arg-type]  # a mode that does not exist, on purpose

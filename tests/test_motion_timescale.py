@@ -109,7 +109,7 @@ def test_a_path_that_does_not_move_is_one_sample(desc) -> None:
     assert len(time_scale_path(desc, q, 0.01, 0.5, PERIOD).q) == 1
 
 
-@pytest.mark.parametrize(("timing", "match"), [(TimeScaling("fast"), "timing must be"), (TimeScaling("limits", 0.0), "speed"),  # type: ignore[arg-type]
+@pytest.mark.parametrize(("timing", "match"), [(TimeScaling("fast"), "timing must be"), (TimeScaling("limits", 0.0), "speed"),  # type: ignore[arg-type]  # "fast": not a mode, on purpose
                                                (TimeScaling("limits", 0.9), "speed"), (TimeScaling("limits", 0.5, 1.5), "jerk_ratio")])
 def test_bad_timing_is_refused(desc, grasp, timing, match) -> None:
     with pytest.raises(PlanningError, match=match):

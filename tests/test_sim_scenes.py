@@ -73,8 +73,6 @@ def test_reachability_follows_the_paper_tasks(desc, seed):
 
 def test_reachable_by_agrees_with_ik(desc):
     """A location marked reachable has a suction-down IK solution whose FK lands on it."""
-    import pinocchio as pin  # noqa: F401  (model built through drma_hw)
-
     robot = build_model(desc)
     data = robot.create_data()
     lay = build_scene("blocks", desc, 0).layout

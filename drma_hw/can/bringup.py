@@ -12,6 +12,7 @@ else is called from the owner's thread (the control loop).
 
 from __future__ import annotations
 
+import functools
 import logging
 import struct
 import time
@@ -274,7 +275,7 @@ class CanopenMaster(CyclicMaster):
         hb_ms = int(round(cfg.heartbeat_period * 1e3))
         consumer = (od.MASTER_NODE_ID << 16) | int(round(cfg.heartbeat_timeout * 1e3))
         for (ch, nid), info in self.nodes.items():
-            w = lambda idx, sub, v, ch=ch, nid=nid: self.sdo_write(ch, nid, idx, sub, v)  # noqa: E731 - one node's writes below
+            w = functools.partial(self.sdo_write, ch, nid)  # one node's writes below: w(index, subindex, value)
             self._identify(ch, nid, info)
             if (ch, nid) in self._joint_of:
                 j = self._joint_of[(ch, nid)]

@@ -62,8 +62,10 @@ class Emergency:
 def emergency(code: int, register: int = 0, manufacturer: bytes = b"") -> Emergency:
     """The named emergency of an error code (canopen's ``EmcyError`` carries the code, this
     adds the stable name the faults use)."""
-    name, text = EMCY_CODES.get(code) or EMCY_CODES.get(code & 0xFFF0) or (None, None)  # type: ignore[misc]
-    if name is None:
+    known = EMCY_CODES.get(code) or EMCY_CODES.get(code & 0xFFF0)
+    if known is not None:
+        name, text = known
+    else:
         cls = _CLASSES.get(code >> 8) or _CLASSES.get((code >> 8) & 0xF0, "unknown")
         name, text = f"{cls}_{code:04x}", f"{cls.replace('_', ' ')} error 0x{code:04X}"
     return Emergency(code, register, bytes(manufacturer), name, text)

@@ -104,7 +104,7 @@ def robot_description(args: Any) -> RobotDescription:
 
     motion = replace(desc.motion, **({"timing": timing} if timing else {}), **({"speed": speed} if speed is not None else {}))
     try:
-        TimeScaling(motion.timing, motion.speed, motion.jerk_ratio).validate()  # type: ignore[arg-type]  # validate() refuses a timing that is not one of the modes
+        TimeScaling.of(replace(desc, motion=motion))
     except DrmaError as exc:
         raise ValueError(f"--speed/--timing: {exc}") from None
     return replace(desc, motion=motion)
@@ -143,5 +143,8 @@ def table(rows: list[list[str]], header: list[str]) -> str:
     """A plain fixed-width text table."""
     cols = [header] + rows
     widths = [max(len(str(r[i])) for r in cols) for i in range(len(header))]
-    line = lambda r: "  ".join(str(c).ljust(w) for c, w in zip(r, widths)).rstrip()  # noqa: E731
+
+    def line(r: list[str]) -> str:
+        return "  ".join(str(c).ljust(w) for c, w in zip(r, widths)).rstrip()
+
     return "\n".join([line(header), line(["-" * w for w in widths])] + [line(r) for r in rows])

@@ -81,12 +81,15 @@ def attractor_1d(
         if not (math.isfinite(value) and value > 0):
             raise PlanningError(f"{name} must be a positive number, got {value}")
     # Scalar math in the loop: numpy calls per sample would cost more than the model itself.
-    if model == "tanh":
-        f = lambda v: mu * math.tanh(c * v)  # noqa: E731
+    if model == "tanh":  # f: the model's constraint function of the velocity
+        def f(v: float) -> float:
+            return mu * math.tanh(c * v)
     elif model == "arctan":
-        f = lambda v: mu * (2.0 / math.pi) * math.atan(c * v)  # noqa: E731
+        def f(v: float) -> float:
+            return mu * (2.0 / math.pi) * math.atan(c * v)
     else:
-        f = lambda v: 0.0  # noqa: E731
+        def f(v: float) -> float:
+            return 0.0
     n = int(round(duration / dt)) + 1
     y, dy, ddy = np.empty(n), np.empty(n), np.empty(n)
     yk, vk = float(y0), 0.0
@@ -100,4 +103,4 @@ def attractor_1d(
 
 def compare_1d(**kwargs: float) -> dict[str, Series1D]:
     """All three models on the same problem (keyword arguments as :func:`attractor_1d`)."""
-    return {m: attractor_1d(m, **kwargs) for m in MODELS_1D}  # type: ignore[arg-type]
+    return {m: attractor_1d(m, **kwargs) for m in MODELS_1D}  # type: ignore[arg-type]  # a checker fears kwargs holding "model": they are the float options

@@ -27,7 +27,7 @@ import numpy as np
 from ..collision import CollisionChecker
 from ..description import SIDES
 from ..errors import PlanningError
-from ..kinematics import RobotModel, solve_ik
+from ..kinematics import OrientationMode, RobotModel, solve_ik
 from ..trajectory import JointTrajectory
 from .limits import DEFAULT_PERIOD, plan_joint_move
 
@@ -56,7 +56,7 @@ def goal_configuration(
     q0: np.ndarray,
     goals: dict[str, np.ndarray],
     *,
-    orientation: str = "full",
+    orientation: OrientationMode = "full",
     seed: int = 0,
 ) -> np.ndarray:
     """A joint configuration that puts each tool on its goal (IK per arm, torso kept).
@@ -69,7 +69,7 @@ def goal_configuration(
     for side in SIDES:
         if side not in goals:
             continue
-        res = solve_ik(robot, data, side, goals[side], q, orientation=orientation, lock_torso=True, rng=rng)  # type: ignore[arg-type]
+        res = solve_ik(robot, data, side, goals[side], q, orientation=orientation, lock_torso=True, rng=rng)
         if not res.success:
             raise PlanningError(
                 f"no IK solution for the {side} arm goal (best: {res.position_error * 1000:.1f} mm, "
@@ -86,7 +86,7 @@ def plan_rrt(
     *,
     q_goal: np.ndarray | None = None,
     checker: CollisionChecker | None = None,
-    orientation: str = "full",
+    orientation: OrientationMode = "full",
     period: float = DEFAULT_PERIOD,
     time_budget: float = 5.0,
     resolution: float = 0.02,
@@ -182,6 +182,6 @@ def plan_rrt(
     parts = [plan_joint_move(desc, path[i], path[i + 1], period) for i in range(len(path) - 1)]
     # Each segment starts where the previous one ended: drop the repeated sample.
     qs = np.concatenate([parts[0].q] + [p.q[1:] for p in parts[1:]])
-    dqs = np.concatenate([parts[0].dq] + [p.dq[1:] for p in parts[1:]])  # type: ignore[index]
+    dqs = np.concatenate([parts[0].dq] + [p.dq[1:] for p in parts[1:]])  # type: ignore[index]  # plan_joint_move always sets dq
     traj = JointTrajectory(period, qs, dqs, None, "rrt", {"waypoints": len(path)})
     return RRTPlan(True, f"path with {len(path)} waypoints", path, traj, q_goal, time.perf_counter() - t0, search_time, checks[0])

@@ -88,7 +88,8 @@ class TimeScaling:
     @staticmethod
     def of(desc: RobotDescription) -> "TimeScaling":
         """The timing the calibration file's ``[motion]`` table asks for."""
-        return TimeScaling(desc.motion.timing, desc.motion.speed, desc.motion.jerk_ratio).validate()  # type: ignore[arg-type]
+        # the file's timing is a str; validate() refuses one that is not one of the modes
+        return TimeScaling(desc.motion.timing, desc.motion.speed, desc.motion.jerk_ratio).validate()  # type: ignore[arg-type]  # (see above)
 
 
 @dataclass(frozen=True)
