@@ -98,3 +98,36 @@ def test_every_command_that_writes_files_spells_it_out(capsys) -> None:
     for p in _subparsers(build_parser()):
         flags = {s for a in p._actions if a.help != "==SUPPRESS==" for s in a.option_strings}
         assert "--output" not in flags and "--no-feedback" not in flags and "--provider" not in flags, p.prog
+
+
+def test_every_command_help_uses_the_one_vocabulary() -> None:
+    """One spelling per idea in every command's --help: --llm PROVIDER[:MODEL], --feedback
+    on|off, --scene NAME|FILE and --scenes GLOB, -o/--out, --seed N (a non-negative integer)
+    and --seeds A-B, --overwrite, --json and -v everywhere."""
+    import argparse
+
+    from drma_hw.cli import _subparsers, build_parser
+    from drma_hw.cli._common import seed_arg, seed_list
+
+    top = build_parser()
+    for p in [top, *_subparsers(top)]:
+        opts = {s: a for a in p._actions if a.help != argparse.SUPPRESS for s in a.option_strings}
+        where = p.prog
+        assert {"--json", "-v", "--verbose", "--robot"} <= set(opts), where
+        if "--out" in opts or "-o" in opts:
+            assert opts["--out"] is opts["-o"], f"{where}: -o and --out are one option"
+        if "--seed" in opts:
+            assert opts["--seed"].type is seed_arg, f"{where}: --seed is a non-negative integer"
+        if "--seeds" in opts:
+            assert opts["--seeds"].type is seed_list and opts["--seeds"].metavar.startswith("A-B"), where
+        if "--llm" in opts:
+            assert opts["--llm"].metavar.startswith("PROVIDER[:MODEL]"), where
+        if "--feedback" in opts:
+            a = opts["--feedback"]
+            assert tuple(a.choices or ()) == ("on", "off") or a.metavar == "on,off", where
+        if "--scene" in opts:
+            assert opts["--scene"].metavar == "NAME|FILE", where
+        if "--scenes" in opts:
+            assert opts["--scenes"].metavar == "GLOB", where
+        if "--overwrite" in opts:
+            assert isinstance(opts["--overwrite"], argparse._StoreTrueAction), where

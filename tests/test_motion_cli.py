@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from drma_hw.cli import main
 
 
@@ -16,7 +18,7 @@ def _strict_json(text: str) -> dict:
 
 def test_attractor_1d_json_reports_the_paper_numbers(capsys, tmp_path) -> None:
     png = tmp_path / "fig5.png"
-    assert main(["--json", "motion", "attractor-1d", "--plot", str(png)]) == 0
+    assert main(["--json", "motion", "attractor-1d", "-o", str(png)]) == 0
     data = _strict_json(capsys.readouterr().out)
     assert set(data) == {"plain", "tanh", "arctan"}
     assert data["plain"]["peak_velocity"] > 2.5 > data["tanh"]["peak_velocity"]
@@ -60,7 +62,10 @@ def test_compare_on_the_papers_timing_keeps_the_papers_comparison(capsys) -> Non
 def test_bad_arguments_get_a_clear_error(capsys, tmp_path) -> None:
     assert main(["motion", "attractor-1d", "--duration", "-1"]) == 2
     assert "--duration" in capsys.readouterr().err
-    assert main(["motion", "attractor-1d", "--plot", str(tmp_path / "missing" / "x.png")]) == 2
+    assert main(["motion", "attractor-1d", "--out", str(tmp_path / "missing" / "x.png")]) == 2
     assert "does not exist" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # the old spelling: refused, naming the new one
+        main(["motion", "attractor-1d", "--plot", str(tmp_path / "x.png")])
+    assert "--plot is now spelled -o/--out PNG" in capsys.readouterr().err
     assert main(["motion", "compare", "--speed", "0.95"]) == 2
     assert "--speed" in capsys.readouterr().err

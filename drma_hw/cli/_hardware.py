@@ -24,7 +24,7 @@ from ..can.config import LOCKSTEP_PERIODS
 from ..description import RobotDescription
 from ..errors import DrmaError
 from ..motion.limits import DEFAULT_PERIOD
-from ._common import millis
+from ._common import millis, seed_arg
 from ._scenes import is_file_ref, load_scene_file
 
 log = logging.getLogger("drma_hw.cli")
@@ -83,7 +83,7 @@ def add_backend_arguments(p: argparse.ArgumentParser, *, mujoco: bool = True, sy
                    help="vcan: what the emulated drives move (default: motor model; run and bench: the twin)")
     g.add_argument("--scene", default=None, metavar="NAME|FILE",
                    help="twin scene for --backend mujoco or --plant twin: a built-in name or a scene file (default: bottles-1)")
-    g.add_argument("--seed", type=int, default=None, help="twin scene seed (default 0)")
+    g.add_argument("--seed", type=seed_arg, default=None, help="twin scene seed (default 0)")
     g.add_argument("--emulator-offset", type=float, default=None, metavar="RAD",
                    help=f"vcan: the emulated joints power up this far from home (default {EMULATOR_OFFSET} rad)")
     g.add_argument("--realtime-off", action="store_true", default=None,

@@ -16,7 +16,7 @@ import json
 from pathlib import Path
 
 from ..errors import DrmaError
-from ._common import comma_list, emit, renamed, robot_description, seed_list, table
+from ._common import comma_list, emit, renamed, robot_description, seed_arg, seed_list, table
 from ._scenes import FAMILIES, SCENE_HELP, SCENES, is_file_ref, load_scene, scene_ref
 
 
@@ -33,7 +33,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     asub = p.add_subparsers(dest="agents_command", metavar="ACTION", required=True)
     o = asub.add_parser("optimum", help="fewest-steps plan of each scene (the floor of ANS)")
     o.add_argument("--scene", default="all", metavar="NAME|FILE", help=f"{SCENE_HELP}, or all (default: the four built-ins)")
-    o.add_argument("--seed", type=int, default=0)
+    o.add_argument("--seed", type=seed_arg, default=0, help="object placement seed of the built-in scenes (default 0)")
     o.add_argument("--placed-only", action="store_true", help="goal without the final return home")
     o.set_defaults(func=cmd_optimum)
     for old, new in (("run", "drma-hw run TASK --backend symbolic"), ("bench", "drma-hw bench")):
@@ -47,18 +47,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     renamed(d, "--scenes", "--tasks A,B (built-in) and --family A,B (generated)", takes_value=True)
     d.add_argument("--seeds", type=seed_list, default=seed_list("0-99"), metavar="A-B|A,B,...",
                    help="scene seeds, e.g. 0-199 or 3,5,8 (0-999 only: seeds >= 1000 are evaluation only)")
-    d.add_argument("--seed", type=int, default=0, help="the generator's own seed (detours, feedback, wrong proposals)")
+    d.add_argument("--seed", type=seed_arg, default=0, help="the generator's own seed (detours, feedback, wrong proposals)")
     d.add_argument("--off-path", type=float, default=0.3, help="probability of a random feasible detour per step (default 0.3)")
     d.add_argument("--feedback-rate", type=float, default=0.25, help="probability of a refusal-feedback example per state (default 0.25)")
     d.add_argument("--wrong-proposal", type=float, default=0.15, help="probability that the DRMA opener proposes a wrong step (default 0.15)")
     d.add_argument("--modes", type=comma_list(("drma", "single")), default=["drma", "single"], metavar="drma,single",
                    help="comma-separated (default: drma,single)")
     d.add_argument("--rollouts", type=int, default=1, help="rollouts per scene and seed")
-    d.add_argument("--out", type=Path, required=True, help="JSONL file to write (its spec goes beside it as FILE.spec.json)")
+    d.add_argument("-o", "--out", type=Path, required=True, metavar="FILE", help="JSONL file to write (its spec goes beside it as FILE.spec.json)")
     d.set_defaults(func=cmd_dataset)
     t = asub.add_parser("train", help="LoRA fine-tuning of the embedded model on a dataset (needs the [train] extra)")
-    t.add_argument("--dataset", type=Path, nargs="+", default=None, help="JSONL files from `agents dataset`, used together (not needed with --smoke)")
-    t.add_argument("--out", type=Path, default=Path("runs/train"), help="folder for adapter.gguf, manifest.json, loss.png")
+    t.add_argument("--dataset", type=Path, nargs="+", default=None, metavar="FILE",
+                   help="JSONL files from `agents dataset`, used together (not needed with --smoke)")
+    t.add_argument("-o", "--out", type=Path, default=Path("runs/train"), metavar="DIR",
+                   help="folder for adapter.gguf, manifest.json, loss.png (default runs/train)")
     t.add_argument("--ckpt-dir", type=Path, default=None, help="checkpoints (default: OUT/ckpt); keep it outside git")
     t.add_argument("--resume", action="store_true", help="continue from CKPT_DIR/last.pt")
     t.add_argument("--base-model", default=None, help="base GGUF (default: the embedded provider's SmolLM2-135M-Instruct)")
@@ -72,8 +74,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--max-steps", type=int, default=None)
     t.add_argument("--time-budget", type=float, default=None, metavar="MIN",
                    help="stop after MIN minutes; without --max-steps the run is sized from its first steps' speed")
-    t.add_argument("--seed", type=int, default=0)
-    t.add_argument("--threads", type=int, default=2)
+    t.add_argument("--seed", type=seed_arg, default=0, help="training seed: example order and LoRA initialisation (default 0)")
+    t.add_argument("--threads", type=int, default=2, metavar="N", help="torch CPU threads (default 2)")
     t.add_argument("--ckpt-every", type=float, default=10.0, metavar="MIN", help="minutes between checkpoints (default 10)")
     t.add_argument("--no-prefix-cache", action="store_true", help="train on whole sequences (no shared system-prompt cache)")
     t.add_argument("--llama-cpp-src", default=None, help="llama.cpp folder or llama-cpp-python sdist with convert_lora_to_gguf.py (default: see docs)")

@@ -52,7 +52,7 @@ from drma_agents.benchmark import SceneCase, TrialSpec, compact_seeds, trial_spe
 from drma_agents.llm import SCORING_PROVIDERS, resolve_decoding
 
 from ..errors import DrmaError
-from ._common import Interrupted, comma_list, emit, robot_description, seed_list, table
+from ._common import Interrupted, comma_list, emit, robot_description, seed_arg, seed_list, table
 from ._hardware import BackendOptions
 from ._scenes import FAMILIES, SCENES
 from .run import LLM_HELP, add_planning_arguments
@@ -66,23 +66,23 @@ def register(sub: argparse._SubParsersAction) -> None:
     src.add_argument("--scenes", default=None, metavar="GLOB", help="scene files (quote the pattern, e.g. 'scenes/*.toml')")
     src.add_argument("--family", choices=FAMILIES, default=None, help="a task family generated on the fly (with --seeds)")
     src.add_argument("--seeds", type=seed_list, default=None, metavar="A-B|A,B,...", help="--family: scene seeds (>= 1000: evaluation only)")
-    src.add_argument("--bottles", type=int, default=None, help="--family bottles: bottles per scene (1-6; default: drawn)")
-    src.add_argument("--kinds", type=int, default=None, help="--family bottles: kinds per scene (1-3; default: drawn)")
-    src.add_argument("--blocks", type=int, default=None, help="--family blocks: blocks per scene (2-5; default: drawn)")
+    src.add_argument("--bottles", type=int, default=None, metavar="N", help="--family bottles: bottles per scene (1-6; default: drawn)")
+    src.add_argument("--kinds", type=int, default=None, metavar="N", help="--family bottles: kinds per scene (1-3; default: drawn)")
+    src.add_argument("--blocks", type=int, default=None, metavar="N", help="--family blocks: blocks per scene (2-5; default: drawn)")
     p.add_argument("--modes", type=comma_list(("drma", "single")), default=["drma", "single"], metavar="drma,single",
                    help="comma-separated (default: drma,single)")
     p.add_argument("--feedback", type=comma_list(("on", "off")), default=["on", "off"], metavar="on,off", help="comma-separated on,off (default: both)")
-    p.add_argument("--trials", type=int, default=3, help="--tasks: trials per group (seeds --seed .. --seed + N - 1)")
-    p.add_argument("--seed", type=int, default=0, help="--tasks: first seed (scene placement and LLM)")
+    p.add_argument("--trials", type=int, default=3, metavar="N", help="--tasks: trials per group (seeds --seed .. --seed + N - 1)")
+    p.add_argument("--seed", type=seed_arg, default=0, help="--tasks: first seed (scene placement and LLM)")
     p.add_argument("--llm", default=None, metavar="PROVIDER[:MODEL],...", help="comma-separated, each " + LLM_HELP)
     p.add_argument("--no-oracle", action="store_true", help="leave out the oracle row (--llm search, DRMA, feedback on)")
     p.add_argument("--backend", choices=("symbolic", "mujoco", "vcan"), default="symbolic",
                    help="symbolic: planning only (default); mujoco/vcan: every step executed on the twin")
-    p.add_argument("--jobs", type=int, default=1, help="worker processes of the local pool (default 1)")
-    p.add_argument("--threads", type=int, default=None, help="llama.cpp threads per trial (default: 2 with one job, else 1)")
+    p.add_argument("--jobs", type=int, default=1, metavar="N", help="worker processes of the local pool (default 1)")
+    p.add_argument("--threads", type=int, default=None, metavar="N", help="llama.cpp threads per trial (default: 2 with one job, else 1)")
     p.add_argument("--ray", default=None, metavar="ADDRESS", help="run the trials on a Ray cluster (ADDRESS, or 'local' to start one here)")
     add_planning_arguments(p)
-    p.add_argument("--out", type=Path, default=None, metavar="DIR", help="output folder (default runs/bench-<time>); must be empty or new")
+    p.add_argument("-o", "--out", type=Path, default=None, metavar="DIR", help="output folder (default runs/bench-<time>); must be empty or new")
     p.set_defaults(func=cmd_bench)
 
 

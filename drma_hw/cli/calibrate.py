@@ -17,7 +17,7 @@ if TYPE_CHECKING:
     from ..calibrate.writer import CalibrationUpdate
     from ..description import RobotDescription
 
-from ._common import emit, robot_description, table
+from ._common import emit, robot_description, seed_arg, table
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -51,7 +51,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     syn.add_argument("--noise-mm", type=float, default=0.5, help="measurement noise per coordinate, mm (default 0.5)")
     syn.add_argument("--offset-deg", type=float, default=0.5, help="1σ of the true joint offset errors, deg (default 0.5)")
     syn.add_argument("--length-mm", type=float, default=1.0, help="1σ of the true D-H length errors, mm (default 1; 0: none)")
-    syn.add_argument("--seed", type=int, default=0)
+    syn.add_argument("--seed", type=seed_arg, default=0, help="seed of the true errors and the noise (default 0)")
     syn.add_argument("--truth", type=Path, help="also write the true errors as JSON here")
     syn.set_defaults(func=cmd_synthesize)
 

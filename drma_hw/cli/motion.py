@@ -7,7 +7,7 @@ import math
 from pathlib import Path
 
 from ..motion.limits import DEFAULT_PERIOD
-from ._common import add_timing_arguments, emit, millis, robot_description, table
+from ._common import add_timing_arguments, emit, millis, renamed, robot_description, seed_arg, table
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -22,7 +22,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     one.add_argument("--mu", type=float, default=5.0, help="μ, constraint strength (default 5)")
     one.add_argument("--c", type=float, default=0.4, help="c, constraint velocity scale (default 0.4)")
     one.add_argument("--duration", type=float, default=20.0, help="simulated time [s] (default 20)")
-    one.add_argument("--plot", type=Path, metavar="PNG", help="write the Fig. 5 style plot here")
+    one.add_argument("-o", "--out", type=Path, metavar="PNG", help="write the Fig. 5 style plot here")
+    renamed(one, "--plot", "-o/--out PNG", takes_value=True)
     one.set_defaults(func=cmd_attractor_1d)
 
     cmp_ = msub.add_parser("compare", help="plan one grasp with improved attractor, attractor and RRT; metrics and plots")
@@ -32,7 +33,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     cmp_.add_argument("--orientation", choices=("full", "axis", "none"), default="full", help="orientation matching (default full)")
     cmp_.add_argument("--period", type=millis, default=DEFAULT_PERIOD, metavar="MS",
                       help=f"control period of the limited trajectories in ms (default {DEFAULT_PERIOD * 1e3:g})")
-    cmp_.add_argument("--seed", type=int, default=0, help="RRT seed (default 0)")
+    cmp_.add_argument("--seed", type=seed_arg, default=0, help="RRT seed (default 0)")
     add_timing_arguments(cmp_)
     cmp_.add_argument("--bound", action="store_true",
                       help="also the time-optimal duration of each attractor path under the velocity and acceleration limits (TOPP-RA; "
@@ -56,18 +57,18 @@ def cmd_attractor_1d(args: argparse.Namespace) -> int:
                "time_to_converge": s.time_to_converge if math.isfinite(s.time_to_converge) else None, "final_position": float(s.y[-1])}
         for name, s in series.items()
     }
-    if args.plot:
+    if args.out:
         from ..motion.plots import plot_attractor_1d
 
-        if not args.plot.parent.exists():
-            raise OSError(f"cannot write {args.plot}: directory {args.plot.parent} does not exist")
-        plot_attractor_1d(series, args.plot)
+        if not args.out.parent.exists():
+            raise OSError(f"cannot write {args.out}: directory {args.out.parent} does not exist")
+        plot_attractor_1d(series, args.out)
     rows = [[n, f"{d['peak_velocity']:.3f}", "yes" if d["converged"] else "no", _fmt(d["time_to_converge"], ".2f")] for n, d in data.items()]
     text = [f"1-D attractor y0 = {args.y0:g} → g = {args.goal:g}, α = {args.alpha:g}, β = {args.beta:g}, μ = {args.mu:g}, c = {args.c:g}", "",
             table(rows, ["model", "peak velocity [m/s]", "converged", "time to 1 mm [s]"]), "",
             f"paper bound: {PAPER_1D_SPEED_BOUND} m/s"]
-    if args.plot:
-        text.append(f"wrote {args.plot}")
+    if args.out:
+        text.append(f"wrote {args.out}")
     emit(args, data, "\n".join(text))
     return 0
 

@@ -13,7 +13,7 @@ from ._common import emit, robot_description
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("replay", help="re-run a run's transcript and check it is reproduced exactly (a twin or robot run against its recorded observations)")
     p.add_argument("transcript", type=Path, help="transcript.jsonl of a `drma-hw run` (any backend)")
-    p.add_argument("-o", "--out", type=Path, default=None, help="write the replay's own transcript here")
+    p.add_argument("-o", "--out", type=Path, default=None, metavar="FILE", help="write the replay's own transcript here")
     p.set_defaults(func=cmd_replay)
 
 

@@ -26,16 +26,16 @@ def add_planning_arguments(p: argparse.ArgumentParser) -> None:
     """The options of the agents' planning, the same for ``run`` and ``bench``."""
     p.add_argument("--rounds", type=int, default=None, metavar="T", help="rounds per task (default: the scene's step limit)")
     p.add_argument("--replans", type=int, default=5, metavar="K", help="planning attempts per round (default 5)")
-    p.add_argument("--turns", type=int, default=4, help="dialogue messages per attempt (default 4)")
-    p.add_argument("--temperature", type=float, default=0.0)
-    p.add_argument("--max-tokens", type=int, default=160, help="completion tokens per LLM call (default 160)")
+    p.add_argument("--turns", type=int, default=4, metavar="N", help="dialogue messages per attempt (default 4)")
+    p.add_argument("--temperature", type=float, default=0.0, metavar="X", help="LLM sampling temperature (default 0: greedy)")
+    p.add_argument("--max-tokens", type=int, default=160, metavar="N", help="completion tokens per LLM call (default 160)")
     p.add_argument("--masked", action="store_true", help="feasibility-masked decoding")
     p.add_argument("--decoding", choices=("auto", "free", "score"), default="auto",
                    help="free: generate the reply; score: pick the likeliest feasible step by log-probability (embedded, random); "
                         "auto (default): score where the provider can, else free")
     p.add_argument("--adapter", default=None, metavar="FILE|none",
                    help="embedded: GGUF LoRA adapter (default: the one shipped for the default model; none: the bare model)")
-    p.add_argument("--host", default=None, help="Ollama server URL (default: OLLAMA_HOST or http://127.0.0.1:11434)")
+    p.add_argument("--host", default=None, metavar="URL", help="Ollama server URL (default: OLLAMA_HOST or http://127.0.0.1:11434)")
     p.add_argument("--overwrite", action="store_true", help="replace what an earlier run left in --out (refused otherwise)")
     for old, new in (("--provider", "--llm PROVIDER[:MODEL]"), ("--model", "--llm PROVIDER:MODEL"), ("--script", "--llm script:FILE"),
                      ("--gguf", "--llm embedded:FILE"), ("--transcript", "--out DIR"), ("--output", "--out")):
@@ -52,10 +52,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="on: validate before executing and tell the agents why a plan failed (default); off: the ablation")
     renamed(p, "--no-feedback", "--feedback off")
     p.add_argument("--llm", default=None, metavar="PROVIDER[:MODEL]", help=LLM_HELP)
-    p.add_argument("--out", type=Path, default=None, metavar="DIR", help="run folder (default: runs/<task>-<timestamp>); must be empty or new")
+    p.add_argument("-o", "--out", type=Path, default=None, metavar="DIR", help="run folder (default: runs/<task>-<timestamp>); must be empty or new")
     add_planning_arguments(p)
-    p.add_argument("--n-ctx", type=int, default=2048, help="embedded: context tokens")
-    p.add_argument("--threads", type=int, default=2, help="embedded: CPU threads")
+    p.add_argument("--n-ctx", type=int, default=2048, metavar="N", help="embedded: context tokens (default 2048)")
+    p.add_argument("--threads", type=int, default=2, metavar="N", help="embedded: llama.cpp CPU threads (default 2)")
     p.add_argument("--no-video", action="store_true", help="do not record the twin's MP4")
     p.add_argument("--video-fps", type=int, default=30, metavar="N", help="frames per second of simulated time in twin.mp4 (default 30)")
     p.add_argument("--no-plots", action="store_true", help="do not draw the joint trajectory plot")

@@ -30,14 +30,14 @@ def register(sub: argparse._SubParsersAction) -> None:
                           description="Draw one scene of a task family from a seed (seeds 0-999 may train, seeds >= 1000 only "
                                       "evaluate), check it is possible and solvable, and write it with its step limit.")
     gen.add_argument("family", choices=FAMILIES)
-    gen.add_argument("--seed", type=seed_arg, default=0)
-    gen.add_argument("--bottles", type=int, default=None, metavar="K", help="bottles: number of bottles, 1-6 (default: drawn, 1-4)")
-    gen.add_argument("--kinds", type=int, default=None, metavar="K", help="bottles: number of kinds (trays), 1-3 (default: drawn)")
-    gen.add_argument("--blocks", type=int, default=None, metavar="K", help="blocks: number of blocks, 2-5 (default: drawn, 2-4)")
+    gen.add_argument("--seed", type=seed_arg, default=0, help="the family's seed (default 0; >= 1000: evaluation only)")
+    gen.add_argument("--bottles", type=int, default=None, metavar="N", help="bottles: number of bottles, 1-6 (default: drawn, 1-4)")
+    gen.add_argument("--kinds", type=int, default=None, metavar="N", help="bottles: number of kinds (trays), 1-3 (default: drawn)")
+    gen.add_argument("--blocks", type=int, default=None, metavar="N", help="blocks: number of blocks, 2-5 (default: drawn, 2-4)")
     gen.add_argument("-o", "--out", type=Path, required=True, metavar="TOML")
     gen.set_defaults(func=cmd_generate)
     chk = ssub.add_parser("check", help="read, check and solve a scene file; print its objects, reach and optimum")
-    chk.add_argument("file", type=Path)
+    chk.add_argument("file", type=Path, metavar="FILE", help="the scene file (.toml, docs/scenes.md)")
     chk.set_defaults(func=cmd_check)
 
 
