@@ -3,8 +3,10 @@
 :class:`BackendSpec` says which backend and with which options; :func:`make_backend` turns
 it into a backend object (not yet connected). The table :data:`BACKENDS` maps each kind to
 the module and function that build it and to the options that apply to it; the module is
-imported only when that kind is chosen, by name (so ``drma_hw`` never imports ``drma_sim``
-at module level: the dependency stays ``drma_hw ← drma_sim``).
+imported only when that kind is chosen, by name (so ``drma_hw`` never imports ``drma_sim``:
+the dependency stays ``drma_hw ← drma_sim``; this entry is the one name of ``drma_sim`` in
+``drma_hw``, ``tests/test_layering.py``). The twin as the plant of the emulated drives is
+built by the caller and passed in as ``plant`` (the CLI does it for ``--plant twin``).
 
 An option given for a backend it does not apply to is refused, naming the option — never
 silently ignored — and so is anything unsafe on a real bus (simulated time, fault
@@ -62,7 +64,7 @@ class BackendSpec:
     velocity_feedback: bool | None = None  # CAN: second TPDO with velocity actual 0x606C
     max_load: float | None = None  # CAN: bus budget, fraction of the bitrate
     trace: Path | None = None  # CAN: candump .log / .asc / .blf file of the bus
-    plant: str | None = None  # vcan: "motor" (default) or "twin"
+    plant: object | None = None  # vcan: "motor" (default), or the plant itself (a drma_hw.can.plant.Plant, e.g. the twin's)
     scene: object | None = None  # mujoco, vcan with the twin plant: scene name, scene file, or a built drma_sim Scene
     seed: int | None = None  # mujoco, vcan with the twin plant: scene seed
     q0: np.ndarray | None = None  # vcan: where the emulated joints power up (rad)
@@ -85,8 +87,13 @@ class BackendSpec:
                 raise BackendError(f"{label} cannot be used with the {self.kind} backend{f' ({self.channel})' if self.channel else ''}: {why}")
         if self.kind == "can" and not self.channel:
             raise BackendError("a CAN backend needs a channel name (e.g. can0)")
-        if self.plant is not None and self.plant not in ("motor", "twin"):
+        if isinstance(self.plant, str) and self.plant not in ("motor", "twin"):
             raise BackendError(f"{names.get('plant', 'plant')} is 'motor' or 'twin', not {self.plant!r}")
+        if self.plant is not None and not isinstance(self.plant, str):
+            from .can.plant import Plant
+
+            if not isinstance(self.plant, Plant):
+                raise BackendError(f"plant {type(self.plant).__name__} has no reset(q) and step(q_target, suction, dt): not a drive emulator plant")
         if self.max_load is not None and not 0 < self.max_load <= 1:
             raise BackendError(f"{names.get('max_load', 'max_load')} is a fraction of the bitrate in (0, 1], got {self.max_load}")
         if self.trace is not None:

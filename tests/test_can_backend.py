@@ -248,3 +248,14 @@ def test_velocity_feedback_from_the_second_tpdo(desc):
     planned = np.abs(np.diff(traj.q, axis=0) / 0.008).max(axis=0)
     measured = np.abs(speeds).max(axis=0)
     assert np.all(measured > 0.5 * planned) and np.all(measured < 1.5 * planned + 1e-6)
+
+
+def test_the_twin_plant_is_passed_in_not_looked_up_by_drma_hw(desc) -> None:
+    """drma_hw does not import drma_sim: ``plant="twin"`` needs the twin itself, which the CLI
+    builds for ``--plant twin``; anything that is not a plant is refused when the spec is built."""
+    from drma_hw.backend_spec import BackendSpec, make_backend
+
+    with pytest.raises(BackendError, match="pass the twin itself as the plant"):
+        make_backend(BackendSpec("vcan", PERIOD, plant="twin"), desc)
+    with pytest.raises(BackendError, match="not a drive emulator plant"):
+        BackendSpec("vcan", PERIOD, plant=object())

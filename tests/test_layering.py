@@ -3,13 +3,17 @@ them and nothing imports the CLI.
 
 Every import statement of every module is read from its syntax tree — those inside functions
 too, which a lazy import hides from an import-time check — and resolved to the package it
-names (relative imports included). ``drma_hw.cli`` and ``benchmarks`` are the composition
-roots: they may import everything; nothing else may import them.
+names (relative imports included), and so is every string that is a module path (what
+``importlib.import_module`` would take). ``drma_hw.cli`` is the composition root: it may import
+everything; nothing else may import it. The one module named by a string against the
+direction is the ``mujoco`` entry of the backend table (``drma_hw/backend_spec.py``, python-can's
+interface table: the module is imported only when that backend is chosen).
 """
 
 from __future__ import annotations
 
 import ast
+import re
 from pathlib import Path
 
 import pytest
@@ -24,6 +28,9 @@ ALLOWED = {
 }
 ROOTS = ("drma_hw.cli",)  # the composition root: imports anything, imported by nothing below it
 FIRST_PARTY = ("drma_hw", "drma_sim", "drma_agents")
+MODULE_PATH = re.compile(r"^(drma_hw|drma_sim|drma_agents)(\.[a-z_0-9]+)+$")
+#: (file, module named by a string) allowed against the direction: the backend table's entry
+BY_NAME = {("drma_hw/backend_spec.py", "drma_sim.backend")}
 
 
 def _module_name(path: Path, root: Path = ROOT) -> str:
@@ -50,6 +57,9 @@ def _imports(path: Path, root: Path = ROOT) -> list[tuple[int, str]]:
             else:
                 name = node.module or ""
             out += [(node.lineno, f"{name}.{a.name}") for a in node.names]
+        elif isinstance(node, ast.Constant) and isinstance(node.value, str) and MODULE_PATH.match(node.value):
+            if (path.relative_to(root).as_posix(), node.value) not in BY_NAME:
+                out.append((node.lineno, node.value))
     return out
 
 
@@ -89,6 +99,7 @@ def test_every_library_module_imports_only_down_the_layering() -> None:
     ("drma_hw/motion/x.py", "def f():\n    from ..cli import trial\n", "imports the CLI"),
     ("drma_agents/x.py", "from drma_hw.cli.trial import run_trial\n", "imports the CLI"),
     ("drma_agents/x.py", "from drma_hw import cli\n", "imports the CLI"),
+    ("drma_hw/can/x.py", "import importlib\nplant = importlib.import_module(\"drma_sim.plant\")\n", "drma_hw may import only itself"),
 ])
 def test_the_scan_finds_an_import_against_the_direction_even_inside_a_function(tmp_path, where, source, finding) -> None:
     # the same scan on a module written for the test, so it cannot pass by seeing nothing

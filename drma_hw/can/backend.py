@@ -281,15 +281,13 @@ def backend_from_spec(desc: RobotDescription, spec) -> CanBackend:
     max_load = spec.max_load or DEFAULT_MAX_LOAD
     if spec.kind == "can":
         return hardware_backend(desc, spec.channel, cfg, interface=spec.interface, trace=spec.trace, max_load=max_load)
-    plant = None
-    if spec.plant == "twin":
-        # by name, as the spec's table does: drma_hw does not import drma_sim at module level
-        import importlib
-
-        twin_plant = importlib.import_module("drma_sim.plant").TwinPlant
-        resolve_scene = importlib.import_module("drma_sim.scene_file").resolve_scene  # a name, a scene file or a built scene
-        # solver=None: the drives move the scene they are given; solvability is the planner's question
-        plant = twin_plant(resolve_scene(spec.scene or "bottles-1", desc, spec.seed or 0, solver=None))
+    plant = spec.plant
+    if plant == "twin":
+        # drma_hw does not import drma_sim (SPEC §2): the composition root builds the twin
+        raise BackendError("plant 'twin': pass the twin itself as the plant (drma_sim.plant.TwinPlant(scene)); "
+                           "the CLI builds it for --plant twin")
+    if isinstance(plant, str):  # "motor": the emulator's own motor model
+        plant = None
     return virtual_backend(desc, cfg, plant=plant, q0=spec.q0, trace=spec.trace, max_load=max_load)
 
 

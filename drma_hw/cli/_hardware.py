@@ -9,6 +9,7 @@ default, ``--can-interface`` for pcan, kvaser, slcan, …). Other CLI modules (`
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import time
@@ -25,7 +26,7 @@ from ..description import RobotDescription
 from ..errors import DrmaError
 from ..motion.limits import DEFAULT_PERIOD
 from ._common import millis, seed_arg
-from ._scenes import is_file_ref, load_scene_file
+from ._scenes import is_file_ref, load_scene, load_scene_file
 
 log = logging.getLogger("drma_hw.cli")
 
@@ -151,7 +152,15 @@ def backend_spec(options: argparse.Namespace | BackendOptions, desc: RobotDescri
         # a scene file is loaded here, checked by the agents' search as every command does;
         # the backends below take scenes as they are (drma_sim does not import the search)
         fields["scene"] = load_scene_file(fields["scene"], desc)
-    return BackendSpec(kind, period, option_names=OPTION_NAMES, **fields)
+    spec = BackendSpec(kind, period, option_names=OPTION_NAMES, **fields)  # checked before anything is built
+    if spec.kind == "vcan" and spec.plant == "twin":
+        # the twin behind the emulated drives is composed here: drma_hw does not import drma_sim
+        from drma_sim.plant import TwinPlant
+
+        scene = spec.scene if spec.scene is not None and not isinstance(spec.scene, (str, Path)) else \
+            load_scene(str(spec.scene or "bottles-1"), desc, spec.seed or 0)
+        spec = dataclasses.replace(spec, plant=TwinPlant(scene))
+    return spec
 
 
 def open_backend(options: argparse.Namespace | BackendOptions, desc: RobotDescription, period: float, *, inject: bool = False,
