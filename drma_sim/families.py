@@ -7,10 +7,12 @@ other scene. What varies, and in which ranges, is stated per family below and in
 
 Every generated scene is checked twice: physically (:func:`drma_sim.scenes.realise`: nothing
 overlaps, everything on the table and in reach of an arm allowed to handle it, every tray cell
-reachable by the arms the tray is reachable by) and for solvability (``solver``, by default
-:class:`drma_sim.solvable.ValidatedSearch`: the fewest-steps search over the skill model, its
-optimal plan passed step by step through the agents' validator). Its step limit is the paper's 10 where the
-optimum fits, else the optimum plus :data:`STEP_MARGIN`, and is written in the scene.
+reachable by the arms the tray is reachable by) and for solvability by the ``solver`` the caller
+passes (:class:`~drma_sim.scene_file.Solver`; the composition root passes
+``drma_agents.solvable.ValidatedSearch``: the fewest-steps search over the skill model, its
+optimal plan passed step by step through the agents' validator — ``drma_sim`` does not import
+the agents, SPEC §2). Its step limit is the paper's 10 where the optimum fits, else the
+optimum plus :data:`STEP_MARGIN`, and is written in the scene.
 A draw that fails a check is thrown away and the generator draws again from the same stream,
 so a seed still gives one scene.
 
@@ -35,7 +37,7 @@ from .errors import InvalidSceneError, SceneError
 from .names import FAMILIES
 from .scene_file import Solver
 from .scene_spec import PLACE_CLEARANCE, FixtureSpec, LocationSpec, ObjectSpec, Reach, RopeModel, SceneSpec
-from .scenes import (BLOCK_MASS, BLOCK_SIZE, BLOCK_X, BOTTLE_HEIGHT, BOTTLE_MASS, BOTTLE_RADIUS, PLATFORM_HEIGHT, REGION_PITCH,
+from .scenes import (BLOCK_MASS, BLOCK_SIZE, BLOCK_X, BOTTLE_HEIGHT, BOTTLE_MASS, BOTTLE_RADIUS, HOME_RULE, PLATFORM_HEIGHT, REGION_PITCH,
                      REGION_SIZE, REGIONS, ROPE_END, Scene, realise)
 
 log = logging.getLogger(__name__)
@@ -80,14 +82,14 @@ def _options(family: str, options: dict[str, Any], allowed: dict[str, tuple[int,
     return out
 
 
-def generate_scene(family: str, seed: int, desc: RobotDescription, *, solver: Solver | None = None, solve: bool = True,
-                   reach: Reach | None = None, **options: int | None) -> Scene:
+def generate_scene(family: str, seed: int, desc: RobotDescription, *, solver: Solver | None, reach: Reach | None = None,
+                   **options: int | None) -> Scene:
     """One scene of ``family`` (one of :data:`FAMILIES`) from ``seed``.
 
     Options: bottles ``bottles`` (1–6), ``kinds`` (1–3); blocks ``blocks`` (2–5); rope none.
-    ``solver(layout, limit) -> steps | None`` sets and checks the step limit (default:
-    :class:`drma_sim.solvable.ValidatedSearch`, the optimum whose every step passes the
-    validator); ``solve=False`` keeps the paper's 10 unchecked, for fast previews only.
+    ``solver(layout, limit) -> steps | None`` sets and checks the step limit (e.g.
+    ``drma_agents.solvable.ValidatedSearch(desc)``, the optimum whose every step passes the
+    validator); ``None`` keeps the paper's 10 unchecked, for fast previews only.
     ``reach`` reuses an IK model.
 
     Raises:
@@ -101,10 +103,6 @@ def generate_scene(family: str, seed: int, desc: RobotDescription, *, solver: So
     allowed = {"bottles": {"bottles": (1, 6), "kinds": (1, 3)}, "blocks": {"blocks": (2, 5)}, "rope": {}}[family]
     opts = _options(family, options, allowed)
     reach = reach or Reach.of(desc)
-    if solver is None:
-        from .solvable import ValidatedSearch
-
-        solver = ValidatedSearch(desc)
     rng = np.random.default_rng([_family_id(family), int(seed)])
     # The scene's size is drawn once per seed; only the placement is drawn again after a
     # failed check, so the checks do not bias the counts toward easy scenes.
@@ -130,7 +128,7 @@ def generate_scene(family: str, seed: int, desc: RobotDescription, *, solver: So
             why = str(exc)
             log.debug("%s seed %d draw %d refused: %s", family, seed, attempt, why)
             continue
-        if not solve:
+        if solver is None:
             return scene
         optimum = solver(scene.layout, SEARCH_LIMIT)
         if optimum is None:
@@ -236,7 +234,9 @@ def _draw_bottles(rng: np.random.Generator, desc: RobotDescription, reach: Reach
                 return loc
         return None
 
-    both = lambda arms: len(arms) == 2  # noqa: E731
+    def both(arms: tuple[str, ...]) -> bool:
+        return len(arms) == 2
+
     shared = place("central_area", SHARED_SMALL if central_tray is not None else SHARED_SIZE, "shared",
                    "the shared central area, which both arms reach: put a bottle here to hand it over to the other arm",
                    (-0.10, 0.10), both, 2 * BOTTLE_RADIUS)
@@ -288,7 +288,7 @@ def _draw_bottles(rng: np.random.Generator, desc: RobotDescription, reach: Reach
     rules = ("a bottle is placed when it stands upright, at rest, inside its tray, released",
              "a tray holds at most as many bottles as it has slots",
              "a bottle the other arm must bring to its tray is handed over through the central area: one arm puts it there, the other takes it",
-             "the task ends with both arms back in their initial posture")
+             HOME_RULE)
     source = {"family": "bottles", "seed": seed, "bottles": n, "kinds": k, "pre_placed": n - len(loose)}
     return SceneSpec(f"bottles-gen-{seed}", task, tuple(locations), tuple(objects), goal, (), rules, PAPER_STEP_LIMIT, (), None, seed,
                      {"source": source})
@@ -335,7 +335,7 @@ def _draw_blocks(rng: np.random.Generator, desc: RobotDescription, reach: Reach,
     rules = ("type 1 blocks go to platform 1, type 2 blocks to platform 2",
              "an arm can only reach the regions on its own side and the central area",
              "a block out of an arm's reach is handed over through the central area: one arm puts it there, the other takes it",
-             "the task ends with both arms back in their initial posture")
+             HOME_RULE)
     return SceneSpec(f"blocks-gen-{seed}", "sort the blocks: type 1 blocks onto platform 1, type 2 blocks onto platform 2",
                      tuple(locations), tuple(objects), goal, (), rules, PAPER_STEP_LIMIT, tuple(fixtures), None, seed,
                      {"source": {"family": "blocks", "seed": seed, "blocks": n, "type_1": n1, "type_2": n - n1},
@@ -378,7 +378,7 @@ def _draw_rope(rng: np.random.Generator, desc: RobotDescription, reach: Reach, s
     rules = ("the two rope ends must be grasped at the same time, one by each arm, moved together and placed together",
              "both arms must not grasp the same end",
              "the arms must not collide while carrying the rope",
-             "the task ends with both arms back in their initial posture")
+             HOME_RULE)
     return SceneSpec(f"rope-gen-{seed}", "lay the rope into the groove", (start, groove), objects,
                      {"rope_end_left": "groove", "rope_end_right": "groove"}, (("rope_end_left", "rope_end_right"),), rules,
                      PAPER_STEP_LIMIT, fixtures, RopeModel(("rope_end_left", "rope_end_right")), seed,

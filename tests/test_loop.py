@@ -12,7 +12,7 @@ from drma_hw import load_description
 from drma_hw.backend import Backend, Fault, Lifecycle, RobotState
 from drma_hw.can.plant import MotorPlant
 from drma_hw.errors import SafetyError
-from drma_hw.loop import COMPLETED, FAULTED, STOPPED, ControlLoop
+from drma_hw.loop import COMPLETED, FAULTED, STOPPED, UNSETTLED, ControlLoop, Reaction
 from drma_hw.safety import SafetySupervisor
 from drma_hw.trajectory import JointTrajectory
 
@@ -224,14 +224,13 @@ def test_rt_priority_is_restored_after_the_run(desc):
     be.connect()
     be.enable()
     before = os.sched_getscheduler(0)
-    loop = ControlLoop(be, SafetySupervisor.for_robot(desc, PERIOD), PERIOD, realtime=True, rt_priority=10)
+    loop = ControlLoop.for_robot(be, desc, PERIOD, realtime=True, rt_priority=10)
     res = loop.execute(JointTrajectory.hold(q0, PERIOD, 0.02))
     assert res.status == COMPLETED  # with or without the privilege (a warning if refused)
     assert os.sched_getscheduler(0) == before
 
 
 # ---------------------------------------------------------------- every failure ends in a safe state
-from drma_hw.loop import UNSETTLED, Reaction  # noqa: E402
 
 
 def _ramp_checks(desc, writes):

@@ -9,6 +9,7 @@ default, ``--can-interface`` for pcan, kvaser, slcan, …). Other CLI modules (`
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import time
@@ -24,7 +25,8 @@ from ..can.config import LOCKSTEP_PERIODS
 from ..description import RobotDescription
 from ..errors import DrmaError
 from ..motion.limits import DEFAULT_PERIOD
-from ._common import millis
+from ._common import millis, seed_arg
+from ._scenes import is_file_ref, load_scene, load_scene_file
 
 log = logging.getLogger("drma_hw.cli")
 
@@ -82,7 +84,7 @@ def add_backend_arguments(p: argparse.ArgumentParser, *, mujoco: bool = True, sy
                    help="vcan: what the emulated drives move (default: motor model; run and bench: the twin)")
     g.add_argument("--scene", default=None, metavar="NAME|FILE",
                    help="twin scene for --backend mujoco or --plant twin: a built-in name or a scene file (default: bottles-1)")
-    g.add_argument("--seed", type=int, default=None, help="twin scene seed (default 0)")
+    g.add_argument("--seed", type=seed_arg, default=None, help="twin scene seed (default 0)")
     g.add_argument("--emulator-offset", type=float, default=None, metavar="RAD",
                    help=f"vcan: the emulated joints power up this far from home (default {EMULATOR_OFFSET} rad)")
     g.add_argument("--realtime-off", action="store_true", default=None,
@@ -110,13 +112,11 @@ def control_loop(backend: Backend, desc: RobotDescription, period: float, option
     """The shared control loop on ``backend`` behind the robot's safety supervisor, timed as
     the options say (``--realtime-off``, ``--rt-priority``); ``loop_options`` go to
     :class:`~drma_hw.loop.ControlLoop` (``handle_signals``, ``settle_tolerance``, ...). Every
-    command that moves the robot builds its loop here."""
+    command that moves the robot builds its loop here, with :meth:`ControlLoop.for_robot`."""
     from ..loop import ControlLoop
-    from ..safety import SafetySupervisor
 
     opts = BackendOptions.of(options)
-    return ControlLoop(backend, SafetySupervisor.for_robot(desc, period), period, realtime=not opts.realtime_off,
-                       rt_priority=opts.rt_priority, **loop_options)
+    return ControlLoop.for_robot(backend, desc, period, realtime=not opts.realtime_off, rt_priority=opts.rt_priority, **loop_options)
 
 
 def emulator_start(desc: RobotDescription, offset: float) -> np.ndarray:
@@ -148,7 +148,19 @@ def backend_spec(options: argparse.Namespace | BackendOptions, desc: RobotDescri
         wait_for_feedback=LOCKSTEP_PERIODS * period if wait_for_feedback and kind != "mujoco" else None,
         simulated_time=True if opts.realtime_off else None, fault_injection=True if inject else None)
     fields.update(overrides)
-    return BackendSpec(kind, period, option_names=OPTION_NAMES, **fields)
+    if isinstance(fields["scene"], (str, Path)) and is_file_ref(str(fields["scene"])):
+        # a scene file is loaded here, checked by the agents' search as every command does;
+        # the backends below take scenes as they are (drma_sim does not import the search)
+        fields["scene"] = load_scene_file(fields["scene"], desc)
+    spec = BackendSpec(kind, period, option_names=OPTION_NAMES, **fields)  # checked before anything is built
+    if spec.kind == "vcan" and spec.plant == "twin":
+        # the twin behind the emulated drives is composed here: drma_hw does not import drma_sim
+        from drma_sim.plant import TwinPlant
+
+        scene = spec.scene if spec.scene is not None and not isinstance(spec.scene, (str, Path)) else \
+            load_scene(str(spec.scene or "bottles-1"), desc, spec.seed or 0)
+        spec = dataclasses.replace(spec, plant=TwinPlant(scene))
+    return spec
 
 
 def open_backend(options: argparse.Namespace | BackendOptions, desc: RobotDescription, period: float, *, inject: bool = False,

@@ -30,14 +30,14 @@ def register(sub: argparse._SubParsersAction) -> None:
                           description="Draw one scene of a task family from a seed (seeds 0-999 may train, seeds >= 1000 only "
                                       "evaluate), check it is possible and solvable, and write it with its step limit.")
     gen.add_argument("family", choices=FAMILIES)
-    gen.add_argument("--seed", type=seed_arg, default=0)
-    gen.add_argument("--bottles", type=int, default=None, metavar="K", help="bottles: number of bottles, 1-6 (default: drawn, 1-4)")
-    gen.add_argument("--kinds", type=int, default=None, metavar="K", help="bottles: number of kinds (trays), 1-3 (default: drawn)")
-    gen.add_argument("--blocks", type=int, default=None, metavar="K", help="blocks: number of blocks, 2-5 (default: drawn, 2-4)")
+    gen.add_argument("--seed", type=seed_arg, default=0, help="the family's seed (default 0; >= 1000: evaluation only)")
+    gen.add_argument("--bottles", type=int, default=None, metavar="N", help="bottles: number of bottles, 1-6 (default: drawn, 1-4)")
+    gen.add_argument("--kinds", type=int, default=None, metavar="N", help="bottles: number of kinds (trays), 1-3 (default: drawn)")
+    gen.add_argument("--blocks", type=int, default=None, metavar="N", help="blocks: number of blocks, 2-5 (default: drawn, 2-4)")
     gen.add_argument("-o", "--out", type=Path, required=True, metavar="TOML")
     gen.set_defaults(func=cmd_generate)
     chk = ssub.add_parser("check", help="read, check and solve a scene file; print its objects, reach and optimum")
-    chk.add_argument("file", type=Path)
+    chk.add_argument("file", type=Path, metavar="FILE", help="the scene file (.toml, docs/scenes.md)")
     chk.set_defaults(func=cmd_check)
 
 
@@ -68,8 +68,9 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 
 def cmd_generate(args: argparse.Namespace) -> int:
-    from drma_sim.families import generate_scene
     from drma_sim.scene_file import save_scene_file
+
+    from ._scenes import generate_scene
 
     options = {"bottles": {"bottles": args.bottles, "kinds": args.kinds}, "blocks": {"blocks": args.blocks}, "rope": {}}[args.family]
     given = [k for k, v in (("bottles", args.bottles), ("kinds", args.kinds), ("blocks", args.blocks)) if v is not None and k not in options]
@@ -83,11 +84,13 @@ def cmd_generate(args: argparse.Namespace) -> int:
 
 
 def cmd_check(args: argparse.Namespace) -> int:
-    from drma_sim.scene_file import check_solvable, load_scene_file, search_solver
+    from drma_sim.scene_file import check_solvable, load_scene_file
+
+    from ._scenes import file_solver
 
     desc = robot_description(args)
     scene = load_scene_file(args.file, desc, solver=None)
-    optimum = check_solvable(scene.layout, search_solver, str(args.file))
+    optimum = check_solvable(scene.layout, file_solver(), str(args.file))
     data, text = _summary(scene, optimum)
     emit(args, {**data, "file": str(args.file), "ok": True}, f"{args.file}: OK\n{text}")
     return 0

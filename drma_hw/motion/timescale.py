@@ -112,7 +112,8 @@ class TimeScaling:
     def of(desc: RobotDescription) -> "TimeScaling":
         """The timing the calibration file's ``[motion]`` table asks for."""
         m = desc.motion
-        return TimeScaling(m.timing, m.speed, m.jerk_ratio, m.jerk_slack).validate()  # type: ignore[arg-type]
+        # the file's timing is a str; validate() refuses one that is not one of the modes
+        return TimeScaling(m.timing, m.speed, m.jerk_ratio, m.jerk_slack).validate()  # type: ignore[arg-type]  # (see above)
 
     def as_dict(self) -> dict:
         """The fields as a transcript records them."""
