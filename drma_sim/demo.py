@@ -2,7 +2,8 @@
 
 No agents: for each arm, the first goal object it may handle and can reach, whose goal
 location it can also reach, is carried there — both arms at once when both have one (the
-two bottles of ``bottles-1``, the two rope ends of ``rope``). Motion is the motion planner's
+two bottles of ``bottles-1``, the two rope ends of ``rope``; with a rope, each arm takes the
+end lying furthest to its side, so the arms never cross). Motion is the motion planner's
 jerk-limited joint moves (:func:`drma_hw.motion.plan_joint_move`) between suction-down IK
 poses, streamed by the shared control loop through the safety supervisor into the
 ``mujoco`` backend, with the suction commands riding on the trajectory samples.
@@ -61,16 +62,21 @@ def choose_picks(scene: Scene) -> tuple[Pick, ...]:
     reach = layout.extra["object_reachable_by"]
     taken: set[str] = set()
     picks = []
+    ends = [o for o in layout.objects if o.kind == "rope_end"]
     for side in SIDES:
-        for obj, loc_name in layout.goal.items():
+        items = list(layout.goal.items())
+        if ends:  # the arms never cross: each takes the end lying furthest to its own side
+            sign = 1.0 if side == "left" else -1.0
+            items.sort(key=lambda item: -sign * layout.object(item[0]).position[1])
+        for obj, loc_name in items:
             o, loc = layout.object(obj), layout.location(loc_name)
             if obj in taken or o.location == loc_name or side not in o.handled_by or side not in reach[obj] or side not in loc.reachable_by:
                 continue  # (an object already in its goal location stays there)
             slot = f"{loc_name.removesuffix('_area')}_slot_{side}"
             if slot in layout.location_names:  # bottles-2: each arm into its own slot
                 x, y = layout.location(slot).center[:2]
-            elif o.kind == "rope_end":  # straight across into the groove
-                x, y = loc.center[0], o.position[1]
+            elif o.kind == "rope_end":  # straight across into the groove, slid along it as far as it must to lie inside
+                x, y = loc.center[0], o.position[1] + _rope_shift(ends, loc)
             else:  # the free cell farthest from what already rests there (a tray with a bottle in it)
                 resting = [p.position[:2] for p in layout.objects if p.name != obj and loc.contains(p.position[0], p.position[1])]
                 cells = slot_candidates(layout, loc, footprint(o))
@@ -81,6 +87,17 @@ def choose_picks(scene: Scene) -> tuple[Pick, ...]:
     if not picks:
         raise PlanningError(f"scene {scene.name}: no goal object that an arm can both pick and place")
     return tuple(picks)
+
+
+ROPE_MARGIN = 0.005  # m, the rope ends' centres are set down at least this far inside the groove's ends
+
+
+def _rope_shift(ends: list, groove) -> float:
+    """The smallest slide along y that puts both rope ends' centres inside the groove (0 when
+    they already lie across it, as in the paper's scene; a family's rope may lie off to a side)."""
+    ys = [o.position[1] for o in ends]
+    lo, hi = groove.center[1] - groove.size[1] / 2 + ROPE_MARGIN, groove.center[1] + groove.size[1] / 2 - ROPE_MARGIN
+    return max(lo - min(ys), 0.0) + min(hi - max(ys), 0.0)
 
 
 def plan_demo(scene: Scene, picks: tuple[Pick, ...], period: float = DEFAULT_PERIOD) -> JointTrajectory:

@@ -344,6 +344,13 @@ def _draw_blocks(rng: np.random.Generator, desc: RobotDescription, reach: Reach,
 
 # --------------------------------------------------------------------------- rope
 GROOVE_WIDTH, RAIL = 0.05, (0.01, 0.016)  # m, as the paper scene
+# The two end pieces carry coloured markers (a cable's two labelled ends), so an end is named
+# by its marker, not by the side it happens to lie on: a rope lying the other way round puts
+# the red end before the other arm, and which arm takes which end is read from the scene.
+END_MARKERS = {"red": (0.85, 0.15, 0.12, 1.0), "blue": (0.15, 0.35, 0.85, 1.0), "green": (0.15, 0.65, 0.25, 1.0),
+               "yellow": (0.92, 0.80, 0.15, 1.0)}
+END_SPOT = 0.06  # m, side of the square area each end piece starts in (a 3 cm piece turned up to 0.3 rad fits)
+ROPE_Y = 0.10  # m, |y| of the rope's centre: far enough off the middle that one end comes within both arms' reach
 
 
 def _draw_rope(rng: np.random.Generator, desc: RobotDescription, reach: Reach, seed: int) -> SceneSpec | None:
@@ -351,35 +358,44 @@ def _draw_rope(rng: np.random.Generator, desc: RobotDescription, reach: Reach, s
     length = float(rng.uniform(0.32, 0.42))  # between the end pieces
     yaw = float(rng.uniform(-0.3, 0.3))
     span = length + 2 * ROPE_END[0]
-    rope_x, rope_y = float(rng.uniform(0.34, 0.37)), float(rng.uniform(-0.05, 0.05))
+    rope_x, rope_y = float(rng.uniform(0.33, 0.37)), float(rng.uniform(-ROPE_Y, ROPE_Y))
     groove_x, groove_y = float(rng.uniform(0.445, 0.475)), float(rng.uniform(-0.05, 0.05))
-    direction = np.array([math.sin(yaw), -math.cos(yaw)])  # left end -> right end
+    colours = [str(c) for c in rng.choice(sorted(END_MARKERS), size=2, replace=False)]  # [on the robot's left, on its right]
+    direction = np.array([math.sin(yaw), -math.cos(yaw)])  # the left-lying end -> the right-lying end
     centre = np.array([rope_x, rope_y])
     hx = ROPE_END[0] / 2
     p_left = centre - (length / 2 + hx) * direction
     p_right = centre + (length / 2 + hx) * direction
-    ext_x = abs(p_right[0] - p_left[0]) + 0.06
-    ext_y = abs(p_right[1] - p_left[1]) + 0.06
-    turn = round(math.degrees(yaw))
-    lie = "across the table" if turn == 0 else f"across the table, turned {abs(turn)} degrees {'anticlockwise' if turn > 0 else 'clockwise'} seen from above"
-    start = LocationSpec("rope_start", (rope_x, rope_y, top), (round(ext_x, 4), round(ext_y, 4)), "area",
-                         f"where the rope, {length * 100:.0f} cm long, lies at the start, {lie}")
+    spots = tuple(LocationSpec(f"rope_spot_{side}", (float(p[0]), float(p[1]), top), (END_SPOT, END_SPOT), "area",
+                               f"where one end of the rope lies at the start, the {side} one of the two")
+                  for side, p in (("left", p_left), ("right", p_right)))
     groove_len = span + 0.02
     groove = LocationSpec("groove", (groove_x, groove_y, top), (GROOVE_WIDTH, groove_len), "groove",
-                          f"the groove: a channel between two rails, parallel to the robot's shoulders, "
-                          f"{(groove_x - rope_x) * 100:.0f} cm further from the robot than the rope")
-    if start.center[0] + start.size[0] / 2 > groove_x - GROOVE_WIDTH / 2 - RAIL[0]:
-        return None  # the rope's area would reach under the near rail
+                          "the groove: a channel between two rails, parallel to the robot's shoulders")
+    if max(p[0] for p in (p_left, p_right)) + END_SPOT / 2 > groove_x - GROOVE_WIDTH / 2 - RAIL[0]:
+        return None  # an end's area would reach under the near rail
     fixtures = tuple(FixtureSpec(f"groove_rail_{'far' if s > 0 else 'near'}", (groove_x + s * (GROOVE_WIDTH + RAIL[0]) / 2, groove_y, top + RAIL[1] / 2),
                                  (RAIL[0], groove_len, RAIL[1]), (0.35, 0.35, 0.4, 1)) for s in (1, -1))
-    objects = tuple(ObjectSpec(name, "rope_end", "box", ROPE_END, (float(p[0]), float(p[1]), top + ROPE_END[2] / 2), "rope_start", SIDES,
-                               f"the {side} end of the rope", 0.015, (0.85, 0.35, 0.1, 1))
-                    for name, p, side in (("rope_end_left", p_left, "left"), ("rope_end_right", p_right, "right")))
+    # What the agents read is the spots' reach (by IK, like every location's): it must be the
+    # reach of the end lying there, and one spot at least must be reached by one arm only. When
+    # both arms reach both ends, nothing the symbolic model knows tells the crossed assignment
+    # (the arms collide, validation refuses it) from the uncrossed one: such a draw is drawn again.
+    spot_reach = [reach.arms((float(p[0]), float(p[1]), top + PLACE_CLEARANCE)) for p in (p_left, p_right)]
+    end_reach = [reach.arms((float(p[0]), float(p[1]), top + ROPE_END[2])) for p in (p_left, p_right)]
+    if spot_reach != end_reach or all(len(r) == 2 for r in spot_reach):
+        return None
+    ends = [ObjectSpec(f"rope_end_{colour}", "rope_end", "box", ROPE_END, (float(p[0]), float(p[1]), top + ROPE_END[2] / 2), spot.name, SIDES,
+                       f"the end of the rope with the {colour} marker", 0.015, END_MARKERS[colour], yaw)
+            for colour, p, spot in zip(colours, (p_left, p_right), spots)]
+    ends.sort(key=lambda o: o.name)  # listed by name: the order says nothing about where an end lies
+    names = (ends[0].name, ends[1].name)
     rules = ("the two rope ends must be grasped at the same time, one by each arm, moved together and placed together",
              "both arms must not grasp the same end",
              "the arms must not collide while carrying the rope",
              "the task ends with both arms back in their initial posture")
-    return SceneSpec(f"rope-gen-{seed}", "lay the rope into the groove", (start, groove), objects,
-                     {"rope_end_left": "groove", "rope_end_right": "groove"}, (("rope_end_left", "rope_end_right"),), rules,
-                     PAPER_STEP_LIMIT, fixtures, RopeModel(("rope_end_left", "rope_end_right")), seed,
-                     {"source": {"family": "rope", "seed": seed, "rope_length": round(length, 4), "yaw": round(yaw, 4)}})
+    # The chain runs from the left-lying end to the right-lying one (the twin builds it between them).
+    chain = (f"rope_end_{colours[0]}", f"rope_end_{colours[1]}")
+    return SceneSpec(f"rope-gen-{seed}", "lay the rope into the groove", (*spots, groove), tuple(ends),
+                     {n: "groove" for n in names}, (names,), rules, PAPER_STEP_LIMIT, fixtures, RopeModel(chain), seed,
+                     {"source": {"family": "rope", "seed": seed, "rope_length": round(length, 4), "yaw": round(yaw, 4),
+                                 "left_end": chain[0], "right_end": chain[1]}})

@@ -195,6 +195,8 @@ class RopeSpec:
     end_name: str
     stiffness: float = 0.02  # N·m/rad, bending spring of each joint
     damping: float = 0.002  # N·m·s/rad
+    start_rgba: tuple[float, float, float, float] = (0.85, 0.35, 0.1, 1.0)  # end pieces (a family marks them by colour)
+    end_rgba: tuple[float, float, float, float] = (0.85, 0.35, 0.1, 1.0)
 
 
 def rope_segment_names(spec: RopeSpec) -> tuple[str, ...]:
@@ -219,7 +221,7 @@ def add_rope(world: ET.Element, spec: RopeSpec) -> None:
                          pos=fmt(a - hx * (b - a) / length), quat=fmt(yaw_quat(yaw)))
     ET.SubElement(root, "freejoint", name=f"{spec.start_name}_free")
     ET.SubElement(root, "geom", name=spec.start_name, type="box", size=fmt(np.array(spec.end_size) / 2), mass=repr(spec.end_mass),
-                  rgba="0.85 0.35 0.1 1", friction="1.0 0.005 0.0001", condim="4")
+                  rgba=fmt(spec.start_rgba), friction="1.0 0.005 0.0001", condim="4")
     parent, offset = root, hx
     seg_mass = spec.mass / spec.segments
     for name in rope_segment_names(spec):
@@ -231,7 +233,7 @@ def add_rope(world: ET.Element, spec: RopeSpec) -> None:
     end = ET.SubElement(parent, "body", name=spec.end_name, pos=fmt((seg + hx, 0.0, 0.0)))
     ET.SubElement(end, "joint", name=f"{spec.end_name}_ball", type="ball", stiffness=repr(spec.stiffness), damping=repr(spec.damping), armature="1e-5")
     ET.SubElement(end, "geom", name=spec.end_name, type="box", size=fmt(np.array(spec.end_size) / 2), mass=repr(spec.end_mass),
-                  rgba="0.85 0.35 0.1 1", friction="1.0 0.005 0.0001", condim="4")
+                  rgba=fmt(spec.end_rgba), friction="1.0 0.005 0.0001", condim="4")
 
 
 def add_suction_welds(root: ET.Element, desc: RobotDescription, objects: tuple[str, ...]) -> None:

@@ -364,7 +364,7 @@ def _rope_spec(spec: SceneSpec) -> sm.RopeSpec:
     d = (pb - pa) / np.linalg.norm(pb - pa)
     hx = a.size[0] / 2
     return sm.RopeSpec(tuple(pa + hx * d), tuple(pb - hx * d), rope.segments, rope.radius, rope.mass, a.size, a.mass,
-                       rope.ends[0], rope.ends[1], rope.stiffness, rope.damping)
+                       rope.ends[0], rope.ends[1], rope.stiffness, rope.damping, a.rgba, b.rgba)
 
 
 def layout_of(spec: SceneSpec, reach: Reach) -> SceneLayout:
