@@ -26,23 +26,78 @@ def reach(desc):
     return Reach.of(desc)
 
 
-@pytest.mark.parametrize("family", [f for f in FAMILIES if f != "rope"])
-def test_prompts_differ_across_generated_seeds(desc, reach, family):
-    """The first prompt an agent reads (system prompt and round-1 observation) differs from seed to seed."""
-    prompts = []
-    for seed in (0, 1, 2):
-        lay = generate_scene(family, seed, desc, reach=reach, **SMALL[family]).layout
-        prompts.append(agent_system(lay, "left") + agent_turn(lay, initial_state(lay), "left", 1, [], [], False))
-    assert len(set(prompts)) == 3
+# Distinct first-round prompts required among seeds 0-19. Bottles and blocks: every seed is
+# another problem (counts, kinds, trays, regions). Rope: one rope and one groove; what the
+# agents read is which marked end lies in which spot and which arms reach each spot. The
+# ordered marker pair alone takes 12 values (4 markers) and the reach pattern 3 (one spot of
+# two is reached by both arms, or neither), so 20 seeds give at least 12 (16 measured).
+DISTINCT_PROMPTS = {"bottles": 20, "blocks": 20, "rope": 12}
+PROMPT_SEEDS = range(20)
 
 
-def test_rope_seeds_differ_in_geometry_not_in_the_compact_prompt(desc, reach):
-    """Every rope scene is the same symbolic task (both ends, the groove, Place): the compact
-    prompt names locations without their geometry, so the seeds differ where it matters for
-    them, in the motion layer (rope length, turn, groove distance)."""
-    scenes = [generate_scene("rope", seed, desc, reach=reach, **SMALL["rope"]) for seed in (0, 1, 2)]
-    assert len({scene_text(s) for s in scenes}) == 3
-    assert len({tuple(o.position for o in s.layout.objects) for s in scenes}) == 3
+@pytest.fixture(scope="module")
+def first_prompts(desc, reach):
+    """Per family, seeds 0-19: the first prompt an agent reads (system prompt and round-1 observation)."""
+    out = {}
+    for family in FAMILIES:
+        layouts = [generate_scene(family, seed, desc, reach=reach, **SMALL[family]).layout for seed in PROMPT_SEEDS]
+        out[family] = (layouts, [agent_system(lay, "left") + agent_turn(lay, initial_state(lay), "left", 1, [], [], False) for lay in layouts])
+    return out
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_prompts_differ_across_generated_seeds(first_prompts, family):
+    """A benchmark over a family must not be one prompt learnt by heart."""
+    _, prompts = first_prompts[family]
+    assert len(set(prompts)) >= DISTINCT_PROMPTS[family], f"{family}: {len(set(prompts))} distinct prompts in seeds 0-19"
+
+
+def test_rope_seeds_change_which_arm_takes_which_end(first_prompts):
+    """A rope seed is another problem: the ends are named by their markers and lie either way
+    round, and the prompt's reach of the spot each starts in (by IK) decides which arm takes
+    it. The optimum grasps with each arm the end whose spot it reaches, never crossing."""
+    layouts, _ = first_prompts["rope"]
+    first_steps, left_ends, patterns = set(), set(), set()
+    for lay in layouts:
+        ends = sorted(lay.objects, key=lambda o: -o.position[1])  # the end lying furthest to the robot's left first
+        spots = [lay.location(o.location) for o in ends]
+        assert [s.name for s in spots] == ["rope_spot_left", "rope_spot_right"]
+        # the reach the prompt shows for a spot is that of the end lying there, and one arm alone reaches one spot at least
+        assert [s.reachable_by for s in spots] == [lay.extra["object_reachable_by"][o.name] for o in ends]
+        assert any(len(s.reachable_by) == 1 for s in spots)
+        step = fewest_steps(lay).plan[0]
+        assert (str(step.left), str(step.right)) == (f"Grasp {ends[0].name}", f"Grasp {ends[1].name}")
+        first_steps.add(str(step))
+        left_ends.add(ends[0].name)
+        patterns.add(tuple(s.reachable_by for s in spots))
+    assert len(first_steps) >= 8 and len(left_ends) >= 3
+    assert patterns >= {(("left",), ("left", "right")), (("left", "right"), ("right",))}
+
+
+def test_a_crossed_grasp_of_the_rope_is_refused_naming_the_reach(desc, reach):
+    """An agent that takes the end it cannot reach is told so before anything moves."""
+    from drma_agents.skills import Action, Skill, StepPlan, check_step
+
+    lay = generate_scene("rope", 0, desc, reach=reach).layout
+    ends = sorted(lay.objects, key=lambda o: -o.position[1])
+    crossed = StepPlan(Action(Skill.GRASP, ends[1].name), Action(Skill.GRASP, ends[0].name))
+    reasons = " ".join(f.reason for f in check_step(lay, initial_state(lay), crossed))
+    assert "cannot reach" in reasons, reasons
+
+
+def test_oracle_lays_a_generated_rope_into_the_groove_on_the_twin(tmp_path, capsys):
+    """``scene generate rope`` then ``run --scene F --backend mujoco --llm search``: success by physics."""
+    import json
+
+    from drma_hw.cli import main
+
+    f = tmp_path / "rope0.toml"
+    assert main(["scene", "generate", "rope", "--seed", "0", "-o", str(f)]) == 0
+    capsys.readouterr()
+    assert main(["--json", "run", "--scene", str(f), "--backend", "mujoco", "--llm", "search", "--realtime-off", "--no-video",
+                 "--no-plots", "--out", str(tmp_path / "run")]) == 0
+    m = json.loads(capsys.readouterr().out)
+    assert m["success"] and m["arms_home"] and m["steps"] == 4 and m["safety_violations"] == 0, m.get("physics_reasons")
 
 
 @pytest.mark.parametrize("family", FAMILIES)

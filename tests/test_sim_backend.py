@@ -131,6 +131,20 @@ def test_scripted_pick_and_place_through_planner_and_loop(desc, name, objects, w
     assert r.success.success == whole_task, r.success.reasons()
 
 
+def test_scripted_demo_lays_a_generated_rope_lying_the_other_way_round(desc):
+    """A family's rope (seed 2: the end named first lies on the robot's right): each arm takes
+    the end on its own side, and the rope lands in the groove by physics."""
+    from drma_sim.families import generate_scene
+
+    scene = generate_scene("rope", 2, desc)
+    ends = sorted(scene.layout.objects, key=lambda o: -o.position[1])
+    assert ends[0].name > ends[1].name  # the alphabetical order would cross the arms
+    r = run_demo(scene)
+    assert r.execution.status == COMPLETED
+    assert {(p.side, p.object) for p in r.picks} == {("left", ends[0].name), ("right", ends[1].name)}
+    assert r.success.success, r.success.reasons()
+
+
 def test_twin_plant_follows_targets_and_reports_vacuum(desc, scene):
     plant = TwinPlant(scene)
     assert isinstance(plant, Plant)
