@@ -44,14 +44,17 @@ def main() -> None:
             image = cam.frame(tw.data)
         lay = scene.layout
         src = scene.spec.extra["source"]
+        more = ""
         if family == "bottles":
             what = f"{src['bottles']} bottles, {src['kinds']} kinds, {src['pre_placed']} in place"
         elif family == "blocks":
             what = f"{src['blocks']} blocks ({src['type_1']} type 1, {src['type_2']} type 2)"
         else:
+            marker = src["left_end"].removeprefix("rope_end_")
             what = f"rope {src['rope_length'] * 100:.0f} cm, turned {src['yaw']:+.2f} rad"
+            more = f"{marker} end on the robot's left\n"
         ax.imshow(image[20:330, :])  # the robot and the near half of the table, where the scenes lie
-        ax.set_title(f"{family} seed {seed}: {what}\nhand-overs {len(hand_overs(lay))}, optimum {src['optimum']}, limit {lay.max_steps}", fontsize=9)
+        ax.set_title(f"{family} seed {seed}: {what}\n{more}hand-overs {len(hand_overs(lay))}, optimum {src['optimum']}, limit {lay.max_steps}", fontsize=9)
         ax.axis("off")
     fig.tight_layout()
     args.out.parent.mkdir(parents=True, exist_ok=True)
