@@ -154,9 +154,10 @@ def test_oracle_hand_over_is_reachable_when_the_torso_was_left_turned(desc) -> N
     bottle_1 down in the central area while the torso is turned towards the left arm's tray;
     with the torso held there the left arm's grasp of it is 0.4 cm out of reach. The key
     configurations are then solved with the torso at home, so the optimum runs as planned."""
+    from drma_agents.solvable import ValidatedSearch
     from drma_sim.families import generate_scene
 
-    layout = generate_scene("bottles", 1059, desc, solve=False).layout
+    layout = generate_scene("bottles", 1059, desc, solver=ValidatedSearch(desc)).layout  # as bench --family draws it
     v, e = symbolic_world(desc, layout)  # the attractor motion check, as the bench runs it
     planner = make_planner("drma", SEARCH, LLMSettings(), 4, layout)
     result = run_task(layout, planner, v, e, RunConfig(feedback=True), Transcript())
