@@ -78,22 +78,52 @@ def main() -> None:
             handover[len(hand_overs(lay))] += 1
             if not ok:
                 failed.append((seed, why or "no plan within the limit"))
-            per_seed.append({"family": family, "seed": seed, "source": src, "max_steps": lay.max_steps, "ok": ok, "why": why,
-                             "generate_s": round(t1 - t0, 3), "validate_s": round(t2 - t1, 3)})
-            print(f"{family} {seed}: optimum {len(plan) if plan else None}, limit {lay.max_steps}, {'ok' if ok else 'FAILED ' + why}, "
-                  f"{t1 - t0:.1f} s + {t2 - t1:.1f} s", flush=True)
+            per_seed.append(
+                {
+                    "family": family,
+                    "seed": seed,
+                    "source": src,
+                    "max_steps": lay.max_steps,
+                    "ok": ok,
+                    "why": why,
+                    "generate_s": round(t1 - t0, 3),
+                    "validate_s": round(t2 - t1, 3),
+                }
+            )
+            print(
+                f"{family} {seed}: optimum {len(plan) if plan else None}, limit {lay.max_steps}, {'ok' if ok else 'FAILED ' + why}, "
+                f"{t1 - t0:.1f} s + {t2 - t1:.1f} s",
+                flush=True,
+            )
         n = len(args.seeds)
-        rows.append([family, f"{args.seeds.start}-{args.seeds.stop - 1}", str(n), f"{n - len(failed)}/{n}",
-                     f"{statistics.median(gen_s):.2f} / {max(gen_s):.1f}" if gen_s else "-",
-                     f"{statistics.median(val_s):.2f}" if val_s else "-",
-                     ", ".join(f"{k}: {v}" for k, v in sorted(optima.items(), key=lambda kv: (kv[0] is None, kv[0]))),
-                     ", ".join(f"{k}: {v}" for k, v in sorted(limits.items())),
-                     ", ".join(f"{k}: {v}" for k, v in sorted(handover.items())),
-                     ", ".join(f"{k}: {v}" for k, v in sorted(draws.items()))])
+        rows.append(
+            [
+                family,
+                f"{args.seeds.start}-{args.seeds.stop - 1}",
+                str(n),
+                f"{n - len(failed)}/{n}",
+                f"{statistics.median(gen_s):.2f} / {max(gen_s):.1f}" if gen_s else "-",
+                f"{statistics.median(val_s):.2f}" if val_s else "-",
+                ", ".join(f"{k}: {v}" for k, v in sorted(optima.items(), key=lambda kv: (kv[0] is None, kv[0]))),
+                ", ".join(f"{k}: {v}" for k, v in sorted(limits.items())),
+                ", ".join(f"{k}: {v}" for k, v in sorted(handover.items())),
+                ", ".join(f"{k}: {v}" for k, v in sorted(draws.items())),
+            ]
+        )
         for seed, why in failed:
             print(f"  FAILED {family} seed {seed}: {why}")
-    head = ["family", "seeds", "N", f"optimum valid ({args.motion_check})", "generate s (median / max)", "validate s (median)",
-            "optimum steps: scenes", "step limit: scenes", "hand-overs: scenes", "draws: scenes"]
+    head = [
+        "family",
+        "seeds",
+        "N",
+        f"optimum valid ({args.motion_check})",
+        "generate s (median / max)",
+        "validate s (median)",
+        "optimum steps: scenes",
+        "step limit: scenes",
+        "hand-overs: scenes",
+        "draws: scenes",
+    ]
     print()
     print("| " + " | ".join(head) + " |")
     print("|" + "---|" * len(head))

@@ -50,19 +50,28 @@ def frames_now(be) -> int:
 
 def run_control_loop(be, desc, period, traj, rt_priority=None) -> dict:
     # no hold afterwards: the plain loop that runs next must be the only one on the bus
-    loop = ControlLoop.for_robot(be, desc, period, handle_signals=False, settle_timeout=0.0,
-                       rt_priority=rt_priority, hold_when_idle=False)
+    loop = ControlLoop.for_robot(be, desc, period, handle_signals=False, settle_timeout=0.0, rt_priority=rt_priority, hold_when_idle=False)
     f0, t0, p0 = frames_now(be), time.monotonic(), time.process_time()
     res = loop.execute(traj)
     wall = time.monotonic() - t0
     proc = time.process_time() - p0
     s = res.stats.summary()
     lat = np.asarray(res.stats.lateness)
-    return {"status": res.status, "ticks": s["ticks"], "late": s["late_ticks"], "skipped": s["skipped_ticks"],
-            "p50_ms": s["lateness_p50_ms"], "p99_ms": s["lateness_p99_ms"], "max_ms": s["lateness_max_ms"],
-            "cpu_p50_ms": s["cpu_per_tick_p50_ms"], "cpu_p99_ms": float(np.percentile(res.stats.cpu, 99)) * 1e3,
-            "achieved_period_ms": wall / max(1, s["ticks"]) * 1e3, "frames_per_s": (frames_now(be) - f0) / wall,
-            "late_fraction": float(np.mean(lat > 0.1 * period)), "process_cpu_per_tick_ms": proc / max(1, s["ticks"]) * 1e3}
+    return {
+        "status": res.status,
+        "ticks": s["ticks"],
+        "late": s["late_ticks"],
+        "skipped": s["skipped_ticks"],
+        "p50_ms": s["lateness_p50_ms"],
+        "p99_ms": s["lateness_p99_ms"],
+        "max_ms": s["lateness_max_ms"],
+        "cpu_p50_ms": s["cpu_per_tick_p50_ms"],
+        "cpu_p99_ms": float(np.percentile(res.stats.cpu, 99)) * 1e3,
+        "achieved_period_ms": wall / max(1, s["ticks"]) * 1e3,
+        "frames_per_s": (frames_now(be) - f0) / wall,
+        "late_fraction": float(np.mean(lat > 0.1 * period)),
+        "process_cpu_per_tick_ms": proc / max(1, s["ticks"]) * 1e3,
+    }
 
 
 def run_plain_sleep_loop(be, desc, period, traj, rt_priority=None) -> dict:
@@ -94,16 +103,24 @@ def run_plain_sleep_loop(be, desc, period, traj, rt_priority=None) -> dict:
     proc = time.process_time() - p0
     lat_a, cpu_a = np.asarray(lat), np.asarray(cpu)
     n = len(lat)
-    return {"status": status, "ticks": n, "late": int(np.sum(lat_a > 0.1 * period)), "skipped": int(lat_a[-1] // period),
-            "p50_ms": float(np.percentile(lat_a, 50)) * 1e3, "p99_ms": float(np.percentile(lat_a, 99)) * 1e3,
-            "max_ms": float(lat_a.max()) * 1e3, "cpu_p50_ms": float(np.percentile(cpu_a, 50)) * 1e3,
-            "cpu_p99_ms": float(np.percentile(cpu_a, 99)) * 1e3, "achieved_period_ms": wall / n * 1e3,
-            "frames_per_s": (frames_now(be) - f0) / wall, "late_fraction": float(np.mean(lat_a > 0.1 * period)),
-            "process_cpu_per_tick_ms": proc / n * 1e3}
+    return {
+        "status": status,
+        "ticks": n,
+        "late": int(np.sum(lat_a > 0.1 * period)),
+        "skipped": int(lat_a[-1] // period),
+        "p50_ms": float(np.percentile(lat_a, 50)) * 1e3,
+        "p99_ms": float(np.percentile(lat_a, 99)) * 1e3,
+        "max_ms": float(lat_a.max()) * 1e3,
+        "cpu_p50_ms": float(np.percentile(cpu_a, 50)) * 1e3,
+        "cpu_p99_ms": float(np.percentile(cpu_a, 99)) * 1e3,
+        "achieved_period_ms": wall / n * 1e3,
+        "frames_per_s": (frames_now(be) - f0) / wall,
+        "late_fraction": float(np.mean(lat_a > 0.1 * period)),
+        "process_cpu_per_tick_ms": proc / n * 1e3,
+    }
 
 
-def bench(name: str, desc, period: float, seconds: float, repeats: int, wait: bool, max_load: float = 0.75,
-          rt_priority: int | None = None) -> dict:
+def bench(name: str, desc, period: float, seconds: float, repeats: int, wait: bool, max_load: float = 0.75, rt_priority: int | None = None) -> dict:
     cfg = DriverConfig.for_robot(desc, period, wait_for_feedback=period if wait else None)
     out: dict[str, list[dict]] = {"control_loop": [], "sleep_loop": []}
     be = virtual_backend(desc, cfg, max_load=max_load)
@@ -118,10 +135,8 @@ def bench(name: str, desc, period: float, seconds: float, repeats: int, wait: bo
                 out[kind].append(fn(be, desc, period, traj, rt_priority if kind == "control_loop" else None))
     med = {}
     for kind, runs in out.items():
-        med[kind] = {k: (statistics.median(r[k] for r in runs) if isinstance(runs[0][k], (int, float)) else runs[-1][k])
-                     for k in runs[0]}
-    return {"config": name, "period_ms": period * 1e3, "wait_for_feedback": wait, "repeats": repeats, "seconds": seconds,
-            "median": med, "runs": out}
+        med[kind] = {k: (statistics.median(r[k] for r in runs) if isinstance(runs[0][k], (int, float)) else runs[-1][k]) for k in runs[0]}
+    return {"config": name, "period_ms": period * 1e3, "wait_for_feedback": wait, "repeats": repeats, "seconds": seconds, "median": med, "runs": out}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -143,8 +158,7 @@ def main(argv: list[str] | None = None) -> int:
         bench("one-bus 200 Hz FIFO", one, 0.005, args.seconds, args.repeats, wait=False, rt_priority=20),
         bench("two-bus 250 Hz FIFO", two, 0.004, args.seconds, args.repeats, wait=False, rt_priority=20),
     ]
-    machine = {"python": sys.version.split()[0], "platform": platform.platform(), "cpus": os.cpu_count(),
-               "load_avg_1min": os.getloadavg()[0]}
+    machine = {"python": sys.version.split()[0], "platform": platform.platform(), "cpus": os.cpu_count(), "load_avg_1min": os.getloadavg()[0]}
     cols = ["config", "loop", "period", "achieved", "p50", "p99", "max", "late", "skipped", "cpu/tick", "proc cpu/tick", "frames/s", "status"]
     print(f"machine: {machine}")
     print(f"median of {args.repeats} runs of {args.seconds:g} s each; periods, lateness and CPU in ms")
@@ -152,9 +166,23 @@ def main(argv: list[str] | None = None) -> int:
     for r in results:
         for kind in ("control_loop", "sleep_loop"):
             m = r["median"][kind]
-            rows.append([r["config"], kind, f"{r['period_ms']:.2f}", f"{m['achieved_period_ms']:.3f}", f"{m['p50_ms']:.3f}",
-                         f"{m['p99_ms']:.3f}", f"{m['max_ms']:.2f}", f"{m['late']:.0f}", f"{m['skipped']:.0f}",
-                         f"{m['cpu_p50_ms']:.3f}", f"{m['process_cpu_per_tick_ms']:.3f}", f"{m['frames_per_s']:.0f}", m["status"]])
+            rows.append(
+                [
+                    r["config"],
+                    kind,
+                    f"{r['period_ms']:.2f}",
+                    f"{m['achieved_period_ms']:.3f}",
+                    f"{m['p50_ms']:.3f}",
+                    f"{m['p99_ms']:.3f}",
+                    f"{m['max_ms']:.2f}",
+                    f"{m['late']:.0f}",
+                    f"{m['skipped']:.0f}",
+                    f"{m['cpu_p50_ms']:.3f}",
+                    f"{m['process_cpu_per_tick_ms']:.3f}",
+                    f"{m['frames_per_s']:.0f}",
+                    m["status"],
+                ]
+            )
     widths = [max(len(str(x)) for x in col) for col in zip(cols, *rows)]
     for row in [cols] + rows:
         print("  ".join(str(c).rjust(w) if i > 1 else str(c).ljust(w) for i, (c, w) in enumerate(zip(row, widths))))

@@ -80,8 +80,15 @@ def timing_row(desc, robot, q, dt, timing: TimeScaling, goals=None) -> dict:
     traj = timed_trajectory(desc, q, dt, timing)
     m = trajectory_metrics(traj, robot, goals).as_dict()
     bound = time_optimal_duration(desc, q)
-    return {"duration": traj.duration, "bound": bound, "ratio": traj.duration / bound, "peak_joint_speed": m["peak_joint_speed"],
-            "rms_jerk": m["rms_jerk"], "sparc": m["sparc"], "traj": traj}
+    return {
+        "duration": traj.duration,
+        "bound": bound,
+        "ratio": traj.duration / bound,
+        "peak_joint_speed": m["peak_joint_speed"],
+        "rms_jerk": m["rms_jerk"],
+        "sparc": m["sparc"],
+        "traj": traj,
+    }
 
 
 def moving_duration(traj) -> float:
@@ -119,8 +126,14 @@ def stream_row(desc, traj) -> dict:
     m = trajectory_metrics(traj).as_dict()
     duration = moving_duration(traj)
     bound = time_optimal_duration(desc, traj.q)
-    return {"duration": duration, "bound": bound, "ratio": duration / bound if bound > 0 else float("nan"),
-            "peak_joint_speed": m["peak_joint_speed"], "rms_jerk": m["rms_jerk"], "sparc": m["sparc"]}
+    return {
+        "duration": duration,
+        "bound": bound,
+        "ratio": duration / bound if bound > 0 else float("nan"),
+        "peak_joint_speed": m["peak_joint_speed"],
+        "rms_jerk": m["rms_jerk"],
+        "sparc": m["sparc"],
+    }
 
 
 def same_duration_peaks(robot, desc, goals) -> dict:
@@ -148,8 +161,7 @@ def load_timing_at(rev: str) -> ModuleType:
     in the same process."""
     mods = {}
     for name in ("limits", "timescale"):
-        src = subprocess.run(["git", "-C", str(ROOT), "show", f"{rev}:drma_hw/motion/{name}.py"], check=True, capture_output=True,
-                             text=True).stdout
+        src = subprocess.run(["git", "-C", str(ROOT), "show", f"{rev}:drma_hw/motion/{name}.py"], check=True, capture_output=True, text=True).stdout
         src = src.replace("from .limits import", "from ._limits_before import")
         path = Path(tempfile.mkdtemp()) / f"{name}_before.py"
         path.write_text(src, encoding="utf-8")
@@ -192,8 +204,10 @@ def timing_table(settings: list[tuple[str, TimeScaling]], before_rev: str) -> in
     goals = grasp_goals(robot, desc.home)
     plan = plan_cartesian(robot, desc.home, goals)
     before = load_timing_at(before_rev)
-    print("| law | speed, jerk_ratio, jerk_slack | grasp [s] | grasp / bound | grasp jerk fraction | grasp RMS jerk | grasp SPARC | "
-          "task moves [s] | task bound [s] | task / bound | move ratios | move RMS jerk | move SPARC | timing [ms/path] |")
+    print(
+        "| law | speed, jerk_ratio, jerk_slack | grasp [s] | grasp / bound | grasp jerk fraction | grasp RMS jerk | grasp SPARC | "
+        "task moves [s] | task bound [s] | task / bound | move ratios | move RMS jerk | move SPARC | timing [ms/path] |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for name, timing in settings:
         law = timing_law(before if name == "before" else None, timing)
@@ -212,9 +226,12 @@ def timing_table(settings: list[tuple[str, TimeScaling]], before_rev: str) -> in
 
         jf = traj.meta.get("jerk_fraction")
         slack = f"{timing.jerk_slack:g}" if name != "before" else "—"
-        print(f"| {name} | {timing.speed:g}, {timing.jerk_ratio:g}, {slack} | {traj.duration:.2f} | {traj.duration / g_bound:.3f} | "
-              f"{jf:.3f} | {m['rms_jerk']:.1f} | {m['sparc']:.3f} | {dur:.2f} | {bound:.2f} | {dur / bound:.3f} | {span('ratio', '.2f')} | "
-              f"{span('rms_jerk', '.0f')} | {span('sparc', '.3f')} | {cost * 1e3:.0f} |", flush=True)
+        print(
+            f"| {name} | {timing.speed:g}, {timing.jerk_ratio:g}, {slack} | {traj.duration:.2f} | {traj.duration / g_bound:.3f} | "
+            f"{jf:.3f} | {m['rms_jerk']:.1f} | {m['sparc']:.3f} | {dur:.2f} | {bound:.2f} | {dur / bound:.3f} | {span('ratio', '.2f')} | "
+            f"{span('rms_jerk', '.0f')} | {span('sparc', '.3f')} | {cost * 1e3:.0f} |",
+            flush=True,
+        )
     return 0
 
 
@@ -223,18 +240,27 @@ def main() -> int:
     ap.add_argument("--reps", type=int, default=5, help="repetitions per plan; the median is reported")
     ap.add_argument("--goals", type=int, default=10, help="random reachable goal pairs besides the paper grasp")
     ap.add_argument("--before", default="9044ef5", metavar="REV", help="git revision of the 'before' planner (default 9044ef5)")
-    ap.add_argument("--orientation", choices=("full", "axis"), default="full",
-                    help="orientation matching (the executor uses axis; the paper grasp full)")
+    ap.add_argument("--orientation", choices=("full", "axis"), default="full", help="orientation matching (the executor uses axis; the paper grasp full)")
     ap.add_argument("--clock", choices=("wall", "cpu"), default="wall")
     ap.add_argument("--task", action="store_true", help="also time every motion of a bottles-1 task (slow)")
     ap.add_argument("--json", action="store_true")
-    ap.add_argument("--jerk-ratios", type=float, nargs="+", metavar="R",
-                    help="instead: the grasp and the whole bottles-1 task timed by the previous time law (--before-timing) "
-                         "and by today's, at speed 0.85, with each jerk_ratio and jerk_slack 0 / [motion]'s (where the time goes)")
-    ap.add_argument("--jerk-slacks", type=float, nargs="+", metavar="S", default=None,
-                    help="with --jerk-ratios: the jerk_slack values of today's law (default: 0 and [motion]'s)")
-    ap.add_argument("--before-timing", default="8ba01d7", metavar="REV",
-                    help="git revision of the previous time law for --jerk-ratios (default 8ba01d7)")
+    ap.add_argument(
+        "--jerk-ratios",
+        type=float,
+        nargs="+",
+        metavar="R",
+        help="instead: the grasp and the whole bottles-1 task timed by the previous time law (--before-timing) "
+        "and by today's, at speed 0.85, with each jerk_ratio and jerk_slack 0 / [motion]'s (where the time goes)",
+    )
+    ap.add_argument(
+        "--jerk-slacks",
+        type=float,
+        nargs="+",
+        metavar="S",
+        default=None,
+        help="with --jerk-ratios: the jerk_slack values of today's law (default: 0 and [motion]'s)",
+    )
+    ap.add_argument("--before-timing", default="8ba01d7", metavar="REV", help="git revision of the previous time law for --jerk-ratios (default 8ba01d7)")
     args = ap.parse_args()
     clock = time.perf_counter if args.clock == "wall" else time.process_time
     load0 = os.getloadavg()
@@ -243,8 +269,10 @@ def main() -> int:
         slacks = args.jerk_slacks if args.jerk_slacks is not None else sorted({0.0, default.jerk_slack})
         settings = [("before", TimeScaling("limits", 0.85, r)) for r in args.jerk_ratios]
         settings += [("now", TimeScaling("limits", 0.85, r, sl)) for sl in slacks for r in args.jerk_ratios]
-        print(f"load average {load0[0]:.1f}; default [motion]: speed {default.speed:g}, jerk_ratio {default.jerk_ratio:g}, "
-              f"jerk_slack {default.jerk_slack:g}; previous law at {args.before_timing}\n")
+        print(
+            f"load average {load0[0]:.1f}; default [motion]: speed {default.speed:g}, jerk_ratio {default.jerk_ratio:g}, "
+            f"jerk_slack {default.jerk_slack:g}; previous law at {args.before_timing}\n"
+        )
         code = timing_table(settings, args.before_timing)
         print(f"\nload average at the end {os.getloadavg()[0]:.1f}")
         return code
@@ -258,16 +286,24 @@ def main() -> int:
         times: dict[str, list[float]] = {"before": [], "after": []}
         plans = {}
         for _ in range(args.reps):  # interleaved: both see the same machine load
-            for key, fn in (("before", lambda goals=goals: before.plan_cartesian(robot, desc.home, goals, orientation=args.orientation)),
-                            ("after", lambda goals=goals: plan_cartesian(robot, desc.home, goals, orientation=args.orientation))):
+            for key, fn in (
+                ("before", lambda goals=goals: before.plan_cartesian(robot, desc.home, goals, orientation=args.orientation)),
+                ("after", lambda goals=goals: plan_cartesian(robot, desc.home, goals, orientation=args.orientation)),
+            ):
                 t = clock()
                 plans[key] = fn()
                 times[key].append(clock() - t)
         row = {"goals": name}
         for key, plan in plans.items():
             t = statistics.median(times[key])
-            row[key] = {"success": plan.success, "plan_s": t, "steps": len(plan.q), "us_per_step": t / len(plan.q) * 1e6,
-                        "planned_s": plan.duration, "rtf": plan.duration / t}
+            row[key] = {
+                "success": plan.success,
+                "plan_s": t,
+                "steps": len(plan.q),
+                "us_per_step": t / len(plan.q) * 1e6,
+                "planned_s": plan.duration,
+                "rtf": plan.duration / t,
+            }
         if plans["after"].success:
             robot_s = timed_trajectory(desc, plans["after"].q, plans["after"].dt, limits).duration
             row["after"].update(robot_s=robot_s, robot_rtf=robot_s / row["after"]["plan_s"])
@@ -280,12 +316,20 @@ def main() -> int:
     same_dt = plan_cartesian(robot, desc.home, goals, AttractorParams(dt=old_plan.dt))
     n = min(len(same_dt.q), len(old_plan.q))
     same_path = float(np.abs(same_dt.q[:n] - old_plan.q[:n]).max()) if len(same_dt.q) == len(old_plan.q) else float("inf")
-    grasp = {f"before (paper timing, dt {old_plan.dt * 1e3:g} ms)": timing_row(desc, robot, old_plan.q, old_plan.dt, TimeScaling("paper"), goals),
-             f"after (limits, speed {limits.speed:g})": timing_row(desc, robot, new_plan.q, new_plan.dt, limits, goals)}
+    grasp = {
+        f"before (paper timing, dt {old_plan.dt * 1e3:g} ms)": timing_row(desc, robot, old_plan.q, old_plan.dt, TimeScaling("paper"), goals),
+        f"after (limits, speed {limits.speed:g})": timing_row(desc, robot, new_plan.q, new_plan.dt, limits, goals),
+    }
     rrt = plan_rrt(robot, desc.home, goals, seed=0)
     m = trajectory_metrics(rrt.trajectory, robot, goals).as_dict()
-    grasp["RRT-Connect (limits)"] = {"duration": rrt.trajectory.duration, "bound": float("nan"), "ratio": float("nan"),
-                                     "peak_joint_speed": m["peak_joint_speed"], "rms_jerk": m["rms_jerk"], "sparc": m["sparc"]}
+    grasp["RRT-Connect (limits)"] = {
+        "duration": rrt.trajectory.duration,
+        "bound": float("nan"),
+        "ratio": float("nan"),
+        "peak_joint_speed": m["peak_joint_speed"],
+        "rms_jerk": m["rms_jerk"],
+        "sparc": m["sparc"],
+    }
     peaks = same_duration_peaks(robot, desc, goals)
     task = {}
     if args.task:
@@ -295,10 +339,19 @@ def main() -> int:
 
     load1 = os.getloadavg()
     machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
-    result = {"machine": machine, "clock": args.clock, "load_average": [load0, load1], "reps": args.reps, "before": args.before,
-              "orientation": args.orientation, "runs": rows, "same_path_as_before_rad": same_path, "same_duration_peaks": peaks,
-              "grasp": {k: {kk: vv for kk, vv in v.items() if kk != "traj"} for k, v in grasp.items()},
-              "task": {k: {kk: {a: b for a, b in vv.items() if a != "traj"} for kk, vv in v.items()} for k, v in task.items()}}
+    result = {
+        "machine": machine,
+        "clock": args.clock,
+        "load_average": [load0, load1],
+        "reps": args.reps,
+        "before": args.before,
+        "orientation": args.orientation,
+        "runs": rows,
+        "same_path_as_before_rad": same_path,
+        "same_duration_peaks": peaks,
+        "grasp": {k: {kk: vv for kk, vv in v.items() if kk != "traj"} for k, v in grasp.items()},
+        "task": {k: {kk: {a: b for a, b in vv.items() if a != "traj"} for kk, vv in v.items()} for k, v in task.items()},
+    }
     if args.json:
         print(json.dumps(result, indent=2, default=float))
         return 0
@@ -307,47 +360,61 @@ def main() -> int:
         vals = [r[key][field] for r in rows if r[key]["success"] and field in r[key]]
         return statistics.median(vals) if vals else float("nan")
 
-    print(f"machine: {machine}; clock {args.clock}; load average {load0[0]:.1f} → {load1[0]:.1f}; medians of {args.reps} "
-          f"interleaved runs per plan; {len(rows)} goal pairs, both arms, orientation {args.orientation}; before = {args.before}\n")
+    print(
+        f"machine: {machine}; clock {args.clock}; load average {load0[0]:.1f} → {load1[0]:.1f}; medians of {args.reps} "
+        f"interleaved runs per plan; {len(rows)} goal pairs, both arms, orientation {args.orientation}; before = {args.before}\n"
+    )
     print("| goals | before: plan [ms] | steps | µs/step | RTF | after: plan [ms] | steps | µs/step | RTF | robot time [s] | robot RTF |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         b, a = r["before"], r["after"]
-        print(f"| {r['goals']} | {b['plan_s'] * 1e3:.0f} | {b['steps']} | {b['us_per_step']:.0f} | {b['rtf']:.0f} | "
-              f"{a['plan_s'] * 1e3:.0f} | {a['steps']} | {a['us_per_step']:.0f} | {a['rtf']:.0f} | "
-              f"{a.get('robot_s', float('nan')):.2f} | {a.get('robot_rtf', float('nan')):.0f} |")
-    print(f"\nmedian: before {med('before', 'us_per_step'):.0f} µs/step, RTF {med('before', 'rtf'):.0f}×; "
-          f"after {med('after', 'us_per_step'):.0f} µs/step, RTF {med('after', 'rtf'):.0f}× "
-          f"(planning time against the time-scaled robot time: {med('after', 'robot_rtf'):.0f}×)")
-    print(f"\nsame path as before at dt {old_plan.dt * 1e3:g} ms: largest joint difference {same_path:.1e} rad "
-          f"({len(old_plan.q)} samples)")
+        print(
+            f"| {r['goals']} | {b['plan_s'] * 1e3:.0f} | {b['steps']} | {b['us_per_step']:.0f} | {b['rtf']:.0f} | "
+            f"{a['plan_s'] * 1e3:.0f} | {a['steps']} | {a['us_per_step']:.0f} | {a['rtf']:.0f} | "
+            f"{a.get('robot_s', float('nan')):.2f} | {a.get('robot_rtf', float('nan')):.0f} |"
+        )
+    print(
+        f"\nmedian: before {med('before', 'us_per_step'):.0f} µs/step, RTF {med('before', 'rtf'):.0f}×; "
+        f"after {med('after', 'us_per_step'):.0f} µs/step, RTF {med('after', 'rtf'):.0f}× "
+        f"(planning time against the time-scaled robot time: {med('after', 'robot_rtf'):.0f}×)"
+    )
+    print(f"\nsame path as before at dt {old_plan.dt * 1e3:g} ms: largest joint difference {same_path:.1e} rad ({len(old_plan.q)} samples)")
     print("\npaper grasp, streamed at 250 Hz (bound: TOPP-RA, same path, velocity + acceleration limits):\n")
     print("| timing | duration [s] | bound [s] | ratio | peak q̇ [rad/s] | RMS jerk [rad/s³] | SPARC |")
     print("|---|---|---|---|---|---|---|")
     for name, g in grasp.items():
-        print(f"| {name} | {g['duration']:.2f} | {g['bound']:.2f} | {g['ratio']:.2f} | {g['peak_joint_speed']:.3f} | "
-              f"{g['rms_jerk']:.2f} | {g['sparc']:.3f} |")
-    print("\npeak joint speed of the paper grasp at the same duration (own clock, paper gains, uniformly rescaled so that "
-          "the time to cover f of the joint path is 1 s; rad/s):\n")
+        print(f"| {name} | {g['duration']:.2f} | {g['bound']:.2f} | {g['ratio']:.2f} | {g['peak_joint_speed']:.3f} | {g['rms_jerk']:.2f} | {g['sparc']:.3f} |")
+    print(
+        "\npeak joint speed of the paper grasp at the same duration (own clock, paper gains, uniformly rescaled so that "
+        "the time to cover f of the joint path is 1 s; rad/s):\n"
+    )
     print("| model | converged [s] | peak [rad/s] | t50 = 1 s | t90 = 1 s | t99 = 1 s | converged = 1 s |")
     print("|---|---|---|---|---|---|---|")
     for name, r in peaks.items():
-        print(f"| {name} | {r['converged_s']:.2f} | {r['peak']:.4f} | {r['peak_at_t50_1s']:.3f} | {r['peak_at_t90_1s']:.3f} | "
-              f"{r['peak_at_t99_1s']:.3f} | {r['peak_at_converged_1s']:.3f} |")
+        print(
+            f"| {name} | {r['converged_s']:.2f} | {r['peak']:.4f} | {r['peak_at_t50_1s']:.3f} | {r['peak_at_t90_1s']:.3f} | "
+            f"{r['peak_at_t99_1s']:.3f} | {r['peak_at_converged_1s']:.3f} |"
+        )
     if task:
-        print("\nbottles-1 (seed 0), every move of the optimal plan as build_step makes it (before: paper timing; after: limits; "
-              "durations without the settle hold):\n")
+        print(
+            "\nbottles-1 (seed 0), every move of the optimal plan as build_step makes it (before: paper timing; after: limits; "
+            "durations without the settle hold):\n"
+        )
         print("| motion | before [s] | after [s] | bound [s] | after/bound | peak q̇ before/after | RMS jerk before/after | SPARC before/after |")
         print("|---|---|---|---|---|---|---|---|")
         for label, t in task.items():
             b, a = t["before"], t["after"]
-            print(f"| {label} | {b['duration']:.2f} | {a['duration']:.2f} | {a['bound']:.2f} | {a['ratio']:.2f} | "
-                  f"{b['peak_joint_speed']:.3f} / {a['peak_joint_speed']:.3f} | {b['rms_jerk']:.2f} / {a['rms_jerk']:.2f} | "
-                  f"{b['sparc']:.3f} / {a['sparc']:.3f} |")
+            print(
+                f"| {label} | {b['duration']:.2f} | {a['duration']:.2f} | {a['bound']:.2f} | {a['ratio']:.2f} | "
+                f"{b['peak_joint_speed']:.3f} / {a['peak_joint_speed']:.3f} | {b['rms_jerk']:.2f} / {a['rms_jerk']:.2f} | "
+                f"{b['sparc']:.3f} / {a['sparc']:.3f} |"
+            )
         tot = {k: sum(t[k]["duration"] for t in task.values()) for k in ("before", "after")}
         bound = sum(t["after"]["bound"] for t in task.values())
-        print(f"\ntotal moving time: before {tot['before']:.1f} s, after {tot['after']:.1f} s, "
-              f"time-optimal bound {bound:.1f} s, after/bound {tot['after'] / bound:.2f}")
+        print(
+            f"\ntotal moving time: before {tot['before']:.1f} s, after {tot['after']:.1f} s, "
+            f"time-optimal bound {bound:.1f} s, after/bound {tot['after'] / bound:.2f}"
+        )
     return 0
 
 

@@ -54,15 +54,13 @@ def main() -> None:
             left = len(fewest_steps(layout, start=state, max_steps=limit).plan or ())
             options = scored_options(layout, state, r, True)
             if client is None:  # every option checked: the chance that a uniform pick is optimal
-                good = [fewest_steps(layout, start=apply_step(layout, state, parse_plan(parse_turn(o).plan, r)), max_steps=limit).plan
-                        for o in options]
+                good = [fewest_steps(layout, start=apply_step(layout, state, parse_plan(parse_turn(o).plan, r)), max_steps=limit).plan for o in options]
                 share = sum(g is not None and len(g) == left - 1 for g in good) / len(options)
                 hits, n = hits + share, n + 1
                 print(json.dumps({"seed": seed, "round": r, "options": len(options), "optimal_share": round(share, 3)}), flush=True)
                 state = apply_step(layout, state, best)
                 continue
-            msgs = [{"role": "system", "content": prompts.single_system(layout)},
-                    {"role": "user", "content": prompts.single_turn(layout, state, r, [])}]
+            msgs = [{"role": "system", "content": prompts.single_system(layout)}, {"role": "user", "content": prompts.single_turn(layout, state, r, [])}]
             t0 = time.perf_counter()
             reply = client.choose(msgs, options)
             lat.append(time.perf_counter() - t0)
@@ -73,8 +71,17 @@ def main() -> None:
             print(json.dumps({"seed": seed, "round": r, "chosen": str(step), "optimum": str(best), "optimal": ok, "latency_s": round(lat[-1], 2)}), flush=True)
             state = apply_step(layout, state, best)
     lat.sort()
-    print(json.dumps({"adapter": "random" if client is None else str(client.adapter), "states": n, "optimal": round(hits, 2),
-                      "accuracy": round(hits / max(n, 1), 3), "median_latency_s": round(lat[len(lat) // 2], 2) if lat else None}))
+    print(
+        json.dumps(
+            {
+                "adapter": "random" if client is None else str(client.adapter),
+                "states": n,
+                "optimal": round(hits, 2),
+                "accuracy": round(hits / max(n, 1), 3),
+                "median_latency_s": round(lat[len(lat) // 2], 2) if lat else None,
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -98,13 +98,13 @@ def codec(cycles: int, repeats: int) -> dict:
             res[name].append((time.perf_counter() - t0) / cycles * 1e6)
     bus.shutdown()
     med = {k: statistics.median(v) for k, v in res.items()}
-    return {"us_per_cycle": med, "runs": res, "drives": len(nids), "cycles": cycles, "repeats": repeats,
-            "ratio": med["canopen"] / med["hand"]}
+    return {"us_per_cycle": med, "runs": res, "drives": len(nids), "cycles": cycles, "repeats": repeats, "ratio": med["canopen"] / med["hand"]}
 
 
 # --------------------------------------------------------------------- loop (one tree, in a child process)
 def loop_child(seconds: float) -> dict:
     from drma_hw.can.backend import virtual_backend
+
     try:
         from drma_hw.can.config import DriverConfig
     except ImportError:  # the tree before the split: DriverConfig lived in can/driver.py
@@ -124,15 +124,21 @@ def loop_child(seconds: float) -> dict:
         q0 = be.read().q
         t = np.arange(int(seconds / period) + 1) * period
         q = q0[None, :] + 0.05 * (np.minimum(1.0, t) ** 3)[:, None] * np.sin(np.pi * t)[:, None]
-        loop = ControlLoop.for_robot(be, desc, period, handle_signals=False, settle_timeout=0.0,
-                           hold_when_idle=False)
+        loop = ControlLoop.for_robot(be, desc, period, handle_signals=False, settle_timeout=0.0, hold_when_idle=False)
         p0 = time.process_time()
         res = loop.execute(JointTrajectory(period, q))
         proc = time.process_time() - p0
         s = res.stats.summary()
-        return {"status": str(res.status), "connect_ms": (t1 - t0) * 1e3, "enable_ms": (t2 - t1) * 1e3,
-                "p50_ms": s["lateness_p50_ms"], "p99_ms": s["lateness_p99_ms"], "cpu_per_tick_ms": s["cpu_per_tick_p50_ms"],
-                "process_cpu_per_tick_ms": proc / max(1, s["ticks"]) * 1e3, "ticks": s["ticks"]}
+        return {
+            "status": str(res.status),
+            "connect_ms": (t1 - t0) * 1e3,
+            "enable_ms": (t2 - t1) * 1e3,
+            "p50_ms": s["lateness_p50_ms"],
+            "p99_ms": s["lateness_p99_ms"],
+            "cpu_per_tick_ms": s["cpu_per_tick_p50_ms"],
+            "process_cpu_per_tick_ms": proc / max(1, s["ticks"]) * 1e3,
+            "ticks": s["ticks"],
+        }
     finally:
         be.close()
 
@@ -142,11 +148,11 @@ def loops(trees: list[str], seconds: float, repeats: int) -> dict:
     for _ in range(repeats):
         for tree in trees:
             env = {**os.environ, "PYTHONPATH": tree}
-            cp = subprocess.run([sys.executable, __file__, "--loop-child", "--seconds", str(seconds)], env=env,
-                                capture_output=True, text=True, check=True, cwd=tree)
+            cp = subprocess.run(
+                [sys.executable, __file__, "--loop-child", "--seconds", str(seconds)], env=env, capture_output=True, text=True, check=True, cwd=tree
+            )
             out[tree].append(json.loads(cp.stdout.strip().splitlines()[-1]))
-    med = {t: {k: statistics.median(r[k] for r in runs) for k in runs[0] if isinstance(runs[0][k], (int, float))}
-           for t, runs in out.items()}
+    med = {t: {k: statistics.median(r[k] for r in runs) for k in runs[0] if isinstance(runs[0][k], (int, float))} for t, runs in out.items()}
     return {"median": med, "runs": out, "seconds": seconds, "repeats": repeats}
 
 

@@ -78,8 +78,14 @@ def main() -> None:
     if args.cache and os.path.exists(args.cache):
         with open(args.cache, "rb") as f:
             cache = pickle.load(f)
-    out = {"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}",
-           "heuristic": args.heuristic, "seeds": args.seeds, "baseline": args.baseline, "load_before": os.getloadavg(), "cases": {}}
+    out = {
+        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}",
+        "heuristic": args.heuristic,
+        "seeds": args.seeds,
+        "baseline": args.baseline,
+        "load_before": os.getloadavg(),
+        "cases": {},
+    }
     for case in args.cases.split(","):
         family, options = CASES[case]
         rows, skipped = [], []
@@ -103,21 +109,27 @@ def main() -> None:
             if baseline is not None:
                 bdt, bres = _timed(baseline.fewest_steps, layout, args.heuristic)
                 row.update(baseline_s=bdt, baseline_steps=bres.steps, baseline_expanded=bres.expanded, same_plan=bres.plan == res.plan)
-                line += (f"; baseline {bres.steps} steps, {bres.expanded} expanded, {bdt:.2f} s"
-                         f" ({'same plan' if row['same_plan'] else 'same steps, another plan' if bres.steps == res.steps else 'OTHER STEPS'})")
+                line += (
+                    f"; baseline {bres.steps} steps, {bres.expanded} expanded, {bdt:.2f} s"
+                    f" ({'same plan' if row['same_plan'] else 'same steps, another plan' if bres.steps == res.steps else 'OTHER STEPS'})"
+                )
             rows.append(row)
             print(line, flush=True)
         summary = _summary([r["s"] for r in rows], args.budget)
         summary.update(optimum_steps=[r["steps"] for r in rows], expanded=[r["expanded"] for r in rows], not_generated=skipped, scenes=rows)
-        text = (f"== {case}: N {summary['n']}, median {summary['median_s']:.3f} s, max {summary['max_s']:.2f} s, "
-                f"{summary['over_budget']} over {args.budget:g} s, optimum {min(s or 0 for s in summary['optimum_steps'])}-"
-                f"{max(s or 0 for s in summary['optimum_steps'])} steps")
+        text = (
+            f"== {case}: N {summary['n']}, median {summary['median_s']:.3f} s, max {summary['max_s']:.2f} s, "
+            f"{summary['over_budget']} over {args.budget:g} s, optimum {min(s or 0 for s in summary['optimum_steps'])}-"
+            f"{max(s or 0 for s in summary['optimum_steps'])} steps"
+        )
         if baseline is not None:
             base = _summary([r["baseline_s"] for r in rows], args.budget)
             summary["baseline"] = base
-            text += (f"\n   baseline: median {base['median_s']:.3f} s, max {base['max_s']:.2f} s, {base['over_budget']} over {args.budget:g} s; "
-                     f"same steps {sum(r['baseline_steps'] == r['steps'] for r in rows)}/{len(rows)}, "
-                     f"same plan {sum(r['same_plan'] for r in rows)}/{len(rows)}")
+            text += (
+                f"\n   baseline: median {base['median_s']:.3f} s, max {base['max_s']:.2f} s, {base['over_budget']} over {args.budget:g} s; "
+                f"same steps {sum(r['baseline_steps'] == r['steps'] for r in rows)}/{len(rows)}, "
+                f"same plan {sum(r['same_plan'] for r in rows)}/{len(rows)}"
+            )
         out["cases"][case] = summary
         print(text, flush=True)
     out["load_after"] = os.getloadavg()

@@ -132,8 +132,11 @@ def check_rope(n: int) -> None:
     for name in ("rope", "rope@12"):
         results = [run_demo(build_variant(name, desc, seed)) for seed in range(n)]
         failed = [f"seed {seed}: {r.success.reasons}" for seed, r in enumerate(results) if not r.success.success]
-        print(f"{name}: scripted demo succeeds by the physics predicate on {n - len(failed)}/{n} seeds (0-{n - 1})"
-              + (f"; failed: {'; '.join(failed)}" if failed else ""), flush=True)
+        print(
+            f"{name}: scripted demo succeeds by the physics predicate on {n - len(failed)}/{n} seeds (0-{n - 1})"
+            + (f"; failed: {'; '.join(failed)}" if failed else ""),
+            flush=True,
+        )
 
 
 def measure(name: str, traj, *, video_dir: Path | None, split: bool) -> dict[str, float]:
@@ -201,8 +204,17 @@ def _rope_option(tw: Twin, name: str) -> None:
     tw.reset()
 
 
-ROPE_OPTIONS = ("default", "no sleep", "CG solver", "PGS solver", "iterations 20/10", "sparse Jacobian", "elliptic cone",
-                "no islands", "libccd (no native ccd)")
+ROPE_OPTIONS = (
+    "default",
+    "no sleep",
+    "CG solver",
+    "PGS solver",
+    "iterations 20/10",
+    "sparse Jacobian",
+    "elliptic cone",
+    "no islands",
+    "libccd (no native ccd)",
+)
 
 
 def rope_options(repeats: int, segments: tuple[int, ...] = (12, 8, 6)) -> None:
@@ -246,10 +258,14 @@ def main() -> None:
     ap.add_argument("--no-video", action="store_true", help="skip the loop+video column")
     ap.add_argument("--split", action="store_true", help="also the per-tick split: mj_step alone, Twin.advance, whole loop tick")
     ap.add_argument("--against", metavar="REV", help="also measure git revision REV, interleaved in subprocesses (before/after)")
-    ap.add_argument("--rope-seeds", type=int, default=0, metavar="N",
-                    help="instead: the scripted demo on rope and rope@12, seeds 0..N-1, and the physics success predicate")
-    ap.add_argument("--rope-options", action="store_true",
-                    help="instead: physics µs per tick of the rope for solver/contact options × chain length, and the demo on seeds 0-9")
+    ap.add_argument(
+        "--rope-seeds", type=int, default=0, metavar="N", help="instead: the scripted demo on rope and rope@12, seeds 0..N-1, and the physics success predicate"
+    )
+    ap.add_argument(
+        "--rope-options",
+        action="store_true",
+        help="instead: physics µs per tick of the rope for solver/contact options × chain length, and the demo on seeds 0-9",
+    )
     ap.add_argument("--worker", nargs=2, metavar=("SCENE", "TRAJ"), help=argparse.SUPPRESS)
     ap.add_argument("--video-dir", type=Path, help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -267,14 +283,25 @@ def main() -> None:
         print(json.dumps(measure(args.worker[0], _load(Path(args.worker[1])), video_dir=args.video_dir, split=args.split)))
         return
     desc = load_description()
-    print(f"machine: {cpu_name()}, {os.cpu_count()} CPUs, python {platform.python_version()}, "
-          f"MUJOCO_GL={os.environ['MUJOCO_GL']}; twin timestep {desc.twin.timestep} s, loop period {DEFAULT_PERIOD} s; "
-          f"clock {args.clock}; repeats {args.repeats}; load average {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
+    print(
+        f"machine: {cpu_name()}, {os.cpu_count()} CPUs, python {platform.python_version()}, "
+        f"MUJOCO_GL={os.environ['MUJOCO_GL']}; twin timestep {desc.twin.timestep} s, loop period {DEFAULT_PERIOD} s; "
+        f"clock {args.clock}; repeats {args.repeats}; load average {' '.join(f'{x:.1f}' for x in os.getloadavg())}"
+    )
     cols = ["physics", "loop"] + ([] if args.no_video else ["video"]) + (["mj_step", "advance", "tick"] if args.split else [])
-    heads = {"physics": "physics RTF", "loop": "loop RTF", "video": "loop+video RTF", "mj_step": "µs/tick: 2×mj_step",
-             "advance": "advance", "tick": "loop tick"}
-    print(f"{'scene':<10} {'code':<8} {'motion s':>8} " + " ".join(f"{heads[c]:>{max(9, len(heads[c]))}}" for c in cols)
-          + ("  before/after loop tick" if args.against else ""))
+    heads = {
+        "physics": "physics RTF",
+        "loop": "loop RTF",
+        "video": "loop+video RTF",
+        "mj_step": "µs/tick: 2×mj_step",
+        "advance": "advance",
+        "tick": "loop tick",
+    }
+    print(
+        f"{'scene':<10} {'code':<8} {'motion s':>8} "
+        + " ".join(f"{heads[c]:>{max(9, len(heads[c]))}}" for c in cols)
+        + ("  before/after loop tick" if args.against else "")
+    )
     with tempfile.TemporaryDirectory() as tmp:
         here = Path(__file__).resolve().parent.parent
         before = _unpack(args.against, Path(tmp)) if args.against else None
@@ -295,8 +322,8 @@ def main() -> None:
             for k, m in med.items():
                 label = args.against if k == "before" else "this"
                 line = f"{name:<10} {label:<8} {traj.duration:8.2f} " + " ".join(
-                    f"{m[c]:{max(9, len(heads[c])) - 1}.1f}x" if c in ("physics", "loop", "video") else f"{m[c]:{max(9, len(heads[c]))}.0f}"
-                    for c in cols)
+                    f"{m[c]:{max(9, len(heads[c])) - 1}.1f}x" if c in ("physics", "loop", "video") else f"{m[c]:{max(9, len(heads[c]))}.0f}" for c in cols
+                )
                 if k == "after" and "before" in med:
                     # loop µs per tick = period / loop RTF: the ratio of RTFs is the inverse ratio of tick costs
                     line += f"  {med['after']['loop'] / med['before']['loop']:.2f}x faster"

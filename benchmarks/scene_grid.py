@@ -14,8 +14,16 @@ from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-TILES = (("bottles", 1000, {}), ("bottles", 1001, {}), ("bottles", 1002, {"bottles": 4, "kinds": 2}), ("bottles", 1003, {"bottles": 3, "kinds": 3}),
-         ("blocks", 1000, {}), ("blocks", 1001, {"blocks": 3}), ("rope", 1000, {}), ("rope", 1001, {}))
+TILES = (
+    ("bottles", 1000, {}),
+    ("bottles", 1001, {}),
+    ("bottles", 1002, {"bottles": 4, "kinds": 2}),
+    ("bottles", 1003, {"bottles": 3, "kinds": 3}),
+    ("blocks", 1000, {}),
+    ("blocks", 1001, {"blocks": 3}),
+    ("rope", 1000, {}),
+    ("rope", 1001, {}),
+)
 
 
 def main() -> None:

@@ -24,35 +24,79 @@ def llm_label(llm: str) -> str:
     return "oracle (search)" if llm == ORACLE else llm
 
 
-HEADER = ["scenes", "seeds", "LLM", "mode", "feedback", "N", "ASR [95% CI]", "ANS", "optimum", "ANS/opt", "ANP", "AET",
-          "refused: format / capability / safety / execution", "errors"]
+HEADER = [
+    "scenes",
+    "seeds",
+    "LLM",
+    "mode",
+    "feedback",
+    "N",
+    "ASR [95% CI]",
+    "ANS",
+    "optimum",
+    "ANS/opt",
+    "ANP",
+    "AET",
+    "refused: format / capability / safety / execution",
+    "errors",
+]
 
 
 def row_cells(r: Any) -> list[str]:
-    return [r.group, r.seeds, llm_label(r.llm), "DRMA" if r.mode == "drma" else "single", "yes" if r.feedback else "no", str(r.trials),
-            f"{_pct(r.asr)} [{_pct(r.asr_low)}, {_pct(r.asr_high)}]", _num(r.ans), _num(r.optimum), _num(r.ans_over_optimum, "{:.2f}"),
-            _num(r.anp), _num(r.aet_s, "{:.1f} s"), " / ".join(str(r.refused[s]) for s in ("format", "capability", "safety", "execution")),
-            str(r.errors)]
+    return [
+        r.group,
+        r.seeds,
+        llm_label(r.llm),
+        "DRMA" if r.mode == "drma" else "single",
+        "yes" if r.feedback else "no",
+        str(r.trials),
+        f"{_pct(r.asr)} [{_pct(r.asr_low)}, {_pct(r.asr_high)}]",
+        _num(r.ans),
+        _num(r.optimum),
+        _num(r.ans_over_optimum, "{:.2f}"),
+        _num(r.anp),
+        _num(r.aet_s, "{:.1f} s"),
+        " / ".join(str(r.refused[s]) for s in ("format", "capability", "safety", "execution")),
+        str(r.errors),
+    ]
 
 
 def markdown(rows: list[Any], command: str, machine: str, wall: float, done: int, total: int, errors: list[str]) -> str:
     lines = ["| " + " | ".join(HEADER) + " |", "|" + "---|" * len(HEADER)]
     lines += ["| " + " | ".join(row_cells(r)) + " |" for r in rows]
     paper = [(r, PAPER[(r.group, r.mode, r.feedback)]) for r in rows if (r.group, r.mode, r.feedback) in PAPER and r.llm != ORACLE]
-    text = ["# Benchmark", "", f"Command: `{command}`", "", f"Machine: {machine}; {done} of {total} trials in {wall:.0f} s"
-            + ("" if done == total else " (incomplete: the rows hold the trials that finished)") + ".", "", *lines, "",
-            "ASR: success rate with its 95 % Wilson interval; ANS: executed steps; optimum: the search's fewest steps (mean over "
-            "the group's scenes); ANS/opt: steps / optimum, mean over the successful trials; ANP: planning iterations (replans "
-            "included); AET: planning wall time (dialogue, validation, motion planning) plus the robot time of the motions, as the "
-            "paper defines it (on the symbolic world: planning time alone). Averages include failed trials (which spend "
-            "the whole round limit); a trial that raised counts as failed (errors). The oracle (`--llm search`) is the search "
-            "optimum spoken through the same dialogue and validation: the upper bound. Seeds 0-999 may be used for training, "
-            "seeds >= 1000 only for evaluation."]
+    text = [
+        "# Benchmark",
+        "",
+        f"Command: `{command}`",
+        "",
+        f"Machine: {machine}; {done} of {total} trials in {wall:.0f} s"
+        + ("" if done == total else " (incomplete: the rows hold the trials that finished)")
+        + ".",
+        "",
+        *lines,
+        "",
+        "ASR: success rate with its 95 % Wilson interval; ANS: executed steps; optimum: the search's fewest steps (mean over "
+        "the group's scenes); ANS/opt: steps / optimum, mean over the successful trials; ANP: planning iterations (replans "
+        "included); AET: planning wall time (dialogue, validation, motion planning) plus the robot time of the motions, as the "
+        "paper defines it (on the symbolic world: planning time alone). Averages include failed trials (which spend "
+        "the whole round limit); a trial that raised counts as failed (errors). The oracle (`--llm search`) is the search "
+        "optimum spoken through the same dialogue and validation: the upper bound. Seeds 0-999 may be used for training, "
+        "seeds >= 1000 only for evaluation.",
+    ]
     if paper:
-        text += ["", "The paper's figures (SPEC §9) for the built-in tasks:", "", "| task | mode | feedback | ASR | ANS | ANP | AET |",
-                 "|---|---|---|---|---|---|---|"]
-        text += [f"| {r.group} | {'DRMA' if r.mode == 'drma' else 'single'} | {'yes' if r.feedback else 'no'} | {_pct(p[0])} | {p[1]:.1f} | "
-                 f"{p[2]:.1f} | {_num(p[3], '{:.2f} s')} |" for r, p in paper]
+        text += [
+            "",
+            "The paper's figures (SPEC §9) for the built-in tasks:",
+            "",
+            "| task | mode | feedback | ASR | ANS | ANP | AET |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        text += [
+            f"| {r.group} | {'DRMA' if r.mode == 'drma' else 'single'} | {'yes' if r.feedback else 'no'} | {_pct(p[0])} | {p[1]:.1f} | "
+            f"{p[2]:.1f} | {_num(p[3], '{:.2f} s')} |"
+            for r, p in paper
+        ]
     if errors:
         text += ["", "Trials that raised:", *[f"- {e}" for e in errors]]
     return "\n".join(text) + "\n"
@@ -62,13 +106,69 @@ def write_tables(out: Path, rows: list[Any], records: list[dict[str, Any]], head
     (out / "bench.md").write_text(header_md, encoding="utf-8")
     with (out / "bench.csv").open("w", newline="", encoding="utf-8") as f:
         w = csv.writer(f)
-        w.writerow(["group", "seeds", "llm", "mode", "feedback", "trials", "successes", "asr", "asr_low", "asr_high", "ans", "optimum",
-                    "ans_over_optimum", "anp", "aet_s", *(f"refused_{s}" for s in ("format", "capability", "safety", "execution")), "errors"])
+        w.writerow(
+            [
+                "group",
+                "seeds",
+                "llm",
+                "mode",
+                "feedback",
+                "trials",
+                "successes",
+                "asr",
+                "asr_low",
+                "asr_high",
+                "ans",
+                "optimum",
+                "ans_over_optimum",
+                "anp",
+                "aet_s",
+                *(f"refused_{s}" for s in ("format", "capability", "safety", "execution")),
+                "errors",
+            ]
+        )
         for r in rows:
-            w.writerow([r.group, r.seeds, r.llm, r.mode, r.feedback, r.trials, r.successes, r.asr, r.asr_low, r.asr_high, r.ans, r.optimum,
-                        r.ans_over_optimum, r.anp, r.aet_s, *r.refused.values(), r.errors])
-    keys = ["group", "scene", "seed", "llm", "mode", "feedback", "success", "steps", "optimum", "planning_iterations", "execution_time_s",
-            "motion_time_s", "safety_violations", "llm_calls", "refusals", "error", "out", "argv"]
+            w.writerow(
+                [
+                    r.group,
+                    r.seeds,
+                    r.llm,
+                    r.mode,
+                    r.feedback,
+                    r.trials,
+                    r.successes,
+                    r.asr,
+                    r.asr_low,
+                    r.asr_high,
+                    r.ans,
+                    r.optimum,
+                    r.ans_over_optimum,
+                    r.anp,
+                    r.aet_s,
+                    *r.refused.values(),
+                    r.errors,
+                ]
+            )
+    keys = [
+        "group",
+        "scene",
+        "seed",
+        "llm",
+        "mode",
+        "feedback",
+        "success",
+        "steps",
+        "optimum",
+        "planning_iterations",
+        "execution_time_s",
+        "motion_time_s",
+        "safety_violations",
+        "llm_calls",
+        "refusals",
+        "error",
+        "out",
+        "argv",
+    ]
     with (out / "trials.csv").open("w", newline="", encoding="utf-8") as f:
         w = csv.writer(f)
         w.writerow(keys)

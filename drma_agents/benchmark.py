@@ -32,14 +32,19 @@ ORACLE = "search"  # the provider of the oracle row: the search optimum spoken t
 #: SPEC §9: the paper's Tables 4 and 5 (task, mode, feedback) -> (ASR, ANS, ANP, AET s).
 #: Bottle sorting was reported with feedback only.
 PAPER: dict[tuple[str, str, bool], tuple[float, float, float, float | None]] = {
-    ("rope", "single", True): (0.90, 3.2, 5.2, None), ("rope", "single", False): (0.70, 4.6, 4.6, None),
-    ("rope", "drma", True): (1.00, 2.4, 2.9, None), ("rope", "drma", False): (0.80, 3.8, 3.8, None),
-    ("blocks", "single", True): (0.70, 7.1, 12.0, None), ("blocks", "single", False): (0.20, 9.3, 9.3, None),
-    ("blocks", "drma", True): (0.70, 6.5, 6.8, None), ("blocks", "drma", False): (0.70, 6.9, 6.9, None),
-    ("bottles-1", "single", True): (1.00, 6.8, 7.8, 216.86), ("bottles-1", "drma", True): (1.00, 5.0, 5.7, 157.46),
-    ("bottles-2", "single", True): (0.90, 7.3, 8.9, 228.61), ("bottles-2", "drma", True): (1.00, 5.0, 5.8, 162.32),
+    ("rope", "single", True): (0.90, 3.2, 5.2, None),
+    ("rope", "single", False): (0.70, 4.6, 4.6, None),
+    ("rope", "drma", True): (1.00, 2.4, 2.9, None),
+    ("rope", "drma", False): (0.80, 3.8, 3.8, None),
+    ("blocks", "single", True): (0.70, 7.1, 12.0, None),
+    ("blocks", "single", False): (0.20, 9.3, 9.3, None),
+    ("blocks", "drma", True): (0.70, 6.5, 6.8, None),
+    ("blocks", "drma", False): (0.70, 6.9, 6.9, None),
+    ("bottles-1", "single", True): (1.00, 6.8, 7.8, 216.86),
+    ("bottles-1", "drma", True): (1.00, 5.0, 5.7, 157.46),
+    ("bottles-2", "single", True): (0.90, 7.3, 8.9, 228.61),
+    ("bottles-2", "drma", True): (1.00, 5.0, 5.8, 162.32),
 }
-
 
 
 @dataclass(frozen=True)
@@ -66,8 +71,7 @@ class TrialSpec:
     out: str
 
 
-def trial_specs(cases: list[SceneCase], llms: list[str], modes: list[str], feedbacks: list[bool], out: Path,
-                oracle: bool = True) -> list[TrialSpec]:
+def trial_specs(cases: list[SceneCase], llms: list[str], modes: list[str], feedbacks: list[bool], out: Path, oracle: bool = True) -> list[TrialSpec]:
     """The grid: every case × LLM × mode × feedback, then (``oracle``) the oracle row per
     case, each trial with its own run folder under ``out/trials``."""
     specs = [TrialSpec(c.group, c.ref, c.seed, c.optimum, llm, mode, fb, "") for llm in llms for mode in modes for fb in feedbacks for c in cases]
@@ -164,20 +168,33 @@ def summarise(records: Iterable[dict[str, Any]]) -> list[GroupRow]:
         optima = [t["optimum"] for t in ts if t.get("optimum")]
         ratios = [t["steps"] / t["optimum"] for t in ok if t.get("optimum")]
         refused = {s: sum(int(t.get("refusals", {}).get(s, 0)) for t in ts) for s in STAGES}
-        rows.append(GroupRow(
-            group, llm, mode, bool(feedback), seed_ranges(t["seed"] for t in ts), len(ts), len(ok), low, high,
-            ans=mean(t.get("steps", 0) for t in ts), optimum=mean(optima) if optima else None,
-            ans_over_optimum=mean(ratios) if ratios else None, anp=mean(t.get("planning_iterations", 0) for t in ts),
-            aet_s=mean(t.get("execution_time_s", 0.0) for t in ts), refused=refused, errors=sum(1 for t in ts if t.get("error")),
-        ))
+        rows.append(
+            GroupRow(
+                group,
+                llm,
+                mode,
+                bool(feedback),
+                seed_ranges(t["seed"] for t in ts),
+                len(ts),
+                len(ok),
+                low,
+                high,
+                ans=mean(t.get("steps", 0) for t in ts),
+                optimum=mean(optima) if optima else None,
+                ans_over_optimum=mean(ratios) if ratios else None,
+                anp=mean(t.get("planning_iterations", 0) for t in ts),
+                aet_s=mean(t.get("execution_time_s", 0.0) for t in ts),
+                refused=refused,
+                errors=sum(1 for t in ts if t.get("error")),
+            )
+        )
     return rows
 
 
 def failed_record(spec: dict[str, Any], error: BaseException | str) -> dict[str, Any]:
     """The record of a trial that raised: a failed trial that spent nothing, with its error."""
     text = error if isinstance(error, str) else f"{type(error).__name__}: {error}"
-    return {**spec, "success": False, "steps": 0, "planning_iterations": 0, "execution_time_s": 0.0, "llm_calls": 0,
-            "refusals": {}, "error": text}
+    return {**spec, "success": False, "steps": 0, "planning_iterations": 0, "execution_time_s": 0.0, "llm_calls": 0, "refusals": {}, "error": text}
 
 
 @dataclass

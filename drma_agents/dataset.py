@@ -50,8 +50,10 @@ def check_training_seeds(seeds: list[int] | range) -> None:
     """Refuse any scene seed outside 0..999 (seeds >= 1000 are evaluation only)."""
     bad = [s for s in seeds if not 0 <= int(s) < FIRST_EVAL_SEED]
     if bad:
-        raise DatasetError(f"scene seeds {bad[:5]}{'…' if len(bad) > 5 else ''} are not training seeds: training uses seeds 0-{FIRST_EVAL_SEED - 1} "
-                           f"only, seeds >= {FIRST_EVAL_SEED} are kept for evaluation")
+        raise DatasetError(
+            f"scene seeds {bad[:5]}{'…' if len(bad) > 5 else ''} are not training seeds: training uses seeds 0-{FIRST_EVAL_SEED - 1} "
+            f"only, seeds >= {FIRST_EVAL_SEED} are kept for evaluation"
+        )
 
 
 @dataclass
@@ -92,8 +94,11 @@ def _refusal(layout: SceneLayout, state: WorldState, round_no: int, best: StepPl
     """The reason a plausible wrong plan is refused, worded as the validator words it."""
     kind = rng.random()
     if kind < 0.2:  # the small model's typical format slip: the placeholder copied
-        fields = {"round": round_no, "left_arm": "<action>", "right_arm": str(best.right)} if rng.random() < 0.5 else \
-                 {"round": round_no, "left_arm": str(best.left), "right_arm": "<action>"}
+        fields = (
+            {"round": round_no, "left_arm": "<action>", "right_arm": str(best.right)}
+            if rng.random() < 0.5
+            else {"round": round_no, "left_arm": str(best.left), "right_arm": "<action>"}
+        )
         try:
             parse_plan(fields, round_no)
         except FormatError as exc:
@@ -103,26 +108,40 @@ def _refusal(layout: SceneLayout, state: WorldState, round_no: int, best: StepPl
     return " ".join(f.reason for f in fails[:3]) or "the plan was refused"
 
 
-def _examples_at(layout: SceneLayout, state: WorldState, round_no: int, best: StepPlan, spec: DatasetSpec, rng: random.Random,
-                 meta: dict[str, Any], feedback: list[str]) -> Iterator[Example]:
+def _examples_at(
+    layout: SceneLayout, state: WorldState, round_no: int, best: StepPlan, spec: DatasetSpec, rng: random.Random, meta: dict[str, Any], feedback: list[str]
+) -> Iterator[Example]:
     plan = plan_text(round_no, best)
     meta = {**meta, "round": round_no, "best": str(best), "feedback": bool(feedback)}
     if "single" in spec.modes:
-        yield Example([{"role": "system", "content": prompts.single_system(layout)},
-                       {"role": "user", "content": prompts.single_turn(layout, state, round_no, feedback)}], plan, {**meta, "mode": "single", "turn": 0})
+        yield Example(
+            [{"role": "system", "content": prompts.single_system(layout)}, {"role": "user", "content": prompts.single_turn(layout, state, round_no, feedback)}],
+            plan,
+            {**meta, "mode": "single", "turn": 0},
+        )
     if "drma" in spec.modes:
         opener = "left" if round_no % 2 == 1 else "right"
         other = "right" if opener == "left" else "left"
-        yield Example([{"role": "system", "content": prompts.agent_system(layout, opener)},
-                       {"role": "user", "content": prompts.agent_turn(layout, state, opener, round_no, feedback, [], False)}],
-                      proposal_text(best), {**meta, "mode": "drma", "turn": 0, "agent": AGENT_OF[opener]})
+        yield Example(
+            [
+                {"role": "system", "content": prompts.agent_system(layout, opener)},
+                {"role": "user", "content": prompts.agent_turn(layout, state, opener, round_no, feedback, [], False)},
+            ],
+            proposal_text(best),
+            {**meta, "mode": "drma", "turn": 0, "agent": AGENT_OF[opener]},
+        )
         proposed = best
         if rng.random() < spec.wrong_proposal:
             proposed = rng.choice(joint_steps(layout))
         said = json.loads(proposal_text(proposed))["message"]
-        yield Example([{"role": "system", "content": prompts.agent_system(layout, other)},
-                       {"role": "user", "content": prompts.agent_turn(layout, state, other, round_no, feedback, [(AGENT_OF[opener], said)], True)}],
-                      plan, {**meta, "mode": "drma", "turn": 1, "agent": AGENT_OF[other], "proposal_wrong": proposed != best})
+        yield Example(
+            [
+                {"role": "system", "content": prompts.agent_system(layout, other)},
+                {"role": "user", "content": prompts.agent_turn(layout, state, other, round_no, feedback, [(AGENT_OF[opener], said)], True)},
+            ],
+            plan,
+            {**meta, "mode": "drma", "turn": 1, "agent": AGENT_OF[other], "proposal_wrong": proposed != best},
+        )
 
 
 def rollout_examples(layout: SceneLayout, spec: DatasetSpec, rng: random.Random, meta: dict[str, Any]) -> Iterator[Example]:

@@ -78,8 +78,15 @@ class Proposal:
 
 
 def call_llm(
-    client: LLMClient, who: str, messages: list[Message], schema: dict[str, Any] | None, settings: LLMSettings, seed: int,
-    transcript: Transcript, stats: CallStats, **where: Any,
+    client: LLMClient,
+    who: str,
+    messages: list[Message],
+    schema: dict[str, Any] | None,
+    settings: LLMSettings,
+    seed: int,
+    transcript: Transcript,
+    stats: CallStats,
+    **where: Any,
 ) -> Reply:
     """One recorded LLM call (prompt, reply, tokens, latency, seed, temperature)."""
     reply = client.complete(messages, schema, seed=seed, temperature=settings.temperature, max_tokens=settings.max_tokens)
@@ -87,9 +94,19 @@ def call_llm(
         reply = dataclasses.replace(reply, content=writable(reply.content))
     stats.add(reply)
     transcript.write(
-        "llm_call", agent=who, provider=client.name, messages=messages, schema=schema, reply=reply.content,
-        prompt_tokens=reply.prompt_tokens, completion_tokens=reply.completion_tokens, latency_s=round(reply.latency_s, 4),
-        seed=seed, temperature=settings.temperature, max_tokens=settings.max_tokens, **where,
+        "llm_call",
+        agent=who,
+        provider=client.name,
+        messages=messages,
+        schema=schema,
+        reply=reply.content,
+        prompt_tokens=reply.prompt_tokens,
+        completion_tokens=reply.completion_tokens,
+        latency_s=round(reply.latency_s, 4),
+        seed=seed,
+        temperature=settings.temperature,
+        max_tokens=settings.max_tokens,
+        **where,
     )
     return reply
 
@@ -98,8 +115,15 @@ DECODINGS = ("free", "score")
 
 
 def choose_llm(
-    client: LLMClient, who: str, messages: list[Message], options: list[str], settings: LLMSettings, seed: int,
-    transcript: Transcript, stats: CallStats, **where: Any,
+    client: LLMClient,
+    who: str,
+    messages: list[Message],
+    options: list[str],
+    settings: LLMSettings,
+    seed: int,
+    transcript: Transcript,
+    stats: CallStats,
+    **where: Any,
 ) -> Reply:
     """One recorded scored call: the client picks the likeliest of ``options`` (the reply
     texts of the feasible steps); recorded like a generated call, with the options."""
@@ -109,9 +133,20 @@ def choose_llm(
     reply = choose(messages, options, seed=seed)
     stats.add(reply)
     transcript.write(
-        "llm_call", agent=who, provider=client.name, messages=messages, schema=None, options=options, reply=reply.content,
-        prompt_tokens=reply.prompt_tokens, completion_tokens=reply.completion_tokens, latency_s=round(reply.latency_s, 4),
-        seed=seed, temperature=settings.temperature, max_tokens=settings.max_tokens, **where,
+        "llm_call",
+        agent=who,
+        provider=client.name,
+        messages=messages,
+        schema=None,
+        options=options,
+        reply=reply.content,
+        prompt_tokens=reply.prompt_tokens,
+        completion_tokens=reply.completion_tokens,
+        latency_s=round(reply.latency_s, 4),
+        seed=seed,
+        temperature=settings.temperature,
+        max_tokens=settings.max_tokens,
+        **where,
     )
     return reply
 
@@ -164,11 +199,24 @@ def dialogue_round(
         ]
         seed = settings.seed * 100_003 + round_no * 1009 + attempt * 31 + k
         if settings.decoding == "score":
-            reply = choose_llm(agent.client, agent.name, messages, scored_options(layout, state, round_no, final), settings, seed,
-                               transcript, stats, round=round_no, attempt=attempt, turn=k, final=final)
+            reply = choose_llm(
+                agent.client,
+                agent.name,
+                messages,
+                scored_options(layout, state, round_no, final),
+                settings,
+                seed,
+                transcript,
+                stats,
+                round=round_no,
+                attempt=attempt,
+                turn=k,
+                final=final,
+            )
         else:
-            reply = call_llm(agent.client, agent.name, messages, schema, settings, seed, transcript, stats,
-                             round=round_no, attempt=attempt, turn=k, final=final)
+            reply = call_llm(
+                agent.client, agent.name, messages, schema, settings, seed, transcript, stats, round=round_no, attempt=attempt, turn=k, final=final
+            )
         spoken.add(agent.name)
         try:
             turn = parse_turn(reply.content)
@@ -182,8 +230,10 @@ def dialogue_round(
         if turn.plan is not None and both_spoke:
             return Proposal(turn.plan, None, agent.name, turns)
         if final:
-            reason = (f"{agent.name} was the last speaker of round {round_no} but gave no plan; "
-                      f'the last speaker must give "plan": {{"round": {round_no}, "left_arm": ..., "right_arm": ...}}')
+            reason = (
+                f"{agent.name} was the last speaker of round {round_no} but gave no plan; "
+                f'the last speaker must give "plan": {{"round": {round_no}, "left_arm": ..., "right_arm": ...}}'
+            )
             return Proposal(None, Failure("format", reason), agent.name, turns)
         asked_to_summarise = turn.next == "summarize"
     raise AssertionError("unreachable: the last turn always returns")  # pragma: no cover

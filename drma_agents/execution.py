@@ -96,10 +96,18 @@ class MotionRecord:
     t_start: float  # s of motion time before this one (for plots)
 
     def summary(self) -> dict[str, Any]:
-        return {"round": self.round, "label": self.label, "duration_s": self.trajectory.duration, "planning_s": round(self.planning_s, 4),
-                "status": self.result.status, "clamped_ticks": self.result.clamped_ticks, "clamp_notes": list(self.result.clamp_notes),
-                "fault": None if self.result.fault is None else f"{self.result.fault.code}: {self.result.fault.message}",
-                "final_error_rad": self.result.final_error, "loop": self.result.stats.summary()}
+        return {
+            "round": self.round,
+            "label": self.label,
+            "duration_s": self.trajectory.duration,
+            "planning_s": round(self.planning_s, 4),
+            "status": self.result.status,
+            "clamped_ticks": self.result.clamped_ticks,
+            "clamp_notes": list(self.result.clamp_notes),
+            "fault": None if self.result.fault is None else f"{self.result.fault.code}: {self.result.fault.message}",
+            "final_error_rad": self.result.final_error,
+            "loop": self.result.stats.summary(),
+        }
 
 
 class StepFailed(DrmaError):
@@ -236,8 +244,10 @@ class PhysicalEnvironment:
     def _run_checked(self, kf: Keyframes, motion: CheckedMotion, before: WorldState) -> None:
         """Play the checked step segment by segment (see the module docstring)."""
         if abs(motion.trajectory.timing.period - self.loop.period) > 1e-12:
-            raise StepFailed(f"the step was planned at {motion.trajectory.timing.period * 1e3:g} ms, the loop runs at "
-                             f"{self.loop.period * 1e3:g} ms: validate with the loop's period")
+            raise StepFailed(
+                f"the step was planned at {motion.trajectory.timing.period * 1e3:g} ms, the loop runs at "
+                f"{self.loop.period * 1e3:g} ms: validate with the loop's period"
+            )
         held = {s: before.arm(s).holding for s in SIDES}
         segments = list(motion.trajectory.segments)
         planning = motion.trajectory.planning_s  # charged to the first segment played
@@ -256,12 +266,18 @@ class PhysicalEnvironment:
                 replans[key] = replans.get(key, 0) + 1
                 if replans[key] > self.settings.replans_per_segment:
                     raise StepFailed(f"the robot stays {gap * 1000:.1f} mm (pair closing bound) off the checked start of {seg.label}")
-                log.info("%s: measured start %.2f mm off the checked one (allowance %.2f mm): re-planning and re-checking",
-                         seg.label, gap * 1e3, motion.allowance * 1e3)
+                log.info(
+                    "%s: measured start %.2f mm off the checked one (allowance %.2f mm): re-planning and re-checking",
+                    seg.label,
+                    gap * 1e3,
+                    motion.allowance * 1e3,
+                )
                 new, fail = motion.replan(q_now, seg.phase)
                 if fail is not None or new is None:
-                    raise StepFailed(f"the robot is {gap * 1000:.1f} mm off the checked start of {seg.label}, and the motion re-planned "
-                                     f"from where it is does not pass the check: {fail.reason if fail else 'no motion'}")
+                    raise StepFailed(
+                        f"the robot is {gap * 1000:.1f} mm off the checked start of {seg.label}, and the motion re-planned "
+                        f"from where it is does not pass the check: {fail.reason if fail else 'no motion'}"
+                    )
                 motion, segments, i = new, list(new.trajectory.segments), 0
                 planning += new.trajectory.planning_s
                 self.replans += 1
@@ -283,8 +299,7 @@ class PhysicalEnvironment:
         step when a part is lost (after the segment: it ends at rest)."""
         traj = seg.trajectory
         vac = self.backend.read().vacuum_ok
-        watched = [k for k, s in enumerate(SIDES) if held[s] is not None and vac.get(s, False)
-                   and traj.suction is not None and bool(traj.suction[:, k].all())]
+        watched = [k for k, s in enumerate(SIDES) if held[s] is not None and vac.get(s, False) and traj.suction is not None and bool(traj.suction[:, k].all())]
         lost: dict[str, int] = {}
         if watched:
             need = max(1, int(round(self.settings.drop_debounce_s / traj.dt)))
@@ -302,8 +317,9 @@ class PhysicalEnvironment:
             for side in lost:
                 self._suction[side] = False
             self._valves_now(seg.label)
-            text = " and ".join(f"the {side} suction cup lost {held[side]} during {seg.label} (vacuum gone {t * traj.dt:.2f} s into it)"
-                                for side, t in lost.items())
+            text = " and ".join(
+                f"the {side} suction cup lost {held[side]} during {seg.label} (vacuum gone {t * traj.dt:.2f} s into it)" for side, t in lost.items()
+            )
             for side in lost:
                 held[side] = None
             raise StepFailed(text)
@@ -327,8 +343,7 @@ class PhysicalEnvironment:
             for s, _ in missed:
                 self._suction[s] = False
             self._valves_now("grasp")
-            raise StepFailed(" and ".join(f"the {s} suction cup did not seal on {name} (no vacuum after a {dwell_s:.1f} s dwell)"
-                                          for s, name in missed))
+            raise StepFailed(" and ".join(f"the {s} suction cup did not seal on {name} (no vacuum after a {dwell_s:.1f} s dwell)" for s, name in missed))
 
     def _valves_now(self, label: str) -> None:
         """Close valves now (through the loop, one sample at the measured position), not
@@ -384,8 +399,10 @@ class PhysicalEnvironment:
         if not result.ok:
             why = result.stop_reason or (f"{result.fault.code}: {result.fault.message}" if result.fault else result.status)
             if self.backend.lifecycle != Lifecycle.ACTIVE:
-                raise ExecutionAborted(f"the motion to {label} was stopped ({result.status}: {why}); the robot is stopped and its drives "
-                                       f"are {self.backend.lifecycle.value} — check it, then start a new run")
+                raise ExecutionAborted(
+                    f"the motion to {label} was stopped ({result.status}: {why}); the robot is stopped and its drives "
+                    f"are {self.backend.lifecycle.value} — check it, then start a new run"
+                )
             raise StepFailed(f"the motion to {label} did not complete ({result.status}: {why})")
 
     def _track_after_failure(self, before: WorldState) -> None:

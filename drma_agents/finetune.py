@@ -156,7 +156,7 @@ def tokenise(rows: list[dict[str, Any]], base_model: Path) -> list[Tokenised]:
         if tuple(full[: len(pre)]) != pre:
             pre = ()
         rep = reply_tokens(vocab, r["reply"])
-        out.append(Tokenised(pre, full[len(pre):] + rep, len(rep)))
+        out.append(Tokenised(pre, full[len(pre) :] + rep, len(rep)))
     return out
 
 
@@ -169,7 +169,7 @@ def order(items: list[Tokenised], group: int, seed: int) -> list[list[int]]:
     steps = []
     for idx in by_prefix.values():
         rng.shuffle(idx)
-        steps += [idx[k:k + group] for k in range(0, len(idx), group)]
+        steps += [idx[k : k + group] for k in range(0, len(idx), group)]
     rng.shuffle(steps)
     return steps
 
@@ -268,8 +268,9 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
     model = load_base(base, cfg.threads)
     n_layers = int(model.config.num_hidden_layers)
     layers = list(range(n_layers - cfg.top_layers, n_layers)) if cfg.top_layers else None
-    lcfg = LoraConfig(r=cfg.rank, lora_alpha=cfg.alpha, lora_dropout=cfg.dropout, target_modules=list(TARGETS),
-                      layers_to_transform=layers, task_type="CAUSAL_LM")
+    lcfg = LoraConfig(
+        r=cfg.rank, lora_alpha=cfg.alpha, lora_dropout=cfg.dropout, target_modules=list(TARGETS), layers_to_transform=layers, task_type="CAUSAL_LM"
+    )
     model = get_peft_model(model, lcfg)
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=0.0)
@@ -292,8 +293,17 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
 
     def save_checkpoint() -> None:
         tmp = ckpt.with_suffix(".tmp")
-        torch.save({"lora": get_peft_model_state_dict(model), "optimizer": opt.state_dict(), "state": asdict(st),
-                    "torch_rng": torch.get_rng_state(), "dataset_sha256": _datasets_sha(cfg), "identity": cfg.identity()}, tmp)
+        torch.save(
+            {
+                "lora": get_peft_model_state_dict(model),
+                "optimizer": opt.state_dict(),
+                "state": asdict(st),
+                "torch_rng": torch.get_rng_state(),
+                "dataset_sha256": _datasets_sha(cfg),
+                "identity": cfg.identity(),
+            },
+            tmp,
+        )
         os.replace(tmp, ckpt)  # a crash while saving never leaves a broken checkpoint
         log.info("checkpoint: step %d/%d -> %s", st.step, st.total, ckpt)
 
@@ -319,8 +329,9 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
         if st.total == 0 and st.step >= cfg.calibrate_steps:
             # Sized from this machine's speed now (it is shared): the steps that fit the budget.
             st.total = max(st.step + 1, min(epoch_total, int(cfg.time_budget_s * st.step / st.wall_s)))
-            log.info("%.1f s per step: sized the run to %d steps (%d examples) for %.0f s", st.wall_s / st.step, st.total,
-                     st.total * cfg.group, cfg.time_budget_s)
+            log.info(
+                "%.1f s per step: sized the run to %d steps (%d examples) for %.0f s", st.wall_s / st.step, st.total, st.total * cfg.group, cfg.time_budget_s
+            )
         if st.step % cfg.log_every == 0 or st.step == st.total:
             st.losses.append((st.step, st.examples, sum(window) / len(window)))
             log.info("step %d/%d  examples %d  reply loss %.3f  %.0f tok/s", st.step, st.total, st.examples, st.losses[-1][2], st.tokens / max(st.wall_s, 1e-9))
@@ -339,15 +350,29 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
     adapter = convert(peft_dir, base_config, out / "adapter.gguf", cfg.llama_cpp_src)
     load_s = check_loads(base, adapter, cfg.threads)
     manifest = {
-        "finished": finished, "steps": st.step, "total_steps": st.total, "examples_seen": st.examples, "tokens": st.tokens,
-        "wall_s": round(st.wall_s, 1), "tokens_per_s": round(st.tokens / max(st.wall_s, 1e-9), 1),
+        "finished": finished,
+        "steps": st.step,
+        "total_steps": st.total,
+        "examples_seen": st.examples,
+        "tokens": st.tokens,
+        "wall_s": round(st.wall_s, 1),
+        "tokens_per_s": round(st.tokens / max(st.wall_s, 1e-9), 1),
         "base_model": {"file": base.name, "sha256": sha256_file(base)},
         "dataset": {"examples": len(rows), "files": [{"file": Path(p).name, "sha256": sha256_file(p), "spec": _dataset_spec(p)} for p in cfg.dataset]},
-        "hyper": cfg.hyper(), "targets": list(TARGETS), "trainable_parameters": sum(p.numel() for p in params),
+        "hyper": cfg.hyper(),
+        "targets": list(TARGETS),
+        "trainable_parameters": sum(p.numel() for p in params),
         "loss_curve": [list(x) for x in st.losses],
-        "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
-                    "threads": cfg.threads, "torch": torch.__version__, "load_avg": round(os.getloadavg()[0], 2)},
-        "peft_dir": str(peft_dir), "checkpoint": str(ckpt),
+        "machine": {
+            "platform": platform.platform(),
+            "processor": platform.processor() or platform.machine(),
+            "cpus": os.cpu_count(),
+            "threads": cfg.threads,
+            "torch": torch.__version__,
+            "load_avg": round(os.getloadavg()[0], 2),
+        },
+        "peft_dir": str(peft_dir),
+        "checkpoint": str(ckpt),
         "adapter": {"file": adapter.name, "sha256": sha256_file(adapter), "bytes": adapter.stat().st_size, "llama_cpp_load_s": round(load_s, 2)},
     }
     _plot_loss(st.losses, out / "loss.png")

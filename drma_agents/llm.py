@@ -87,8 +87,9 @@ def default_provider() -> str:
     return "ollama" if os.environ.get("OLLAMA_HOST") else "embedded"
 
 
-def make_client(provider: str, *, model: str | None = None, host: str | None = None, script: str | None = None, agent: str | None = None,
-                layout: Any = None, **options: Any) -> LLMClient:
+def make_client(
+    provider: str, *, model: str | None = None, host: str | None = None, script: str | None = None, agent: str | None = None, layout: Any = None, **options: Any
+) -> LLMClient:
     """A client for ``provider``.
 
     - ``embedded``: ``model`` is a GGUF path (default: the SmolLM2-135M-Instruct file the

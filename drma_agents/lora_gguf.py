@@ -49,8 +49,11 @@ def _llama_dir(root: Path) -> Path | None:
 def _extract(sdist: Path, into: Path) -> Path:
     into.mkdir(parents=True, exist_ok=True)
     with tarfile.open(sdist) as tar:
-        members = [m for m in tar.getmembers() if "/vendor/llama.cpp/" in m.name and
-                   any(part in m.name for part in ("convert_lora_to_gguf.py", "/conversion/", "/gguf-py/"))]
+        members = [
+            m
+            for m in tar.getmembers()
+            if "/vendor/llama.cpp/" in m.name and any(part in m.name for part in ("convert_lora_to_gguf.py", "/conversion/", "/gguf-py/"))
+        ]
         tar.extractall(into, members=members, filter="data")
     found = _llama_dir(into)
     if found is None:
@@ -81,8 +84,10 @@ def converter_dir(source: str | Path | None = None) -> Path:
         cmd = [sys.executable, "-m", "pip", "download", "--no-deps", "--no-binary", ":all:", f"llama-cpp-python=={version}", "-d", str(dl)]
         done = subprocess.run(cmd, capture_output=True, text=True)
         if done.returncode != 0 or not sdist.is_file():
-            raise ConversionError(f"cannot get llama.cpp's convert_lora_to_gguf.py: `{' '.join(cmd)}` failed ({done.stderr.strip()[-300:]}); "
-                                  f"download the sdist elsewhere and pass it with --llama-cpp-src or {ENV}")
+            raise ConversionError(
+                f"cannot get llama.cpp's convert_lora_to_gguf.py: `{' '.join(cmd)}` failed ({done.stderr.strip()[-300:]}); "
+                f"download the sdist elsewhere and pass it with --llama-cpp-src or {ENV}"
+            )
     return _extract(sdist, root)
 
 

@@ -88,7 +88,7 @@ def repair_truncated(text: str) -> dict[str, Any] | None:
     body = text[start:].rstrip()
     if esc:
         body = body[:-1]
-    tail = ('"' if in_str else "")
+    tail = '"' if in_str else ""
     for candidate in (body + tail, (body + tail).rstrip(",: ")):
         try:
             obj = json.loads(candidate + "".join(reversed(stack)))
@@ -153,8 +153,9 @@ def parse_plan(plan: dict[str, Any] | None, round_no: int) -> StepPlan:
     current round.
     """
     if not plan:
-        raise FormatError(f'the reply gives no plan; the last speaker must write "plan": {{"round": {round_no}, '
-                          '"left_arm": "<action>", "right_arm": "<action>"}')
+        raise FormatError(
+            f'the reply gives no plan; the last speaker must write "plan": {{"round": {round_no}, "left_arm": "<action>", "right_arm": "<action>"}}'
+        )
     missing = [k for k in ("left_arm", "right_arm") if k not in plan]
     if missing:
         raise FormatError(f"the plan has no {' and no '.join(missing)} action; it needs exactly one action for each arm")

@@ -26,8 +26,7 @@ class Planner(Protocol):
     mode: str  # "drma" or "single"
     stats: CallStats
 
-    def propose(self, layout: SceneLayout, state: WorldState, round_no: int, attempt: int, feedback: list[str], transcript: Transcript) -> Proposal:
-        ...
+    def propose(self, layout: SceneLayout, state: WorldState, round_no: int, attempt: int, feedback: list[str], transcript: Transcript) -> Proposal: ...
 
 
 @dataclass
@@ -63,11 +62,35 @@ class SingleAgentPlanner:
         ]
         seed = self.settings.seed * 100_003 + round_no * 1009 + attempt * 31
         if self.settings.decoding == "score":
-            reply = choose_llm(self.client, "central", messages, scored_options(layout, state, round_no, True), self.settings, seed,
-                               transcript, self.stats, round=round_no, attempt=attempt, turn=0, final=True)
+            reply = choose_llm(
+                self.client,
+                "central",
+                messages,
+                scored_options(layout, state, round_no, True),
+                self.settings,
+                seed,
+                transcript,
+                self.stats,
+                round=round_no,
+                attempt=attempt,
+                turn=0,
+                final=True,
+            )
         else:
-            reply = call_llm(self.client, "central", messages, plan_schema(round_no, mask["left"], mask["right"]), self.settings, seed,
-                             transcript, self.stats, round=round_no, attempt=attempt, turn=0, final=True)
+            reply = call_llm(
+                self.client,
+                "central",
+                messages,
+                plan_schema(round_no, mask["left"], mask["right"]),
+                self.settings,
+                seed,
+                transcript,
+                self.stats,
+                round=round_no,
+                attempt=attempt,
+                turn=0,
+                final=True,
+            )
         try:
             turn = parse_turn(reply.content)
         except FormatError as exc:

@@ -42,9 +42,11 @@ from .world import Observation
 
 log = logging.getLogger(__name__)
 
-COMPARED = {"llm_call": ("agent", "messages", "schema", "seed", "round", "attempt", "turn"),
-            "verdict": ("round", "attempt", "ok", "stage", "reason"),
-            "step": ("round", "plan", "ok", "reason")}
+COMPARED = {
+    "llm_call": ("agent", "messages", "schema", "seed", "round", "attempt", "turn"),
+    "verdict": ("round", "attempt", "ok", "stage", "reason"),
+    "step": ("round", "plan", "ok", "reason"),
+}
 
 
 @dataclass
@@ -78,15 +80,19 @@ class RecordedEnvironment:
     def observe(self) -> Observation:
         rec = self._next("observe", self.observations)
         q = rec.get("q")
-        return Observation(objects={k: tuple(float(c) for c in v) for k, v in (rec.get("objects") or {}).items()},
-                           holding=dict(rec.get("holding") or {}), q=None if q is None else np.asarray(q, dtype=float),
-                           arms_at=dict(rec.get("arms_at") or {}))
+        return Observation(
+            objects={k: tuple(float(c) for c in v) for k, v in (rec.get("objects") or {}).items()},
+            holding=dict(rec.get("holding") or {}),
+            q=None if q is None else np.asarray(q, dtype=float),
+            arms_at=dict(rec.get("arms_at") or {}),
+        )
 
     def execute(self, plan: StepPlan, keyframes: Keyframes | None) -> StepOutcome:
         rec = self._next("execute", self.steps)
         if rec.get("plan") != plan.as_dict():
-            raise TranscriptError(f"replay diverged at step {self._counts['execute']} (round {rec.get('round')}): "
-                                  f"recorded {rec.get('plan')}, now {plan.as_dict()}")
+            raise TranscriptError(
+                f"replay diverged at step {self._counts['execute']} (round {rec.get('round')}): recorded {rec.get('plan')}, now {plan.as_dict()}"
+            )
         return StepOutcome(bool(rec.get("ok")), str(rec.get("reason") or ""), float(rec.get("duration_s") or 0.0))
 
     def success(self) -> bool:
@@ -120,15 +126,23 @@ def replay(path: str | Path, desc: RobotDescription, output: str | Path | None =
     start = records[0]
     layout = layout_from_dict(_field(start, "layout", "run_start", path))
     calls = [r for r in records if r["type"] == "llm_call"]
-    replies = ScriptReplies([{"content": _field(c, "reply", "llm_call", path), "agent": _field(c, "agent", "llm_call", path)} for c in calls],
-                            source=f"{path} (recorded replies)")
+    replies = ScriptReplies(
+        [{"content": _field(c, "reply", "llm_call", path), "agent": _field(c, "agent", "llm_call", path)} for c in calls], source=f"{path} (recorded replies)"
+    )
     s = start.get("settings") or {}
     try:
-        settings = LLMSettings(seed=int(s.get("seed", 0)), temperature=float(s.get("temperature", 0.0)),
-                               max_tokens=int(s.get("max_tokens", 160)), masked=bool(s.get("masked", False)),
-                               decoding=str(s.get("decoding", "free")))
-        config = RunConfig(int(_field(start, "max_replans", "run_start", path)), int(_field(start, "max_rounds", "run_start", path)),
-                           bool(_field(start, "feedback", "run_start", path)))
+        settings = LLMSettings(
+            seed=int(s.get("seed", 0)),
+            temperature=float(s.get("temperature", 0.0)),
+            max_tokens=int(s.get("max_tokens", 160)),
+            masked=bool(s.get("masked", False)),
+            decoding=str(s.get("decoding", "free")),
+        )
+        config = RunConfig(
+            int(_field(start, "max_replans", "run_start", path)),
+            int(_field(start, "max_rounds", "run_start", path)),
+            bool(_field(start, "feedback", "run_start", path)),
+        )
         max_turns = int(start.get("max_turns") or 4)
     except (TypeError, ValueError) as exc:
         raise TranscriptError(f"{path}: the run_start record holds a malformed setting ({exc})") from None
@@ -144,8 +158,12 @@ def replay(path: str | Path, desc: RobotDescription, output: str | Path | None =
     physical = meta.get("backend") not in (None, "symbolic")
     if physical and observations:
         validator = Validator(layout, SceneKinematics(desc, layout, motion_check=_motion_check(meta)))
-        env: Any = RecordedEnvironment(observations, [r for r in records if r["type"] == "step" and r.get("plan") is not None],
-                                       [bool(r.get("success")) for r in records if r["type"] == "round_end"], str(path))
+        env: Any = RecordedEnvironment(
+            observations,
+            [r for r in records if r["type"] == "step" and r.get("plan") is not None],
+            [bool(r.get("success")) for r in records if r["type"] == "round_end"],
+            str(path),
+        )
         against = "recorded observations"
     else:
         if physical:
@@ -166,8 +184,9 @@ def replay(path: str | Path, desc: RobotDescription, output: str | Path | None =
         for i, (a, b) in enumerate(zip(old, new)):
             for k in keys:
                 if a.get(k) != b.get(k):
-                    raise TranscriptError(f"replay diverged at {kind} #{i + 1} (round {a.get('round')}): {k} was {str(a.get(k))[:200]!r}, "
-                                          f"now {str(b.get(k))[:200]!r}")
+                    raise TranscriptError(
+                        f"replay diverged at {kind} #{i + 1} (round {a.get('round')}): {k} was {str(a.get(k))[:200]!r}, now {str(b.get(k))[:200]!r}"
+                    )
             compared += 1
         if len(old) != len(new):
             raise TranscriptError(f"replay diverged: the transcript has {len(old)} {kind} records, the replay {len(new)}")

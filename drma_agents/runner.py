@@ -93,9 +93,19 @@ def run_task(
     K = max(1, cfg.max_replans) if cfg.feedback else 1
     settings = getattr(planner, "settings", None)
     masked = bool(getattr(settings, "masked", False))
-    tr.write("run_start", scene=layout.name, layout=layout_to_dict(layout), mode=planner.mode, feedback=cfg.feedback, masked=masked,
-             max_replans=K, max_rounds=T, max_turns=getattr(planner, "max_turns", None),
-             settings=settings.__dict__ if settings else None, meta=meta or {})
+    tr.write(
+        "run_start",
+        scene=layout.name,
+        layout=layout_to_dict(layout),
+        mode=planner.mode,
+        feedback=cfg.feedback,
+        masked=masked,
+        max_replans=K,
+        max_rounds=T,
+        max_turns=getattr(planner, "max_turns", None),
+        settings=settings.__dict__ if settings else None,
+        meta=meta or {},
+    )
     plan_layout = layout if layout.max_steps == T else dataclasses.replace(layout, max_steps=T)  # prompts say "round t of at most T"
     t0 = time.perf_counter()
     s0 = dataclasses.replace(planner.stats)  # a planner may serve several trials
@@ -122,8 +132,14 @@ def run_task(
         for attempt in range(1, K + 1):
             proposal = planner.propose(plan_layout, state, round_no, attempt, fh if cfg.feedback else [], tr)
             plans += 1
-            tr.write("proposal", round=round_no, attempt=attempt, speaker=proposal.speaker, plan_fields=proposal.plan_fields,
-                     format_failure=proposal.format_failure.reason if proposal.format_failure else None)
+            tr.write(
+                "proposal",
+                round=round_no,
+                attempt=attempt,
+                speaker=proposal.speaker,
+                plan_fields=proposal.plan_fields,
+                format_failure=proposal.format_failure.reason if proposal.format_failure else None,
+            )
             if not cfg.feedback:
                 try:
                     executable = parse_plan(proposal.plan_fields, round_no) if proposal.format_failure is None else None
@@ -166,8 +182,21 @@ def run_task(
             success = True
             break
     st = planner.stats
-    result = TrialResult(layout.name, planner.mode, cfg.feedback, masked, success, steps, plans, rounds, time.perf_counter() - t0,
-                         st.calls - s0.calls, st.prompt_tokens - s0.prompt_tokens, st.completion_tokens - s0.completion_tokens,
-                         st.llm_s - s0.llm_s, failures)
+    result = TrialResult(
+        layout.name,
+        planner.mode,
+        cfg.feedback,
+        masked,
+        success,
+        steps,
+        plans,
+        rounds,
+        time.perf_counter() - t0,
+        st.calls - s0.calls,
+        st.prompt_tokens - s0.prompt_tokens,
+        st.completion_tokens - s0.completion_tokens,
+        st.llm_s - s0.llm_s,
+        failures,
+    )
     tr.write("run_end", result=result.as_dict())
     return result

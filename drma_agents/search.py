@@ -73,8 +73,7 @@ def _roomy(layout: SceneLayout, name: str) -> bool:
     loc = layout.location(name)
     if loc.size[1] >= SIDE_BY_SIDE:
         return True
-    return any(o.name != name and o.size[0] * o.size[1] < loc.size[0] * loc.size[1] and loc.contains(o.center[0], o.center[1])
-               for o in layout.locations)
+    return any(o.name != name and o.size[0] * o.size[1] < loc.size[0] * loc.size[1] and loc.contains(o.center[0], o.center[1]) for o in layout.locations)
 
 
 def _apart(roomy: frozenset[str], state: WorldState, step: StepPlan) -> bool:
@@ -138,16 +137,24 @@ class _Reach:
             # A Place sets the object down at one of the location's slot candidates
             # (world.free_slot), so these are exactly the locations a Place can finish it in.
             target, width = layout.location(goal), footprint(layout.object(name))
-            into[name] = frozenset(loc.name for loc in layout.locations
-                                   if loc.name == goal or any(target.contains(x, y) for x, y in slot_candidates(layout, loc, width)))
+            into[name] = frozenset(
+                loc.name for loc in layout.locations if loc.name == goal or any(target.contains(x, y) for x, y in slot_candidates(layout, loc, width))
+            )
             goal_reach[name] = frozenset().union(*(locations[n] for n in into[name]))
         alone = {loc.name for loc in layout.locations if not any(o.name != loc.name and _overlap(o, loc) for o in layout.locations)}
         rooms: dict[str, list[str]] = {}
         for name, goal in layout.goal.items():
             if goal in alone and into[name] == {goal}:
                 rooms.setdefault(goal, []).append(name)
-        return cls(locations, {o.name: frozenset(o.handled_by) for o in layout.objects}, into, goal_reach, one,
-                   {k: tuple(v) for k, v in rooms.items()}, {o.name: footprint(o) for o in layout.objects})
+        return cls(
+            locations,
+            {o.name: frozenset(o.handled_by) for o in layout.objects},
+            into,
+            goal_reach,
+            one,
+            {k: tuple(v) for k, v in rooms.items()},
+            {o.name: footprint(o) for o in layout.objects},
+        )
 
     def at(self, location: str) -> frozenset[str]:
         return self.locations.get(location, frozenset())  # "table" or home: outside every location, no arm reaches it
@@ -165,8 +172,9 @@ DEAD = 10**6  # heuristic of a state from which the goal cannot be reached
 ROOM_SEARCH = 3  # most objects the room bound tries to take away from one location
 
 
-def _room_moves(layout: SceneLayout, reach: _Reach, location: str, coming: tuple[str, ...],
-                staying: tuple[ObjectState, ...]) -> tuple[int, frozenset[str], frozenset[str]]:
+def _room_moves(
+    layout: SceneLayout, reach: _Reach, location: str, coming: tuple[str, ...], staying: tuple[ObjectState, ...]
+) -> tuple[int, frozenset[str], frozenset[str]]:
     """Fewest resting objects that must be picked up (and set down again) before the objects
     still ``coming`` to ``location`` (its only finishing place) find room there: with the
     ``staying`` objects (resting and needing no move of their own) where they are, the
@@ -205,9 +213,18 @@ def _room_moves(layout: SceneLayout, reach: _Reach, location: str, coming: tuple
     if not fits(frozenset()):
         # Only an object that crowds a cell or fills the capacity can help, and only if an arm may move it.
         widths = set(need) | {width_of[o.name] for o in staying if layout.goal.get(o.name) == location}
-        crowding = [o for o in staying if movers(o) and (loc.contains(o.position[0], o.position[1]) or any(
-            len(clear_cells(layout, location, w, [(o.position[0], o.position[1], width_of[o.name])])) < len(clear_cells(layout, location, w, ()))
-            for w in widths))]
+        crowding = [
+            o
+            for o in staying
+            if movers(o)
+            and (
+                loc.contains(o.position[0], o.position[1])
+                or any(
+                    len(clear_cells(layout, location, w, [(o.position[0], o.position[1], width_of[o.name])])) < len(clear_cells(layout, location, w, ()))
+                    for w in widths
+                )
+            )
+        ]
         names = [o.name for o in crowding]
         moves = min(ROOM_SEARCH, len(names)) + 1 if names else 0
         for k in range(1, min(ROOM_SEARCH, len(names)) + 1):
@@ -231,8 +248,9 @@ def _room(layout: SceneLayout, reach: _Reach, state: WorldState, objects: dict[s
         if not coming:
             continue
         if staying is None:
-            staying = tuple(o for o in state.objects if o.held_by is None and (
-                o.name not in layout.goal or _at_goal(layout, o.location, o.position, layout.goal[o.name])))
+            staying = tuple(
+                o for o in state.objects if o.held_by is None and (o.name not in layout.goal or _at_goal(layout, o.location, o.position, layout.goal[o.name]))
+            )
         moves, culprits, movers = _room_moves(layout, reach, location, coming, staying)
         if moves:
             found.append((moves, culprits, next(iter(movers)) if len(movers) == 1 else "either"))
@@ -240,7 +258,7 @@ def _room(layout: SceneLayout, reach: _Reach, state: WorldState, objects: dict[s
         return {}
     disjoint = sum(len(c) for _, c, _ in found) == len(frozenset().union(*(c for _, c, _ in found)))
     out: dict[str, int] = {}
-    for moves, _, who in (found if disjoint else [max(found, key=lambda f: f[0])]):
+    for moves, _, who in found if disjoint else [max(found, key=lambda f: f[0])]:
         out[who] = out.get(who, 0) + moves
     return out
 
@@ -390,8 +408,15 @@ def _canonical_key(state: WorldState, classes: dict[str, int]) -> tuple:
     return (tuple(tuple(sorted(v)) for _, v in sorted(by_class.items())), arms)
 
 
-def fewest_steps(layout: SceneLayout, start: WorldState | None = None, max_steps: int | None = None, require_home: bool = True,
-                 apart: bool = True, heuristic: str = "tight", exclude_first: frozenset[StepPlan] | set[StepPlan] = frozenset()) -> SearchResult:
+def fewest_steps(
+    layout: SceneLayout,
+    start: WorldState | None = None,
+    max_steps: int | None = None,
+    require_home: bool = True,
+    apart: bool = True,
+    heuristic: str = "tight",
+    exclude_first: frozenset[StepPlan] | set[StepPlan] = frozenset(),
+) -> SearchResult:
     """A* search for the shortest sequence of joint steps that reaches the goal
     (``require_home``: with both arms back home at the end, as the twin's success check;
     ``apart``: the arms never share a location without slots, see :func:`_apart`).

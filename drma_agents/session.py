@@ -37,8 +37,7 @@ class ProviderChoice:
     adapter: str | None = None  # embedded: GGUF LoRA file, "none", or None for the packaged default
 
     @classmethod
-    def parse(cls, spec: str | None, *, host: str | None = None, n_ctx: int = 2048, n_threads: int = 2,
-              adapter: str | None = None) -> ProviderChoice:
+    def parse(cls, spec: str | None, *, host: str | None = None, n_ctx: int = 2048, n_threads: int = 2, adapter: str | None = None) -> ProviderChoice:
         """``--llm PROVIDER[:MODEL]`` → the choice: ``embedded`` (or ``embedded:FILE.gguf``),
         ``ollama:MODEL`` (or ``ollama`` with ``OLLAMA_MODEL`` set), ``script:FILE``, ``search``,
         ``random`` (the random-feasible floor, with scored decoding).
@@ -64,9 +63,15 @@ class ProviderChoice:
         raise AgentError(f"--llm {spec!r}: expected embedded[:FILE.gguf], ollama:MODEL, script:FILE, search or random")
 
     def as_dict(self) -> dict[str, Any]:
-        return {"provider": self.provider, "model": self.model, "host": self.host,
-                "script": None if isinstance(self.script, ScriptReplies) else (str(self.script) if self.script else None),
-                "n_ctx": self.n_ctx, "n_threads": self.n_threads, "adapter": self.adapter}
+        return {
+            "provider": self.provider,
+            "model": self.model,
+            "host": self.host,
+            "script": None if isinstance(self.script, ScriptReplies) else (str(self.script) if self.script else None),
+            "n_ctx": self.n_ctx,
+            "n_threads": self.n_threads,
+            "adapter": self.adapter,
+        }
 
 
 def clients(choice: ProviderChoice, names: tuple[str, ...], layout: SceneLayout | None = None) -> dict[str, LLMClient]:
@@ -91,8 +96,7 @@ def clients(choice: ProviderChoice, names: tuple[str, ...], layout: SceneLayout 
     return {n: make_client(choice.provider, model=choice.model, host=choice.host) for n in names}
 
 
-def make_planner(mode: str, choice: ProviderChoice, settings: LLMSettings | None = None, max_turns: int = 4,
-                 layout: SceneLayout | None = None) -> Planner:
+def make_planner(mode: str, choice: ProviderChoice, settings: LLMSettings | None = None, max_turns: int = 4, layout: SceneLayout | None = None) -> Planner:
     """A DRMA or single-agent planner on the chosen provider (``layout``: the scene, which
     the ``search`` oracle needs; the other providers read it from the prompts only)."""
     settings = settings or LLMSettings()
@@ -104,8 +108,9 @@ def make_planner(mode: str, choice: ProviderChoice, settings: LLMSettings | None
     raise AgentError(f"unknown planning mode {mode!r}; choose {' or '.join(MODES)}")
 
 
-def symbolic_world(desc: RobotDescription, layout: SceneLayout,
-                   motion_check: MotionCheckFactory | None = attractor_motion_check) -> tuple[Validator, SymbolicEnvironment]:
+def symbolic_world(
+    desc: RobotDescription, layout: SceneLayout, motion_check: MotionCheckFactory | None = attractor_motion_check
+) -> tuple[Validator, SymbolicEnvironment]:
     """A validator with kinematics and a symbolic environment whose safety layer is a second,
     independent validator (so the ablation's unvalidated steps are still refused).
     ``motion_check``: how motions between key configurations are checked (default: along the

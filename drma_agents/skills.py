@@ -195,8 +195,14 @@ def joint_failures(layout: SceneLayout, state: WorldState, plan: StepPlan, slots
             continue
         mates = " and ".join(group)
         if act.skill is Skill.GRASP and not (oact.skill is Skill.GRASP and oact.target in group):
-            out.append(Failure("capability", f"{mates} must be grasped at the same time: when {AGENT_OF[side]} grasps {name}, "
-                                             f"{AGENT_OF[other]} must Grasp the other end in the same step.", side))
+            out.append(
+                Failure(
+                    "capability",
+                    f"{mates} must be grasped at the same time: when {AGENT_OF[side]} grasps {name}, "
+                    f"{AGENT_OF[other]} must Grasp the other end in the same step.",
+                    side,
+                )
+            )
         if held and act.skill is Skill.MOVE_TO and not (oact.skill is Skill.MOVE_TO and oact.target == act.target):
             out.append(Failure("capability", f"{mates} are held together: both arms must Move To {act.target} in the same step.", side))
         if held and act.skill is Skill.PLACE and oact.skill is not Skill.PLACE:

@@ -80,7 +80,7 @@ def read_transcript(path: str | Path) -> list[dict[str, Any]]:
     out = []
     for n, rec in read_objects(p, TranscriptError, "the transcript"):
         if not isinstance(rec.get("type"), str):
-            raise TranscriptError(f"{p}:{n}: the record has no \"type\" field (run_start, llm_call, verdict, step, ...)")
+            raise TranscriptError(f'{p}:{n}: the record has no "type" field (run_start, llm_call, verdict, step, ...)')
         out.append(rec)
     if not out or out[0]["type"] != "run_start":
         raise TranscriptError(f"{p} is not a drma agents transcript (it does not begin with a run_start record)")
@@ -94,14 +94,23 @@ def layout_to_dict(layout: SceneLayout) -> dict[str, Any]:
 def layout_from_dict(d: dict[str, Any]) -> SceneLayout:
     """Inverse of :func:`layout_to_dict` (tuples restored)."""
     try:
-        objs = tuple(SceneObject(**{**o, "size": tuple(o["size"]), "position": tuple(o["position"]), "handled_by": tuple(o["handled_by"])})
-                     for o in d["objects"])
-        locs = tuple(Location(**{**lc, "center": tuple(lc["center"]), "size": tuple(lc["size"]), "reachable_by": tuple(lc["reachable_by"])})
-                     for lc in d["locations"])
+        objs = tuple(
+            SceneObject(**{**o, "size": tuple(o["size"]), "position": tuple(o["position"]), "handled_by": tuple(o["handled_by"])}) for o in d["objects"]
+        )
+        locs = tuple(
+            Location(**{**lc, "center": tuple(lc["center"]), "size": tuple(lc["size"]), "reachable_by": tuple(lc["reachable_by"])}) for lc in d["locations"]
+        )
         return SceneLayout(
-            name=d["name"], task=d["task"], objects=objs, locations=locs, goal=dict(d["goal"]),
-            coupled=tuple(tuple(g) for g in d.get("coupled", ())), constraints=tuple(d.get("constraints", ())),
-            seed=int(d.get("seed", 0)), max_steps=int(d.get("max_steps", 10)), extra=dict(d.get("extra", {})),
+            name=d["name"],
+            task=d["task"],
+            objects=objs,
+            locations=locs,
+            goal=dict(d["goal"]),
+            coupled=tuple(tuple(g) for g in d.get("coupled", ())),
+            constraints=tuple(d.get("constraints", ())),
+            seed=int(d.get("seed", 0)),
+            max_steps=int(d.get("max_steps", 10)),
+            extra=dict(d.get("extra", {})),
         )
     except (KeyError, TypeError) as exc:
         raise TranscriptError(f"the transcript's scene layout is incomplete: {exc}") from None

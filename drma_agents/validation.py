@@ -167,9 +167,12 @@ class Verdict:
 
     def as_dict(self) -> dict[str, Any]:
         return {
-            "ok": self.ok, "plan": self.plan.as_dict() if self.plan else None,
-            "stage": self.failure.stage if self.failure else None, "reason": self.failure.reason if self.failure else None,
-            "keyframes": self.keyframes.as_dict() if self.keyframes else None, "elapsed_s": round(self.elapsed_s, 4),
+            "ok": self.ok,
+            "plan": self.plan.as_dict() if self.plan else None,
+            "stage": self.failure.stage if self.failure else None,
+            "reason": self.failure.reason if self.failure else None,
+            "keyframes": self.keyframes.as_dict() if self.keyframes else None,
+            "elapsed_s": round(self.elapsed_s, 4),
         }
 
 
@@ -215,9 +218,11 @@ class SceneKinematics:
             if act.skill is Skill.GRASP:
                 o = state.obj(act.target)
                 top = o.position[2] + layout.object(o.name).height / 2
-                wps = [Waypoint(f"above {o.name}", (o.position[0], o.position[1], top + self.approach)),
-                       Waypoint(f"at {o.name} (grasp)", (o.position[0], o.position[1], top), contact=o.name),
-                       Waypoint(f"lifting {o.name}", (o.position[0], o.position[1], top + self.approach), attached=o.name)]
+                wps = [
+                    Waypoint(f"above {o.name}", (o.position[0], o.position[1], top + self.approach)),
+                    Waypoint(f"at {o.name} (grasp)", (o.position[0], o.position[1], top), contact=o.name),
+                    Waypoint(f"lifting {o.name}", (o.position[0], o.position[1], top + self.approach), attached=o.name),
+                ]
             elif act.skill is Skill.MOVE_TO:
                 loc = layout.location(act.target)
                 if arm.holding:
@@ -231,8 +236,10 @@ class SceneKinematics:
                 slot = slots[side]
                 h = layout.object(arm.holding).height
                 bottom_z = slot[2] - h / 2
-                wps = [Waypoint(f"placing {arm.holding} in {arm.at}", (slot[0], slot[1], bottom_z + h), contact=arm.holding, attached=arm.holding),
-                       Waypoint(f"above {arm.at}", (slot[0], slot[1], bottom_z + h + self.approach))]
+                wps = [
+                    Waypoint(f"placing {arm.holding} in {arm.at}", (slot[0], slot[1], bottom_z + h), contact=arm.holding, attached=arm.holding),
+                    Waypoint(f"above {arm.at}", (slot[0], slot[1], bottom_z + h + self.approach)),
+                ]
             elif act.skill is Skill.RESET:
                 wps = [Waypoint("home posture", None)]
             out[side] = wps
@@ -260,8 +267,17 @@ class SceneKinematics:
                     # arm's home posture (seen: a block grasp 3 mm short). Try that seed too.
                     seed = q.copy()
                     seed[idx] = self.desc.home[idx]
-                    alt = solve_ik(self.robot, self.data, side, T, seed, orientation="axis", lock_torso=True, seeds=self.ik_seeds,
-                                   rng=np.random.default_rng(rng.integers(2**32)))
+                    alt = solve_ik(
+                        self.robot,
+                        self.data,
+                        side,
+                        T,
+                        seed,
+                        orientation="axis",
+                        lock_torso=True,
+                        seeds=self.ik_seeds,
+                        rng=np.random.default_rng(rng.integers(2**32)),
+                    )
                     if alt.success or alt.position_error < res.position_error:
                         res = alt
                 if not res.success:
@@ -277,8 +293,13 @@ class SceneKinematics:
             q = qn
         return configs, None
 
-    def _collides_factory(self, state: WorldState, phase: dict[str, Waypoint | None], prev: dict[str, Waypoint | None],
-                          placed: dict[str, tuple[float, float, float]] | None = None):
+    def _collides_factory(
+        self,
+        state: WorldState,
+        phase: dict[str, Waypoint | None],
+        prev: dict[str, Waypoint | None],
+        placed: dict[str, tuple[float, float, float]] | None = None,
+    ):
         """``collides(q)`` with objects posed and contacts ignored for one phase. ``placed``:
         objects released earlier in this step, at the centre where they were set down."""
         ignore: set[tuple[str, str]] = set()
@@ -395,8 +416,9 @@ class SceneKinematics:
         return frames, None
 
     # ------------------------------------------------------------------ the executed path
-    def _phase_spec(self, q_prev: np.ndarray, q_to: np.ndarray, phase: dict[str, Waypoint | None], label: str,
-                    at_home: set[str], suction: dict[str, bool]) -> PhaseSpec:
+    def _phase_spec(
+        self, q_prev: np.ndarray, q_to: np.ndarray, phase: dict[str, Waypoint | None], label: str, at_home: set[str], suction: dict[str, bool]
+    ) -> PhaseSpec:
         """How one phase moves (skills → motion; ``at_home`` and ``suction`` are updated).
 
         Arms with a Cartesian goal follow the attractor to the tool poses of the key
@@ -431,16 +453,16 @@ class SceneKinematics:
             dwell = tuple(suction[s] for s in SIDES)
         return PhaseSpec(label, {s: poses[s].copy() for s in cartesian}, joints, tuple(resting) if cartesian else (), during, dwell)  # type: ignore[arg-type]  # joints is set for a joint phase
 
-    def _checked_motion(self, phases: list[PhaseSpec], checks: list[Callable[[np.ndarray], CollisionReport]], q_start: np.ndarray,
-                        first_phase: int) -> tuple[CheckedMotion | None, Failure | None]:
+    def _checked_motion(
+        self, phases: list[PhaseSpec], checks: list[Callable[[np.ndarray], CollisionReport]], q_start: np.ndarray, first_phase: int
+    ) -> tuple[CheckedMotion | None, Failure | None]:
         """Build the step from ``q_start`` (from phase ``first_phase`` on) and check every
         segment densely against its phase's scene; the checked motion or the failure."""
         timing = self.motion_check.timing  # type: ignore[union-attr]  # only a StepTrajectoryCheck gets here
         try:
             step = build_step(self.robot, q_start, phases, timing, first_phase=first_phase)
         except PhasePlanningError as exc:
-            return None, Failure("safety", f"unsafe plan: on the way to {exc.label}, the motion planner finds no motion that gets there "
-                                           f"({exc.reason}).")
+            return None, Failure("safety", f"unsafe plan: on the way to {exc.label}, the motion planner finds no motion that gets there ({exc.reason}).")
         for seg in step.segments:
             hit = first_collision(seg.trajectory.q, checks[seg.phase], self.sweep, self.spacing)
             if not hit.free:
@@ -493,5 +515,17 @@ class Validator:
         return Verdict(True, plan, None, keyframes, elapsed_s=time.perf_counter() - t0)
 
 
-__all__ = ["Validator", "Verdict", "Keyframes", "CheckedMotion", "SceneKinematics", "MotionCheck", "MotionCheckFactory",
-           "StepTrajectoryCheck", "straight_joint_motion", "attractor_motion_check", "with_timing", "HOME"]
+__all__ = [
+    "Validator",
+    "Verdict",
+    "Keyframes",
+    "CheckedMotion",
+    "SceneKinematics",
+    "MotionCheck",
+    "MotionCheckFactory",
+    "StepTrajectoryCheck",
+    "straight_joint_motion",
+    "attractor_motion_check",
+    "with_timing",
+    "HOME",
+]

@@ -178,6 +178,7 @@ def clear_cells(layout: SceneLayout, location: str, width: float, others: Iterab
     :func:`free_slot` chooses from; the search's room bound counts them."""
     others = list(others)
     return [
-        (x, y) for x, y in slot_candidates(layout, layout.location(location), width)
+        (x, y)
+        for x, y in slot_candidates(layout, layout.location(location), width)
         if all(np.hypot(x - ox, y - oy) >= (width + ow) / 2 + SLOT_GAP / 2 for ox, oy, ow in others)
     ]

@@ -119,8 +119,7 @@ class Backend(ABC):
         """UNCONFIGURED → INACTIVE: open the bus / load the model, check every device answers."""
         with self.lock:
             if self.lifecycle != Lifecycle.UNCONFIGURED or self._closed:
-                raise self.error(f"{self.name}: connect() needs an unconfigured backend, this one is "
-                                 f"{'closed' if self._closed else self.lifecycle.value}")
+                raise self.error(f"{self.name}: connect() needs an unconfigured backend, this one is {'closed' if self._closed else self.lifecycle.value}")
             try:
                 self._connect()
             except BaseException:
@@ -134,8 +133,10 @@ class Backend(ABC):
             if self.lifecycle == Lifecycle.ACTIVE:
                 return
             if self.lifecycle != Lifecycle.INACTIVE:
-                raise self.error(f"{self.name}: cannot enable from {self.lifecycle.value}: "
-                                 + ("connect first" if self.lifecycle == Lifecycle.UNCONFIGURED else "reset() after the fault first"))
+                raise self.error(
+                    f"{self.name}: cannot enable from {self.lifecycle.value}: "
+                    + ("connect first" if self.lifecycle == Lifecycle.UNCONFIGURED else "reset() after the fault first")
+                )
             self._enable()
             self.lifecycle = Lifecycle.ACTIVE
 

@@ -34,11 +34,12 @@ if TYPE_CHECKING:
 #: ``builder(description, spec) -> Backend``.
 BACKENDS: dict[str, tuple[str, str, frozenset[str]]] = {
     "mujoco": ("drma_sim.backend", "backend_from_spec", frozenset({"scene", "seed", "simulated_time"})),
-    "vcan": ("drma_hw.can.backend", "backend_from_spec",
-             frozenset({"velocity_feedback", "max_load", "trace", "plant", "scene", "seed", "q0", "wait_for_feedback",
-                        "simulated_time", "fault_injection"})),
-    "can": ("drma_hw.can.backend", "backend_from_spec",
-            frozenset({"channel", "interface", "velocity_feedback", "max_load", "trace", "wait_for_feedback"})),
+    "vcan": (
+        "drma_hw.can.backend",
+        "backend_from_spec",
+        frozenset({"velocity_feedback", "max_load", "trace", "plant", "scene", "seed", "q0", "wait_for_feedback", "simulated_time", "fault_injection"}),
+    ),
+    "can": ("drma_hw.can.backend", "backend_from_spec", frozenset({"channel", "interface", "velocity_feedback", "max_load", "trace", "wait_for_feedback"})),
 }
 
 #: Why an option is refused on a backend, when there is more to say than "does not apply".
@@ -104,8 +105,7 @@ class BackendSpec:
     def given(self) -> dict[str, object]:
         """The options that were given (not None), by field name."""
         skip = {"kind", "period", "option_names"}
-        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
-                if f.name not in skip and getattr(self, f.name) is not None}
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name not in skip and getattr(self, f.name) is not None}
 
 
 def make_backend(spec: BackendSpec, description: RobotDescription) -> Backend:

@@ -20,6 +20,7 @@ import numpy as np
 from .errors import DescriptionError
 from .toml_table import TomlTable, read_toml
 
+
 def shipped_calibration(name: str) -> Path:
     """A file of the repository's ``calibration/`` folder: there in a checkout (and an editable
     install), in ``drma_hw/calibration/`` in an installed wheel (setup.py copies it there)."""
@@ -494,9 +495,12 @@ def parse_description(raw: dict[str, Any], path: str | Path = "<memory>") -> Rob
     safety_t.done()
 
     motion_t = top.table("motion")
-    motion = MotionSpec(timing=motion_t.string("timing"), speed=motion_t.number("speed", positive=True),
-                        jerk_ratio=motion_t.number("jerk_ratio", positive=True),
-                        jerk_slack=motion_t.number("jerk_slack", nonnegative=True))
+    motion = MotionSpec(
+        timing=motion_t.string("timing"),
+        speed=motion_t.number("speed", positive=True),
+        jerk_ratio=motion_t.number("jerk_ratio", positive=True),
+        jerk_slack=motion_t.number("jerk_slack", nonnegative=True),
+    )
     if motion.timing not in MOTION_TIMINGS:
         raise motion_t.error("timing", f"must be one of {', '.join(MOTION_TIMINGS)}, got {motion.timing!r}")
     if motion.speed > MAX_MOTION_SPEED:

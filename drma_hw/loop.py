@@ -145,10 +145,15 @@ class ExecutionResult:
 
     def summary(self) -> dict:
         d = {
-            "status": str(self.status), "samples_played": self.samples_played, "fault_tick": self.fault_tick,
-            "final_error_rad": self.final_error, "clamped_ticks": self.clamped_ticks,
-            "clamp_notes": list(self.clamp_notes), "stop_reason": self.stop_reason,
-            "reaction": str(self.reaction), "stop_tick": self.stop_tick,
+            "status": str(self.status),
+            "samples_played": self.samples_played,
+            "fault_tick": self.fault_tick,
+            "final_error_rad": self.final_error,
+            "clamped_ticks": self.clamped_ticks,
+            "clamp_notes": list(self.clamp_notes),
+            "stop_reason": self.stop_reason,
+            "reaction": str(self.reaction),
+            "stop_tick": self.stop_tick,
             "fault": None if self.fault is None else {"source": self.fault.source, "code": self.fault.code, "message": self.fault.message},
         }
         d["loop"] = self.stats.summary()
@@ -321,8 +326,11 @@ class ControlLoop:
         if idle is not None and idle.status != COMPLETED:
             self.idle_result = None
             f = idle.fault
-            raise SafetyError(f"the drives were stopped while holding between motions ({idle.status}: "
-                              + (f"{f.code} from {f.source}: {f.message}" if f else idle.stop_reason) + ")")
+            raise SafetyError(
+                f"the drives were stopped while holding between motions ({idle.status}: "
+                + (f"{f.code} from {f.source}: {f.message}" if f else idle.stop_reason)
+                + ")"
+            )
         if self.backend.lifecycle != Lifecycle.ACTIVE:
             raise BackendError(f"backend {self.backend.name} is {self.backend.lifecycle.value}, enable it before executing a motion")
         nq = self.backend.description.n_joints
@@ -364,8 +372,10 @@ class ControlLoop:
         if np.any(gap > self.start_tolerance):
             j = int(np.argmax(gap))
             name = self.backend.description.joint_names[j]
-            raise SafetyError(f"trajectory starts {gap[j]:.4f} rad away from the measured position of {name} "
-                              f"(tolerance {self.start_tolerance} rad): plan from the current position")
+            raise SafetyError(
+                f"trajectory starts {gap[j]:.4f} rad away from the measured position of {name} "
+                f"(tolerance {self.start_tolerance} rad): plan from the current position"
+            )
         sup.seed(state.q)
         self._stop.clear()
         self._signals = 0
@@ -505,8 +515,10 @@ class ControlLoop:
             if run.held >= run.settle_ticks:
                 j = int(np.argmax(err))
                 name = be.description.joint_names[j]
-                msg = (f"{name} is {err[j]:.4f} rad from the end of the trajectory after holding it "
-                       f"{self.settle_timeout:.2f} s (settle tolerance {self.settle_tolerance} rad)")
+                msg = (
+                    f"{name} is {err[j]:.4f} rad from the end of the trajectory after holding it "
+                    f"{self.settle_timeout:.2f} s (settle tolerance {self.settle_tolerance} rad)"
+                )
                 log.warning("joints did not settle: %s", msg)
                 run.ending = self._result(run, UNSETTLED, Fault(name, "not_settled", msg, time.monotonic()), msg, Reaction.NONE)
                 return self._finish(run)
@@ -528,8 +540,7 @@ class ControlLoop:
             run.cause_tick = run.tick
         # Feedback is trusted when this tick's reading passed the checks and the failure came
         # after it, outside the backend (the trajectory, on_tick, a bug in between).
-        trusted = (exc is not None and fault is None and run.phase in ("plan", "callback") and not sup.stopping
-                   and self.backend.lifecycle == Lifecycle.ACTIVE)
+        trusted = exc is not None and fault is None and run.phase in ("plan", "callback") and not sup.stopping and self.backend.lifecycle == Lifecycle.ACTIVE
         if trusted:
             log.error("%s — controlled stop: ramp to rest, then disable", where)
             stop_fault = sup.latch(Fault("loop", "tick_raised", where, time.monotonic()), controlled=True)
@@ -581,10 +592,8 @@ class ControlLoop:
                 ending.status, ending.reaction = FAULTED, Reaction.ESTOP
                 return
 
-    def _result(self, run: _Run, status: Status, fault: Fault | None, reason: str, reaction: Reaction,
-                error: BaseException | None = None) -> ExecutionResult:
-        return ExecutionResult(status, fault, run.stats, run.i, run.cause_tick, None, math.nan, 0, (), reason, reaction,
-                               None, error)
+    def _result(self, run: _Run, status: Status, fault: Fault | None, reason: str, reaction: Reaction, error: BaseException | None = None) -> ExecutionResult:
+        return ExecutionResult(status, fault, run.stats, run.i, run.cause_tick, None, math.nan, 0, (), reason, reaction, None, error)
 
     def _finish(self, run: _Run) -> bool:
         """Fill in the end state of ``run.ending``."""

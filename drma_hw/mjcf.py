@@ -58,8 +58,13 @@ def robot_mjcf_element(desc: RobotDescription) -> ET.Element:
         bodies[link.name] = body
         if link.mass > 0:
             com, inertia = capsule_inertia(link.capsule, link.mass)
-            ET.SubElement(body, "inertial", pos=_f(com), mass=repr(link.mass),
-                          fullinertia=_f((inertia[0, 0], inertia[1, 1], inertia[2, 2], inertia[0, 1], inertia[0, 2], inertia[1, 2])))
+            ET.SubElement(
+                body,
+                "inertial",
+                pos=_f(com),
+                mass=repr(link.mass),
+                fullinertia=_f((inertia[0, 0], inertia[1, 1], inertia[2, 2], inertia[0, 1], inertia[0, 2], inertia[1, 2])),
+            )
         if link.joint is not None:
             j = link.joint
             ET.SubElement(body, "joint", name=j.name, type="hinge", axis="0 0 1", range=_f((j.lower, j.upper)))
@@ -71,8 +76,9 @@ def robot_mjcf_element(desc: RobotDescription) -> ET.Element:
             else:
                 ET.SubElement(body, "geom", name=link.name, type="sphere", pos=_f(a), size=repr(c.radius), mass="0")
         if link.name == "base_link":
-            ET.SubElement(body, "geom", name="chassis", type="box", pos=_f(desc.chassis.center),
-                          size=_f(np.array(desc.chassis.size) / 2), rgba="0.3 0.3 0.35 1", mass="0")
+            ET.SubElement(
+                body, "geom", name="chassis", type="box", pos=_f(desc.chassis.center), size=_f(np.array(desc.chassis.size) / 2), rgba="0.3 0.3 0.35 1", mass="0"
+            )
 
     # Same exclusions as the collision checker: the shoulder links sit in the torso and the
     # links of one arm that close along the chain touch by construction.

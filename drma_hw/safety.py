@@ -248,27 +248,34 @@ class SafetySupervisor:
             missed = np.asarray(state.missed_cycles)
             if np.count_nonzero(missed >= lim.stale_cycles):
                 j = int(np.argmax(missed))
-                return self.latch(Fault(lim.names[j], "stale_feedback",
-                                        f"no feedback from {lim.names[j]} for {int(missed[j])} SYNC cycles "
-                                        f"(limit {lim.stale_cycles})", now))
+                return self.latch(
+                    Fault(lim.names[j], "stale_feedback", f"no feedback from {lim.names[j]} for {int(missed[j])} SYNC cycles (limit {lim.stale_cycles})", now)
+                )
         else:
             age = now - np.asarray(state.joint_stamps, dtype=float)
             if np.count_nonzero(age > lim.stale_after):
                 j = int(np.argmax(age))
-                return self.latch(Fault(lim.names[j], "stale_feedback",
-                                        f"no feedback from {lim.names[j]} for {age[j] * 1e3:.1f} ms (limit {lim.stale_after * 1e3:.1f} ms)", now))
+                return self.latch(
+                    Fault(
+                        lim.names[j], "stale_feedback", f"no feedback from {lim.names[j]} for {age[j] * 1e3:.1f} ms (limit {lim.stale_after * 1e3:.1f} ms)", now
+                    )
+                )
         out = (q < self._q_low) | (q > self._q_high)
         if np.count_nonzero(out):
             j = int(np.flatnonzero(out)[0])
-            return self.latch(Fault(lim.names[j], "position_limit",
-                                    f"{lim.names[j]} measured at {q[j]:+.4f} rad, outside [{lim.lower[j]:+.4f}, {lim.upper[j]:+.4f}]", now))
+            return self.latch(
+                Fault(lim.names[j], "position_limit", f"{lim.names[j]} measured at {q[j]:+.4f} rad, outside [{lim.lower[j]:+.4f}, {lim.upper[j]:+.4f}]", now)
+            )
         if self._q is not None:
             err = np.abs(q - self._q)
             bad = err > lim.following_error
             if np.count_nonzero(bad):
                 j = int(np.argmax(np.where(bad, err, -1.0)))
-                return self.latch(Fault(lim.names[j], "following_error",
-                                        f"{lim.names[j]} is {err[j]:.4f} rad from its setpoint (limit {lim.following_error[j]:.4f} rad)", now))
+                return self.latch(
+                    Fault(
+                        lim.names[j], "following_error", f"{lim.names[j]} is {err[j]:.4f} rad from its setpoint (limit {lim.following_error[j]:.4f} rad)", now
+                    )
+                )
         return None
 
     # ------------------------------------------------------------------ setpoints
@@ -282,8 +289,9 @@ class SafetySupervisor:
         lim = self.limits
         wanted = np.asarray(q_wanted, dtype=float)
         if wanted.shape != self._q.shape:
-            self.latch(Fault("supervisor", "invalid_setpoint", f"setpoint has shape {wanted.shape}, expected {self._q.shape}", time.monotonic()),
-                       controlled=True)
+            self.latch(
+                Fault("supervisor", "invalid_setpoint", f"setpoint has shape {wanted.shape}, expected {self._q.shape}", time.monotonic()), controlled=True
+            )
             return self._ramp_down()
         finite = np.isfinite(wanted)
         if np.count_nonzero(finite) != finite.size:
@@ -301,10 +309,16 @@ class SafetySupervisor:
             self._count(clamped, notes)
         if worst > lim.max_deviation:
             j = int(np.argmax(dev))
-            fault = self.latch(Fault(lim.names[j], "setpoint_rejected",
-                                     f"wanted {lim.names[j]} at {wanted[j]:+.4f} rad, the limits allow {q_next[j]:+.4f} rad "
-                                     f"this tick ({dev[j]:.4f} rad apart, tolerance {lim.max_deviation} rad): trajectory refused", time.monotonic()),
-                               controlled=True)
+            fault = self.latch(
+                Fault(
+                    lim.names[j],
+                    "setpoint_rejected",
+                    f"wanted {lim.names[j]} at {wanted[j]:+.4f} rad, the limits allow {q_next[j]:+.4f} rad "
+                    f"this tick ({dev[j]:.4f} rad apart, tolerance {lim.max_deviation} rad): trajectory refused",
+                    time.monotonic(),
+                ),
+                controlled=True,
+            )
             # The step just computed is limit-safe and continues the ramp; go on decelerating from here.
             verdict = self._ramp_down()
             return Verdict(verdict.q, fault, notes, True, verdict.at_rest)

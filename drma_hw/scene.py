@@ -110,9 +110,13 @@ def slot_candidates(layout: SceneLayout, loc: Location, width: float) -> list[tu
     down) and the scene checks (whether a goal location can hold its objects).
     """
     inner = [
-        (o.center[0], o.center[1]) for o in layout.locations
-        if o.name != loc.name and o.size[0] * o.size[1] < loc.size[0] * loc.size[1]
-        and loc.contains(o.center[0], o.center[1]) and o.size[0] <= loc.size[0] + 1e-9 and o.size[1] <= loc.size[1] + 1e-9
+        (o.center[0], o.center[1])
+        for o in layout.locations
+        if o.name != loc.name
+        and o.size[0] * o.size[1] < loc.size[0] * loc.size[1]
+        and loc.contains(o.center[0], o.center[1])
+        and o.size[0] <= loc.size[0] + 1e-9
+        and o.size[1] <= loc.size[1] + 1e-9
     ]
     if inner:
         return inner

@@ -60,8 +60,16 @@ def robot_urdf(desc: RobotDescription) -> str:
             inertial = ET.SubElement(el, "inertial")
             ET.SubElement(inertial, "origin", xyz=_f(com), rpy="0 0 0")
             ET.SubElement(inertial, "mass", value=_n(link.mass))
-            ET.SubElement(inertial, "inertia", ixx=_n(inertia[0, 0]), ixy=_n(inertia[0, 1]), ixz=_n(inertia[0, 2]),
-                          iyy=_n(inertia[1, 1]), iyz=_n(inertia[1, 2]), izz=_n(inertia[2, 2]))
+            ET.SubElement(
+                inertial,
+                "inertia",
+                ixx=_n(inertia[0, 0]),
+                ixy=_n(inertia[0, 1]),
+                ixz=_n(inertia[0, 2]),
+                iyy=_n(inertia[1, 1]),
+                iyz=_n(inertia[1, 2]),
+                izz=_n(inertia[2, 2]),
+            )
         if link.capsule is not None:
             c = link.capsule
             for tag in ("visual", "collision"):

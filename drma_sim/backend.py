@@ -46,15 +46,13 @@ class MujocoBackend(Backend):
     error = TwinError
     wall_clock = False  # the twin's time only advances in sync(): idle time does not exist for it
 
-    def __init__(self, description: RobotDescription, scene: Scene | str = "bottles-1", *, seed: int = 0,
-                 period: float = DEFAULT_PERIOD) -> None:
+    def __init__(self, description: RobotDescription, scene: Scene | str = "bottles-1", *, seed: int = 0, period: float = DEFAULT_PERIOD) -> None:
         super().__init__(description)
         self.scene = build_scene(scene, description, seed) if isinstance(scene, str) else scene
         ts = description.twin.timestep
         steps = period / ts
         if not (period > 0 and abs(steps - round(steps)) < 1e-6 and round(steps) >= 1):
-            raise TwinError(f"control period {period} s must be a whole multiple of the twin timestep {ts} s "
-                            f"([twin] timestep in {description.path.name})")
+            raise TwinError(f"control period {period} s must be a whole multiple of the twin timestep {ts} s ([twin] timestep in {description.path.name})")
         self.period = float(period)
         self.twin: Twin | None = None
         self._hold: np.ndarray | None = None  # brake position while not ACTIVE
@@ -66,8 +64,13 @@ class MujocoBackend(Backend):
     def _connect(self) -> None:
         self.twin = Twin(self.scene)
         self._hold = self.twin.q
-        log.info("twin connected: scene %s seed %d, period %.4f s (%d physics steps)", self.scene.name, self.scene.seed,
-                 self.period, round(self.period / self.twin.timestep))
+        log.info(
+            "twin connected: scene %s seed %d, period %.4f s (%d physics steps)",
+            self.scene.name,
+            self.scene.seed,
+            self.period,
+            round(self.period / self.twin.timestep),
+        )
 
     def _enable(self) -> None:
         self._setpoint = self._twin().q  # seeded from the measured position: enabling never moves a joint
@@ -99,9 +102,14 @@ class MujocoBackend(Backend):
             self._faults.append(Fault("twin", "physics_unstable", "the MuJoCo simulation diverged (NaN or bad accelerations)", now))
             self.lifecycle = Lifecycle.ERROR
         return RobotState(
-            timestamp=now, q=tw.q, dq=tw.dq, joint_stamps=stamps,
-            suction_command=tw.suction.commands, vacuum_ok=tw.suction.vacuum_ok(),
-            faults=tuple(self._faults), lifecycle=self.lifecycle,
+            timestamp=now,
+            q=tw.q,
+            dq=tw.dq,
+            joint_stamps=stamps,
+            suction_command=tw.suction.commands,
+            vacuum_ok=tw.suction.vacuum_ok(),
+            faults=tuple(self._faults),
+            lifecycle=self.lifecycle,
             extra={"sim_time": tw.time, "held": tw.suction.held(), "setpoint": tw.target},
         )
 

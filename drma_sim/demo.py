@@ -159,8 +159,7 @@ def plan_demo(scene: Scene, picks: tuple[Pick, ...], period: float = DEFAULT_PER
     return JointTrajectory.concatenate(parts, label=f"demo-{scene.name}")
 
 
-def run_demo(scene: Scene, *, period: float = DEFAULT_PERIOD, video: str | None = None, settle: float = 1.0,
-             realtime: bool = False) -> DemoResult:
+def run_demo(scene: Scene, *, period: float = DEFAULT_PERIOD, video: str | None = None, settle: float = 1.0, realtime: bool = False) -> DemoResult:
     """Plan and play the scripted pick-and-place on a fresh ``mujoco`` backend; record an
     MP4 to ``video`` if given. The success check runs after ``settle`` s of holding home."""
     from drma_hw.loop import ControlLoop

@@ -37,8 +37,22 @@ from .errors import InvalidSceneError, SceneError
 from .names import FAMILIES
 from .scene_file import Solver
 from .scene_spec import PLACE_CLEARANCE, FixtureSpec, LocationSpec, ObjectSpec, Reach, RopeModel, SceneSpec
-from .scenes import (BLOCK_MASS, BLOCK_SIZE, BLOCK_X, BOTTLE_HEIGHT, BOTTLE_MASS, BOTTLE_RADIUS, HOME_RULE, PLATFORM_HEIGHT, REGION_PITCH,
-                     REGION_SIZE, REGIONS, ROPE_END, Scene, realise)
+from .scenes import (
+    BLOCK_MASS,
+    BLOCK_SIZE,
+    BLOCK_X,
+    BOTTLE_HEIGHT,
+    BOTTLE_MASS,
+    BOTTLE_RADIUS,
+    HOME_RULE,
+    PLATFORM_HEIGHT,
+    REGION_PITCH,
+    REGION_SIZE,
+    REGIONS,
+    ROPE_END,
+    Scene,
+    realise,
+)
 
 log = logging.getLogger(__name__)
 
@@ -82,8 +96,7 @@ def _options(family: str, options: dict[str, Any], allowed: dict[str, tuple[int,
     return out
 
 
-def generate_scene(family: str, seed: int, desc: RobotDescription, *, solver: Solver | None, reach: Reach | None = None,
-                   **options: int | None) -> Scene:
+def generate_scene(family: str, seed: int, desc: RobotDescription, *, solver: Solver | None, reach: Reach | None = None, **options: int | None) -> Scene:
     """One scene of ``family`` (one of :data:`FAMILIES`) from ``seed``.
 
     Options: bottles ``bottles`` (1–6), ``kinds`` (1–3); blocks ``blocks`` (2–5); rope none.
@@ -137,8 +150,7 @@ def generate_scene(family: str, seed: int, desc: RobotDescription, *, solver: So
             continue
         limit = PAPER_STEP_LIMIT if optimum <= PAPER_STEP_LIMIT else optimum + STEP_MARGIN
         source = {**spec.extra["source"], "hand_overs": len(hand_overs(scene.layout)), "optimum": optimum, "attempt": attempt}
-        note = (f"the paper's {PAPER_STEP_LIMIT}-step limit (optimum {optimum})" if limit == PAPER_STEP_LIMIT
-                else f"optimum {optimum} + margin {STEP_MARGIN}")
+        note = f"the paper's {PAPER_STEP_LIMIT}-step limit (optimum {optimum})" if limit == PAPER_STEP_LIMIT else f"optimum {optimum} + margin {STEP_MARGIN}"
         spec = replace(spec, max_steps=limit, extra=dict(spec.extra, step_limit=note, source=source))
         log.debug("generated %s seed %d after %d draws: optimum %d, limit %d", family, seed, attempt + 1, optimum, limit)
         return realise(spec, desc, reach)
@@ -219,8 +231,16 @@ def _draw_bottles(rng: np.random.Generator, desc: RobotDescription, reach: Reach
     taken: list[tuple[float, float, float, float]] = []
     locations: list[LocationSpec] = []
 
-    def place(name: str, size: tuple[float, float], kind: str, words: str, y_range: tuple[float, float],
-              need: Callable[[tuple[str, ...]], bool], width: float, cap: int | None = None) -> LocationSpec | None:
+    def place(
+        name: str,
+        size: tuple[float, float],
+        kind: str,
+        words: str,
+        y_range: tuple[float, float],
+        need: Callable[[tuple[str, ...]], bool],
+        width: float,
+        cap: int | None = None,
+    ) -> LocationSpec | None:
         for _ in range(40):
             x = float(rng.uniform(X_RANGE[0] + size[0] / 2 - 0.02, X_RANGE[1] - size[0] / 2 + 0.03))
             y = float(rng.uniform(*y_range))
@@ -237,9 +257,15 @@ def _draw_bottles(rng: np.random.Generator, desc: RobotDescription, reach: Reach
     def both(arms: tuple[str, ...]) -> bool:
         return len(arms) == 2
 
-    shared = place("central_area", SHARED_SMALL if central_tray is not None else SHARED_SIZE, "shared",
-                   "the shared central area, which both arms reach: put a bottle here to hand it over to the other arm",
-                   (-0.10, 0.10), both, 2 * BOTTLE_RADIUS)
+    shared = place(
+        "central_area",
+        SHARED_SMALL if central_tray is not None else SHARED_SIZE,
+        "shared",
+        "the shared central area, which both arms reach: put a bottle here to hand it over to the other arm",
+        (-0.10, 0.10),
+        both,
+        2 * BOTTLE_RADIUS,
+    )
     if shared is None:
         return None
     trays = []
@@ -269,29 +295,57 @@ def _draw_bottles(rng: np.random.Generator, desc: RobotDescription, reach: Reach
             cells = [c for c in _cells(tray, 2 * BOTTLE_RADIUS) if c not in in_tray[tray.name]]
             x, y = cells[int(rng.integers(0, len(cells)))]
             in_tray[tray.name].append((x, y))
-            objects.append(ObjectSpec(name, f"{label}_bottle", "cylinder", (BOTTLE_RADIUS, BOTTLE_HEIGHT), (x, y, top + BOTTLE_HEIGHT / 2),
-                                      tray.name, SIDES, words + ", already in its tray", BOTTLE_MASS, rgba))
+            objects.append(
+                ObjectSpec(
+                    name,
+                    f"{label}_bottle",
+                    "cylinder",
+                    (BOTTLE_RADIUS, BOTTLE_HEIGHT),
+                    (x, y, top + BOTTLE_HEIGHT / 2),
+                    tray.name,
+                    SIDES,
+                    words + ", already in its tray",
+                    BOTTLE_MASS,
+                    rgba,
+                )
+            )
             continue
         spot = place(f"area_{i + 1}", BOTTLE_SPOT, "area", "", _side_range(rng), lambda arms: True, 2 * BOTTLE_RADIUS)
         if spot is None:
             return None
         locations[-1] = replace(spot, description=f"where {name} stands, {_side_words(spot.center[1])}")
         dx, dy = (float(v) for v in rng.uniform(-0.01, 0.01, size=2))
-        objects.append(ObjectSpec(name, f"{label}_bottle", "cylinder", (BOTTLE_RADIUS, BOTTLE_HEIGHT),
-                                  (spot.center[0] + dx, spot.center[1] + dy, top + BOTTLE_HEIGHT / 2), spot.name, SIDES, words,
-                                  BOTTLE_MASS, rgba))
+        objects.append(
+            ObjectSpec(
+                name,
+                f"{label}_bottle",
+                "cylinder",
+                (BOTTLE_RADIUS, BOTTLE_HEIGHT),
+                (spot.center[0] + dx, spot.center[1] + dy, top + BOTTLE_HEIGHT / 2),
+                spot.name,
+                SIDES,
+                words,
+                BOTTLE_MASS,
+                rgba,
+            )
+        )
     goal = {f"bottle_{i + 1}": trays[kind_of[i]].name for i in order}
     what = "medicine" if scheme == "medicine" else "patient"
-    task = (f"put each medicine bottle into the tray of its {what} ({', '.join(x.replace('_', ' ') for x in labels)})" if k > 1
-            else f"put every {labels[0].replace('_', ' ')} bottle into its tray" if scheme == "medicine"
-            else f"put every medicine bottle for {labels[0].replace('_', ' ')} into its tray")
-    rules = ("a bottle is placed when it stands upright, at rest, inside its tray, released",
-             "a tray holds at most as many bottles as it has slots",
-             "a bottle the other arm must bring to its tray is handed over through the central area: one arm puts it there, the other takes it",
-             HOME_RULE)
+    task = (
+        f"put each medicine bottle into the tray of its {what} ({', '.join(x.replace('_', ' ') for x in labels)})"
+        if k > 1
+        else f"put every {labels[0].replace('_', ' ')} bottle into its tray"
+        if scheme == "medicine"
+        else f"put every medicine bottle for {labels[0].replace('_', ' ')} into its tray"
+    )
+    rules = (
+        "a bottle is placed when it stands upright, at rest, inside its tray, released",
+        "a tray holds at most as many bottles as it has slots",
+        "a bottle the other arm must bring to its tray is handed over through the central area: one arm puts it there, the other takes it",
+        HOME_RULE,
+    )
     source = {"family": "bottles", "seed": seed, "bottles": n, "kinds": k, "pre_placed": n - len(loose)}
-    return SceneSpec(f"bottles-gen-{seed}", task, tuple(locations), tuple(objects), goal, (), rules, PAPER_STEP_LIMIT, (), None, seed,
-                     {"source": source})
+    return SceneSpec(f"bottles-gen-{seed}", task, tuple(locations), tuple(objects), goal, (), rules, PAPER_STEP_LIMIT, (), None, seed, {"source": source})
 
 
 # --------------------------------------------------------------------------- blocks
@@ -327,19 +381,44 @@ def _draw_blocks(rng: np.random.Generator, desc: RobotDescription, reach: Reach,
         x, y = cells[int(rng.integers(0, len(cells)))]
         used.setdefault(where, []).append((x, y))
         dx, dy = (float(v) for v in rng.uniform(-0.003, 0.003, size=2))
-        objects.append(ObjectSpec(f"block_{i + 1}", kind, "box", (BLOCK_SIZE,) * 3, (x + dx, y + dy, loc.center[2] + BLOCK_SIZE / 2), where,
-                                  SIDES, f"a {kind.replace('_', ' ')} block", BLOCK_MASS, BLOCK_RGBA[kind], float(rng.uniform(-0.25, 0.25))))
+        objects.append(
+            ObjectSpec(
+                f"block_{i + 1}",
+                kind,
+                "box",
+                (BLOCK_SIZE,) * 3,
+                (x + dx, y + dy, loc.center[2] + BLOCK_SIZE / 2),
+                where,
+                SIDES,
+                f"a {kind.replace('_', ' ')} block",
+                BLOCK_MASS,
+                BLOCK_RGBA[kind],
+                float(rng.uniform(-0.25, 0.25)),
+            )
+        )
     goal = {o.name: "platform_1" if o.kind == "block_type_1" else "platform_2" for o in objects}
     if all(o.location == goal[o.name] for o in objects):
         return None  # nothing to do: draw again
-    rules = ("type 1 blocks go to platform 1, type 2 blocks to platform 2",
-             "an arm can only reach the regions on its own side and the central area",
-             "a block out of an arm's reach is handed over through the central area: one arm puts it there, the other takes it",
-             HOME_RULE)
-    return SceneSpec(f"blocks-gen-{seed}", "sort the blocks: type 1 blocks onto platform 1, type 2 blocks onto platform 2",
-                     tuple(locations), tuple(objects), goal, (), rules, PAPER_STEP_LIMIT, tuple(fixtures), None, seed,
-                     {"source": {"family": "blocks", "seed": seed, "blocks": n, "type_1": n1, "type_2": n - n1},
-                      "regions_left_to_right": list(REGIONS)})
+    rules = (
+        "type 1 blocks go to platform 1, type 2 blocks to platform 2",
+        "an arm can only reach the regions on its own side and the central area",
+        "a block out of an arm's reach is handed over through the central area: one arm puts it there, the other takes it",
+        HOME_RULE,
+    )
+    return SceneSpec(
+        f"blocks-gen-{seed}",
+        "sort the blocks: type 1 blocks onto platform 1, type 2 blocks onto platform 2",
+        tuple(locations),
+        tuple(objects),
+        goal,
+        (),
+        rules,
+        PAPER_STEP_LIMIT,
+        tuple(fixtures),
+        None,
+        seed,
+        {"source": {"family": "blocks", "seed": seed, "blocks": n, "type_1": n1, "type_2": n - n1}, "regions_left_to_right": list(REGIONS)},
+    )
 
 
 # --------------------------------------------------------------------------- rope
@@ -347,8 +426,7 @@ GROOVE_WIDTH, RAIL = 0.05, (0.01, 0.016)  # m, as the paper scene
 # The two end pieces carry coloured markers (a cable's two labelled ends), so an end is named
 # by its marker, not by the side it happens to lie on: a rope lying the other way round puts
 # the red end before the other arm, and which arm takes which end is read from the scene.
-END_MARKERS = {"red": (0.85, 0.15, 0.12, 1.0), "blue": (0.15, 0.35, 0.85, 1.0), "green": (0.15, 0.65, 0.25, 1.0),
-               "yellow": (0.92, 0.80, 0.15, 1.0)}
+END_MARKERS = {"red": (0.85, 0.15, 0.12, 1.0), "blue": (0.15, 0.35, 0.85, 1.0), "green": (0.15, 0.65, 0.25, 1.0), "yellow": (0.92, 0.80, 0.15, 1.0)}
 END_SPOT = 0.06  # m, side of the square area each end piece starts in (a 3 cm piece turned up to 0.3 rad fits)
 ROPE_Y = 0.10  # m, |y| of the rope's centre: far enough off the middle that one end comes within both arms' reach
 
@@ -366,16 +444,31 @@ def _draw_rope(rng: np.random.Generator, desc: RobotDescription, reach: Reach, s
     hx = ROPE_END[0] / 2
     p_left = centre - (length / 2 + hx) * direction
     p_right = centre + (length / 2 + hx) * direction
-    spots = tuple(LocationSpec(f"rope_spot_{side}", (float(p[0]), float(p[1]), top), (END_SPOT, END_SPOT), "area",
-                               f"where one end of the rope lies at the start, the {side} one of the two")
-                  for side, p in (("left", p_left), ("right", p_right)))
+    spots = tuple(
+        LocationSpec(
+            f"rope_spot_{side}",
+            (float(p[0]), float(p[1]), top),
+            (END_SPOT, END_SPOT),
+            "area",
+            f"where one end of the rope lies at the start, the {side} one of the two",
+        )
+        for side, p in (("left", p_left), ("right", p_right))
+    )
     groove_len = span + 0.02
-    groove = LocationSpec("groove", (groove_x, groove_y, top), (GROOVE_WIDTH, groove_len), "groove",
-                          "the groove: a channel between two rails, parallel to the robot's shoulders")
+    groove = LocationSpec(
+        "groove", (groove_x, groove_y, top), (GROOVE_WIDTH, groove_len), "groove", "the groove: a channel between two rails, parallel to the robot's shoulders"
+    )
     if max(p[0] for p in (p_left, p_right)) + END_SPOT / 2 > groove_x - GROOVE_WIDTH / 2 - RAIL[0]:
         return None  # an end's area would reach under the near rail
-    fixtures = tuple(FixtureSpec(f"groove_rail_{'far' if s > 0 else 'near'}", (groove_x + s * (GROOVE_WIDTH + RAIL[0]) / 2, groove_y, top + RAIL[1] / 2),
-                                 (RAIL[0], groove_len, RAIL[1]), (0.35, 0.35, 0.4, 1)) for s in (1, -1))
+    fixtures = tuple(
+        FixtureSpec(
+            f"groove_rail_{'far' if s > 0 else 'near'}",
+            (groove_x + s * (GROOVE_WIDTH + RAIL[0]) / 2, groove_y, top + RAIL[1] / 2),
+            (RAIL[0], groove_len, RAIL[1]),
+            (0.35, 0.35, 0.4, 1),
+        )
+        for s in (1, -1)
+    )
     # What the agents read is the spots' reach (by IK, like every location's): it must be the
     # reach of the end lying there, and one spot at least must be reached by one arm only. When
     # both arms reach both ends, nothing the symbolic model knows tells the crossed assignment
@@ -384,18 +477,43 @@ def _draw_rope(rng: np.random.Generator, desc: RobotDescription, reach: Reach, s
     end_reach = [reach.arms((float(p[0]), float(p[1]), top + ROPE_END[2])) for p in (p_left, p_right)]
     if spot_reach != end_reach or all(len(r) == 2 for r in spot_reach):
         return None
-    ends = [ObjectSpec(f"rope_end_{colour}", "rope_end", "box", ROPE_END, (float(p[0]), float(p[1]), top + ROPE_END[2] / 2), spot.name, SIDES,
-                       f"the end of the rope with the {colour} marker", 0.015, END_MARKERS[colour], yaw)
-            for colour, p, spot in zip(colours, (p_left, p_right), spots)]
+    ends = [
+        ObjectSpec(
+            f"rope_end_{colour}",
+            "rope_end",
+            "box",
+            ROPE_END,
+            (float(p[0]), float(p[1]), top + ROPE_END[2] / 2),
+            spot.name,
+            SIDES,
+            f"the end of the rope with the {colour} marker",
+            0.015,
+            END_MARKERS[colour],
+            yaw,
+        )
+        for colour, p, spot in zip(colours, (p_left, p_right), spots)
+    ]
     ends.sort(key=lambda o: o.name)  # listed by name: the order says nothing about where an end lies
     names = (ends[0].name, ends[1].name)
-    rules = ("the two rope ends must be grasped at the same time, one by each arm, moved together and placed together",
-             "both arms must not grasp the same end",
-             "the arms must not collide while carrying the rope",
-             HOME_RULE)
+    rules = (
+        "the two rope ends must be grasped at the same time, one by each arm, moved together and placed together",
+        "both arms must not grasp the same end",
+        "the arms must not collide while carrying the rope",
+        HOME_RULE,
+    )
     # The chain runs from the left-lying end to the right-lying one (the twin builds it between them).
     chain = (f"rope_end_{colours[0]}", f"rope_end_{colours[1]}")
-    return SceneSpec(f"rope-gen-{seed}", "lay the rope into the groove", (*spots, groove), tuple(ends),
-                     {n: "groove" for n in names}, (names,), rules, PAPER_STEP_LIMIT, fixtures, RopeModel(chain), seed,
-                     {"source": {"family": "rope", "seed": seed, "rope_length": round(length, 4), "yaw": round(yaw, 4),
-                                 "left_end": chain[0], "right_end": chain[1]}})
+    return SceneSpec(
+        f"rope-gen-{seed}",
+        "lay the rope into the groove",
+        (*spots, groove),
+        tuple(ends),
+        {n: "groove" for n in names},
+        (names,),
+        rules,
+        PAPER_STEP_LIMIT,
+        fixtures,
+        RopeModel(chain),
+        seed,
+        {"source": {"family": "rope", "seed": seed, "rope_length": round(length, 4), "yaw": round(yaw, 4), "left_end": chain[0], "right_end": chain[1]}},
+    )

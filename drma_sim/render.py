@@ -35,8 +35,7 @@ class Camera:
 
         height, width = size
         if height > model.vis.global_.offheight or width > model.vis.global_.offwidth:
-            raise TwinError(f"image {width}×{height} is larger than the model's offscreen buffer "
-                            f"{model.vis.global_.offwidth}×{model.vis.global_.offheight}")
+            raise TwinError(f"image {width}×{height} is larger than the model's offscreen buffer {model.vis.global_.offwidth}×{model.vis.global_.offheight}")
         if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera) < 0:
             raise TwinError(f"the scene has no camera named {camera!r}")
         samples = model.vis.quality.offsamples
@@ -45,8 +44,10 @@ class Camera:
                 model.vis.quality.offsamples = 0  # read once, when the GL context is made
             self._renderer = mujoco.Renderer(model, height, width)
         except Exception as exc:  # noqa: BLE001 — GL context creation failures come as several types
-            raise TwinError(f"cannot create an offscreen OpenGL context (MUJOCO_GL={os.environ.get('MUJOCO_GL')}): {exc}; "
-                            "on Debian install libegl1 and libgl1 (or libosmesa6 with MUJOCO_GL=osmesa)") from None
+            raise TwinError(
+                f"cannot create an offscreen OpenGL context (MUJOCO_GL={os.environ.get('MUJOCO_GL')}): {exc}; "
+                "on Debian install libegl1 and libgl1 (or libosmesa6 with MUJOCO_GL=osmesa)"
+            ) from None
         finally:
             model.vis.quality.offsamples = samples
         if fast:
@@ -97,8 +98,9 @@ class VideoRecorder:
     physics step.
     """
 
-    def __init__(self, model, path: str | Path, fps: int = VIDEO_FPS, camera: str = OVERVIEW_CAMERA,
-                 size: tuple[int, int] = VIDEO_SIZE, fast: bool = True) -> None:
+    def __init__(
+        self, model, path: str | Path, fps: int = VIDEO_FPS, camera: str = OVERVIEW_CAMERA, size: tuple[int, int] = VIDEO_SIZE, fast: bool = True
+    ) -> None:
         import imageio.v2 as imageio
 
         if not (isinstance(fps, (int, float)) and fps > 0 and np.isfinite(fps)):
@@ -109,8 +111,7 @@ class VideoRecorder:
         self.fps = fps
         self._camera = Camera(model, camera, size, fast)
         # macro_block_size 1: 640×360 is not a multiple of 16 and must not be resized.
-        self._writer = imageio.get_writer(self.path, fps=fps, codec="libx264", quality=7, macro_block_size=1,
-                                          pixelformat="yuv420p", ffmpeg_log_level="error")
+        self._writer = imageio.get_writer(self.path, fps=fps, codec="libx264", quality=7, macro_block_size=1, pixelformat="yuv420p", ffmpeg_log_level="error")
         self._next_t = 0.0
         self.frames = 0
 

@@ -39,7 +39,6 @@ VERSION = 1
 DIGITS = 6  # decimals written for lengths (1 µm) and angles
 
 
-
 class Solver(Protocol):
     """How many steps a scene needs: ``solver(layout, limit) -> fewest steps to the goal, or
     None if none within limit`` (e.g. ``drma_agents.solvable.search_optimum``, or
@@ -47,15 +46,46 @@ class Solver(Protocol):
 
     def __call__(self, layout: SceneLayout, limit: int, /) -> int | None: ...
 
-_TOP = ("format", "version", "name", "task", "seed", "max_steps", "step_limit", "rules", "coupled", "goal", "locations",
-        "objects", "fixtures", "rope", "source")
+
+_TOP = (
+    "format",
+    "version",
+    "name",
+    "task",
+    "seed",
+    "max_steps",
+    "step_limit",
+    "rules",
+    "coupled",
+    "goal",
+    "locations",
+    "objects",
+    "fixtures",
+    "rope",
+    "source",
+)
 _LOCATION = {"name": str, "kind": str, "center": list, "size": list, "surface": float, "capacity": int, "description": str}
-_OBJECT = {"name": str, "kind": str, "shape": str, "size": list, "position": list, "yaw": float, "location": str,
-           "handled_by": list, "mass": float, "color": list, "description": str}
+_OBJECT = {
+    "name": str,
+    "kind": str,
+    "shape": str,
+    "size": list,
+    "position": list,
+    "yaw": float,
+    "location": str,
+    "handled_by": list,
+    "mass": float,
+    "color": list,
+    "description": str,
+}
 _FIXTURE = {"name": str, "center": list, "size": list, "color": list}
 _ROPE = {"ends": list, "segments": int, "radius": float, "mass": float, "stiffness": float, "damping": float}
-_REQUIRED = {"location": ("name", "center", "size"), "object": ("name", "kind", "shape", "size", "position", "location"),
-             "fixture": ("name", "center", "size"), "rope": ("ends",)}
+_REQUIRED = {
+    "location": ("name", "center", "size"),
+    "object": ("name", "kind", "shape", "size", "position", "location"),
+    "fixture": ("name", "center", "size"),
+    "rope": ("ends",),
+}
 
 
 def file_digest(text: str | bytes) -> str:
@@ -144,8 +174,9 @@ def parse_scene(text: str, desc: RobotDescription, source: str = "<scene>") -> S
         t = r.table(raw, entry, _LOCATION, _REQUIRED["location"])
         cx, cy = r.numbers(t["center"], 2, f"{entry}: center")
         size = r.numbers(t["size"], 2, f"{entry}: size")
-        locations.append(LocationSpec(t["name"], (cx, cy, table_top + t.get("surface", 0.0)), size, t.get("kind", "area"),
-                                      t.get("description", ""), t.get("capacity")))
+        locations.append(
+            LocationSpec(t["name"], (cx, cy, table_top + t.get("surface", 0.0)), size, t.get("kind", "area"), t.get("description", ""), t.get("capacity"))
+        )
     loc_z = {loc.name: loc.center[2] for loc in locations}
 
     objects = []
@@ -159,9 +190,21 @@ def parse_scene(text: str, desc: RobotDescription, source: str = "<scene>") -> S
         shape = t["shape"]
         height = size[1] if shape == "cylinder" and len(size) == 2 else size[2] if shape == "box" and len(size) == 3 else 2 * size[0]
         rgba = r.numbers(t["color"], 4, f"{entry}: color") if "color" in t else (0.8, 0.8, 0.8, 1.0)
-        objects.append(ObjectSpec(t["name"], t["kind"], shape, size, (x, y, loc_z[t["location"]] + height / 2), t["location"],
-                                  r.strings(t.get("handled_by", list(SIDES)), f"{entry}: handled_by"), t.get("description", ""),
-                                  t.get("mass", 0.05), rgba, t.get("yaw", 0.0)))
+        objects.append(
+            ObjectSpec(
+                t["name"],
+                t["kind"],
+                shape,
+                size,
+                (x, y, loc_z[t["location"]] + height / 2),
+                t["location"],
+                r.strings(t.get("handled_by", list(SIDES)), f"{entry}: handled_by"),
+                t.get("description", ""),
+                t.get("mass", 0.05),
+                rgba,
+                t.get("yaw", 0.0),
+            )
+        )
 
     fixtures = []
     for i, raw in enumerate(r.typed(top.get("fixtures", []), list, "fixtures")):
@@ -180,8 +223,14 @@ def parse_scene(text: str, desc: RobotDescription, source: str = "<scene>") -> S
         ends = r.strings(t["ends"], "rope: ends")
         if len(ends) != 2:
             raise r.fail("rope", f"ends must name the two end objects, got {list(ends)}")
-        rope = RopeModel((ends[0], ends[1]), t.get("segments", RopeModel.segments), t.get("radius", 0.008), t.get("mass", 0.06),
-                         t.get("stiffness", 0.02), t.get("damping", 0.002))
+        rope = RopeModel(
+            (ends[0], ends[1]),
+            t.get("segments", RopeModel.segments),
+            t.get("radius", 0.008),
+            t.get("mass", 0.06),
+            t.get("stiffness", 0.02),
+            t.get("damping", 0.002),
+        )
     extra: dict[str, Any] = {"source": dict(r.typed(top.get("source", {}), dict, "source"))}
     if "step_limit" in top:
         extra["step_limit"] = r.typed(top["step_limit"], str, "step_limit")
@@ -206,8 +255,7 @@ def load_scene_file(path: str | Path, desc: RobotDescription, *, solver: Solver 
     return scene_from_text(text, desc, str(path), solver=solver, reach=reach)
 
 
-def scene_from_text(text: str, desc: RobotDescription, source: str = "<scene>", *, solver: Solver | None,
-                    reach: Reach | None = None) -> Scene:
+def scene_from_text(text: str, desc: RobotDescription, source: str = "<scene>", *, solver: Solver | None, reach: Reach | None = None) -> Scene:
     """:func:`load_scene_file` on a file's text (``source`` names it in messages)."""
     spec = parse_scene(text, desc, source)
     spec.extra["scene_file"] = {"path": source, "sha256": file_digest(text)}
@@ -226,8 +274,11 @@ def check_solvable(layout: SceneLayout, solver: Solver, source: str) -> int:
     """The optimum of ``layout`` within its step limit; raises if there is none."""
     steps = solver(layout, layout.max_steps)
     if steps is None:
-        raise InvalidSceneError(f"{source}: max_steps: the goal cannot be reached within max_steps = {layout.max_steps} steps "
-                                "(no plan found by the search over the skills); raise max_steps or change the goal", "max_steps")
+        raise InvalidSceneError(
+            f"{source}: max_steps: the goal cannot be reached within max_steps = {layout.max_steps} steps "
+            "(no plan found by the search over the skills); raise max_steps or change the goal",
+            "max_steps",
+        )
     return steps
 
 
@@ -252,8 +303,7 @@ def _r(v: float) -> float:
 def scene_document(spec: SceneSpec, desc: RobotDescription) -> dict[str, Any]:
     """The TOML document of a spec (what :func:`save_scene_file` writes)."""
     top = sm.table_top(desc)
-    doc: dict[str, Any] = {"format": FORMAT, "version": VERSION, "name": spec.name, "task": spec.task, "seed": spec.seed,
-                           "max_steps": spec.max_steps}
+    doc: dict[str, Any] = {"format": FORMAT, "version": VERSION, "name": spec.name, "task": spec.task, "seed": spec.seed, "max_steps": spec.max_steps}
     if spec.extra.get("step_limit"):
         doc["step_limit"] = spec.extra["step_limit"]
     doc["rules"] = list(spec.rules)
@@ -265,8 +315,13 @@ def scene_document(spec: SceneSpec, desc: RobotDescription) -> dict[str, Any]:
     doc["goal"] = dict(spec.goal)
     doc["locations"] = []
     for loc in spec.locations:
-        d: dict[str, Any] = {"name": loc.name, "kind": loc.kind, "center": [_r(loc.center[0]), _r(loc.center[1])],
-                             "size": [_r(v) for v in loc.size], "surface": _r(loc.center[2] - top)}
+        d: dict[str, Any] = {
+            "name": loc.name,
+            "kind": loc.kind,
+            "center": [_r(loc.center[0]), _r(loc.center[1])],
+            "size": [_r(v) for v in loc.size],
+            "surface": _r(loc.center[2] - top),
+        }
         if loc.capacity is not None:
             d["capacity"] = loc.capacity
         if loc.description:
@@ -274,21 +329,37 @@ def scene_document(spec: SceneSpec, desc: RobotDescription) -> dict[str, Any]:
         doc["locations"].append(d)
     doc["objects"] = []
     for o in spec.objects:
-        d = {"name": o.name, "kind": o.kind, "shape": o.shape, "size": [_r(v) for v in o.size],
-             "position": [_r(o.position[0]), _r(o.position[1])], "location": o.location, "handled_by": list(o.handled_by),
-             "mass": _r(o.mass), "color": [_r(v) for v in o.rgba]}
+        d = {
+            "name": o.name,
+            "kind": o.kind,
+            "shape": o.shape,
+            "size": [_r(v) for v in o.size],
+            "position": [_r(o.position[0]), _r(o.position[1])],
+            "location": o.location,
+            "handled_by": list(o.handled_by),
+            "mass": _r(o.mass),
+            "color": [_r(v) for v in o.rgba],
+        }
         if o.yaw:
             d["yaw"] = _r(o.yaw)
         if o.description:
             d["description"] = o.description
         doc["objects"].append(d)
     if spec.fixtures:
-        doc["fixtures"] = [{"name": f.name, "center": [_r(f.center[0]), _r(f.center[1])], "size": [_r(v) for v in f.size],
-                            "color": [_r(v) for v in f.rgba]} for f in spec.fixtures]
+        doc["fixtures"] = [
+            {"name": f.name, "center": [_r(f.center[0]), _r(f.center[1])], "size": [_r(v) for v in f.size], "color": [_r(v) for v in f.rgba]}
+            for f in spec.fixtures
+        ]
     if spec.rope is not None:
         rp = spec.rope
-        doc["rope"] = {"ends": list(rp.ends), "segments": rp.segments, "radius": _r(rp.radius), "mass": _r(rp.mass),
-                       "stiffness": _r(rp.stiffness), "damping": _r(rp.damping)}
+        doc["rope"] = {
+            "ends": list(rp.ends),
+            "segments": rp.segments,
+            "radius": _r(rp.radius),
+            "mass": _r(rp.mass),
+            "stiffness": _r(rp.stiffness),
+            "damping": _r(rp.damping),
+        }
     return doc
 
 

@@ -120,13 +120,28 @@ def scene_root(desc: RobotDescription, name: str) -> tuple[ET.Element, ET.Elemen
         pos = np.array([float(v) for v in site.get("pos", "0 0 0").split()])
         quat = np.array([float(v) for v in site.get("quat", "1 0 0 0").split()])
         w, x, y, z = quat
-        R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                      [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                      [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+        R = np.array(
+            [
+                [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+            ]
+        )
         centre = pos - R[:, 2] * CUP_HALF_HEIGHT  # cup face on the tip, body behind it
-        ET.SubElement(link, "geom", name=cup_geom_name(side), type="cylinder", pos=fmt(centre), quat=fmt(quat),
-                      size=fmt((CUP_RADIUS, CUP_HALF_HEIGHT)), mass="0", margin=repr(CUP_MARGIN), gap=repr(CUP_MARGIN),
-                      friction="1.2 0.01 0.001", rgba="0.15 0.15 0.15 1")
+        ET.SubElement(
+            link,
+            "geom",
+            name=cup_geom_name(side),
+            type="cylinder",
+            pos=fmt(centre),
+            quat=fmt(quat),
+            size=fmt((CUP_RADIUS, CUP_HALF_HEIGHT)),
+            mass="0",
+            margin=repr(CUP_MARGIN),
+            gap=repr(CUP_MARGIN),
+            friction="1.2 0.01 0.001",
+            rgba="0.15 0.15 0.15 1",
+        )
 
     ET.SubElement(world, "geom", name="floor", type="plane", size="3 3 0.05", material="floor", rgba="1 1 1 1")
     ET.SubElement(world, "light", name="key", pos="1.6 0.8 2.6", dir="-0.5 -0.25 -1", diffuse="0.6 0.6 0.6", castshadow="true")
@@ -138,8 +153,15 @@ def scene_root(desc: RobotDescription, name: str) -> tuple[ET.Element, ET.Elemen
     ET.SubElement(table, "geom", name="table_top", type="box", size=fmt(s), rgba="0.78 0.66 0.50 1", friction="0.9 0.005 0.0001")
     leg_h = (c[2] - s[2]) / 2
     for i, (sx, sy) in enumerate(((1, 1), (1, -1), (-1, 1), (-1, -1))):
-        ET.SubElement(table, "geom", name=f"table_leg_{i}", type="box", size=fmt((0.02, 0.02, leg_h)),
-                      pos=fmt((sx * (s[0] - 0.03), sy * (s[1] - 0.03), -s[2] - leg_h)), rgba="0.45 0.38 0.30 1")
+        ET.SubElement(
+            table,
+            "geom",
+            name=f"table_leg_{i}",
+            type="box",
+            size=fmt((0.02, 0.02, leg_h)),
+            pos=fmt((sx * (s[0] - 0.03), sy * (s[1] - 0.03), -s[2] - leg_h)),
+            rgba="0.45 0.38 0.30 1",
+        )
 
     top = table_top(desc)
     # In front of the table, facing the robot: both arms, the table top and every area in view.
@@ -155,15 +177,23 @@ def add_area(world: ET.Element, location: Location, rgba: tuple[float, float, fl
     """A marked rectangle on a surface: a 1 mm visual plate that nothing collides with.
     ``layer`` lifts it by 1 mm steps so an area drawn inside another stays visible."""
     cx, cy, cz = location.center
-    ET.SubElement(world, "geom", name=f"area_{location.name}", type="box", pos=fmt((cx, cy, cz + 0.0006 + 0.001 * layer)),
-                  size=fmt((location.size[0] / 2, location.size[1] / 2, 0.0005)), rgba=fmt(rgba), **VISUAL_ONLY)
+    ET.SubElement(
+        world,
+        "geom",
+        name=f"area_{location.name}",
+        type="box",
+        pos=fmt((cx, cy, cz + 0.0006 + 0.001 * layer)),
+        size=fmt((location.size[0] / 2, location.size[1] / 2, 0.0005)),
+        rgba=fmt(rgba),
+        **VISUAL_ONLY,
+    )
 
 
-def add_static_box(world: ET.Element, name: str, center: tuple[float, float, float], size: tuple[float, float, float],
-                   rgba: tuple[float, float, float, float]) -> None:
+def add_static_box(
+    world: ET.Element, name: str, center: tuple[float, float, float], size: tuple[float, float, float], rgba: tuple[float, float, float, float]
+) -> None:
     """A fixed, colliding box (platform, groove rail), full ``size``."""
-    ET.SubElement(world, "geom", name=name, type="box", pos=fmt(center), size=fmt(np.array(size) / 2), rgba=fmt(rgba),
-                  friction="0.9 0.005 0.0001")
+    ET.SubElement(world, "geom", name=name, type="box", pos=fmt(center), size=fmt(np.array(size) / 2), rgba=fmt(rgba), friction="0.9 0.005 0.0001")
 
 
 def add_object(world: ET.Element, obj: SceneObject, visual: ObjectVisual) -> None:
@@ -176,8 +206,9 @@ def add_object(world: ET.Element, obj: SceneObject, visual: ObjectVisual) -> Non
         size = tuple(np.array(obj.size) / 2)
     else:
         size = (obj.size[0],)
-    ET.SubElement(body, "geom", name=obj.name, type=obj.shape, size=fmt(size), mass=repr(visual.mass), rgba=fmt(visual.rgba),
-                  friction="1.0 0.005 0.0001", condim="4")
+    ET.SubElement(
+        body, "geom", name=obj.name, type=obj.shape, size=fmt(size), mass=repr(visual.mass), rgba=fmt(visual.rgba), friction="1.0 0.005 0.0001", condim="4"
+    )
 
 
 @dataclass(frozen=True)
@@ -217,23 +248,49 @@ def add_rope(world: ET.Element, spec: RopeSpec) -> None:
     yaw = math.atan2(b[1] - a[1], b[0] - a[0])  # chain runs along the body x axis
     hx = spec.end_size[0] / 2
     # Start end piece: its centre hx before the rope's start point.
-    root = ET.SubElement(world, "body", name=spec.start_name,
-                         pos=fmt(a - hx * (b - a) / length), quat=fmt(yaw_quat(yaw)))
+    root = ET.SubElement(world, "body", name=spec.start_name, pos=fmt(a - hx * (b - a) / length), quat=fmt(yaw_quat(yaw)))
     ET.SubElement(root, "freejoint", name=f"{spec.start_name}_free")
-    ET.SubElement(root, "geom", name=spec.start_name, type="box", size=fmt(np.array(spec.end_size) / 2), mass=repr(spec.end_mass),
-                  rgba=fmt(spec.start_rgba), friction="1.0 0.005 0.0001", condim="4")
+    ET.SubElement(
+        root,
+        "geom",
+        name=spec.start_name,
+        type="box",
+        size=fmt(np.array(spec.end_size) / 2),
+        mass=repr(spec.end_mass),
+        rgba=fmt(spec.start_rgba),
+        friction="1.0 0.005 0.0001",
+        condim="4",
+    )
     parent, offset = root, hx
     seg_mass = spec.mass / spec.segments
     for name in rope_segment_names(spec):
         body = ET.SubElement(parent, "body", name=name, pos=fmt((offset, 0.0, 0.0)))
         ET.SubElement(body, "joint", name=f"{name}_ball", type="ball", stiffness=repr(spec.stiffness), damping=repr(spec.damping), armature="1e-5")
-        ET.SubElement(body, "geom", name=name, type="capsule", fromto=fmt((0.0, 0.0, 0.0, seg, 0.0, 0.0)), size=repr(spec.radius),
-                      mass=repr(seg_mass), rgba="0.9 0.75 0.2 1", friction="0.8 0.005 0.0001")
+        ET.SubElement(
+            body,
+            "geom",
+            name=name,
+            type="capsule",
+            fromto=fmt((0.0, 0.0, 0.0, seg, 0.0, 0.0)),
+            size=repr(spec.radius),
+            mass=repr(seg_mass),
+            rgba="0.9 0.75 0.2 1",
+            friction="0.8 0.005 0.0001",
+        )
         parent, offset = body, seg
     end = ET.SubElement(parent, "body", name=spec.end_name, pos=fmt((seg + hx, 0.0, 0.0)))
     ET.SubElement(end, "joint", name=f"{spec.end_name}_ball", type="ball", stiffness=repr(spec.stiffness), damping=repr(spec.damping), armature="1e-5")
-    ET.SubElement(end, "geom", name=spec.end_name, type="box", size=fmt(np.array(spec.end_size) / 2), mass=repr(spec.end_mass),
-                  rgba=fmt(spec.end_rgba), friction="1.0 0.005 0.0001", condim="4")
+    ET.SubElement(
+        end,
+        "geom",
+        name=spec.end_name,
+        type="box",
+        size=fmt(np.array(spec.end_size) / 2),
+        mass=repr(spec.end_mass),
+        rgba=fmt(spec.end_rgba),
+        friction="1.0 0.005 0.0001",
+        condim="4",
+    )
 
 
 def add_suction_welds(root: ET.Element, desc: RobotDescription, objects: tuple[str, ...]) -> None:
@@ -245,8 +302,7 @@ def add_suction_welds(root: ET.Element, desc: RobotDescription, objects: tuple[s
     eq = ET.SubElement(root, "equality")
     for side in SIDES:
         for obj in objects:
-            ET.SubElement(eq, "weld", name=weld_name(side, obj), body1=cup_body_name(desc, side), body2=obj,
-                          active="false", solref="0.01 1")
+            ET.SubElement(eq, "weld", name=weld_name(side, obj), body1=cup_body_name(desc, side), body2=obj, active="false", solref="0.01 1")
 
 
 def to_xml(root: ET.Element) -> str:

@@ -142,8 +142,19 @@ class Reach:
         T[:3, 3] = point
         out = []
         for side in SIDES:
-            r = solve_ik(self.robot, self.data, side, T, self.desc.home, orientation="axis", lock_torso=True,
-                         seeds=4, rng=np.random.default_rng(0), position_tolerance=1e-3, rotation_tolerance=1e-2)
+            r = solve_ik(
+                self.robot,
+                self.data,
+                side,
+                T,
+                self.desc.home,
+                orientation="axis",
+                lock_torso=True,
+                seeds=4,
+                rng=np.random.default_rng(0),
+                position_tolerance=1e-3,
+                rotation_tolerance=1e-2,
+            )
             if r.success:
                 out.append(side)
         self.cache[key] = tuple(out)
@@ -187,8 +198,9 @@ def _overlap(a: ObjectSpec, b: ObjectSpec) -> bool:
         return not _poly_gap(ga, gb)
     circle, r, poly = (pa, ga, gb) if ka == "circle" else (pb, gb, ga)
     # Distance from the circle's centre to the polygon (0 inside it).
-    inside = all(np.cross(poly[(i + 1) % 4] - poly[i], circle - poly[i]) <= 0 for i in range(4)) or \
-        all(np.cross(poly[(i + 1) % 4] - poly[i], circle - poly[i]) >= 0 for i in range(4))
+    inside = all(np.cross(poly[(i + 1) % 4] - poly[i], circle - poly[i]) <= 0 for i in range(4)) or all(
+        np.cross(poly[(i + 1) % 4] - poly[i], circle - poly[i]) >= 0 for i in range(4)
+    )
     if inside:
         return True
     d = min(_segment_distance(circle, poly[i], poly[(i + 1) % 4]) for i in range(4))
@@ -213,8 +225,7 @@ def _rect_inside(corners: np.ndarray, cx: float, cy: float, sx: float, sy: float
 
 
 def _rects_overlap(a: LocationSpec, b: LocationSpec) -> bool:
-    return abs(a.center[0] - b.center[0]) < (a.size[0] + b.size[0]) / 2 - 1e-9 and \
-        abs(a.center[1] - b.center[1]) < (a.size[1] + b.size[1]) / 2 - 1e-9
+    return abs(a.center[0] - b.center[0]) < (a.size[0] + b.size[0]) / 2 - 1e-9 and abs(a.center[1] - b.center[1]) < (a.size[1] + b.size[1]) / 2 - 1e-9
 
 
 def _contains(outer: LocationSpec, inner: LocationSpec) -> bool:
@@ -241,8 +252,10 @@ def check_physical(spec: SceneSpec, desc: RobotDescription) -> None:
 
     # Objects and locations share the agents' namespace; fixtures and objects the MJCF geoms'
     # (a platform fixture may carry the name of the location on it).
-    for group in ([(f"location {loc.name!r}", loc.name) for loc in spec.locations] + [(f"object {o.name!r}", o.name) for o in spec.objects],
-                  [(f"object {o.name!r}", o.name) for o in spec.objects] + [(f"fixture {f.name!r}", f.name) for f in spec.fixtures]):
+    for group in (
+        [(f"location {loc.name!r}", loc.name) for loc in spec.locations] + [(f"object {o.name!r}", o.name) for o in spec.objects],
+        [(f"object {o.name!r}", o.name) for o in spec.objects] + [(f"fixture {f.name!r}", f.name) for f in spec.fixtures],
+    ):
         seen: set[str] = set()
         for entry, name in group:
             if not name or not name.replace("_", "").replace("-", "").isalnum():
@@ -264,17 +277,24 @@ def check_physical(spec: SceneSpec, desc: RobotDescription) -> None:
         if loc.capacity is not None and loc.capacity < 1:
             raise bad(entry, f"capacity must be at least 1, got {loc.capacity}")
         if not _rect_inside(_corners(loc.center[0], loc.center[1], *loc.size), tx, ty, tsx, tsy):
-            raise bad(entry, f"the rectangle at ({loc.center[0]:.3f}, {loc.center[1]:.3f}) size {loc.size[0]:.3f} × {loc.size[1]:.3f} m "
-                             f"is off the table (x {tx - tsx / 2:.2f}..{tx + tsx / 2:.2f}, y {ty - tsy / 2:.2f}..{ty + tsy / 2:.2f} m)")
+            raise bad(
+                entry,
+                f"the rectangle at ({loc.center[0]:.3f}, {loc.center[1]:.3f}) size {loc.size[0]:.3f} × {loc.size[1]:.3f} m "
+                f"is off the table (x {tx - tsx / 2:.2f}..{tx + tsx / 2:.2f}, y {ty - tsy / 2:.2f}..{ty + tsy / 2:.2f} m)",
+            )
         if loc.center[2] < top - TOUCH_TOL:
             raise bad(entry, f"its surface is {top - loc.center[2]:.3f} m below the table top")
         if loc.center[2] > top + TOUCH_TOL:
-            under = [f for f in spec.fixtures if abs(f.center[2] + f.size[2] / 2 - loc.center[2]) <= TOUCH_TOL
-                     and _rect_inside(_corners(loc.center[0], loc.center[1], *loc.size), f.center[0], f.center[1], f.size[0], f.size[1], 1e-4)]
+            under = [
+                f
+                for f in spec.fixtures
+                if abs(f.center[2] + f.size[2] / 2 - loc.center[2]) <= TOUCH_TOL
+                and _rect_inside(_corners(loc.center[0], loc.center[1], *loc.size), f.center[0], f.center[1], f.size[0], f.size[1], 1e-4)
+            ]
             if not under:
                 raise bad(entry, f"its surface is {loc.center[2] - top:.3f} m above the table but no fixture of that height is under it")
     for i, a in enumerate(spec.locations):
-        for b in spec.locations[i + 1:]:
+        for b in spec.locations[i + 1 :]:
             if _rects_overlap(a, b) and not (_contains(a, b) or _contains(b, a)):
                 raise bad(f"location {b.name!r}", f"it partly overlaps location {a.name!r} (one must lie inside the other, or apart)")
 
@@ -296,8 +316,7 @@ def check_physical(spec: SceneSpec, desc: RobotDescription) -> None:
         if not Location(loc.name, loc.center, loc.size, ()).contains(o.position[0], o.position[1]):
             raise bad(entry, f"its centre ({o.position[0]:.3f}, {o.position[1]:.3f}) is not inside its location {loc.name!r}")
         if abs(o.position[2] - (loc.center[2] + o.height / 2)) > TOUCH_TOL:
-            raise bad(entry, f"it does not stand on the surface of {loc.name!r} (centre z {o.position[2]:.3f}, "
-                             f"expected {loc.center[2] + o.height / 2:.3f} m)")
+            raise bad(entry, f"it does not stand on the surface of {loc.name!r} (centre z {o.position[2]:.3f}, expected {loc.center[2] + o.height / 2:.3f} m)")
         bottom = o.position[2] - o.height / 2
         for f in spec.fixtures:
             f_top = f.center[2] + f.size[2] / 2
@@ -305,7 +324,7 @@ def check_physical(spec: SceneSpec, desc: RobotDescription) -> None:
             if bottom < f_top - TOUCH_TOL and _overlap(o, box):
                 raise bad(entry, f"it intersects fixture {f.name!r}")
     for i, a in enumerate(spec.objects):
-        for b in spec.objects[i + 1:]:
+        for b in spec.objects[i + 1 :]:
             if abs(a.position[2] - b.position[2]) < (a.height + b.height) / 2 and _overlap(a, b):
                 raise bad(f"object {b.name!r}", f"it overlaps object {a.name!r} (centres {math.dist(a.position[:2], b.position[:2]):.3f} m apart)")
 
@@ -338,15 +357,19 @@ def _check_goal_room(spec: SceneSpec) -> None:
     for where, objs in by_loc.items():
         loc = layout.location(where)
         if loc.capacity is not None and len(objs) > loc.capacity:
-            raise InvalidSceneError(f"location {where!r}: it holds at most {loc.capacity} objects (capacity) but the goal puts "
-                                    f"{len(objs)} there ({', '.join(objs)})", f"location {where!r}")
+            raise InvalidSceneError(
+                f"location {where!r}: it holds at most {loc.capacity} objects (capacity) but the goal puts {len(objs)} there ({', '.join(objs)})",
+                f"location {where!r}",
+            )
         if layout.object(objs[0]).kind == "rope_end":
             continue  # the rope's ends lie along the groove, not in cells
         width = max(footprint(layout.object(o)) for o in objs)
         cells = len(slot_candidates(layout, loc, width))
         if len(objs) > cells:
-            raise InvalidSceneError(f"location {where!r}: it has room for {cells} object(s) {width * 100:.1f} cm wide, but the goal puts "
-                                    f"{len(objs)} there ({', '.join(objs)})", f"location {where!r}")
+            raise InvalidSceneError(
+                f"location {where!r}: it has room for {cells} object(s) {width * 100:.1f} cm wide, but the goal puts {len(objs)} there ({', '.join(objs)})",
+                f"location {where!r}",
+            )
 
 
 def _bare_layout(spec: SceneSpec) -> SceneLayout:
@@ -363,8 +386,21 @@ def _rope_spec(spec: SceneSpec) -> sm.RopeSpec:
     pa, pb = np.array(a.position), np.array(b.position)
     d = (pb - pa) / np.linalg.norm(pb - pa)
     hx = a.size[0] / 2
-    return sm.RopeSpec(tuple(pa + hx * d), tuple(pb - hx * d), rope.segments, rope.radius, rope.mass, a.size, a.mass,
-                       rope.ends[0], rope.ends[1], rope.stiffness, rope.damping, a.rgba, b.rgba)
+    return sm.RopeSpec(
+        tuple(pa + hx * d),
+        tuple(pb - hx * d),
+        rope.segments,
+        rope.radius,
+        rope.mass,
+        a.size,
+        a.mass,
+        rope.ends[0],
+        rope.ends[1],
+        rope.stiffness,
+        rope.damping,
+        a.rgba,
+        b.rgba,
+    )
 
 
 def layout_of(spec: SceneSpec, reach: Reach) -> SceneLayout:
@@ -378,23 +414,31 @@ def layout_of(spec: SceneSpec, reach: Reach) -> SceneLayout:
     for lc in spec.locations:
         arms = reach.arms((lc.center[0], lc.center[1], lc.center[2] + PLACE_CLEARANCE))
         if not arms:
-            raise InvalidSceneError(f"location {lc.name!r}: at ({lc.center[0]:.3f}, {lc.center[1]:.3f}) it is out of reach of both arms",
-                                    f"location {lc.name!r}")
+            raise InvalidSceneError(
+                f"location {lc.name!r}: at ({lc.center[0]:.3f}, {lc.center[1]:.3f}) it is out of reach of both arms", f"location {lc.name!r}"
+            )
         locations.append(Location(lc.name, lc.center, lc.size, arms, lc.description, lc.kind, lc.capacity))
     objects, object_reach = [], {}
     for o in spec.objects:
         arms = reach.arms((o.position[0], o.position[1], o.position[2] + o.height / 2))
         object_reach[o.name] = arms
         if not set(o.handled_by) & set(arms):
-            raise InvalidSceneError(f"object {o.name!r}: at ({o.position[0]:.3f}, {o.position[1]:.3f}) it is out of reach of every arm "
-                                    f"allowed to handle it ({', '.join(o.handled_by)}); reachable by: {', '.join(arms) or 'none'}",
-                                    f"object {o.name!r}")
+            raise InvalidSceneError(
+                f"object {o.name!r}: at ({o.position[0]:.3f}, {o.position[1]:.3f}) it is out of reach of every arm "
+                f"allowed to handle it ({', '.join(o.handled_by)}); reachable by: {', '.join(arms) or 'none'}",
+                f"object {o.name!r}",
+            )
         objects.append(SceneObject(o.name, o.kind, o.shape, o.size, o.position, o.location, o.handled_by, o.description))
-    extra = dict(spec.extra, object_reachable_by=object_reach, seed=spec.seed,
-                 reachability="suction-down IK (tool z axis down, yaw free), torso at home yaw; objects at their top, "
-                              f"locations {PLACE_CLEARANCE:.2f} m above the surface")
-    return SceneLayout(spec.name, spec.task, tuple(objects), tuple(locations), dict(spec.goal), spec.coupled, spec.rules,
-                       spec.seed, spec.max_steps, extra=extra)
+    extra = dict(
+        spec.extra,
+        object_reachable_by=object_reach,
+        seed=spec.seed,
+        reachability="suction-down IK (tool z axis down, yaw free), torso at home yaw; objects at their top, "
+        f"locations {PLACE_CLEARANCE:.2f} m above the surface",
+    )
+    return SceneLayout(
+        spec.name, spec.task, tuple(objects), tuple(locations), dict(spec.goal), spec.coupled, spec.rules, spec.seed, spec.max_steps, extra=extra
+    )
 
 
 def mjcf_of(spec: SceneSpec, desc: RobotDescription, layout: SceneLayout) -> tuple[str, tuple[str, ...], tuple[str, ...]]:

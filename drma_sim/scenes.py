@@ -30,8 +30,7 @@ from drma_hw.scene import SceneLayout
 from . import scene_model as sm
 from .errors import InvalidSceneError, SceneError
 from .names import SCENE_NAMES
-from .scene_spec import (FixtureSpec, LocationSpec, ObjectSpec, Reach, RopeModel, SceneSpec, check_physical,
-                         layout_of, mjcf_of)
+from .scene_spec import FixtureSpec, LocationSpec, ObjectSpec, Reach, RopeModel, SceneSpec, check_physical, layout_of, mjcf_of
 
 if TYPE_CHECKING:
     import mujoco
@@ -44,12 +43,10 @@ HOME_RULE = "the task ends with both arms back in their initial posture"
 SIDE_RULE = "objects on the left side must be grasped by the left arm, objects on the right side by the right arm"
 
 
-
 # Medicine bottle: a 44 mm × 80 mm pill bottle with some pills in it.
 BOTTLE_RADIUS, BOTTLE_HEIGHT, BOTTLE_MASS = 0.022, 0.08, 0.06
 BLOCK_SIZE, BLOCK_MASS = 0.04, 0.05
 PLATFORM_HEIGHT = 0.02
-
 
 
 @dataclass(frozen=True)
@@ -111,18 +108,38 @@ class _Builder:
         self.locations.append(loc)
         return loc
 
-    def obj(self, name: str, kind: str, shape: str, size: tuple[float, ...], xy: tuple[float, float], loc: LocationSpec,
-            visual: sm.ObjectVisual, handled_by: tuple[str, ...] = SIDES, words: str = "") -> ObjectSpec:
+    def obj(
+        self,
+        name: str,
+        kind: str,
+        shape: str,
+        size: tuple[float, ...],
+        xy: tuple[float, float],
+        loc: LocationSpec,
+        visual: sm.ObjectVisual,
+        handled_by: tuple[str, ...] = SIDES,
+        words: str = "",
+    ) -> ObjectSpec:
         height = size[1] if shape == "cylinder" else size[2] if shape == "box" else 2 * size[0]
         z = loc.center[2] + height / 2
         o = ObjectSpec(name, kind, shape, size, (xy[0], xy[1], z), loc.name, handled_by, words, visual.mass, visual.rgba, visual.yaw)
         self.objects.append(o)
         return o
 
-    def finish(self, task: str, goal: dict[str, str], constraints: tuple[str, ...], extra: dict,
-               coupled: tuple[tuple[str, ...], ...] = ()) -> Scene:
-        spec = SceneSpec(self.name, task, tuple(self.locations), tuple(self.objects), goal, coupled, constraints,
-                         fixtures=tuple(self.statics), rope=self.rope, seed=self.seed, extra=dict(extra, source={"scene": self.name, "seed": self.seed}))
+    def finish(self, task: str, goal: dict[str, str], constraints: tuple[str, ...], extra: dict, coupled: tuple[tuple[str, ...], ...] = ()) -> Scene:
+        spec = SceneSpec(
+            self.name,
+            task,
+            tuple(self.locations),
+            tuple(self.objects),
+            goal,
+            coupled,
+            constraints,
+            fixtures=tuple(self.statics),
+            rope=self.rope,
+            seed=self.seed,
+            extra=dict(extra, source={"scene": self.name, "seed": self.seed}),
+        )
         try:
             return realise(spec, self.desc, self.reach)
         except InvalidSceneError as exc:  # a seed that breaks a built-in scene is a scene bug
@@ -149,16 +166,28 @@ def _bottles(b: _Builder, rng: np.random.Generator) -> tuple[ObjectSpec, ObjectS
     out = []
     for name, loc, side, rgba in (("bottle_1", left, "left", (0.95, 0.95, 0.98, 1)), ("bottle_2", right, "right", (0.85, 0.55, 0.25, 1))):
         dx, dy = _jitter(rng, BOTTLE_JITTER)
-        out.append(b.obj(name, "bottle", "cylinder", (BOTTLE_RADIUS, BOTTLE_HEIGHT), (loc.center[0] + dx, loc.center[1] + dy), loc,
-                         sm.ObjectVisual(BOTTLE_MASS, rgba), handled_by=(side,),
-                         words=f"a medicine bottle in the {side} side area; only the {side} arm may handle it"))
+        out.append(
+            b.obj(
+                name,
+                "bottle",
+                "cylinder",
+                (BOTTLE_RADIUS, BOTTLE_HEIGHT),
+                (loc.center[0] + dx, loc.center[1] + dy),
+                loc,
+                sm.ObjectVisual(BOTTLE_MASS, rgba),
+                handled_by=(side,),
+                words=f"a medicine bottle in the {side} side area; only the {side} arm may handle it",
+            )
+        )
     return out[0], out[1]
 
 
 def _bottle_bounds(b1: ObjectSpec, b2: ObjectSpec) -> dict:
     """Where each bottle may be placed by the seed (documented in the layout's extra data)."""
-    return {b1.name: {"around": "left_area", "dx": BOTTLE_JITTER[0], "dy": BOTTLE_JITTER[1]},
-            b2.name: {"around": "right_area", "dx": BOTTLE_JITTER[0], "dy": BOTTLE_JITTER[1]}}
+    return {
+        b1.name: {"around": "left_area", "dx": BOTTLE_JITTER[0], "dy": BOTTLE_JITTER[1]},
+        b2.name: {"around": "right_area", "dx": BOTTLE_JITTER[0], "dy": BOTTLE_JITTER[1]},
+    }
 
 
 def _bottles_1(b: _Builder, rng: np.random.Generator) -> Scene:
@@ -168,9 +197,7 @@ def _bottles_1(b: _Builder, rng: np.random.Generator) -> Scene:
     return b.finish(
         "put each medicine bottle into the tray on its own side",
         {b1.name: "left_tray", b2.name: "right_tray"},
-        (SIDE_RULE,
-         "a bottle is placed when it stands upright, at rest, inside its tray, released",
-         HOME_RULE),
+        (SIDE_RULE, "a bottle is placed when it stands upright, at rest, inside its tray, released", HOME_RULE),
         {"placement_bounds": _bottle_bounds(b1, b2)},
     )
 
@@ -183,9 +210,7 @@ def _bottles_2(b: _Builder, rng: np.random.Generator) -> Scene:
     return b.finish(
         "put both medicine bottles into the central area",
         {b1.name: "central_area", b2.name: "central_area"},
-        (SIDE_RULE,
-         "the central area has two slots; each arm places into its own slot so the arms never meet",
-         HOME_RULE),
+        (SIDE_RULE, "the central area has two slots; each arm places into its own slot so the arms never meet", HOME_RULE),
         {"placement_bounds": _bottle_bounds(b1, b2)},
     )
 
@@ -215,26 +240,35 @@ def _rope(b: _Builder, rng: np.random.Generator) -> Scene:
     start, end = centre - half * direction, centre + half * direction
     span = ROPE_LENGTH + 2 * ROPE_END[0]
     rope_loc = b.location("rope_start", ROPE_X, 0.0, (0.08, span + 0.06), "area", "where the rope lies at the start")
-    b.location("groove", GROOVE_X, 0.0, (GROOVE_WIDTH, span + 0.02), "groove",
-               "the groove: a channel between two rails, parallel to the rope")
+    b.location("groove", GROOVE_X, 0.0, (GROOVE_WIDTH, span + 0.02), "groove", "the groove: a channel between two rails, parallel to the rope")
     for sign in (1, -1):
         x = GROOVE_X + sign * (GROOVE_WIDTH + RAIL[0]) / 2
-        b.statics.append(FixtureSpec(f"groove_rail_{'far' if sign > 0 else 'near'}", (x, 0.0, top + RAIL[1] / 2), (RAIL[0], span + 0.02, RAIL[1]),
-                                     (0.35, 0.35, 0.4, 1)))
+        b.statics.append(
+            FixtureSpec(f"groove_rail_{'far' if sign > 0 else 'near'}", (x, 0.0, top + RAIL[1] / 2), (RAIL[0], span + 0.02, RAIL[1]), (0.35, 0.35, 0.4, 1))
+        )
     b.rope = RopeModel(("rope_end_left", "rope_end_right"), segments=ROPE_SEGMENTS, radius=0.008, mass=0.06)
     hx = ROPE_END[0] / 2
     for name, p, side in (("rope_end_left", start - hx * direction, "left"), ("rope_end_right", end + hx * direction, "right")):
-        b.obj(name, "rope_end", "box", ROPE_END, (float(p[0]), float(p[1])), rope_loc, sm.ObjectVisual(0.015, (0.85, 0.35, 0.1, 1)),
-              words=f"the {side} end of the rope")
+        b.obj(
+            name,
+            "rope_end",
+            "box",
+            ROPE_END,
+            (float(p[0]), float(p[1])),
+            rope_loc,
+            sm.ObjectVisual(0.015, (0.85, 0.35, 0.1, 1)),
+            words=f"the {side} end of the rope",
+        )
     return b.finish(
         "lay the rope into the groove",
         {"rope_end_left": "groove", "rope_end_right": "groove"},
-        ("the two rope ends must be grasped at the same time, one by each arm, moved together and placed together",
-         "both arms must not grasp the same end",
-         "the arms must not collide while carrying the rope",
-         HOME_RULE),
-        {"placement_bounds": {"rope": {"around": "rope_start", "dx": ROPE_JITTER[0], "dy": ROPE_JITTER[1], "yaw": ROPE_JITTER[2]}},
-         "rope_length": ROPE_LENGTH},
+        (
+            "the two rope ends must be grasped at the same time, one by each arm, moved together and placed together",
+            "both arms must not grasp the same end",
+            "the arms must not collide while carrying the rope",
+            HOME_RULE,
+        ),
+        {"placement_bounds": {"rope": {"around": "rope_start", "dx": ROPE_JITTER[0], "dy": ROPE_JITTER[1], "yaw": ROPE_JITTER[2]}}, "rope_length": ROPE_LENGTH},
         coupled=(("rope_end_left", "rope_end_right"),),
     )
 
@@ -243,8 +277,7 @@ def _rope(b: _Builder, rng: np.random.Generator) -> Scene:
 BLOCK_X = 0.44  # m, row of the seven regions
 REGION_PITCH, REGION_SIZE = 0.12, (0.11, 0.11)
 BLOCK_JITTER = (0.012, 0.015)  # m, ± x, y around the region centre
-REGIONS = ("left_of_platform_1", "platform_1", "right_of_platform_1", "central_area",
-           "left_of_platform_2", "platform_2", "right_of_platform_2")
+REGIONS = ("left_of_platform_1", "platform_1", "right_of_platform_1", "central_area", "left_of_platform_2", "platform_2", "right_of_platform_2")
 
 
 def _blocks(b: _Builder, rng: np.random.Generator) -> Scene:
@@ -266,22 +299,37 @@ def _blocks(b: _Builder, rng: np.random.Generator) -> Scene:
         loc = locs[where]
         dx, dy = _jitter(rng, BLOCK_JITTER)
         yaw = float(rng.uniform(-0.4, 0.4))
-        b.obj(name, kinds[name], "box", cube, (loc.center[0] + dx, loc.center[1] + dy), loc,
-              sm.ObjectVisual(BLOCK_MASS, rgba[kinds[name]], yaw), words=f"a {kinds[name].replace('_', ' ')} block")
+        b.obj(
+            name,
+            kinds[name],
+            "box",
+            cube,
+            (loc.center[0] + dx, loc.center[1] + dy),
+            loc,
+            sm.ObjectVisual(BLOCK_MASS, rgba[kinds[name]], yaw),
+            words=f"a {kinds[name].replace('_', ' ')} block",
+        )
     return b.finish(
         "sort the blocks: type 1 blocks onto platform 1, the type 2 block onto platform 2",
         {"block_1": "platform_1", "block_2": "platform_1", "block_3": "platform_2"},
-        ("type 1 blocks go to platform 1 (left arm), the type 2 block to platform 2 (right arm)",
-         "an arm can only reach the regions on its own side and the central area",
-         "a block out of an arm's reach is handed over through the central area: one arm puts it there, the other takes it",
-         HOME_RULE),
-        {"placement_bounds": {n: {"around": w, "dx": BLOCK_JITTER[0], "dy": BLOCK_JITTER[1], "yaw": 0.4} for n, w in start.items()},
-         "regions_left_to_right": list(REGIONS)},
+        (
+            "type 1 blocks go to platform 1 (left arm), the type 2 block to platform 2 (right arm)",
+            "an arm can only reach the regions on its own side and the central area",
+            "a block out of an arm's reach is handed over through the central area: one arm puts it there, the other takes it",
+            HOME_RULE,
+        ),
+        {
+            "placement_bounds": {n: {"around": w, "dx": BLOCK_JITTER[0], "dy": BLOCK_JITTER[1], "yaw": 0.4} for n, w in start.items()},
+            "regions_left_to_right": list(REGIONS),
+        },
     )
 
 
 _BUILDERS: dict[str, Callable[[_Builder, np.random.Generator], Scene]] = {
-    "bottles-1": _bottles_1, "bottles-2": _bottles_2, "rope": _rope, "blocks": _blocks,
+    "bottles-1": _bottles_1,
+    "bottles-2": _bottles_2,
+    "rope": _rope,
+    "blocks": _blocks,
 }
 
 

@@ -129,12 +129,19 @@ def placement(twin: Twin, obj: str, location: str) -> Placement:
     v = np.zeros(6)
     import mujoco
 
-    mujoco.mj_objectVelocity(twin.model, twin.data, mujoco.mjtObj.mjOBJ_BODY,
-                             mujoco.mj_name2id(twin.model, mujoco.mjtObj.mjOBJ_BODY, obj), v, 0)
+    mujoco.mj_objectVelocity(twin.model, twin.data, mujoco.mjtObj.mjOBJ_BODY, mujoco.mj_name2id(twin.model, mujoco.mjtObj.mjOBJ_BODY, obj), v, 0)
     speed, spin = float(np.linalg.norm(v[3:])), float(np.linalg.norm(v[:3]))
     on_surface = abs(p[2] - (loc.center[2] + o.height / 2)) <= HEIGHT_TOL
-    return Placement(obj, location, loc.contains(p[0], p[1]), bool(on_surface), speed <= REST_SPEED and spin <= REST_SPIN,
-                     not welded(twin, obj) and not touched_by_robot(twin, obj), (float(p[0]), float(p[1]), float(p[2])), speed)
+    return Placement(
+        obj,
+        location,
+        loc.contains(p[0], p[1]),
+        bool(on_surface),
+        speed <= REST_SPEED and spin <= REST_SPIN,
+        not welded(twin, obj) and not touched_by_robot(twin, obj),
+        (float(p[0]), float(p[1]), float(p[2])),
+        speed,
+    )
 
 
 def rope_in_groove(twin: Twin, groove: str = "groove") -> tuple[tuple[Placement, ...], tuple[str, ...]]:

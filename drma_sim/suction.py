@@ -36,8 +36,14 @@ def _quat_conj(q: np.ndarray) -> np.ndarray:
 def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     w1, x1, y1, z1 = a
     w2, x2, y2, z2 = b
-    return np.array([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
+    return np.array(
+        [
+            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+        ]
+    )
 
 
 @dataclass
@@ -67,8 +73,12 @@ class SuctionCups:
                 bid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, obj)
                 welds[bid] = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_EQUALITY, sm.weld_name(side, obj))
                 self._body_name[bid] = obj
-            self.cups[side] = _Cup(side, mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, sm.cup_geom_name(side)),
-                                   mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, sm.cup_body_name(desc, side)), welds)
+            self.cups[side] = _Cup(
+                side,
+                mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, sm.cup_geom_name(side)),
+                mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, sm.cup_body_name(desc, side)),
+                welds,
+            )
         self._cos_seal = math.cos(SEAL_ANGLE)
         # What the cups report, rebuilt only when a valve or a seal changes (the backend reads
         # it every tick; the cups change a few times per task).

@@ -101,8 +101,7 @@ class Twin:
     def body_velocity(self, name: str) -> np.ndarray:
         """Linear velocity (m/s, world) of a body's origin."""
         v = np.zeros(6)
-        self._mj.mj_objectVelocity(self.model, self.data, self._mj.mjtObj.mjOBJ_BODY,
-                                   self._mj.mj_name2id(self.model, self._mj.mjtObj.mjOBJ_BODY, name), v, 0)
+        self._mj.mj_objectVelocity(self.model, self.data, self._mj.mjtObj.mjOBJ_BODY, self._mj.mj_name2id(self.model, self._mj.mjtObj.mjOBJ_BODY, name), v, 0)
         return v[3:].copy()
 
     def stable(self) -> bool:

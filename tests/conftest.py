@@ -64,6 +64,15 @@ def twin_env(desc: RobotDescription):
 
         # Motions timed to the limits last about a second: progress every 0.1 s of motion, so the
         # tests can act (inject a fault, drop a part) in the middle of one.
-        env = PhysicalEnvironment(layout, desc, be, loop, safety, observe_scene, lambda: check_success(be.twin).success,
-                                  settings=ExecutionSettings(progress_every_s=0.1), progress=lambda kind, f: events.append((kind, f)))
+        env = PhysicalEnvironment(
+            layout,
+            desc,
+            be,
+            loop,
+            safety,
+            observe_scene,
+            lambda: check_success(be.twin).success,
+            settings=ExecutionSettings(progress_every_s=0.1),
+            progress=lambda kind, f: events.append((kind, f)),
+        )
         yield env, be, events

@@ -16,11 +16,18 @@ def _script(path) -> None:
     def plan(a, r, left, right):
         return {"agent": a, "content": json.dumps({"plan": {"round": r, "left_arm": left, "right_arm": right}, "message": "ok"})}
 
-    lines = [talk("left_arm"), plan("right_arm", 1, "Grasp bottle_1", "Grasp bottle_9"),  # refused: unknown object
-             talk("left_arm"), plan("right_arm", 1, "Grasp bottle_1", "Grasp bottle_2"),
-             talk("right_arm"), plan("left_arm", 2, "Move To left_tray", "Move To right_tray"),
-             talk("left_arm"), plan("right_arm", 3, "Place", "Place"),
-             talk("right_arm"), plan("left_arm", 4, "Reset", "Reset")]
+    lines = [
+        talk("left_arm"),
+        plan("right_arm", 1, "Grasp bottle_1", "Grasp bottle_9"),  # refused: unknown object
+        talk("left_arm"),
+        plan("right_arm", 1, "Grasp bottle_1", "Grasp bottle_2"),
+        talk("right_arm"),
+        plan("left_arm", 2, "Move To left_tray", "Move To right_tray"),
+        talk("left_arm"),
+        plan("right_arm", 3, "Place", "Place"),
+        talk("right_arm"),
+        plan("left_arm", 4, "Reset", "Reset"),
+    ]
     path.write_text("\n".join(json.dumps(x) for x in lines) + "\n")
 
 
@@ -71,8 +78,7 @@ def test_replay_in_another_process_is_identical(tmp_path) -> None:
     _script(script)
     run = [sys.executable, "-m", "drma_hw.cli"]
     env = dict(os.environ, PYTHONHASHSEED="1")
-    subprocess.run(run + _symbolic(script, tmp_path / "run"),
-                   check=True, env=env, capture_output=True)
+    subprocess.run(run + _symbolic(script, tmp_path / "run"), check=True, env=env, capture_output=True)
     env["PYTHONHASHSEED"] = "2"
     out = subprocess.run(run + ["replay", str(tr)], env=env, capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
@@ -84,8 +90,11 @@ def test_the_old_agents_commands_name_their_new_spelling(capsys) -> None:
     assert "`drma-hw agents run` is now `drma-hw run TASK --backend symbolic`" in capsys.readouterr().err
     assert main(["agents", "bench", "--trials", "1"]) == 2
     assert "`drma-hw agents bench` is now `drma-hw bench`" in capsys.readouterr().err
-    for old, new in ((["--no-feedback"], "--feedback off"), (["--provider", "search"], "--llm PROVIDER[:MODEL]"),
-                     (["--gguf", "m.gguf"], "--llm embedded:FILE")):
+    for old, new in (
+        (["--no-feedback"], "--feedback off"),
+        (["--provider", "search"], "--llm PROVIDER[:MODEL]"),
+        (["--gguf", "m.gguf"], "--llm embedded:FILE"),
+    ):
         with pytest.raises(SystemExit):
             main(["run", "bottles-1", *old])
         assert f"{old[0]} is now spelled {new}" in capsys.readouterr().err

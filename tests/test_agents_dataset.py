@@ -58,8 +58,10 @@ def test_examples_are_the_agents_own_prompts_with_the_optimal_next_step(desc) ->
     single = next(e for e in first if e.meta["mode"] == "single")
     state = initial_state(layout)
     # Exactly what the single planner sends in round 1 (one set of templates for every provider).
-    assert single.messages == [{"role": "system", "content": prompts.single_system(layout)},
-                               {"role": "user", "content": prompts.single_turn(layout, state, 1, [])}]
+    assert single.messages == [
+        {"role": "system", "content": prompts.single_system(layout)},
+        {"role": "user", "content": prompts.single_turn(layout, state, 1, [])},
+    ]
     optimum = fewest_steps(layout).plan
     assert str(parse_plan(parse_turn(single.reply).plan, 1)) == str(optimum[0])
     # DRMA: the opener proposes the step and asks for the summary; the other agent gives the plan.

@@ -53,8 +53,12 @@ def run(desc, layout, lines, *, rounds=None, replans=2, feedback=True, mode="drm
 
 def test_correct_dialogue_executes_the_task(desc) -> None:
     layout = build_scene("bottles-1", desc, 0).layout
-    lines = (exchange(1, "Grasp bottle_1", "Grasp bottle_2") + exchange(2, "Move To left_tray", "Move To right_tray")
-             + exchange(3, "Place", "Place") + exchange(4, "Reset", "Reset"))
+    lines = (
+        exchange(1, "Grasp bottle_1", "Grasp bottle_2")
+        + exchange(2, "Move To left_tray", "Move To right_tray")
+        + exchange(3, "Place", "Place")
+        + exchange(4, "Reset", "Reset")
+    )
     result, tr, env = run(desc, layout, lines)
     assert result.success and result.steps == 4 and result.plans == 4
     assert [str(p) for p, _ in env.executed][0] == "left_arm: Grasp bottle_1; right_arm: Grasp bottle_2"
@@ -74,15 +78,30 @@ def reason_then_next_prompt(tr: Transcript) -> tuple[str, str, str]:
 
 
 CASES = {
-    "bad format": ("bottles-1", [], [talk("left_arm"), {"agent": "right_arm", "content": "Sure! Left grabs a bottle and right does too."}],
-                   "format", "holds no JSON object"),
+    "bad format": (
+        "bottles-1",
+        [],
+        [talk("left_arm"), {"agent": "right_arm", "content": "Sure! Left grabs a bottle and right does too."}],
+        "format",
+        "holds no JSON object",
+    ),
     "unknown object": ("bottles-1", [], exchange(1, "Grasp bottle_9", "Grasp bottle_2"), "capability", "there is no object 'bottle_9'"),
     "out of reach": ("blocks", [], exchange(1, "Wait", "Grasp block_1"), "capability", "right_arm cannot reach block_1"),
-    "grasp while holding": ("blocks", exchange(1, "Grasp block_1", "Grasp block_2"), exchange(2, "Grasp block_3", "Wait"),
-                            "capability", "left_arm already holds block_1; it must Place it before it can Grasp block_3"),
+    "grasp while holding": (
+        "blocks",
+        exchange(1, "Grasp block_1", "Grasp block_2"),
+        exchange(2, "Grasp block_3", "Wait"),
+        "capability",
+        "left_arm already holds block_1; it must Place it before it can Grasp block_3",
+    ),
     "same object": ("rope", [], exchange(1, "Grasp rope_end_left", "Grasp rope_end_left"), "capability", "both plan to Grasp rope_end_left"),
-    "collision": ("bottles-2", exchange(1, "Grasp bottle_1", "Grasp bottle_2"), exchange(2, "Move To central_slot_left", "Move To central_slot_left"),
-                  "safety", "arm-arm"),
+    "collision": (
+        "bottles-2",
+        exchange(1, "Grasp bottle_1", "Grasp bottle_2"),
+        exchange(2, "Move To central_slot_left", "Move To central_slot_left"),
+        "safety",
+        "arm-arm",
+    ),
 }
 
 
@@ -106,8 +125,10 @@ def test_bad_plan_is_refused_with_its_reason_in_the_next_prompt(desc, case: str)
 def test_same_bottle_by_both_arms_is_refused(desc) -> None:
     layout = build_scene("bottles-2", desc, 0).layout
     # A bottle both arms may handle, standing in the central area both reach.
-    objs = tuple(dataclasses.replace(o, handled_by=("left", "right"), position=(0.40, 0.055, o.position[2]), location="central_slot_left")
-                 if o.name == "bottle_1" else o for o in layout.objects)
+    objs = tuple(
+        dataclasses.replace(o, handled_by=("left", "right"), position=(0.40, 0.055, o.position[2]), location="central_slot_left") if o.name == "bottle_1" else o
+        for o in layout.objects
+    )
     shared = dataclasses.replace(layout, objects=objs)
     lines = exchange(1, "Grasp bottle_1", "Grasp bottle_1") + exchange(1, "Grasp bottle_1", "Wait")
     result, tr, env = run(desc, shared, lines, rounds=1)
@@ -175,6 +196,7 @@ def test_motion_check_is_one_injected_dependency_and_its_reason_is_fed_back(desc
             report = collides(0.5 * (q_from + q_to))  # the validator's collision query is available to the check
             assert report.min_distance > 0
             return "the motion planner's path would sweep through the tray"
+
         return check
 
     layout = build_scene("bottles-1", desc, 0).layout

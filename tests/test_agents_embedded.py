@@ -48,15 +48,23 @@ def test_real_dialogue_round_end_to_end(caplog) -> None:
     tok = sum(c["completion_tokens"] for c in calls)
     lat = sum(c["latency_s"] for c in calls)
     with caplog.at_level(logging.INFO):
-        log.info("embedded round: %d calls, %.2f s, %d prompt + %d completion tokens, %.1f tok/s; verdict: %s",
-                 len(calls), lat, result.prompt_tokens, tok, tok / lat, tr.of_type("verdict")[0]["reason"] or "ok")
+        log.info(
+            "embedded round: %d calls, %.2f s, %d prompt + %d completion tokens, %.1f tok/s; verdict: %s",
+            len(calls),
+            lat,
+            result.prompt_tokens,
+            tok,
+            tok / lat,
+            tr.of_type("verdict")[0]["reason"] or "ok",
+        )
 
 
 def test_schema_constrained_output_follows_the_schema() -> None:
     client = EmbeddedClient(n_ctx=512, n_threads=2)
     allowed = ["Grasp bottle_1", "Wait"]
-    reply = client.complete([{"role": "user", "content": "Plan round 1 for left_arm and right_arm."}],
-                            turn_schema(1, True, allowed, allowed), seed=3, max_tokens=64)
+    reply = client.complete(
+        [{"role": "user", "content": "Plan round 1 for left_arm and right_arm."}], turn_schema(1, True, allowed, allowed), seed=3, max_tokens=64
+    )
     # The grammar makes the reply (a prefix of) JSON of the schema's shape, plan first; a
     # message cut off by the token limit still leaves a complete plan.
     assert reply.content.lstrip().startswith('{ "plan"') or reply.content.lstrip().startswith('{"plan"')

@@ -65,8 +65,12 @@ def run_replies(replies: list[str], mode: str = "drma", feedback: bool = True):
 
 json_like = st.recursive(
     st.none() | st.booleans() | st.integers() | st.floats(allow_nan=True) | st.text(max_size=40),
-    lambda children: st.lists(children, max_size=4)
-    | st.dictionaries(st.sampled_from(["plan", "message", "next", "round", "left_arm", "right_arm", "Left Arm"]) | st.text(max_size=8), children, max_size=5),
+    lambda children: (
+        st.lists(children, max_size=4)
+        | st.dictionaries(
+            st.sampled_from(["plan", "message", "next", "round", "left_arm", "right_arm", "Left Arm"]) | st.text(max_size=8), children, max_size=5
+        )
+    ),
     max_leaves=12,
 )
 reply = st.one_of(
@@ -156,18 +160,23 @@ def test_replies_that_used_to_end_a_run_are_refused_or_accepted(reply: str, mode
     "\n".join(replies).encode("utf-8")  # the transcript holds text any tool can read back
 
 
-skill_word = st.sampled_from(["Grasp", "grasp", "GRASP", "Move To", "MoveTo", "move_to", "Move-To", "moveto", "Move  To", "Place", "Reset", "Wait",
-                              "Mvoe To", "Graps"])
+skill_word = st.sampled_from(
+    ["Grasp", "grasp", "GRASP", "Move To", "MoveTo", "move_to", "Move-To", "moveto", "Move  To", "Place", "Reset", "Wait", "Mvoe To", "Graps"]
+)
 spelled_action = st.builds(lambda w, sep, t: f"{w}{sep}{t}", skill_word, st.sampled_from(["", " ", "  ", "_"]), st.text(max_size=12))
 surrogate_text = st.text(alphabet=st.characters(categories=["Cs", "L", "N", "P", "Zs"]), max_size=40)
 
 
 @settings(max_examples=80, deadline=None)
-@given(st.one_of(
-    spelled_action.map(lambda a: json.dumps({"plan": {"round": 1, "left_arm": a, "right_arm": "Wait"}, "message": "m"})),
-    surrogate_text,
-    st.builds(lambda m, a: json.dumps({"message": m, "plan": {"round": 1, "left_arm": a, "right_arm": m}}, ensure_ascii=False), surrogate_text, spelled_action),
-))
+@given(
+    st.one_of(
+        spelled_action.map(lambda a: json.dumps({"plan": {"round": 1, "left_arm": a, "right_arm": "Wait"}, "message": "m"})),
+        surrogate_text,
+        st.builds(
+            lambda m, a: json.dumps({"message": m, "plan": {"round": 1, "left_arm": a, "right_arm": m}}, ensure_ascii=False), surrogate_text, spelled_action
+        ),
+    )
+)
 def test_parser_raises_only_format_errors_on_spellings_and_surrogates(text: str) -> None:
     try:
         turn = parse_turn(text)

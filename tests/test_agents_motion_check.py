@@ -6,7 +6,6 @@ from __future__ import annotations
 import numpy as np
 
 
-
 def test_after_a_release_the_object_is_checked_where_it_was_set_down(desc):
     from drma_agents.search import fewest_steps
     from drma_agents.skills import Skill, apply_step

@@ -127,8 +127,7 @@ def test_oracle_reads_back_the_observation_it_is_prompted_with(desc) -> None:
 def test_oracle_refuses_a_prompt_of_another_scene(desc) -> None:
     bottles, rope = build_scene("bottles-1", desc, 0).layout, build_scene("rope", desc, 0).layout
     client = make_client("search", layout=bottles, agent="central")
-    messages = [{"role": "system", "content": prompts.single_system(rope)},
-                {"role": "user", "content": prompts.single_turn(rope, initial_state(rope), 1, [])}]
+    messages = [{"role": "system", "content": prompts.single_system(rope)}, {"role": "user", "content": prompts.single_turn(rope, initial_state(rope), 1, [])}]
     with pytest.raises(ProviderError, match="built for scene 'bottles-1'"):
         client.complete(messages)
     with pytest.raises(ProviderError, match="needs the scene layout"):
@@ -141,8 +140,7 @@ def test_oracle_is_deterministic_and_searches_once_per_run(desc) -> None:
     state = initial_state(layout)
     replies = []
     for round_no, step in enumerate(fewest_steps(layout).plan, 1):
-        messages = [{"role": "system", "content": prompts.single_system(layout)},
-                    {"role": "user", "content": prompts.single_turn(layout, state, round_no, [])}]
+        messages = [{"role": "system", "content": prompts.single_system(layout)}, {"role": "user", "content": prompts.single_turn(layout, state, round_no, [])}]
         replies.append(oracle.client("central").complete(messages).content)
         state = apply_step(layout, state, step)
     assert oracle.searches == 1  # each plan's tail is reused in the next round

@@ -48,9 +48,17 @@ class _Fake(BaseHTTPRequestHandler):
             self._send(404, {"error": f"model '{body['model']}' not found"})
             return
         type(self).seen.append(body)
-        self._send(200, {"model": body["model"], "created_at": "2025-01-01T00:00:00Z", "done": True,
-                         "message": {"role": "assistant", "content": '{"message": "hello", "next": "continue"}'},
-                         "prompt_eval_count": 12, "eval_count": 7})
+        self._send(
+            200,
+            {
+                "model": body["model"],
+                "created_at": "2025-01-01T00:00:00Z",
+                "done": True,
+                "message": {"role": "assistant", "content": '{"message": "hello", "next": "continue"}'},
+                "prompt_eval_count": 12,
+                "eval_count": 7,
+            },
+        )
 
     def _send(self, code: int, obj: dict) -> None:
         data = json.dumps(obj).encode()

@@ -36,8 +36,7 @@ def test_blocks_optimum_hands_over_through_the_central_area_and_ends_home(desc) 
     assert result.steps == 10 == layout.max_steps  # the optimum uses the paper's whole 10-step budget
     plan = result.plan
     assert any(a.skill is Skill.MOVE_TO and a.target == "central_area" for s in plan for a in (s.left, s.right))
-    assert plan[-1] == StepPlan(Action(Skill.RESET), Action(Skill.RESET)) or all(
-        a.skill in (Skill.RESET, Skill.WAIT) for a in (plan[-1].left, plan[-1].right))
+    assert plan[-1] == StepPlan(Action(Skill.RESET), Action(Skill.RESET)) or all(a.skill in (Skill.RESET, Skill.WAIT) for a in (plan[-1].left, plan[-1].right))
     state = initial_state(layout)
     for step in plan:  # the optimum obeys the very rules validation applies
         assert check_step(layout, state, step) == []
@@ -89,8 +88,14 @@ def test_state_from_observation_reads_positions_and_suction(desc) -> None:
 REGIONS = ("left_of_platform_1", "platform_1", "right_of_platform_1", "central_area", "left_of_platform_2", "platform_2", "right_of_platform_2")
 
 
-def regions_scene(desc, starts: dict[str, str], goal: dict[str, str], handlers: dict[str, tuple[str, ...]], max_steps: int = 12,
-                  offsets: dict[str, tuple[float, float]] | None = None):
+def regions_scene(
+    desc,
+    starts: dict[str, str],
+    goal: dict[str, str],
+    handlers: dict[str, tuple[str, ...]],
+    max_steps: int = 12,
+    offsets: dict[str, tuple[float, float]] | None = None,
+):
     """The blocks table (seven regions, each arm reaching its side and the centre) with other
     blocks, start regions, goals and handling rules: a small generated scene for the search.
     ``offsets``: a block's (x, y) offset from its region's centre (m), as the family jitters them."""
@@ -128,8 +133,13 @@ def test_an_object_already_in_its_goal_does_not_make_the_state_dead(desc) -> Non
     # The counterexample hypothesis found: block_2 already rests in its goal on the right,
     # where its only allowed arm (the left) cannot reach; the tight heuristic used to call
     # that state dead and found no plan where the exhaustive search finds 3 steps.
-    layout = regions_scene(desc, {"block_1": "left_of_platform_1", "block_2": "left_of_platform_2"},
-                           {"block_1": "platform_1", "block_2": "left_of_platform_2"}, {"block_1": ("left",), "block_2": ("left",)}, max_steps=9)
+    layout = regions_scene(
+        desc,
+        {"block_1": "left_of_platform_1", "block_2": "left_of_platform_2"},
+        {"block_1": "platform_1", "block_2": "left_of_platform_2"},
+        {"block_1": ("left",), "block_2": ("left",)},
+        max_steps=9,
+    )
     assert fewest_steps(layout, require_home=False, heuristic="none").steps == 3
     assert fewest_steps(layout, require_home=False).steps == 3
     assert fewest_steps(layout, require_home=False, heuristic="simple").steps == 3
@@ -141,8 +151,10 @@ def test_a_bottle_held_above_a_slot_inside_its_goal_needs_only_a_place(desc) -> 
     # used to count Move To + Place (only an arm above the goal's own name needed one action).
     layout = build_scene("bottles-2", desc, 0).layout
     state = initial_state(layout)
-    for step in (StepPlan(Action(Skill.GRASP, "bottle_1"), Action(Skill.GRASP, "bottle_2")),
-                 StepPlan(Action(Skill.MOVE_TO, "central_slot_left"), Action(Skill.MOVE_TO, "central_slot_right"))):
+    for step in (
+        StepPlan(Action(Skill.GRASP, "bottle_1"), Action(Skill.GRASP, "bottle_2")),
+        StepPlan(Action(Skill.MOVE_TO, "central_slot_left"), Action(Skill.MOVE_TO, "central_slot_right")),
+    ):
         assert check_step(layout, state, step) == []
         state = apply_step(layout, state, step)
     assert _remaining(layout, _Reach.of(layout), state, True) <= 2  # was 3: an estimate above the truth
@@ -154,8 +166,13 @@ def test_a_block_in_the_way_on_its_platform_is_moved_first_and_the_bound_sees_it
     # block_1 already rests on platform_1 (its goal) at the centre, where it crowds every
     # cell; block_2 must join it, so block_1 is first picked up and set down in a cell. The
     # room bound counts those two actions, so the tight estimate at the start is the optimum.
-    layout = regions_scene(desc, {"block_1": "platform_1", "block_2": "left_of_platform_1"},
-                           {"block_1": "platform_1", "block_2": "platform_1"}, {"block_1": ("left",), "block_2": ("left",)}, max_steps=9)
+    layout = regions_scene(
+        desc,
+        {"block_1": "platform_1", "block_2": "left_of_platform_1"},
+        {"block_1": "platform_1", "block_2": "platform_1"},
+        {"block_1": ("left",), "block_2": ("left",)},
+        max_steps=9,
+    )
     exhaustive = fewest_steps(layout, heuristic="none")
     assert exhaustive.steps == 6
     assert exhaustive.plan[0].left == Action(Skill.GRASP, "block_1") and exhaustive.plan[1].left == Action(Skill.PLACE)
@@ -184,8 +201,12 @@ def _admissible_along(layout, require_home: bool, walk: list[int], max_steps: in
 
 
 @settings(max_examples=25, suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
-@given(starts=st.lists(st.sampled_from(REGIONS), min_size=1, max_size=2), goals=st.lists(st.sampled_from(REGIONS), min_size=2, max_size=2),
-       handlers=st.lists(_SIDES, min_size=2, max_size=2), require_home=st.booleans())
+@given(
+    starts=st.lists(st.sampled_from(REGIONS), min_size=1, max_size=2),
+    goals=st.lists(st.sampled_from(REGIONS), min_size=2, max_size=2),
+    handlers=st.lists(_SIDES, min_size=2, max_size=2),
+    require_home=st.booleans(),
+)
 def test_heuristic_search_equals_exhaustive_search_on_generated_scenes(desc, starts, goals, handlers, require_home) -> None:
     names = [f"block_{i + 1}" for i in range(len(starts))]
     layout = regions_scene(desc, dict(zip(names, starts)), dict(zip(names, goals)), dict(zip(names, handlers)), max_steps=9)
@@ -201,14 +222,18 @@ def test_heuristic_search_equals_exhaustive_search_on_generated_scenes(desc, sta
 
 
 @settings(max_examples=10, suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
-@given(starts=st.lists(st.sampled_from(REGIONS), min_size=1, max_size=2), goals=st.lists(st.sampled_from(REGIONS), min_size=2, max_size=2),
-       handlers=st.lists(_SIDES, min_size=2, max_size=2), require_home=st.booleans(), walk=st.lists(st.integers(0, 10**6), max_size=4),
-       offsets=st.lists(st.tuples(st.sampled_from([0.0, 0.02, -0.025]), st.sampled_from([0.0, 0.02, -0.025])), min_size=2, max_size=2))
+@given(
+    starts=st.lists(st.sampled_from(REGIONS), min_size=1, max_size=2),
+    goals=st.lists(st.sampled_from(REGIONS), min_size=2, max_size=2),
+    handlers=st.lists(_SIDES, min_size=2, max_size=2),
+    require_home=st.booleans(),
+    walk=st.lists(st.integers(0, 10**6), max_size=4),
+    offsets=st.lists(st.tuples(st.sampled_from([0.0, 0.02, -0.025]), st.sampled_from([0.0, 0.02, -0.025])), min_size=2, max_size=2),
+)
 def test_tight_bound_is_admissible_in_states_off_the_start(desc, starts, goals, handlers, require_home, walk, offsets) -> None:
     # Off-centre blocks crowd a platform's cells (the room bound's case), as generated scenes do.
     names = [f"block_{i + 1}" for i in range(len(starts))]
-    layout = regions_scene(desc, dict(zip(names, starts)), dict(zip(names, goals)), dict(zip(names, handlers)), max_steps=9,
-                           offsets=dict(zip(names, offsets)))
+    layout = regions_scene(desc, dict(zip(names, starts)), dict(zip(names, goals)), dict(zip(names, handlers)), max_steps=9, offsets=dict(zip(names, offsets)))
     _admissible_along(layout, require_home, walk, max_steps=9)
 
 

@@ -31,14 +31,13 @@ def robot(tmp_path: Path) -> Path:
     return path
 
 
-UPDATE = CalibrationUpdate(zero_offsets={"left_3": 777}, signs={"right_2": 1}, dh={"left_4": {"a": 0.0301234, "d": -0.0004}},
-                           note="test calibration")
+UPDATE = CalibrationUpdate(zero_offsets={"left_3": 777}, signs={"right_2": 1}, dh={"left_4": {"a": 0.0301234, "d": -0.0004}}, note="test calibration")
 
 
 def test_render_keeps_every_comment_and_changes_only_the_values(robot):
     rendered = render_update(robot, UPDATE)
     old, new = rendered.old_text.splitlines(), rendered.text.splitlines()
-    assert [line for line in old if line.lstrip().startswith("#")] == [line for line in new if line.lstrip().startswith("#")][: -1]
+    assert [line for line in old if line.lstrip().startswith("#")] == [line for line in new if line.lstrip().startswith("#")][:-1]
     assert new[-1] == "# test calibration"
     changed = [line for line in rendered.diff.splitlines() if line.startswith(("+", "-")) and not line.startswith(("+++", "---"))]
     assert len(changed) == 2 * 3 + 2  # three lines replaced; a blank line and the note added
@@ -134,8 +133,9 @@ def test_csv_reader_never_fails_with_anything_but_a_clear_error(tmp_path_factory
 # --------------------------------------------------------------------------- the commands
 def test_calibrate_kinematics_command_end_to_end(robot, capsys):
     csv = robot.with_name("m.csv")
-    assert main(["--robot", str(robot), "calibrate", "synthesize", str(csv), "--samples", "40", "--seed", "3",
-                 "--truth", str(robot.with_name("truth.json"))]) == 0
+    assert (
+        main(["--robot", str(robot), "calibrate", "synthesize", str(csv), "--samples", "40", "--seed", "3", "--truth", str(robot.with_name("truth.json"))]) == 0
+    )
     before = robot.read_bytes()
     capsys.readouterr()
     assert main(["--robot", str(robot), "--json", "calibrate", "kinematics", str(csv), "--dh"]) == 0
@@ -162,7 +162,7 @@ def test_calibrate_kinematics_command_refuses_one_pose(robot, capsys):
 
 def test_lengths_are_written_in_fixed_point_to_a_tenth_of_a_micron(robot):
     rendered = render_update(robot, CalibrationUpdate(dh={"left_3": {"a": 1.23456789e-5, "d": 0.28000004}}))
-    assert 'a = 0.0000123, d = 0.28,' in rendered.text
+    assert "a = 0.0000123, d = 0.28," in rendered.text
     row = next(r for r in rendered.description.arms["left"].dh if r.joint == "left_3")
     assert (row.a, row.d) == (0.0000123, 0.28)
 

@@ -85,8 +85,13 @@ def test_asks_for_every_mark_then_both_stops(desc):
     joints, hands = _robot(desc, seed=2)
     calibrate_joints(desc, load_references(desc), joints, hands, joints=("left_4",))
     kinds = [(t.kind, t.q) for t in hands.seen]
-    assert kinds == [("mark", pytest.approx(math.pi / 6)), ("mark", pytest.approx(math.pi / 2)), ("mark", pytest.approx(math.pi)),
-                     ("lower_stop", None), ("upper_stop", None)]
+    assert kinds == [
+        ("mark", pytest.approx(math.pi / 6)),
+        ("mark", pytest.approx(math.pi / 2)),
+        ("mark", pytest.approx(math.pi)),
+        ("lower_stop", None),
+        ("upper_stop", None),
+    ]
     assert "hard stop" in hands.seen[-1].describe() and "[5/5]" in hands.seen[-1].describe()
 
 
@@ -123,8 +128,7 @@ def test_refuses_a_joint_that_was_not_at_its_mark(desc):
 
 def test_refuses_a_wrong_gear_ratio(desc):
     joints, hands = _robot(desc, seed=6)
-    wrong = replace(desc, joints=tuple(replace(j, can=replace(j.can, gear_ratio=j.can.gear_ratio * 1.1)) if j.name == "left_6" else j
-                                       for j in desc.joints))
+    wrong = replace(desc, joints=tuple(replace(j, can=replace(j.can, gear_ratio=j.can.gear_ratio * 1.1)) if j.name == "left_6" else j for j in desc.joints))
     with pytest.raises(CalibrationError, match="left_6: the marks give .* counts/rad, the file"):
         calibrate_joints(wrong, load_references(desc), joints, hands, joints=("left_6",))
 
@@ -154,8 +158,12 @@ def test_reference_file_errors_name_the_key(desc, tmp_path, edit, match):
 
 
 @settings(max_examples=40, deadline=None)
-@given(joint=st.sampled_from([j.name for j in load_description().joints]), sign=st.sampled_from([1, -1]),
-       zero=st.integers(-(2**30), 2**30), marks=st.lists(st.floats(0.0, 1.0), min_size=2, max_size=5))
+@given(
+    joint=st.sampled_from([j.name for j in load_description().joints]),
+    sign=st.sampled_from([1, -1]),
+    zero=st.integers(-(2**30), 2**30),
+    marks=st.lists(st.floats(0.0, 1.0), min_size=2, max_size=5),
+)
 def test_noise_free_marks_give_the_exact_mapping(desc, joint, sign, zero, marks):
     """Whatever the true sign and offset, readings at the marks give them back to the count."""
     spec = desc.joint(joint)

@@ -150,8 +150,7 @@ def test_unknown_fix_pattern_is_an_error(desc):
 
 
 def test_offsets_become_zero_offset_counts(desc):
-    data = synthesize(desc, KinematicErrors({"left_2": 0.01}), np.random.default_rng(4), n_per_side=30, noise=1e-6,
-                      sides=("left",))
+    data = synthesize(desc, KinematicErrors({"left_2": 0.01}), np.random.default_rng(4), n_per_side=30, noise=1e-6, sides=("left",))
     update = calibrate_kinematics(desc, data).update()
     can = desc.joint("left_2").can
     # true angle = reading + 0.01 rad ⇒ the count at q = 0 moves by −sign·0.01·counts/rad

@@ -96,8 +96,7 @@ def test_calibrate_joints_command_on_vcan(tmp_path, capsys):
     robot = tmp_path / "robot.toml"
     shutil.copy(DEFAULT_DESCRIPTION, robot)
     before = robot.read_bytes()
-    args = ["--robot", str(robot), "--json", "calibrate", "joints", "--backend", "vcan", "--emulate-errors", "3",
-            "--joint", "left_1", "--joint", "right_2"]
+    args = ["--robot", str(robot), "--json", "calibrate", "joints", "--backend", "vcan", "--emulate-errors", "3", "--joint", "left_1", "--joint", "right_2"]
     assert main(args) == 0
     out = json.loads(capsys.readouterr().out)
     assert [j["joint"] for j in out["joints"]] == ["left_1", "right_2"]

@@ -77,7 +77,7 @@ def test_home_brings_every_drive_up_and_arrives_within_tolerance(desc):
             # one CSP setpoint per tick per drive; then the hold between motions repeats the last
             assert len(sent[j]) >= res.stats.ticks
             assert sent[j][0] == spec.can.rad_to_counts(start.q[j]) or abs(sent[j][0] - spec.can.rad_to_counts(start.q[j])) <= 1
-            assert set(sent[j][res.stats.ticks - 1:]) == {spec.can.rad_to_counts(desc.home[j])}
+            assert set(sent[j][res.stats.ticks - 1 :]) == {spec.can.rad_to_counts(desc.home[j])}
         be.disable()
         assert {d.state for d in be.emulator.drives} == {State.SWITCH_ON_DISABLED}
     finally:
@@ -187,8 +187,7 @@ def test_no_setpoint_outside_the_limits_reaches_the_bus(rig, steps, cumulative):
     q = q0 + (np.cumsum(d, axis=0) if cumulative else d)
     q = np.vstack([q0, q])
     _drain(spy)
-    ControlLoop.for_robot(be, desc, PERIOD, realtime=False, handle_signals=False).execute(
-        JointTrajectory(PERIOD, q))
+    ControlLoop.for_robot(be, desc, PERIOD, realtime=False, handle_signals=False).execute(JointTrajectory(PERIOD, q))
     if be.lifecycle == Lifecycle.ACTIVE:
         be.disable()
     sent = _targets(_drain(spy), desc)

@@ -49,11 +49,14 @@ def test_jog_outside_the_limits_is_refused_before_anything_moves(capsys):
     assert "outside its limits" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("argv, message", [
-    (["jog", "elbow", "0.1", "--backend", "vcan"], "no joint named 'elbow'"),
-    (["home", "--backend", "nosuchcan0", "--can-interface", "virtualx"], "cannot open CAN channel"),
-    (["move", "--to", "left=0.5,0.2", "--backend", "vcan"], "3 (x,y,z) or 6"),
-])
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["jog", "elbow", "0.1", "--backend", "vcan"], "no joint named 'elbow'"),
+        (["home", "--backend", "nosuchcan0", "--can-interface", "virtualx"], "cannot open CAN channel"),
+        (["move", "--to", "left=0.5,0.2", "--backend", "vcan"], "3 (x,y,z) or 6"),
+    ],
+)
 def test_bad_arguments_get_one_clear_error(capsys, argv, message):
     assert main(argv) == 2
     assert message in capsys.readouterr().err
@@ -79,10 +82,17 @@ def test_move_to_a_tool_pose_plans_with_the_attractor_and_arrives(capsys, desc, 
     assert np.linalg.norm(T[:3, 3] - goal) < 0.01
 
 
-@pytest.mark.parametrize("kind, code", [
-    ("drop", "stale_feedback"), ("delay", "stale_feedback"), ("silence", "stale_feedback"),
-    ("corrupt", "malformed_pdo"), ("bus-off", "bus_off"), ("drive-fault", "emcy_overcurrent"),
-])
+@pytest.mark.parametrize(
+    "kind, code",
+    [
+        ("drop", "stale_feedback"),
+        ("delay", "stale_feedback"),
+        ("silence", "stale_feedback"),
+        ("corrupt", "malformed_pdo"),
+        ("bus-off", "bus_off"),
+        ("drive-fault", "emcy_overcurrent"),
+    ],
+)
 def test_every_injectable_fault_is_named_by_the_command(capsys, kind, code):
     target = "" if kind == "bus-off" else ":left_3"
     assert main(["jog", "left_3", "0.2", "--backend", "vcan", "--inject", f"{kind}{target}@0.1"]) == 1
@@ -116,17 +126,20 @@ def no_bus(monkeypatch):
     monkeypatch.setattr(cb, "virtual_backend", opened)
 
 
-@pytest.mark.parametrize("argv, option", [
-    (["jog", "left_1", "0.01", "--backend", "can0", "--realtime-off"], "--realtime-off"),
-    (["jog", "left_1", "0.01", "--backend", "can0", "--inject", "drop@0.5"], "--inject"),
-    (["home", "--backend", "can0", "--realtime-off"], "--realtime-off"),
-    (["move", "--to", "home", "--backend", "can0", "--realtime-off"], "--realtime-off"),
-    (["enable", "--hold", "1", "--backend", "can0", "--realtime-off"], "--realtime-off"),
-    (["jog", "left_1", "0.01", "--backend", "can0", "--plant", "twin"], "--plant"),
-    (["jog", "left_1", "0.01", "--backend", "can0", "--emulator-offset", "0.1"], "--emulator-offset"),
-    (["home", "--backend", "mujoco", "--inject", "drive-fault@0.1"], "--inject"),
-    (["home", "--backend", "mujoco", "--can-interface", "pcan"], "--can-interface"),
-])
+@pytest.mark.parametrize(
+    "argv, option",
+    [
+        (["jog", "left_1", "0.01", "--backend", "can0", "--realtime-off"], "--realtime-off"),
+        (["jog", "left_1", "0.01", "--backend", "can0", "--inject", "drop@0.5"], "--inject"),
+        (["home", "--backend", "can0", "--realtime-off"], "--realtime-off"),
+        (["move", "--to", "home", "--backend", "can0", "--realtime-off"], "--realtime-off"),
+        (["enable", "--hold", "1", "--backend", "can0", "--realtime-off"], "--realtime-off"),
+        (["jog", "left_1", "0.01", "--backend", "can0", "--plant", "twin"], "--plant"),
+        (["jog", "left_1", "0.01", "--backend", "can0", "--emulator-offset", "0.1"], "--emulator-offset"),
+        (["home", "--backend", "mujoco", "--inject", "drive-fault@0.1"], "--inject"),
+        (["home", "--backend", "mujoco", "--can-interface", "pcan"], "--can-interface"),
+    ],
+)
 def test_options_that_do_not_apply_are_refused_before_a_bus_opens(capsys, no_bus, argv, option):
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
@@ -135,8 +148,20 @@ def test_options_that_do_not_apply_are_refused_before_a_bus_opens(capsys, no_bus
 
 
 def test_run_with_video_fps_zero_is_a_one_line_error(capsys, no_bus):
-    rc = main(["run", "bottles-1", "--backend", "mujoco", "--llm", "script:tests/data/bottles-1-drma-optimal.jsonl",
-               "--video-fps", "0", "--out", "/nonexistent/never-written"])
+    rc = main(
+        [
+            "run",
+            "bottles-1",
+            "--backend",
+            "mujoco",
+            "--llm",
+            "script:tests/data/bottles-1-drma-optimal.jsonl",
+            "--video-fps",
+            "0",
+            "--out",
+            "/nonexistent/never-written",
+        ]
+    )
     assert rc == 2
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "--video-fps" in err and "positive" in err

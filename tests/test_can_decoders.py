@@ -48,9 +48,10 @@ def test_sdo_server_answers_any_request_without_crashing(data):
 
 
 @settings(max_examples=200, derandomize=True)
-@given(st.lists(st.tuples(st.sampled_from([od.RPDO_MAP, od.TPDO_MAP, od.RPDO_COMM, od.TPDO_COMM]),
-                          st.integers(0, 8), st.integers(0, 2**32 - 1)), max_size=12),
-       st.binary(max_size=8))
+@given(
+    st.lists(st.tuples(st.sampled_from([od.RPDO_MAP, od.TPDO_MAP, od.RPDO_COMM, od.TPDO_COMM]), st.integers(0, 8), st.integers(0, 2**32 - 1)), max_size=12),
+    st.binary(max_size=8),
+)
 def test_hostile_pdo_configuration_is_refused_not_fatal(writes, rpdo):
     node = EmulatedDrive(3, "can0", 2, DESC)
     for index, sub, value in writes:

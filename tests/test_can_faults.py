@@ -331,8 +331,7 @@ def test_late_feedback_carries_its_real_age(desc):
     try:
         be.connect()
         be.enable()
-        loop = ControlLoop(be, SafetySupervisor.for_robot(desc, PERIOD, stale_ticks=1000), PERIOD, realtime=True,
-                           handle_signals=False, hold_when_idle=False)
+        loop = ControlLoop(be, SafetySupervisor.for_robot(desc, PERIOD, stale_ticks=1000), PERIOD, realtime=True, handle_signals=False, hold_when_idle=False)
 
         def on_tick(tick, state, verdict):
             if tick == INJECT_AT:

@@ -49,7 +49,8 @@ def test_bad_robot_file_is_one_line_on_stderr(tmp_path, capsys):
 def test_console_script_exit_code_and_no_traceback(tmp_path):
     proc = subprocess.run(
         [sys.executable, "-m", "drma_hw.cli", "model", "export", "--format", "urdf", "-o", str(tmp_path / "no" / "dir.urdf")],
-        capture_output=True, text=True,
+        capture_output=True,
+        text=True,
     )
     assert proc.returncode == 2
     assert "does not exist" in proc.stderr and "Traceback" not in proc.stderr

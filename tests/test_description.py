@@ -99,9 +99,14 @@ def test_unknown_joint_in_chain(tmp_path):
 
 
 def test_joint_not_in_any_chain(tmp_path):
-    expect(tmp_path, "[joints.torso]", "[joints.head]\nlower = -1.0\nupper = 1.0\nvelocity = 1.0\nacceleration = 1.0\njerk = 1.0\n"
-           'can = { channel = "can0", node_id = 30, counts_per_rev = 4096, gear_ratio = 1.0, sign = 1, zero_offset = 0 }\n\n[joints.torso]',
-           "joints.head", "not used")
+    expect(
+        tmp_path,
+        "[joints.torso]",
+        "[joints.head]\nlower = -1.0\nupper = 1.0\nvelocity = 1.0\nacceleration = 1.0\njerk = 1.0\n"
+        'can = { channel = "can0", node_id = 30, counts_per_rev = 4096, gear_ratio = 1.0, sign = 1, zero_offset = 0 }\n\n[joints.torso]',
+        "joints.head",
+        "not used",
+    )
 
 
 def test_misspelt_key_is_refused(tmp_path):
@@ -121,7 +126,7 @@ def test_wrong_vector_length(tmp_path):
 
 
 def test_channel_without_bus(tmp_path):
-    expect(tmp_path, '[buses.can0]', '[buses.can1]', "buses", "'can0'.*no \\[buses.can0\\]")
+    expect(tmp_path, "[buses.can0]", "[buses.can1]", "buses", "'can0'.*no \\[buses.can0\\]")
 
 
 def test_not_toml(tmp_path):

@@ -82,8 +82,7 @@ def test_fault_matrix(desc, kind, phase):
         be.enable()
         sup = SafetySupervisor.for_robot(desc, PERIOD)
         # end: the loop holds the last sample while settling (tolerance tight, so it keeps holding)
-        loop = ControlLoop(be, sup, PERIOD, realtime=True, handle_signals=False, settle_tolerance=1e-9 if phase == "end" else 0.01,
-                           settle_timeout=0.3)
+        loop = ControlLoop(be, sup, PERIOD, realtime=True, handle_signals=False, settle_tolerance=1e-9 if phase == "end" else 0.01, settle_timeout=0.3)
         traj = plan_joint_move(desc, be.read().q, desc.home, PERIOD)
         n = len(traj)
         node = desc.joint(JOINT).can.node_id
@@ -101,6 +100,7 @@ def test_fault_matrix(desc, kind, phase):
                     if tick == k:
                         switch(be.emulator.inject, node, channel)
             elif kind == "raising tick":
+
                 def on_tick(tick, state, verdict):
                     if tick == k:
                         raise RuntimeError("callback failed")
@@ -115,7 +115,7 @@ def test_fault_matrix(desc, kind, phase):
             except RuntimeError as exc:
                 raised = exc
                 res = loop.last_result
-        codes, reaction, bound = (BUS_FAULTS[kind][1:] if kind in BUS_FAULTS else OTHER[kind])
+        codes, reaction, bound = BUS_FAULTS[kind][1:] if kind in BUS_FAULTS else OTHER[kind]
         assert res.fault is not None and res.fault.code in codes, (kind, phase, res.summary())
         assert res.reaction == reaction, (kind, phase, res.summary())
         assert res.status == (FAULTED if reaction == Reaction.ESTOP else STOPPED)
@@ -124,8 +124,17 @@ def test_fault_matrix(desc, kind, phase):
             assert raised is not None  # re-raised after the stop
         ticks = res.stop_tick - k
         assert 0 <= ticks <= bound, (kind, phase, ticks, res.summary())
-        _rows.append({"kind": kind, "phase": phase, "reaction": str(res.reaction), "status": str(res.status), "ticks": ticks,
-                      "code": res.fault.code, "source": res.fault.source})
+        _rows.append(
+            {
+                "kind": kind,
+                "phase": phase,
+                "reaction": str(res.reaction),
+                "status": str(res.status),
+                "ticks": ticks,
+                "code": res.fault.code,
+                "source": res.fault.source,
+            }
+        )
     finally:
         be.close()
 

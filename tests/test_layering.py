@@ -92,15 +92,18 @@ def test_every_library_module_imports_only_down_the_layering() -> None:
     assert not bad, "imports against SPEC §2 (drma_agents -> drma_hw <- drma_sim, nothing imports the CLI):\n" + "\n".join(bad)
 
 
-@pytest.mark.parametrize(("where", "source", "finding"), [
-    ("drma_sim/x.py", "def f():\n    from drma_agents.search import fewest_steps\n", "drma_sim may import only drma_hw"),
-    ("drma_hw/x.py", "import drma_sim.scenes\n", "drma_hw may import only itself"),
-    ("drma_agents/x.py", "from drma_sim import scenes\n", "drma_agents may import only drma_hw"),
-    ("drma_hw/motion/x.py", "def f():\n    from ..cli import trial\n", "imports the CLI"),
-    ("drma_agents/x.py", "from drma_hw.cli.trial import run_trial\n", "imports the CLI"),
-    ("drma_agents/x.py", "from drma_hw import cli\n", "imports the CLI"),
-    ("drma_hw/can/x.py", "import importlib\nplant = importlib.import_module(\"drma_sim.plant\")\n", "drma_hw may import only itself"),
-])
+@pytest.mark.parametrize(
+    ("where", "source", "finding"),
+    [
+        ("drma_sim/x.py", "def f():\n    from drma_agents.search import fewest_steps\n", "drma_sim may import only drma_hw"),
+        ("drma_hw/x.py", "import drma_sim.scenes\n", "drma_hw may import only itself"),
+        ("drma_agents/x.py", "from drma_sim import scenes\n", "drma_agents may import only drma_hw"),
+        ("drma_hw/motion/x.py", "def f():\n    from ..cli import trial\n", "imports the CLI"),
+        ("drma_agents/x.py", "from drma_hw.cli.trial import run_trial\n", "imports the CLI"),
+        ("drma_agents/x.py", "from drma_hw import cli\n", "imports the CLI"),
+        ("drma_hw/can/x.py", 'import importlib\nplant = importlib.import_module("drma_sim.plant")\n', "drma_hw may import only itself"),
+    ],
+)
 def test_the_scan_finds_an_import_against_the_direction_even_inside_a_function(tmp_path, where, source, finding) -> None:
     # the same scan on a module written for the test, so it cannot pass by seeing nothing
     path = tmp_path / where

@@ -49,8 +49,7 @@ class PlantBackend(Backend):
 
     def _read(self):
         now = time.monotonic()
-        return RobotState(now, self.q.copy(), self.dq.copy(), np.full(len(self.q), now), {}, {},
-                          tuple(self.faults), self.lifecycle)
+        return RobotState(now, self.q.copy(), self.dq.copy(), np.full(len(self.q), now), {}, {}, tuple(self.faults), self.lifecycle)
 
     def _write(self, q, suction=None):
         assert self.lifecycle == Lifecycle.ACTIVE

@@ -33,8 +33,7 @@ def joint_paths(draw, desc):
     """A few waypoints anywhere inside the limits, sampled at a random rate: anything from a
     gentle path to one jumping across the whole joint range in one sample."""
     n_points = draw(st.integers(1, 5))
-    unit = draw(st.lists(st.lists(st.floats(0.0, 1.0), min_size=desc.n_joints, max_size=desc.n_joints),
-                         min_size=n_points, max_size=n_points))
+    unit = draw(st.lists(st.lists(st.floats(0.0, 1.0), min_size=desc.n_joints, max_size=desc.n_joints), min_size=n_points, max_size=n_points))
     spread = draw(st.sampled_from([0.02, 0.2, 1.0]))  # fraction of the range the path may use
     centre = (desc.lower + desc.upper) / 2 + draw(st.floats(-0.4, 0.4)) * (desc.upper - desc.lower)
     q = centre + (np.array(unit) - 0.5) * spread * (desc.upper - desc.lower)

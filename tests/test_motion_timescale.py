@@ -154,9 +154,16 @@ def test_a_path_that_does_not_move_is_one_sample(desc) -> None:
     assert len(time_scale_path(desc, q, 0.01, 0.5, PERIOD).q) == 1
 
 
-@pytest.mark.parametrize(("timing", "match"), [(TimeScaling("fast"), "timing must be"), (TimeScaling("limits", 0.0), "speed"),  # type: ignore[arg-type]  # "fast": not a mode, on purpose
-                                               (TimeScaling("limits", 0.9), "speed"), (TimeScaling("limits", 0.5, 1.5), "jerk_ratio"),
-                                               (TimeScaling("limits", 0.5, 0.3, -0.1), "jerk_slack")])
+@pytest.mark.parametrize(
+    ("timing", "match"),
+    [
+        (TimeScaling("fast"), "timing must be"),
+        (TimeScaling("limits", 0.0), "speed"),  # type: ignore[arg-type]  # "fast": not a mode, on purpose
+        (TimeScaling("limits", 0.9), "speed"),
+        (TimeScaling("limits", 0.5, 1.5), "jerk_ratio"),
+        (TimeScaling("limits", 0.5, 0.3, -0.1), "jerk_slack"),
+    ],
+)
 def test_bad_timing_is_refused(desc, grasp, timing, match) -> None:
     with pytest.raises(PlanningError, match=match):
         timed_trajectory(desc, grasp.q, grasp.dt, timing, PERIOD)
@@ -170,9 +177,17 @@ def _raw_with_motion(desc, **motion):
     return raw
 
 
-@pytest.mark.parametrize(("motion", "match"), [({"timing": "quick"}, "motion.timing"), ({"speed": 0.95}, "motion.speed"),
-                                               ({"speed": -1.0}, "motion.speed"), ({"jerk_ratio": 2.0}, "motion.jerk_ratio"),
-                                               ({"jerk_slack": -0.1}, "motion.jerk_slack"), ({"jerk_slack": 1.5}, "motion.jerk_slack")])
+@pytest.mark.parametrize(
+    ("motion", "match"),
+    [
+        ({"timing": "quick"}, "motion.timing"),
+        ({"speed": 0.95}, "motion.speed"),
+        ({"speed": -1.0}, "motion.speed"),
+        ({"jerk_ratio": 2.0}, "motion.jerk_ratio"),
+        ({"jerk_slack": -0.1}, "motion.jerk_slack"),
+        ({"jerk_slack": 1.5}, "motion.jerk_slack"),
+    ],
+)
 def test_calibration_motion_table_is_validated(desc, motion, match) -> None:
     with pytest.raises(DescriptionError, match=match):
         parse_description(_raw_with_motion(desc, **motion), desc.path)

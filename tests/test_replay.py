@@ -72,11 +72,14 @@ def test_a_twin_run_replays_against_its_recorded_observations_and_outcomes(desc,
         replay(path, desc)
 
 
-@pytest.mark.parametrize(("line", "words"), [
-    ('{"round": 1, "agent": "left_arm"}', 'has no "type" field'),
-    ('["llm_call", 1]', "must be a JSON object, not list"),
-    ('"a string"', "must be a JSON object, not str"),
-])
+@pytest.mark.parametrize(
+    ("line", "words"),
+    [
+        ('{"round": 1, "agent": "left_arm"}', 'has no "type" field'),
+        ('["llm_call", 1]', "must be a JSON object, not list"),
+        ('"a string"', "must be a JSON object, not str"),
+    ],
+)
 def test_a_bad_transcript_line_is_one_error_naming_the_line(desc, layout, tmp_path, capsys, line: str, words: str) -> None:
     path = tmp_path / "transcript.jsonl"
     _physical_run(desc, layout, path)

@@ -70,8 +70,22 @@ def test_one_arm_resets_while_the_other_places(tmp_path, capsys) -> None:
     # Place/Wait, then Reset/Place (joint move home merged with an attractor motion), then
     # Wait/Reset: the arm that went home first stays home while the torso turns for the other
     out = tmp_path / "run"
-    code = main(["--json", "run", "bottles-1", "--backend", "mujoco", "--llm", f"script:{DATA / 'bottles-1-drma-staggered.jsonl'}",
-                 "--realtime-off", "--no-video", "--no-plots", "--out", str(out)])
+    code = main(
+        [
+            "--json",
+            "run",
+            "bottles-1",
+            "--backend",
+            "mujoco",
+            "--llm",
+            f"script:{DATA / 'bottles-1-drma-staggered.jsonl'}",
+            "--realtime-off",
+            "--no-video",
+            "--no-plots",
+            "--out",
+            str(out),
+        ]
+    )
     assert code == 0
     m = json.loads(capsys.readouterr().out)
     assert m["success"] and m["arms_home"] and m["steps"] == 5, m.get("physics_reasons")
@@ -95,8 +109,30 @@ def test_script_plan_on_emulated_can_drives_with_the_twin_as_plant(tmp_path, cap
 
 def test_embedded_model_round_completes_cleanly(tmp_path, capsys) -> None:
     out = tmp_path / "run"
-    code = main(["--json", "run", "bottles-1", "--backend", "mujoco", "--llm", "embedded", "--realtime-off", "--no-video", "--no-plots",
-                 "--rounds", "1", "--replans", "2", "--turns", "2", "--max-tokens", "48", "--out", str(out)])
+    code = main(
+        [
+            "--json",
+            "run",
+            "bottles-1",
+            "--backend",
+            "mujoco",
+            "--llm",
+            "embedded",
+            "--realtime-off",
+            "--no-video",
+            "--no-plots",
+            "--rounds",
+            "1",
+            "--replans",
+            "2",
+            "--turns",
+            "2",
+            "--max-tokens",
+            "48",
+            "--out",
+            str(out),
+        ]
+    )
     assert code == 0
     m = json.loads(capsys.readouterr().out)
     assert m["rounds"] == 1 and m["planning_iterations"] <= 2 and m["steps"] <= 1
@@ -154,9 +190,11 @@ def test_an_unsolvable_scene_file_is_refused_naming_it_by_run_bench_and_scene_ch
     path = tmp_path / "short.toml"
     path.write_text(example.read_text().replace("max_steps = 12", "max_steps = 5"))
     why = f"{path}: max_steps: the goal cannot be reached within max_steps = 5 steps"
-    for argv in (["run", str(path), "--backend", "symbolic", "--llm", "search", "--out", str(tmp_path / "r")],
-                 ["bench", "--scenes", str(path), "--llm", "search", "--out", str(tmp_path / "b")],
-                 ["scene", "check", str(path)]):
+    for argv in (
+        ["run", str(path), "--backend", "symbolic", "--llm", "search", "--out", str(tmp_path / "r")],
+        ["bench", "--scenes", str(path), "--llm", "search", "--out", str(tmp_path / "b")],
+        ["scene", "check", str(path)],
+    ):
         assert main(argv) == 2
         assert why in capsys.readouterr().err
     assert not (tmp_path / "r").exists()  # refused before the run folder was made

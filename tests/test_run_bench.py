@@ -28,8 +28,23 @@ def _rows(data: dict) -> dict[tuple, dict]:
 
 def test_bench_grid_on_two_processes_writes_the_table_with_the_oracle_and_the_paper(tmp_path, capsys) -> None:
     out = tmp_path / "bench"
-    code, data = _bench(capsys, "--tasks", "bottles-1", "--modes", "drma", "--feedback", "on,off", "--trials", "2",
-                        "--llm", f"script:{SCRIPT}", "--jobs", "2", "--out", str(out))
+    code, data = _bench(
+        capsys,
+        "--tasks",
+        "bottles-1",
+        "--modes",
+        "drma",
+        "--feedback",
+        "on,off",
+        "--trials",
+        "2",
+        "--llm",
+        f"script:{SCRIPT}",
+        "--jobs",
+        "2",
+        "--out",
+        str(out),
+    )
     assert code == 0
     rows = _rows(data)
     on, off = rows[("bottles-1", f"script:{SCRIPT}", "drma", True)], rows[("bottles-1", f"script:{SCRIPT}", "drma", False)]
@@ -50,8 +65,9 @@ def test_bench_grid_on_two_processes_writes_the_table_with_the_oracle_and_the_pa
 
 def test_a_generated_family_is_benchmarked_on_held_out_seeds_and_the_oracle_is_optimal(tmp_path, capsys) -> None:
     out = tmp_path / "bench"
-    code, data = _bench(capsys, "--family", "bottles", "--seeds", "1000-1001", "--bottles", "2", "--llm", "search",
-                        "--modes", "drma", "--feedback", "on", "--out", str(out))
+    code, data = _bench(
+        capsys, "--family", "bottles", "--seeds", "1000-1001", "--bottles", "2", "--llm", "search", "--modes", "drma", "--feedback", "on", "--out", str(out)
+    )
     assert code == 0
     (row,) = data["groups"]
     assert (row["group"], row["seeds"], row["trials"], row["asr"], row["ans_over_optimum"]) == ("bottles bottles=2", "1000-1001 (evaluation)", 2, 1.0, 1.0)
@@ -73,8 +89,9 @@ def test_a_trial_that_raises_is_a_failed_trial_with_its_error(tmp_path, capsys) 
     empty = tmp_path / "empty.jsonl"
     empty.write_text("")
     out = tmp_path / "bench"
-    code, data = _bench(capsys, "--tasks", "bottles-1", "--trials", "1", "--modes", "single", "--feedback", "on",
-                        "--llm", f"script:{empty}", "--no-oracle", "--out", str(out))
+    code, data = _bench(
+        capsys, "--tasks", "bottles-1", "--trials", "1", "--modes", "single", "--feedback", "on", "--llm", f"script:{empty}", "--no-oracle", "--out", str(out)
+    )
     assert code == 2  # the grid finished, with an error to look at
     (row,) = data["groups"]
     assert (row["trials"], row["asr"], row["errors"]) == (1, 0.0, 1)
@@ -84,8 +101,11 @@ def test_a_trial_that_raises_is_a_failed_trial_with_its_error(tmp_path, capsys) 
 
 
 def test_bench_refuses_two_scene_sources_and_a_family_without_seeds(tmp_path, capsys) -> None:
-    for argv, words in ((["--tasks", "rope", "--family", "rope", "--seeds", "1-2"], "one scene source"),
-                        (["--family", "rope"], "--family needs --seeds"), (["--scenes", str(tmp_path / "*.toml")], "matches no file")):
+    for argv, words in (
+        (["--tasks", "rope", "--family", "rope", "--seeds", "1-2"], "one scene source"),
+        (["--family", "rope"], "--family needs --seeds"),
+        (["--scenes", str(tmp_path / "*.toml")], "matches no file"),
+    ):
         assert main(["bench", *argv, "--out", str(tmp_path / "b")]) != 0
         assert words in capsys.readouterr().err
 
@@ -111,8 +131,22 @@ def test_wilson_interval_known_values() -> None:
 
 
 def test_summary_counts_failed_trials_and_states_the_seed_split() -> None:
-    recs = [{"group": "g", "llm": "x", "mode": "drma", "feedback": True, "seed": s, "success": s % 2 == 0, "steps": 6 if s % 2 == 0 else 10,
-             "optimum": 5, "planning_iterations": 7, "execution_time_s": 1.0, "refusals": {"safety": 1}} for s in (998, 999, 1000, 1001)]
+    recs = [
+        {
+            "group": "g",
+            "llm": "x",
+            "mode": "drma",
+            "feedback": True,
+            "seed": s,
+            "success": s % 2 == 0,
+            "steps": 6 if s % 2 == 0 else 10,
+            "optimum": 5,
+            "planning_iterations": 7,
+            "execution_time_s": 1.0,
+            "refusals": {"safety": 1},
+        }
+        for s in (998, 999, 1000, 1001)
+    ]
     (row,) = summarise(recs)
     assert (row.trials, row.successes, row.ans, row.ans_over_optimum, row.refused["safety"]) == (4, 2, 8.0, 1.2, 4)
     assert row.seeds == "998-1001 (training and evaluation)"
@@ -187,11 +221,33 @@ def test_sigterm_stops_the_workers_and_keeps_the_trials_already_written(tmp_path
     silent.bind(("127.0.0.1", 0))
     silent.listen(4)  # the kernel completes the handshake; nobody ever reads the request
     out = tmp_path / "bench"
-    argv = [sys.executable, "-m", "drma_hw.cli", "bench", "--tasks", "bottles-1", "--trials", "1", "--modes", "drma", "--feedback", "on",
-            "--llm", "ollama:never", "--host", f"http://127.0.0.1:{silent.getsockname()[1]}", "--backend", "symbolic",
-            "--jobs", "2", "--out", str(out)]
-    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                            env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])})
+    argv = [
+        sys.executable,
+        "-m",
+        "drma_hw.cli",
+        "bench",
+        "--tasks",
+        "bottles-1",
+        "--trials",
+        "1",
+        "--modes",
+        "drma",
+        "--feedback",
+        "on",
+        "--llm",
+        "ollama:never",
+        "--host",
+        f"http://127.0.0.1:{silent.getsockname()[1]}",
+        "--backend",
+        "symbolic",
+        "--jobs",
+        "2",
+        "--out",
+        str(out),
+    ]
+    proc = subprocess.Popen(
+        argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    )
     try:
         log = out / "trials.jsonl"
         deadline = time.monotonic() + 300  # only a guard against a hang of the test itself, not a timed assertion
@@ -209,8 +265,9 @@ def test_sigterm_stops_the_workers_and_keeps_the_trials_already_written(tmp_path
         silent.close()
     assert proc.returncode == 128 + signal.SIGTERM
     lines = err.strip().splitlines()
-    assert lines == [f"drma-hw: bench stopped by SIGTERM: 1 of 2 trials finished and kept in {out} (trials.jsonl, trials.csv, bench.md); "
-                     "the worker processes were stopped"], err
+    assert lines == [
+        f"drma-hw: bench stopped by SIGTERM: 1 of 2 trials finished and kept in {out} (trials.jsonl, trials.csv, bench.md); the worker processes were stopped"
+    ], err
     assert not any(Path(f"/proc/{w}").exists() for w in workers)  # stopped and reaped before the bench exited
     (rec,) = TrialLog(log).read()
     assert rec["llm"] == "search" and rec["success"] is True

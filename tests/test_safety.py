@@ -32,8 +32,7 @@ def _state(q, *, faults=(), age=0.0):
 
 
 @settings(max_examples=150, deadline=None, derandomize=True)
-@given(st.lists(st.lists(hostile, min_size=N, max_size=N), min_size=1, max_size=40),
-       st.lists(st.floats(0.0, 1.0), min_size=N, max_size=N))
+@given(st.lists(st.lists(hostile, min_size=N, max_size=N), min_size=1, max_size=40), st.lists(st.floats(0.0, 1.0), min_size=N, max_size=N))
 def test_no_setpoint_ever_leaves_the_limits(samples, start):
     sup = SafetySupervisor.for_robot(DESC, PERIOD)
     q0 = LO + np.asarray(start) * (HI - LO)
@@ -142,9 +141,10 @@ def _reference_step(q, v, wanted, dt):
 
 
 @settings(max_examples=200, deadline=None, derandomize=True)
-@given(st.lists(st.lists(st.floats(-1e6, 1e6) | st.sampled_from([1e308, -1e308]) | st.floats(-0.01, 0.01),
-                         min_size=N, max_size=N), min_size=1, max_size=30),
-       st.lists(st.floats(0.0, 1.0), min_size=N, max_size=N))
+@given(
+    st.lists(st.lists(st.floats(-1e6, 1e6) | st.sampled_from([1e308, -1e308]) | st.floats(-0.01, 0.01), min_size=N, max_size=N), min_size=1, max_size=30),
+    st.lists(st.floats(0.0, 1.0), min_size=N, max_size=N),
+)
 def test_the_limited_step_is_the_plain_clip_sequence_bit_for_bit(offsets, start):
     sup = SafetySupervisor.for_robot(DESC, PERIOD)
     sup.seed(LO + np.asarray(start) * (HI - LO))

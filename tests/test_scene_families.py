@@ -101,8 +101,26 @@ def test_oracle_lays_a_generated_rope_into_the_groove_on_the_twin(tmp_path, caps
     f = tmp_path / "rope0.toml"
     assert main(["scene", "generate", "rope", "--seed", "0", "-o", str(f)]) == 0
     capsys.readouterr()
-    assert main(["--json", "run", "--scene", str(f), "--backend", "mujoco", "--llm", "search", "--realtime-off", "--no-video",
-                 "--no-plots", "--out", str(tmp_path / "run")]) == 0
+    assert (
+        main(
+            [
+                "--json",
+                "run",
+                "--scene",
+                str(f),
+                "--backend",
+                "mujoco",
+                "--llm",
+                "search",
+                "--realtime-off",
+                "--no-video",
+                "--no-plots",
+                "--out",
+                str(tmp_path / "run"),
+            ]
+        )
+        == 0
+    )
     m = json.loads(capsys.readouterr().out)
     assert m["success"] and m["arms_home"] and m["steps"] == 4 and m["safety_violations"] == 0, m.get("physics_reasons")
 
@@ -154,13 +172,16 @@ def test_bottles_family_has_pre_placed_bottles_hand_overs_and_spare_slots(desc, 
     assert all(n > 0 for n in features.values()), features
 
 
-@pytest.mark.parametrize(("family", "options", "message"), [
-    ("towels", {}, "unknown task family 'towels'"),
-    ("bottles", {"bottles": 7}, "bottles must be an integer from 1 to 6"),
-    ("bottles", {"bottles": 2, "kinds": 3}, "3 kinds need at least 3 bottles"),
-    ("blocks", {"bottles": 2}, "family 'blocks' has no option 'bottles'"),
-    ("rope", {"blocks": 3}, "family 'rope' has no option 'blocks'"),
-])
+@pytest.mark.parametrize(
+    ("family", "options", "message"),
+    [
+        ("towels", {}, "unknown task family 'towels'"),
+        ("bottles", {"bottles": 7}, "bottles must be an integer from 1 to 6"),
+        ("bottles", {"bottles": 2, "kinds": 3}, "3 kinds need at least 3 bottles"),
+        ("blocks", {"bottles": 2}, "family 'blocks' has no option 'bottles'"),
+        ("rope", {"blocks": 3}, "family 'rope' has no option 'blocks'"),
+    ],
+)
 def test_bad_family_or_option_is_refused(desc, reach, solver, family, options, message):
     with pytest.raises(SceneError, match=message):
         generate_scene(family, 0, desc, solver=solver, reach=reach, **options)

@@ -66,40 +66,83 @@ BROKEN = {
     "not TOML": (GOOD + "\n[[objects]\n", SceneFileError, r"not a valid TOML file"),
     "wrong format": (_edit('format = "drma-scene"', 'format = "scene"'), SceneFileError, r"format"),
     "newer version": (_edit("version = 1", "version = 2"), SceneFileError, r"version 1 .* says 2"),
-    "misspelt field": (_edit('color = [0.85, 0.55, 0.25, 1.0]', 'colour = [0.85, 0.55, 0.25, 1.0]'), SceneFileError,
-                       r"object 'bottle_c': unknown field 'colour'"),
-    "missing field": (_edit('shape = "cylinder"\nsize = [0.022, 0.08]          # radius, height (m)\n', 'size = [0.022, 0.08]\n'),
-                      SceneFileError, r"object 'bottle_a': missing field 'shape'"),
+    "misspelt field": (
+        _edit("color = [0.85, 0.55, 0.25, 1.0]", "colour = [0.85, 0.55, 0.25, 1.0]"),
+        SceneFileError,
+        r"object 'bottle_c': unknown field 'colour'",
+    ),
+    "missing field": (
+        _edit('shape = "cylinder"\nsize = [0.022, 0.08]          # radius, height (m)\n', "size = [0.022, 0.08]\n"),
+        SceneFileError,
+        r"object 'bottle_a': missing field 'shape'",
+    ),
     "wrong type": (_edit("capacity = 2", 'capacity = "two"'), SceneFileError, r"location 'bed_1_tray': field 'capacity': expected an integer"),
-    "wrong size count": (_edit("size = [0.022, 0.08]\nposition = [0.468, -0.312]", "size = [0.022]\nposition = [0.468, -0.312]"),
-                         InvalidSceneError, r"object 'bottle_c': a cylinder needs 2 positive size values"),
-    "unknown start location": (_edit('location = "shelf_front"', 'location = "shelf_back"'), SceneFileError,
-                               r"object 'bottle_c': it starts in location 'shelf_back'"),
-    "unknown goal location": (_edit('bottle_c = "bed_2_tray"', 'bottle_c = "bed_3_tray"'), InvalidSceneError,
-                              r"goal 'bottle_c': location 'bed_3_tray' is not defined"),
-    "object outside its location": (_edit("position = [0.468, -0.312]", "position = [0.40, -0.312]"), InvalidSceneError,
-                                    r"object 'bottle_c': its centre .* is not inside its location 'shelf_front'"),
-    "objects overlapping": (_edit("position = [0.362, -0.418]", "position = [0.40, 0.25]").replace('location = "shelf_right"', 'location = "bed_1_tray"'),
-                            InvalidSceneError, r"object 'bottle_b': it overlaps object 'bottle_a'"),
-    "off the table": (_edit("center = [0.36, -0.42]", "center = [0.36, -0.75]"), InvalidSceneError,
-                      r"location 'shelf_right': .* is off the table"),
-    "location out of reach": (_edit("center = [0.36, -0.42]", "center = [0.80, -0.40]").replace("position = [0.362, -0.418]", "position = [0.80, -0.42]"),
-                              InvalidSceneError, r"location 'shelf_right': .* out of reach of both arms"),
-    "object out of every allowed arm's reach": (_edit('location = "shelf_right"', 'location = "shelf_right"\nhandled_by = ["left"]'),
-                                                InvalidSceneError, r"object 'bottle_b': .* out of reach of every arm allowed to handle it \(left\)"),
-    "goal location over capacity": (_edit("capacity = 1", "capacity = 1", _edit('bottle_b = "bed_1_tray"', 'bottle_b = "bed_2_tray"')),
-                                    InvalidSceneError, r"location 'bed_2_tray': it holds at most 1 objects .* puts 2 there"),
-    "goal location too small": (_edit("capacity = 2\n", "", _edit("size = [0.08, 0.14]", "size = [0.07, 0.07]")), InvalidSceneError,
-                                r"location 'bed_1_tray': it has room for 1 object"),
-    "partly overlapping locations": (_edit("center = [0.47, -0.31]", "center = [0.44, -0.12]")
-                                     .replace("position = [0.468, -0.312]", "position = [0.44, -0.125]"),
-                                     InvalidSceneError, r"location 'shelf_front': it partly overlaps location 'central_area'"),
-    "floating location": (_edit('capacity = 1\n', 'capacity = 1\nsurface = 0.05\n'), InvalidSceneError,
-                          r"location 'bed_2_tray': its surface is 0.050 m above the table but no fixture"),
-    "duplicate name": (_edit('name = "shelf_front"', 'name = "shelf_right"').replace('location = "shelf_front"', 'location = "shelf_right"'),
-                       InvalidSceneError, r"location 'shelf_right': the name is used twice"),
-    "unsolvable in its step limit": (_edit("max_steps = 12", "max_steps = 5"), InvalidSceneError,
-                                     r"max_steps: the goal cannot be reached within max_steps = 5 steps"),
+    "wrong size count": (
+        _edit("size = [0.022, 0.08]\nposition = [0.468, -0.312]", "size = [0.022]\nposition = [0.468, -0.312]"),
+        InvalidSceneError,
+        r"object 'bottle_c': a cylinder needs 2 positive size values",
+    ),
+    "unknown start location": (
+        _edit('location = "shelf_front"', 'location = "shelf_back"'),
+        SceneFileError,
+        r"object 'bottle_c': it starts in location 'shelf_back'",
+    ),
+    "unknown goal location": (
+        _edit('bottle_c = "bed_2_tray"', 'bottle_c = "bed_3_tray"'),
+        InvalidSceneError,
+        r"goal 'bottle_c': location 'bed_3_tray' is not defined",
+    ),
+    "object outside its location": (
+        _edit("position = [0.468, -0.312]", "position = [0.40, -0.312]"),
+        InvalidSceneError,
+        r"object 'bottle_c': its centre .* is not inside its location 'shelf_front'",
+    ),
+    "objects overlapping": (
+        _edit("position = [0.362, -0.418]", "position = [0.40, 0.25]").replace('location = "shelf_right"', 'location = "bed_1_tray"'),
+        InvalidSceneError,
+        r"object 'bottle_b': it overlaps object 'bottle_a'",
+    ),
+    "off the table": (_edit("center = [0.36, -0.42]", "center = [0.36, -0.75]"), InvalidSceneError, r"location 'shelf_right': .* is off the table"),
+    "location out of reach": (
+        _edit("center = [0.36, -0.42]", "center = [0.80, -0.40]").replace("position = [0.362, -0.418]", "position = [0.80, -0.42]"),
+        InvalidSceneError,
+        r"location 'shelf_right': .* out of reach of both arms",
+    ),
+    "object out of every allowed arm's reach": (
+        _edit('location = "shelf_right"', 'location = "shelf_right"\nhandled_by = ["left"]'),
+        InvalidSceneError,
+        r"object 'bottle_b': .* out of reach of every arm allowed to handle it \(left\)",
+    ),
+    "goal location over capacity": (
+        _edit("capacity = 1", "capacity = 1", _edit('bottle_b = "bed_1_tray"', 'bottle_b = "bed_2_tray"')),
+        InvalidSceneError,
+        r"location 'bed_2_tray': it holds at most 1 objects .* puts 2 there",
+    ),
+    "goal location too small": (
+        _edit("capacity = 2\n", "", _edit("size = [0.08, 0.14]", "size = [0.07, 0.07]")),
+        InvalidSceneError,
+        r"location 'bed_1_tray': it has room for 1 object",
+    ),
+    "partly overlapping locations": (
+        _edit("center = [0.47, -0.31]", "center = [0.44, -0.12]").replace("position = [0.468, -0.312]", "position = [0.44, -0.125]"),
+        InvalidSceneError,
+        r"location 'shelf_front': it partly overlaps location 'central_area'",
+    ),
+    "floating location": (
+        _edit("capacity = 1\n", "capacity = 1\nsurface = 0.05\n"),
+        InvalidSceneError,
+        r"location 'bed_2_tray': its surface is 0.050 m above the table but no fixture",
+    ),
+    "duplicate name": (
+        _edit('name = "shelf_front"', 'name = "shelf_right"').replace('location = "shelf_front"', 'location = "shelf_right"'),
+        InvalidSceneError,
+        r"location 'shelf_right': the name is used twice",
+    ),
+    "unsolvable in its step limit": (
+        _edit("max_steps = 12", "max_steps = 5"),
+        InvalidSceneError,
+        r"max_steps: the goal cannot be reached within max_steps = 5 steps",
+    ),
 }
 
 
@@ -179,8 +222,13 @@ def test_a_full_tray_refuses_another_bottle_with_the_reason(desc, reach):
     lay = scene_from_text(text, desc, solver=None, reach=reach).layout
     wait = Action(Skill.WAIT)
     state = initial_state(lay)
-    for act in (Action(Skill.GRASP, "bottle_c"), Action(Skill.MOVE_TO, "bed_2_tray"), Action(Skill.PLACE), Action(Skill.GRASP, "bottle_b"),
-                Action(Skill.MOVE_TO, "bed_2_tray")):
+    for act in (
+        Action(Skill.GRASP, "bottle_c"),
+        Action(Skill.MOVE_TO, "bed_2_tray"),
+        Action(Skill.PLACE),
+        Action(Skill.GRASP, "bottle_b"),
+        Action(Skill.MOVE_TO, "bed_2_tray"),
+    ):
         step = StepPlan(wait, act)
         assert check_step(lay, state, step) == []
         state = apply_step(lay, state, step)

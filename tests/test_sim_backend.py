@@ -114,12 +114,15 @@ def test_injected_drive_fault_ends_the_loop_with_that_fault(desc, scene):
         assert be.lifecycle == Lifecycle.ERROR
 
 
-@pytest.mark.parametrize("name, objects, whole_task", [
-    ("bottles-1", {"bottle_1", "bottle_2"}, True),
-    ("bottles-2", {"bottle_1", "bottle_2"}, True),
-    ("rope", {"rope_end_left", "rope_end_right"}, True),  # both ends carried together
-    ("blocks", {"block_1"}, False),  # the others need hand-overs: left to the agents
-])
+@pytest.mark.parametrize(
+    "name, objects, whole_task",
+    [
+        ("bottles-1", {"bottle_1", "bottle_2"}, True),
+        ("bottles-2", {"bottle_1", "bottle_2"}, True),
+        ("rope", {"rope_end_left", "rope_end_right"}, True),  # both ends carried together
+        ("blocks", {"block_1"}, False),  # the others need hand-overs: left to the agents
+    ],
+)
 def test_scripted_pick_and_place_through_planner_and_loop(desc, name, objects, whole_task):
     r = run_demo(build_scene(name, desc, 2))
     assert r.execution.status == COMPLETED

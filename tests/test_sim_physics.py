@@ -205,8 +205,9 @@ _DESC = load_description()
 
 
 @settings(max_examples=8, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
-@given(targets=st.lists(st.lists(st.floats(0.0, 1.0), min_size=15, max_size=15), min_size=1, max_size=4),
-       suction=st.lists(st.booleans(), min_size=2, max_size=2))
+@given(
+    targets=st.lists(st.lists(st.floats(0.0, 1.0), min_size=15, max_size=15), min_size=1, max_size=4), suction=st.lists(st.booleans(), min_size=2, max_size=2)
+)
 def test_any_setpoints_inside_the_limits_keep_the_physics_finite(targets, suction):
     """Even violent, unfiltered setpoint jumps (the supervisor would never send them) and
     crashes into the table leave the simulation finite and stable."""

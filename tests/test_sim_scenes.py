@@ -81,8 +81,19 @@ def test_reachable_by_agrees_with_ik(desc):
             T = np.eye(4)
             T[:3, :3] = np.diag([1.0, -1.0, -1.0])
             T[:3, 3] = np.array(loc.center) + [0, 0, 0.06]
-            ok = solve_ik(robot, data, side, T, desc.home, orientation="axis", lock_torso=True, seeds=4,
-                          rng=np.random.default_rng(0), position_tolerance=1e-3, rotation_tolerance=1e-2).success
+            ok = solve_ik(
+                robot,
+                data,
+                side,
+                T,
+                desc.home,
+                orientation="axis",
+                lock_torso=True,
+                seeds=4,
+                rng=np.random.default_rng(0),
+                position_tolerance=1e-3,
+                rotation_tolerance=1e-2,
+            ).success
             assert ok == (side in loc.reachable_by), (loc.name, side)
 
 

@@ -38,7 +38,7 @@ def test_the_executed_setpoints_are_the_checked_trajectory_sample_by_sample(twin
     blend = int(round(REBASE_S / PERIOD))
     for rec in env.motions:
         ticks = rec.result.stats.ticks
-        setpoints = np.array([s[2] for s in env.samples[k:k + ticks]])
+        setpoints = np.array([s[2] for s in env.samples[k : k + ticks]])
         k += ticks
         assert any(rec.trajectory is t for t in checked), f"{rec.label} was not a checked segment"
         traj = rec.trajectory
@@ -53,8 +53,7 @@ def test_the_executed_setpoints_are_the_checked_trajectory_sample_by_sample(twin
         np.testing.assert_allclose(setpoints[n:], np.repeat(traj.q[-1:], ticks - n, axis=0), atol=1e-12, rtol=0)
     assert k == len(env.samples)
     # the grasp's descent, dwell and lift all ran
-    assert [r.label.split(" while")[0] for r in env.motions][:3] == ["left_arm above bottle_1", "left_arm at bottle_1 (grasp)",
-                                                                   "left_arm at bottle_1 (grasp)"]
+    assert [r.label.split(" while")[0] for r in env.motions][:3] == ["left_arm above bottle_1", "left_arm at bottle_1 (grasp)", "left_arm at bottle_1 (grasp)"]
 
 
 def test_an_idle_arm_at_home_keeps_its_joints_in_the_checked_stream(desc, robot) -> None:
@@ -182,7 +181,7 @@ def test_a_part_dropped_during_the_carry_fails_the_step_with_the_reason(twin_env
             tw.suction._release(tw.data, cup)
             bid = mujoco.mj_name2id(tw.model, mujoco.mjtObj.mjOBJ_BODY, "bottle_1")
             adr = tw.model.jnt_qposadr[tw.model.body_jntadr[bid]]
-            tw.data.qpos[adr:adr + 3] += (0.0, 0.15, -0.05)
+            tw.data.qpos[adr : adr + 3] += (0.0, 0.15, -0.05)
             mujoco.mj_forward(tw.model, tw.data)
 
     env.progress = drop

@@ -36,6 +36,7 @@ def template(name: str) -> Template:
 
 def scene_text(layout: SceneLayout) -> str:
     """Element 1: the locations (with the arms that reach them and room, if limited) and the objects, in words."""
+
     def who(sides: tuple[str, ...]) -> str:
         return "both" if set(sides) == {"left", "right"} else (" and ".join(AGENT_OF[s] for s in sides) or "no arm")
 
@@ -96,18 +97,27 @@ def dialogue_text(turns: list[tuple[str, str]]) -> str:
 
 
 def _examples(layout: SceneLayout) -> dict[str, str]:
-    return {"example_object": layout.objects[0].name if layout.objects else "object_1",
-            "example_location": layout.locations[0].name if layout.locations else "location_1"}
+    return {
+        "example_object": layout.objects[0].name if layout.objects else "object_1",
+        "example_location": layout.locations[0].name if layout.locations else "location_1",
+    }
 
 
 def agent_system(layout: SceneLayout, side: str) -> str:
     """System prompt of ``left_arm`` or ``right_arm`` (elements 1, 2, 4)."""
     other = "right" if side == "left" else "left"
     return template("agent_system").substitute(
-        agent=AGENT_OF[side], side=side, other=AGENT_OF[other], other_side=other,
-        scene=scene_text(layout), task=layout.task, goal=goal_text(layout),
-        workspace=", ".join(workspace(layout, side)) or "none", handles=handles_text(layout, side),
-        constraints=constraints_text(layout), **_examples(layout),
+        agent=AGENT_OF[side],
+        side=side,
+        other=AGENT_OF[other],
+        other_side=other,
+        scene=scene_text(layout),
+        task=layout.task,
+        goal=goal_text(layout),
+        workspace=", ".join(workspace(layout, side)) or "none",
+        handles=handles_text(layout, side),
+        constraints=constraints_text(layout),
+        **_examples(layout),
     )
 
 
@@ -119,21 +129,32 @@ def agent_turn(layout: SceneLayout, state: WorldState, side: str, round_no: int,
     else:
         instruction = f"your turn: talk to {other}, or ask it to summarize."
     return template("agent_turn").substitute(
-        round=round_no, max_rounds=layout.max_steps, observation=observation_text(layout, state),
-        feedback=feedback_text(feedback), dialogue=dialogue_text(turns), agent=AGENT_OF[side], instruction=instruction,
+        round=round_no,
+        max_rounds=layout.max_steps,
+        observation=observation_text(layout, state),
+        feedback=feedback_text(feedback),
+        dialogue=dialogue_text(turns),
+        agent=AGENT_OF[side],
+        instruction=instruction,
     )
 
 
 def single_system(layout: SceneLayout) -> str:
     """System prompt of the single central planner (elements 1, 2, 4)."""
     return template("single_system").substitute(
-        scene=scene_text(layout), task=layout.task, goal=goal_text(layout),
-        left_workspace=", ".join(workspace(layout, "left")) or "none", right_workspace=", ".join(workspace(layout, "right")) or "none",
-        handles=handles_text(layout), constraints=constraints_text(layout), **_examples(layout),
+        scene=scene_text(layout),
+        task=layout.task,
+        goal=goal_text(layout),
+        left_workspace=", ".join(workspace(layout, "left")) or "none",
+        right_workspace=", ".join(workspace(layout, "right")) or "none",
+        handles=handles_text(layout),
+        constraints=constraints_text(layout),
+        **_examples(layout),
     )
 
 
 def single_turn(layout: SceneLayout, state: WorldState, round_no: int, feedback: list[str]) -> str:
     """Turn prompt of the single planner (elements 3, 5)."""
-    return template("single_turn").substitute(round=round_no, max_rounds=layout.max_steps, observation=observation_text(layout, state),
-                                              feedback=feedback_text(feedback))
+    return template("single_turn").substitute(
+        round=round_no, max_rounds=layout.max_steps, observation=observation_text(layout, state), feedback=feedback_text(feedback)
+    )

@@ -25,8 +25,10 @@ def chat_formatter(llm: Any) -> Any:
     model = llm._model
     eos, bos = model.token_eos(), model.token_bos()
     return llama_chat_format.Jinja2ChatFormatter(
-        template=template, eos_token=model.token_get_text(eos) if eos != -1 else "",
-        bos_token=model.token_get_text(bos) if bos != -1 else "", stop_token_ids=[eos],
+        template=template,
+        eos_token=model.token_get_text(eos) if eos != -1 else "",
+        bos_token=model.token_get_text(bos) if bos != -1 else "",
+        stop_token_ids=[eos],
     )
 
 

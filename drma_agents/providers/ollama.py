@@ -29,8 +29,9 @@ class OllamaClient:
         self.name = f"ollama:{model}@{self.host}"
         self._client = ollama.Client(host=self.host, timeout=timeout_s)
 
-    def complete(self, messages: list[Message], schema: dict[str, Any] | None = None, *, seed: int = 0, temperature: float = 0.0,
-                 max_tokens: int = 256) -> Reply:
+    def complete(
+        self, messages: list[Message], schema: dict[str, Any] | None = None, *, seed: int = 0, temperature: float = 0.0, max_tokens: int = 256
+    ) -> Reply:
         t0 = time.perf_counter()
         try:
             resp = self._client.chat(
@@ -50,8 +51,10 @@ class OllamaClient:
             raise ProviderError(f"the Ollama server at {self.host} refused the request: {exc.error}") from None
         except httpx.HTTPError as exc:
             # The server went away mid-reply (closed the connection, reset it, sent half a response).
-            raise ProviderError(f"the Ollama server at {self.host} broke off its reply (model {self.model}): "
-                                f"{type(exc).__name__}: {exc or 'connection lost'}; is it still running (`ollama ps`)?") from None
+            raise ProviderError(
+                f"the Ollama server at {self.host} broke off its reply (model {self.model}): "
+                f"{type(exc).__name__}: {exc or 'connection lost'}; is it still running (`ollama ps`)?"
+            ) from None
         except ValueError as exc:  # a body that is not the JSON the client expects (pydantic's ValidationError is a ValueError)
             raise ProviderError(f"the Ollama server at {self.host} sent an unreadable reply (model {self.model}): {str(exc)[:200]}") from None
         return Reply(

@@ -21,8 +21,9 @@ class RandomPolicy:
 
     name = "random"
 
-    def complete(self, messages: list[Message], schema: dict[str, Any] | None = None, *, seed: int = 0, temperature: float = 0.0,
-                 max_tokens: int = 256) -> Reply:
+    def complete(
+        self, messages: list[Message], schema: dict[str, Any] | None = None, *, seed: int = 0, temperature: float = 0.0, max_tokens: int = 256
+    ) -> Reply:
         raise ProviderError("the random policy only chooses among the feasible steps: use it with --decoding score")
 
     def choose(self, messages: list[Message], options: list[str], *, seed: int = 0) -> Reply:

@@ -77,8 +77,9 @@ class ScriptClient:
     def name(self) -> str:
         return f"script:{self.replies.source}"
 
-    def complete(self, messages: list[Message], schema: dict[str, Any] | None = None, *, seed: int = 0, temperature: float = 0.0,
-                 max_tokens: int = 256) -> Reply:
+    def complete(
+        self, messages: list[Message], schema: dict[str, Any] | None = None, *, seed: int = 0, temperature: float = 0.0, max_tokens: int = 256
+    ) -> Reply:
         t0 = time.perf_counter()
         content = self.replies.next_for(self.agent)
         return Reply.counted_in_words(content, messages, time.perf_counter() - t0)
@@ -87,6 +88,8 @@ class ScriptClient:
         """The next scripted reply, which must be one of ``options`` (replaying a scored run)."""
         reply = self.complete(messages, None, seed=seed)
         if reply.content not in options:
-            raise ProviderError(f"{self.replies.source}: reply {self.replies.position} is not one of the {len(options)} options this call scores; "
-                                "the script is out of step with the dialogue")
+            raise ProviderError(
+                f"{self.replies.source}: reply {self.replies.position} is not one of the {len(options)} options this call scores; "
+                "the script is out of step with the dialogue"
+            )
         return reply

@@ -45,6 +45,7 @@ _OBJ_RE = re.compile(r"(\S+) (?:in (\S+?)|held by (left_arm|right_arm))[;.](?: |
 _ARM_RE = re.compile(r"(left_arm|right_arm): (?:home|above (\S+?)), holds (nothing|\S+?)\.(?: |$)")
 _ATTEMPT_RE = re.compile(r"^- attempt \d+: ", re.MULTILINE)
 
+
 @dataclass(frozen=True)
 class _Prompt:
     """What the oracle reads from a turn prompt."""
@@ -173,8 +174,11 @@ class SearchOracle:
             words = "No sequence of steps reaches the goal from here."
         else:
             plan = {"round": p.round_no, **step.as_dict()}
-            words = ("The goal is reached; nothing to do." if total == 0 else
-                     f"Round {p.round_no}: left_arm {step.left}, right_arm {step.right}; {total} steps to the goal from here.")
+            words = (
+                "The goal is reached; nothing to do."
+                if total == 0
+                else f"Round {p.round_no}: left_arm {step.left}, right_arm {step.right}; {total} steps to the goal from here."
+            )
         if p.final:
             return json.dumps({"plan": plan, "message": words})
         other = AGENT_OF["right"] if agent == AGENT_OF["left"] else AGENT_OF["left"]
@@ -192,8 +196,9 @@ class SearchClient:
     def name(self) -> str:
         return f"search:{self.oracle.heuristic}"
 
-    def complete(self, messages: list[Message], schema: dict[str, Any] | None = None, *, seed: int = 0, temperature: float = 0.0,
-                 max_tokens: int = 256) -> Reply:
+    def complete(
+        self, messages: list[Message], schema: dict[str, Any] | None = None, *, seed: int = 0, temperature: float = 0.0, max_tokens: int = 256
+    ) -> Reply:
         t0 = time.perf_counter()
         content = self.oracle.reply(messages, self.agent)
         return Reply.counted_in_words(content, messages, time.perf_counter() - t0)

@@ -56,8 +56,10 @@ class SdoCountsReader:
         try:
             return node.sdo.upload(index, 0)
         except SdoCommunicationError as exc:
-            raise BackendTimeoutError(f"drive of {joint} (node {node.id}) did not answer an SDO read of 0x{index:04X}: {exc}; "
-                                      "is it powered and on the bus, and is the node id right in the calibration file?") from None
+            raise BackendTimeoutError(
+                f"drive of {joint} (node {node.id}) did not answer an SDO read of 0x{index:04X}: {exc}; "
+                "is it powered and on the bus, and is the node id right in the calibration file?"
+            ) from None
         except SdoAbortedError as exc:
             raise BackendError(f"drive of {joint} (node {node.id}) refused to read 0x{index:04X}: {exc}") from None
 

@@ -126,9 +126,15 @@ def load_references(desc: RobotDescription, path: str | Path | None = None) -> R
     record_stops = top.raw("record_stops") if top.has("record_stops") else True
     if not isinstance(record_stops, bool):
         raise top.error("record_stops", "expected true or false")
-    refs = References(path=path, marks=marks, reads=integer("reads", 20), still_counts=integer("still_counts", 200),
-                      mark_tolerance=number("mark_tolerance", 0.01), stop_margin=number("stop_margin", 0.02, positive=False),
-                      record_stops=record_stops)
+    refs = References(
+        path=path,
+        marks=marks,
+        reads=integer("reads", 20),
+        still_counts=integer("still_counts", 200),
+        mark_tolerance=number("mark_tolerance", 0.01),
+        stop_margin=number("stop_margin", 0.02, positive=False),
+        record_stops=record_stops,
+    )
     top.done()
     return refs
 
@@ -197,8 +203,10 @@ def record(reader: CountsReader, target: Target, reads: int, still_counts: int) 
     values = [int(reader.read_counts(target.joint)) for _ in range(reads)]
     spread = max(values) - min(values)
     if spread > still_counts:
-        raise CalibrationError(f"{target.joint} moved while recording ({spread} counts spread over {reads} reads, "
-                               f"allowed {still_counts}): hold it still at the target and record again")
+        raise CalibrationError(
+            f"{target.joint} moved while recording ({spread} counts spread over {reads} reads, "
+            f"allowed {still_counts}): hold it still at the target and record again"
+        )
     return Reading(target, float(np.mean(values)), spread)
 
 
@@ -251,16 +259,26 @@ def fit_joint(desc: RobotDescription, joint: str, readings: list[Reading], refer
             problems.append(f"the home pose {home:+.4f} rad is outside the travel [{lo:+.4f}, {hi:+.4f}] rad")
         if problems:
             raise UnsafeCalibrationError(
-                f"{joint}: with the fitted sign {sign:+d} and zero offset {zero}, " + "; ".join(problems)
+                f"{joint}: with the fitted sign {sign:+d} and zero offset {zero}, "
+                + "; ".join(problems)
                 + ". Nothing written: check the marks, or narrow the limits in the calibration file first."
             )
-    return JointFit(joint=joint, sign=sign, zero_offset=zero, old_sign=can.sign, old_zero_offset=can.zero_offset,
-                    counts_per_rad=k, measured_counts_per_rad=float(abs(slope)), mark_residuals=tuple(float(r) for r in residuals),
-                    stops=stops)
+    return JointFit(
+        joint=joint,
+        sign=sign,
+        zero_offset=zero,
+        old_sign=can.sign,
+        old_zero_offset=can.zero_offset,
+        counts_per_rad=k,
+        measured_counts_per_rad=float(abs(slope)),
+        mark_residuals=tuple(float(r) for r in residuals),
+        stops=stops,
+    )
 
 
-def calibrate_joints(desc: RobotDescription, references: References, reader: CountsReader, operator: Operator,
-                     joints: tuple[str, ...] | None = None) -> JointCalibration:
+def calibrate_joints(
+    desc: RobotDescription, references: References, reader: CountsReader, operator: Operator, joints: tuple[str, ...] | None = None
+) -> JointCalibration:
     """Run the workflow for ``joints`` (default: all, in description order): for each joint,
     ask the operator to hold it at every target, record, fit, check. Stops at the first
     joint whose result is refused, before anything is written.

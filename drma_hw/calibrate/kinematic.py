@@ -225,8 +225,15 @@ def _kabsch(p_from: np.ndarray, p_to: np.ndarray) -> tuple[np.ndarray, np.ndarra
 class _Model:
     """Residuals and their Jacobian for one parameter set and one set of samples."""
 
-    def __init__(self, desc: RobotDescription, params: tuple[Parameter, ...], sides: tuple[str, ...], q: np.ndarray,
-                 p_meas: np.ndarray, frame0: tuple[np.ndarray, np.ndarray] | None) -> None:
+    def __init__(
+        self,
+        desc: RobotDescription,
+        params: tuple[Parameter, ...],
+        sides: tuple[str, ...],
+        q: np.ndarray,
+        p_meas: np.ndarray,
+        frame0: tuple[np.ndarray, np.ndarray] | None,
+    ) -> None:
         self.desc, self.params, self.sides, self.q, self.p_meas = desc, params, sides, q, p_meas
         self.frame0 = frame0
         self.n = len(params)
@@ -443,8 +450,7 @@ def calibrate_kinematics(
     if frame0 is not None:
         R0, t0 = frame0
         p_design = (p_design - t0) @ R0  # the design points as the device would see them
-    structural = identifiability(_Model(desc, active, d_sides, d_q, p_design, frame0).jacobian(np.zeros(len(active))),
-                                 tuple(p.name for p in active), tol)
+    structural = identifiability(_Model(desc, active, d_sides, d_q, p_design, frame0).jacobian(np.zeros(len(active))), tuple(p.name for p in active), tol)
     for n in structural.unidentifiable:
         held[n] = "no position measurement identifies it with this parameter set: " + structural.why(n)
     active = tuple(p for p in active if p.name not in held)
@@ -459,7 +465,7 @@ def calibrate_kinematics(
         shown = on_data.unidentifiable[:6]
         detail = "; ".join(on_data.explain(n) for n in shown)
         if len(on_data.unidentifiable) > len(shown):
-            detail += f"; and {', '.join(on_data.unidentifiable[len(shown):])}"
+            detail += f"; and {', '.join(on_data.unidentifiable[len(shown) :])}"
         raise DegenerateDataError(
             f"the {len(data)} samples ({n_poses} distinct poses) in {data.source} cannot identify "
             f"{len(on_data.unidentifiable)} of {len(active)} parameters: {detail}. Add samples at more varied poses "
@@ -472,8 +478,7 @@ def calibrate_kinematics(
     r0 = model.residuals(x0)
     # Levenberg–Marquardt (MINPACK): small dense problem, m > n checked above. It also avoids
     # LAPACK's SVD-with-vectors, which is very slow when BLAS threads compete for few cores.
-    sol = least_squares(model.residuals, x0, jac=model.jacobian, method="lm", x_scale="jac",
-                        ftol=1e-12, xtol=1e-12, gtol=1e-12, max_nfev=200)
+    sol = least_squares(model.residuals, x0, jac=model.jacobian, method="lm", x_scale="jac", ftol=1e-12, xtol=1e-12, gtol=1e-12, max_nfev=200)
     x = sol.x
     r, Jx = model.residuals(x), model.jacobian(x)
     dof = m - len(active)
@@ -498,8 +503,10 @@ def calibrate_kinematics(
         if fp.parameter.kind != "frame" and fp.std > POORLY_DETERMINED[unit]:
             warnings.append(f"{fp.name} is poorly determined (1σ = {fp.std:.2g} {unit}): add poses that move it")
     if math.sqrt(sigma2) > LARGE_NOISE:
-        warnings.append(f"residuals stay large (σ̂ = {math.sqrt(sigma2) * 1e3:.1f} mm): wrong side labels, readings taken "
-                        "with another calibration file, or a frame mismatch (try --fit-frame)?")
+        warnings.append(
+            f"residuals stay large (σ̂ = {math.sqrt(sigma2) * 1e3:.1f} mm): wrong side labels, readings taken "
+            "with another calibration file, or a frame mismatch (try --fit-frame)?"
+        )
     if not sol.success:
         warnings.append(f"least squares stopped early: {sol.message}")
     dist0 = np.linalg.norm(r0.reshape(-1, 3), axis=1)
@@ -508,15 +515,18 @@ def calibrate_kinematics(
     limit = OUTLIER_SIGMAS * math.sqrt(3.0 * sigma2)
     for i in np.argsort(-dist)[:5]:
         if dist[i] > limit:
-            warnings.append(f"{data.where(int(i))} ({data.sides[i]}): residual {dist[i] * 1e3:.2f} mm is more than "
-                            f"{OUTLIER_SIGMAS:g}× the typical {math.sqrt(3.0 * sigma2) * 1e3:.2f} mm: check that measurement")
+            warnings.append(
+                f"{data.where(int(i))} ({data.sides[i]}): residual {dist[i] * 1e3:.2f} mm is more than "
+                f"{OUTLIER_SIGMAS:g}× the typical {math.sqrt(3.0 * sigma2) * 1e3:.2f} mm: check that measurement"
+            )
     frame = None
     if frame0 is not None:
         R, t = model.frame(x)
         frame = np.eye(4)
         frame[:3, :3], frame[:3, 3] = R, t
-    log.info("kinematic calibration: %d samples, %d parameters, RMS %.3g -> %.3g m", len(data), len(active),
-             math.sqrt(np.mean(r0**2)), math.sqrt(np.mean(r**2)))
+    log.info(
+        "kinematic calibration: %d samples, %d parameters, RMS %.3g -> %.3g m", len(data), len(active), math.sqrt(np.mean(r0**2)), math.sqrt(np.mean(r**2))
+    )
     return KinematicCalibration(
         description=desc,
         parameters=fitted,

@@ -16,8 +16,7 @@ from ..description import RobotDescription
 from .joints import Target
 
 
-def perturbed_encoders(desc: RobotDescription, rng: np.random.Generator, *, max_offset: float = 0.05,
-                       flips: int = 3) -> RobotDescription:
+def perturbed_encoders(desc: RobotDescription, rng: np.random.Generator, *, max_offset: float = 0.05, flips: int = 3) -> RobotDescription:
     """``desc`` with every zero offset moved by up to ±``max_offset`` rad (uniform) and the
     direction sign of ``flips`` random joints flipped: a robot whose file is wrong."""
     flipped = set(rng.choice(desc.joint_names, size=min(flips, desc.n_joints), replace=False).tolist()) if flips else set()

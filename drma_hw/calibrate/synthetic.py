@@ -29,8 +29,15 @@ class KinematicErrors:
         return {"offsets": dict(self.offsets), "lengths": {j: dict(v) for j, v in self.lengths.items()}}
 
 
-def random_errors(desc: RobotDescription, rng: np.random.Generator, *, sides: tuple[str, ...] = SIDES,
-                  offset_sigma: float = math.radians(0.5), length_sigma: float = 1e-3, dh: bool = True) -> KinematicErrors:
+def random_errors(
+    desc: RobotDescription,
+    rng: np.random.Generator,
+    *,
+    sides: tuple[str, ...] = SIDES,
+    offset_sigma: float = math.radians(0.5),
+    length_sigma: float = 1e-3,
+    dh: bool = True,
+) -> KinematicErrors:
     """Gaussian offset errors on every joint of ``sides`` (torso included) and, with ``dh``,
     Gaussian errors on every D-H a and d of those arms."""
     joints = [desc.torso_joint] + [j for s in SIDES if s in sides for j in desc.arms[s].joints]
@@ -51,9 +58,17 @@ def true_description(desc: RobotDescription, errors: KinematicErrors) -> RobotDe
     return with_dh_lengths(desc, lengths)
 
 
-def synthesize(desc: RobotDescription, errors: KinematicErrors, rng: np.random.Generator, *, n_per_side: int = 40,
-               sides: tuple[str, ...] = SIDES, noise: float = 0.5e-3, device_frame: np.ndarray | None = None,
-               margin: float = 0.05) -> MeasurementSet:
+def synthesize(
+    desc: RobotDescription,
+    errors: KinematicErrors,
+    rng: np.random.Generator,
+    *,
+    n_per_side: int = 40,
+    sides: tuple[str, ...] = SIDES,
+    noise: float = 0.5e-3,
+    device_frame: np.ndarray | None = None,
+    margin: float = 0.05,
+) -> MeasurementSet:
     """Measurements of the perturbed robot at random readings inside the limits (``margin``
     rad from them), with Gaussian noise of ``noise`` m per coordinate. With ``device_frame``
     (T_world_device, 4×4) the positions are expressed in that device frame.

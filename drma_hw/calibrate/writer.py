@@ -152,8 +152,7 @@ def timestamp(now: datetime | None = None) -> str:
     return (now or datetime.now(timezone.utc)).astimezone(timezone.utc).strftime("%Y%m%dT%H%M%SZ")
 
 
-def save_calibration(rendered: RenderedCalibration, *, output: str | Path | None = None, write: bool = False,
-                     now: datetime | None = None) -> SavedCalibration:
+def save_calibration(rendered: RenderedCalibration, *, output: str | Path | None = None, write: bool = False, now: datetime | None = None) -> SavedCalibration:
     """Write a rendered calibration.
 
     Without ``write`` it goes to ``output`` or, by default, ``<stem>.calibrated-<UTC>.toml`` next
@@ -201,4 +200,3 @@ def _write_new(path: Path, text: str) -> None:
             fh.write(text)
     except FileExistsError:
         raise CalibrationError(f"{path} already exists; not overwriting it (choose another --out)") from None
-

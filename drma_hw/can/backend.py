@@ -45,9 +45,17 @@ _virtual_ids = itertools.count()
 class CanBackend(Backend):
     """CiA 402 drives and the suction I/O node over python-can buses (one per channel)."""
 
-    def __init__(self, description: RobotDescription, buses: dict[str, can.BusABC], config: DriverConfig, *,
-                 trace: str | Path | None = None, max_load: float = DEFAULT_MAX_LOAD, name: str = "can",
-                 emulator=None) -> None:
+    def __init__(
+        self,
+        description: RobotDescription,
+        buses: dict[str, can.BusABC],
+        config: DriverConfig,
+        *,
+        trace: str | Path | None = None,
+        max_load: float = DEFAULT_MAX_LOAD,
+        name: str = "can",
+        emulator=None,
+    ) -> None:
         super().__init__(description)
         self.name = name
         self.config = config
@@ -177,9 +185,18 @@ class CanBackend(Backend):
                     name = self.description.joints[j].name
                     code = "drive_fault" if s in (State.FAULT, State.FAULT_REACTION_ACTIVE) else "drive_disabled"
                     faults.append(Fault(name, code, f"{name} left Operation Enabled: now {s.name} (statusword 0x{int(sw):04X})", now))
-        return RobotState(now, q, dq, stamps, dict(self._suction_cmd), vacuum_inputs(self.description, inputs),
-                          tuple(faults), self.lifecycle, {"statuswords": sws, "sync_count": m.sync_count, "frames_sent": m.frames_sent},
-                          missed_cycles=m.missed_cycles(now) if m.sync_count else None)
+        return RobotState(
+            now,
+            q,
+            dq,
+            stamps,
+            dict(self._suction_cmd),
+            vacuum_inputs(self.description, inputs),
+            tuple(faults),
+            self.lifecycle,
+            {"statuswords": sws, "sync_count": m.sync_count, "frames_sent": m.frames_sent},
+            missed_cycles=m.missed_cycles(now) if m.sync_count else None,
+        )
 
     def _write(self, q: np.ndarray, suction: dict[str, bool] | None = None) -> None:
         m = self.master
@@ -244,8 +261,15 @@ def open_bus(channel: str, interface: str | None = None, bitrate: int | None = N
         raise BackendError(f"cannot open CAN channel {channel!r} with interface {interface!r}: {exc}{hint}") from None
 
 
-def hardware_backend(desc: RobotDescription, channel: str, config: DriverConfig, *, interface: str | None = None,
-                     trace: str | Path | None = None, max_load: float = DEFAULT_MAX_LOAD) -> CanBackend:
+def hardware_backend(
+    desc: RobotDescription,
+    channel: str,
+    config: DriverConfig,
+    *,
+    interface: str | None = None,
+    trace: str | Path | None = None,
+    max_load: float = DEFAULT_MAX_LOAD,
+) -> CanBackend:
     """The real robot. ``channel``: if it is one of the description's channel names, every
     channel of the description is opened under its own name; otherwise the description
     must use a single channel, which is opened as ``channel``."""
@@ -255,8 +279,9 @@ def hardware_backend(desc: RobotDescription, channel: str, config: DriverConfig,
     elif len(names) == 1:
         mapping = {names[0]: channel}
     else:
-        raise BackendError(f"the robot uses channels {', '.join(names)}; --backend must be one of them "
-                           f"(each is then opened under its own name), not {channel!r}")
+        raise BackendError(
+            f"the robot uses channels {', '.join(names)}; --backend must be one of them (each is then opened under its own name), not {channel!r}"
+        )
     buses: dict[str, can.BusABC] = {}
     try:
         for ch, os_ch in mapping.items():
@@ -276,23 +301,28 @@ def hardware_backend(desc: RobotDescription, channel: str, config: DriverConfig,
 def backend_from_spec(desc: RobotDescription, spec) -> CanBackend:
     """The ``vcan`` or ``can`` backend of a :class:`drma_hw.backend_spec.BackendSpec` (the
     spec has already refused options that do not apply)."""
-    cfg = DriverConfig.for_robot(desc, spec.period, velocity_feedback=bool(spec.velocity_feedback),
-                                 wait_for_feedback=spec.wait_for_feedback)
+    cfg = DriverConfig.for_robot(desc, spec.period, velocity_feedback=bool(spec.velocity_feedback), wait_for_feedback=spec.wait_for_feedback)
     max_load = spec.max_load or DEFAULT_MAX_LOAD
     if spec.kind == "can":
         return hardware_backend(desc, spec.channel, cfg, interface=spec.interface, trace=spec.trace, max_load=max_load)
     plant = spec.plant
     if plant == "twin":
         # drma_hw does not import drma_sim (SPEC §2): the composition root builds the twin
-        raise BackendError("plant 'twin': pass the twin itself as the plant (drma_sim.plant.TwinPlant(scene)); "
-                           "the CLI builds it for --plant twin")
+        raise BackendError("plant 'twin': pass the twin itself as the plant (drma_sim.plant.TwinPlant(scene)); the CLI builds it for --plant twin")
     if isinstance(plant, str):  # "motor": the emulator's own motor model
         plant = None
     return virtual_backend(desc, cfg, plant=plant, q0=spec.q0, trace=spec.trace, max_load=max_load)
 
 
-def virtual_backend(desc: RobotDescription, config: DriverConfig, *, plant=None, q0: np.ndarray | None = None,
-                    trace: str | Path | None = None, max_load: float = DEFAULT_MAX_LOAD) -> CanBackend:
+def virtual_backend(
+    desc: RobotDescription,
+    config: DriverConfig,
+    *,
+    plant=None,
+    q0: np.ndarray | None = None,
+    trace: str | Path | None = None,
+    max_load: float = DEFAULT_MAX_LOAD,
+) -> CanBackend:
     """Emulated drives + I/O node on python-can ``virtual`` channels (one per channel of the
     description, private to this backend), and the master on the same channels."""
     from .emulator import DriveEmulator

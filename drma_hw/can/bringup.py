@@ -39,6 +39,7 @@ from .trace import BusTrace
 
 log = logging.getLogger(__name__)
 
+
 @dataclass
 class NodeInfo:
     """What ``bus check`` shows of one node."""
@@ -73,8 +74,7 @@ class Drive402(BaseNode402):
 class CanopenMaster(CyclicMaster):
     """Master of the robot's drives and I/O node over one bus per channel."""
 
-    def __init__(self, desc: RobotDescription, buses: dict[str, can.BusABC], config: DriverConfig,
-                 *, trace: BusTrace | None = None) -> None:
+    def __init__(self, desc: RobotDescription, buses: dict[str, can.BusABC], config: DriverConfig, *, trace: BusTrace | None = None) -> None:
         super().__init__(desc, buses, config, trace=trace)
         self.nodes: dict[tuple[str, int], NodeInfo] = {}
         for (ch, nid), j in self._joint_of.items():
@@ -122,15 +122,16 @@ class CanopenMaster(CyclicMaster):
 
         def traced(can_id: int, data: bytes, remote: bool = False) -> None:
             send(can_id, data, remote)
-            self.trace.sent(can.Message(arbitration_id=can_id, data=bytes(data), is_extended_id=can_id > 0x7FF,
-                                        is_remote_frame=remote, timestamp=time.time()), ch)
+            self.trace.sent(
+                can.Message(arbitration_id=can_id, data=bytes(data), is_extended_id=can_id > 0x7FF, is_remote_frame=remote, timestamp=time.time()), ch
+            )
+
         return traced
 
     def start_heartbeat(self) -> None:
         """The master's heartbeat producer (the drives' consumer watches it)."""
         for net in self.networks.values():
-            self._heartbeat_tasks.append(net.send_periodic(od.HEARTBEAT + od.MASTER_NODE_ID, bytes([od.NmtState.OPERATIONAL]),
-                                                           self.config.heartbeat_period))
+            self._heartbeat_tasks.append(net.send_periodic(od.HEARTBEAT + od.MASTER_NODE_ID, bytes([od.NmtState.OPERATIONAL]), self.config.heartbeat_period))
 
     def close(self) -> None:
         """Stop the heartbeat and the Notifiers, shut the buses down. Idempotent."""
@@ -170,13 +171,16 @@ class CanopenMaster(CyclicMaster):
                     self._bootups.add((ch, nid))
             if state == od.NmtState.BOOTUP and self._started and self.controlword == Command.ENABLE_OPERATION:
                 self._raise_fault(Fault(info.role, "node_reset", f"{info.role} (node {nid}) rebooted while enabled", time.monotonic()))
+
         return cb
 
     def _cb_emcy_length(self, info: NodeInfo) -> Callable[[int, bytearray, float], None]:
         def cb(can_id: int, data: bytearray, timestamp: float) -> None:
             if len(data) != 8:
-                self._raise_fault(Fault(info.role, "malformed_emcy",
-                                        f"{info.role} (node {info.node_id}): EMCY payload has {len(data)} bytes, 8 expected", time.monotonic()))
+                self._raise_fault(
+                    Fault(info.role, "malformed_emcy", f"{info.role} (node {info.node_id}): EMCY payload has {len(data)} bytes, 8 expected", time.monotonic())
+                )
+
         return cb
 
     def _cb_emcy(self, info: NodeInfo) -> Callable[[EmcyError], None]:
@@ -187,8 +191,8 @@ class CanopenMaster(CyclicMaster):
             if e.is_reset:
                 log.info("%s (node %d): EMCY error reset", info.role, info.node_id)
                 return
-            self._raise_fault(Fault(info.role, f"emcy_{e.name}", f"{info.role} (node {info.node_id}): {e.text} (EMCY 0x{e.code:04X})",
-                                    time.monotonic()))
+            self._raise_fault(Fault(info.role, f"emcy_{e.name}", f"{info.role} (node {info.node_id}): {e.text} (EMCY 0x{e.code:04X})", time.monotonic()))
+
         return cb
 
     def check_heartbeats(self, now: float) -> None:
@@ -197,9 +201,15 @@ class CanopenMaster(CyclicMaster):
             seen = [(info, info.last_heartbeat) for info in self.nodes.values()]
         for info, last in seen:
             if last and now - last > self.config.heartbeat_timeout:
-                self._raise_fault(Fault(info.role, "heartbeat_lost",
-                                        f"no heartbeat from {info.role} (node {info.node_id} on {info.channel}) for "
-                                        f"{(now - last) * 1e3:.0f} ms (limit {self.config.heartbeat_timeout * 1e3:.0f} ms)", now))
+                self._raise_fault(
+                    Fault(
+                        info.role,
+                        "heartbeat_lost",
+                        f"no heartbeat from {info.role} (node {info.node_id} on {info.channel}) for "
+                        f"{(now - last) * 1e3:.0f} ms (limit {self.config.heartbeat_timeout * 1e3:.0f} ms)",
+                        now,
+                    )
+                )
 
     # ------------------------------------------------------------------ NMT
     def nmt(self, command: od.NmtCommand) -> None:
@@ -232,8 +242,10 @@ class CanopenMaster(CyclicMaster):
             missing = sorted(want - self._bootups)
         if missing:
             names = ", ".join(f"{self.nodes[k].role} (node {k[1]} on {k[0]})" for k in missing)
-            raise BackendTimeoutError(f"no boot-up within {self.config.boot_timeout:.1f} s from {len(missing)} of {len(want)} nodes: {names}. "
-                                      "Check power, wiring, termination, node ids and bitrate.")
+            raise BackendTimeoutError(
+                f"no boot-up within {self.config.boot_timeout:.1f} s from {len(missing)} of {len(want)} nodes: {names}. "
+                "Check power, wiring, termination, node ids and bitrate."
+            )
 
     def operational(self) -> None:
         """NMT start of every node; heartbeats are supervised from now."""
@@ -251,15 +263,18 @@ class CanopenMaster(CyclicMaster):
         except canopen.SdoAbortedError as exc:
             raise BackendError(f"{role} (node {nid} on {ch}) refused SDO {what} of 0x{index:04X}:{sub:02X}: {exc}") from None
         except canopen.SdoCommunicationError as exc:
-            raise BackendTimeoutError(f"{role} (node {nid} on {ch}) did not answer SDO {what} of 0x{index:04X}:{sub:02X} "
-                                      f"within {self.config.sdo_timeout * 1e3:.0f} ms: {exc}") from None
+            raise BackendTimeoutError(
+                f"{role} (node {nid} on {ch}) did not answer SDO {what} of 0x{index:04X}:{sub:02X} within {self.config.sdo_timeout * 1e3:.0f} ms: {exc}"
+            ) from None
         except can.CanError as exc:
             raise BackendError(f"{ch}: SDO to {role} (node {nid}) failed: {exc}") from None
 
     def sdo_write(self, ch: str, nid: int, index: int, sub: int, value: int | str) -> None:
         """Write ``value`` to ``index:sub`` of a node, typed by the master's object dictionary."""
+
         def write(node: canopen.RemoteNode) -> None:
             _variable(node, index, sub).raw = value
+
         self._sdo_call(ch, nid, index, sub, write, f"write {value}")
 
     def sdo_read(self, ch: str, nid: int, index: int, sub: int) -> int | str:
@@ -292,9 +307,12 @@ class CanopenMaster(CyclicMaster):
                 w(od.SOFTWARE_POSITION_LIMIT, 2, hi)
                 w(od.FOLLOWING_ERROR_WINDOW, 0, int(round(cfg.following_error_window * spec.can.counts_per_rad)))
                 w(od.QUICK_STOP_OPTION, 0, 2)
-                self._map_pdos(ch, nid, rpdo=[(RPDO1, [(od.CONTROLWORD, 0), (od.TARGET_POSITION, 0)]), (None, [])],
-                               tpdo=[(TPDO1, [(od.STATUSWORD, 0), (od.POSITION_ACTUAL, 0)]),
-                                     (TPDO2, [(od.VELOCITY_ACTUAL, 0)] if cfg.velocity_feedback else [])])
+                self._map_pdos(
+                    ch,
+                    nid,
+                    rpdo=[(RPDO1, [(od.CONTROLWORD, 0), (od.TARGET_POSITION, 0)]), (None, [])],
+                    tpdo=[(TPDO1, [(od.STATUSWORD, 0), (od.POSITION_ACTUAL, 0)]), (TPDO2, [(od.VELOCITY_ACTUAL, 0)] if cfg.velocity_feedback else [])],
+                )
                 sw = int(self.sdo_read(ch, nid, od.STATUSWORD, 0))
                 info.statusword, info.drive_state = sw, decode_statusword(sw).name.lower()
                 pos = int(self.sdo_read(ch, nid, od.POSITION_ACTUAL, 0))
@@ -304,8 +322,7 @@ class CanopenMaster(CyclicMaster):
             else:
                 if info.device_type & 0xFFFF != 401:
                     raise BackendError(f"suction I/O node {nid} on {ch} is not a CiA 401 device (device type 0x{info.device_type:08X})")
-                self._map_pdos(ch, nid, rpdo=[(IO_PDO, [(od.DIGITAL_OUTPUTS, 1)])], tpdo=[(IO_PDO, [(od.DIGITAL_INPUTS, 1)])],
-                               rpdo_type=255)
+                self._map_pdos(ch, nid, rpdo=[(IO_PDO, [(od.DIGITAL_OUTPUTS, 1)])], tpdo=[(IO_PDO, [(od.DIGITAL_INPUTS, 1)])], rpdo_type=255)
                 w(od.DIGITAL_OUTPUTS, 1, 0)
             w(od.PRODUCER_HEARTBEAT, 0, hb_ms)
             w(od.CONSUMER_HEARTBEAT, 1, consumer)
@@ -329,8 +346,15 @@ class CanopenMaster(CyclicMaster):
                 ident.append(0)
         info.identity = (ident[0], ident[1], ident[2], ident[3])
 
-    def _map_pdos(self, ch: str, nid: int, *, rpdo: list[tuple[struct.Struct | None, list[tuple[int, int]]]],
-                  tpdo: list[tuple[struct.Struct | None, list[tuple[int, int]]]], rpdo_type: int = 1) -> None:
+    def _map_pdos(
+        self,
+        ch: str,
+        nid: int,
+        *,
+        rpdo: list[tuple[struct.Struct | None, list[tuple[int, int]]]],
+        tpdo: list[tuple[struct.Struct | None, list[tuple[int, int]]]],
+        rpdo_type: int = 1,
+    ) -> None:
         """Map the node's PDOs 1, 2, … with canopen's PdoMaps (``save()`` is the CiA 301
         §7.4.8 sequence: disable, transmission type, clear, map, count, enable). Each PDO:
         (the struct the cyclic master packs it with, its (index, subindex) objects in frame
@@ -349,8 +373,9 @@ class CanopenMaster(CyclicMaster):
                 # save() subscribed canopen's decoder; the cyclic master decodes these frames
                 self.networks[ch].unsubscribe(m.cob_id, m.on_message)
                 if packed is None or m.length != 8 * packed.size:
-                    raise BackendError(f"{self.nodes[(ch, nid)].role} (node {nid}): {m.name} maps {m.length} bits, "
-                                       f"the cyclic master packs {8 * packed.size if packed else 0}")
+                    raise BackendError(
+                        f"{self.nodes[(ch, nid)].role} (node {nid}): {m.name} maps {m.length} bits, the cyclic master packs {8 * packed.size if packed else 0}"
+                    )
 
     # ------------------------------------------------------------------ CiA 402
     def read_states(self, joints: list[int]) -> dict[int, State]:
@@ -369,6 +394,7 @@ class CanopenMaster(CyclicMaster):
 
         def write(node: canopen.RemoteNode) -> None:
             node.controlword = cw  # BaseNode402: over SDO (no RPDO registered with it)
+
         self._sdo_call(ch, nid, od.CONTROLWORD, 0, write, f"write {cw}")
 
     def drive_to(self, target: State, joints: list[int] | None = None, *, reset_faults: bool = False) -> None:
@@ -397,8 +423,7 @@ class CanopenMaster(CyclicMaster):
                 return
             stuck = [j for j, (_s, nxt) in todo.items() if nxt is None]
             if stuck:
-                raise BackendError("cannot bring " + ", ".join(f"{self.desc.joints[j].name} from {states[j].name}" for j in stuck)
-                                   + f" to {target.name}")
+                raise BackendError("cannot bring " + ", ".join(f"{self.desc.joints[j].name} from {states[j].name}" for j in stuck) + f" to {target.name}")
             for j, step in todo.items():
                 cmd, _number = PATH[step]
                 if cmd == Command.FAULT_RESET:  # the reset acts on a rising edge of bit 7
@@ -415,8 +440,7 @@ class CanopenMaster(CyclicMaster):
         states = self.read_states(joints)
         bad = [j for j, s in states.items() if s != target and not (s == State.FAULT and not reset_faults and target == State.SWITCH_ON_DISABLED)]
         if bad:
-            raise BackendTimeoutError("drives did not reach " + target.name + ": "
-                                      + ", ".join(f"{self.desc.joints[j].name} is {states[j].name}" for j in bad))
+            raise BackendTimeoutError("drives did not reach " + target.name + ": " + ", ".join(f"{self.desc.joints[j].name} is {states[j].name}" for j in bad))
 
 
 def _variable(node: canopen.RemoteNode, index: int, sub: int):

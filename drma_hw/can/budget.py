@@ -81,10 +81,12 @@ class BusLoad:
         return self.bits_per_cycle / self.bitrate
 
     def describe(self) -> str:
-        return (f"{self.channel}: {self.drives} drives{' + I/O node' if self.io_node else ''}, "
-                f"{self.frames_per_cycle} frames = {self.bits_per_cycle} bits per {self.period * 1e3:g} ms cycle "
-                f"(worst-case stuffing) + heartbeats → {self.load * 100:.1f}% of {self.bitrate / 1e3:g} kbit/s, "
-                f"{self.frames_per_s:.0f} frames/s")
+        return (
+            f"{self.channel}: {self.drives} drives{' + I/O node' if self.io_node else ''}, "
+            f"{self.frames_per_cycle} frames = {self.bits_per_cycle} bits per {self.period * 1e3:g} ms cycle "
+            f"(worst-case stuffing) + heartbeats → {self.load * 100:.1f}% of {self.bitrate / 1e3:g} kbit/s, "
+            f"{self.frames_per_s:.0f} frames/s"
+        )
 
 
 def channel_nodes(desc: RobotDescription) -> dict[str, tuple[int, bool]]:
@@ -136,8 +138,7 @@ def default_period(desc: RobotDescription, layout: TrafficLayout = TrafficLayout
     raise BusBudgetError(f"the buses cannot carry the traffic even at {PERIOD_CHOICES[-1] * 1e3:g} ms (need {need * 1e3:.2f} ms)")
 
 
-def check_budget(desc: RobotDescription, period: float, layout: TrafficLayout = TrafficLayout(),
-                 max_load: float = DEFAULT_MAX_LOAD) -> list[BusLoad]:
+def check_budget(desc: RobotDescription, period: float, layout: TrafficLayout = TrafficLayout(), max_load: float = DEFAULT_MAX_LOAD) -> list[BusLoad]:
     """The loads at ``period``; raises :class:`BusBudgetError` naming every channel over
     ``max_load`` with its numbers and the shortest period that would fit."""
     loads = bus_loads(desc, period, layout)
@@ -148,5 +149,6 @@ def check_budget(desc: RobotDescription, period: float, layout: TrafficLayout = 
         raise BusBudgetError(
             f"loop period {period * 1e3:g} ms ({1 / period:.0f} Hz) is over the bus budget of {max_load:.0%}: {lines}. "
             f"Shortest period that fits: {need * 1e3:.2f} ms ({1 / need:.0f} Hz); or spread the joints over more channels "
-            f"([joints.*.can].channel and [buses.*] in {desc.path})")
+            f"([joints.*.can].channel and [buses.*] in {desc.path})"
+        )
     return loads

@@ -119,7 +119,7 @@ def _next_steps(path: dict[tuple[State, State], tuple[Command, int]]) -> dict[tu
         while frontier:
             reached = []
             for to in frontier:
-                for (frm, nxt) in path:
+                for frm, nxt in path:
                     if nxt == to and frm != target and (frm, target) not in table:
                         table[(frm, target)] = to
                         reached.append(frm)
@@ -130,6 +130,7 @@ def _next_steps(path: dict[tuple[State, State], tuple[Command, int]]) -> dict[tu
 # (state, target) → next state; no entry: already there or no route (e.g. from
 # NOT_READY_TO_SWITCH_ON, which the drive leaves on its own).
 NEXT_STEP: dict[tuple[State, State], State] = _next_steps(PATH)
+
 
 def decode_statusword(sw: int) -> State:
     """The state a statusword reports."""
@@ -143,8 +144,7 @@ def statusword_of(state: State) -> int:
     """The state bits of a statusword (the value half of the table, with voltage enabled
     where the power stage is on)."""
     sw = STATUSWORD[state][1]
-    if state in (State.READY_TO_SWITCH_ON, State.SWITCHED_ON, State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE,
-                 State.FAULT_REACTION_ACTIVE, State.FAULT):
+    if state in (State.READY_TO_SWITCH_ON, State.SWITCHED_ON, State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE, State.FAULT_REACTION_ACTIVE, State.FAULT):
         sw |= SW_VOLTAGE_ENABLED
     return sw
 

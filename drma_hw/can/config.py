@@ -35,8 +35,12 @@ class DriverConfig:
     def for_robot(cls, desc: RobotDescription, period: float, **overrides: Any) -> "DriverConfig":
         """Config for ``desc`` at ``period`` s; keyword arguments override any field."""
         s = desc.safety
-        fields = {"heartbeat_period": s.heartbeat_period, "heartbeat_timeout": s.heartbeat_timeout,
-                  "following_error_window": s.drive_following_error, **overrides}
+        fields = {
+            "heartbeat_period": s.heartbeat_period,
+            "heartbeat_timeout": s.heartbeat_timeout,
+            "following_error_window": s.drive_following_error,
+            **overrides,
+        }
         return cls(period=period, **fields)
 
     @property

@@ -58,8 +58,7 @@ class CyclicMaster:
     """Cyclic traffic of the robot's drives and I/O node over one bus per channel, and the
     faults it latches. :class:`~drma_hw.can.bringup.CanopenMaster` adds the bring-up."""
 
-    def __init__(self, desc: RobotDescription, buses: dict[str, can.BusABC], config: DriverConfig,
-                 *, trace: BusTrace | None = None) -> None:
+    def __init__(self, desc: RobotDescription, buses: dict[str, can.BusABC], config: DriverConfig, *, trace: BusTrace | None = None) -> None:
         self.desc = desc
         self.config = config
         self.buses = buses
@@ -112,8 +111,8 @@ class CyclicMaster:
         self.io_channel = only if single else desc.suction.channel
         self.io_node = desc.suction.node_id
         self._rpdo_msgs: dict[int, can.Message] = {
-            j: can.Message(arbitration_id=od.RPDO_BASE[0] + nid, data=bytes(RPDO1.size), is_extended_id=False)
-            for (_ch, nid), j in self._joint_of.items()}
+            j: can.Message(arbitration_id=od.RPDO_BASE[0] + nid, data=bytes(RPDO1.size), is_extended_id=False) for (_ch, nid), j in self._joint_of.items()
+        }
         self._sync_msg = can.Message(arbitration_id=od.SYNC, data=b"", is_extended_id=False)
 
     # ------------------------------------------------------------------ receive (Notifier threads)
@@ -130,8 +129,14 @@ class CyclicMaster:
         def cb(can_id: int, data: bytearray, timestamp: float) -> None:
             now = time.monotonic()
             if len(data) != TPDO1.size:
-                self._raise_fault(Fault(self.desc.joints[j].name, "malformed_pdo",
-                                        f"{self.desc.joints[j].name} (node {nid}) sent TPDO1 with {len(data)} bytes, {TPDO1.size} expected", now))
+                self._raise_fault(
+                    Fault(
+                        self.desc.joints[j].name,
+                        "malformed_pdo",
+                        f"{self.desc.joints[j].name} (node {nid}) sent TPDO1 with {len(data)} bytes, {TPDO1.size} expected",
+                        now,
+                    )
+                )
                 return
             sw, pos = TPDO1.unpack(data)
             with self._lock:
@@ -144,6 +149,7 @@ class CyclicMaster:
                     self._replies += 1
                     if self._replies >= self._expect:
                         self._fed.notify_all()
+
         return cb
 
     def _answered_cycle(self, j: int, now: float) -> int:
@@ -174,11 +180,18 @@ class CyclicMaster:
     def _cb_tpdo2(self, j: int, nid: int):
         def cb(can_id: int, data: bytearray, timestamp: float) -> None:
             if len(data) != TPDO2.size:
-                self._raise_fault(Fault(self.desc.joints[j].name, "malformed_pdo",
-                                        f"{self.desc.joints[j].name} (node {nid}) sent TPDO2 with {len(data)} bytes, {TPDO2.size} expected", time.monotonic()))
+                self._raise_fault(
+                    Fault(
+                        self.desc.joints[j].name,
+                        "malformed_pdo",
+                        f"{self.desc.joints[j].name} (node {nid}) sent TPDO2 with {len(data)} bytes, {TPDO2.size} expected",
+                        time.monotonic(),
+                    )
+                )
                 return
             with self._lock:
                 self.vel_counts[j] = TPDO2.unpack(data)[0]
+
         return cb
 
     def _cb_inputs(self, nid: int):
@@ -189,6 +202,7 @@ class CyclicMaster:
             with self._lock:
                 self.inputs = data[0]
                 self.inputs_stamp = time.monotonic()
+
         return cb
 
     def _on_error_frame(self, channel: str, msg: can.Message) -> None:
@@ -223,8 +237,7 @@ class CyclicMaster:
             raise BackendError(fault.message) from exc
         self.frames_sent += 1
         if self.trace is not None:
-            self.trace.sent(can.Message(arbitration_id=msg.arbitration_id, data=msg.data, is_extended_id=False,
-                                        timestamp=time.time()), channel)
+            self.trace.sent(can.Message(arbitration_id=msg.arbitration_id, data=msg.data, is_extended_id=False, timestamp=time.time()), channel)
 
     def send_rpdos(self) -> None:
         """One RPDO1 per drive: the present controlword and target."""
@@ -272,8 +285,7 @@ class CyclicMaster:
 
     def send_outputs(self) -> None:
         """The I/O node's RPDO1: the valve outputs."""
-        self._send(self.io_channel, can.Message(arbitration_id=od.RPDO_BASE[0] + self.io_node, data=IO_PDO.pack(self.outputs),
-                                                is_extended_id=False))
+        self._send(self.io_channel, can.Message(arbitration_id=od.RPDO_BASE[0] + self.io_node, data=IO_PDO.pack(self.outputs), is_extended_id=False))
 
     def send_sync(self) -> None:
         """SYNC on every channel; with ``wait_for_feedback`` wait for the cycle's TPDOs."""

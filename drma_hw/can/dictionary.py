@@ -27,8 +27,7 @@ _COMMON: tuple[tuple[int, int, str, int, str, bool], ...] = (
     (od.SW_VERSION, 0, "software version", dt.VISIBLE_STRING, "ro", False),
     (od.CONSUMER_HEARTBEAT, 1, "consumer heartbeat time 1", dt.UNSIGNED32, "rw", False),
     (od.PRODUCER_HEARTBEAT, 0, "producer heartbeat time", dt.UNSIGNED16, "rw", False),
-    *((od.IDENTITY, sub, name, dt.UNSIGNED32, "ro", False)
-      for sub, name in ((1, "vendor id"), (2, "product code"), (3, "revision"), (4, "serial number"))),
+    *((od.IDENTITY, sub, name, dt.UNSIGNED32, "ro", False) for sub, name in ((1, "vendor id"), (2, "product code"), (3, "revision"), (4, "serial number"))),
 )
 
 _DRIVE: tuple[tuple[int, int, str, int, str, bool], ...] = (
@@ -61,9 +60,11 @@ def _pdo_objects(n_rpdo: int, n_tpdo: int) -> list[tuple[int, int, str, int, str
     out = []
     for comm, mapping, count, kind in ((od.RPDO_COMM, od.RPDO_MAP, n_rpdo, "RPDO"), (od.TPDO_COMM, od.TPDO_MAP, n_tpdo, "TPDO")):
         for n in range(count):
-            out += [(comm + n, 1, f"{kind}{n + 1} COB-ID", dt.UNSIGNED32, "rw", False),
-                    (comm + n, 2, f"{kind}{n + 1} transmission type", dt.UNSIGNED8, "rw", False),
-                    (mapping + n, 0, f"{kind}{n + 1} number of mapped objects", dt.UNSIGNED8, "rw", False)]
+            out += [
+                (comm + n, 1, f"{kind}{n + 1} COB-ID", dt.UNSIGNED32, "rw", False),
+                (comm + n, 2, f"{kind}{n + 1} transmission type", dt.UNSIGNED8, "rw", False),
+                (mapping + n, 0, f"{kind}{n + 1} number of mapped objects", dt.UNSIGNED8, "rw", False),
+            ]
             out += [(mapping + n, i, f"{kind}{n + 1} mapped object {i}", dt.UNSIGNED32, "rw", False) for i in range(1, 9)]
     return out
 

@@ -40,8 +40,16 @@ EMCY_CODES: dict[int, tuple[str, str]] = {
 }
 
 _CLASSES: dict[int, str] = {
-    0x10: "generic", 0x20: "current", 0x30: "voltage", 0x40: "temperature", 0x50: "hardware",
-    0x60: "software", 0x70: "additional_modules", 0x80: "communication", 0x90: "external", 0xF0: "additional_functions",
+    0x10: "generic",
+    0x20: "current",
+    0x30: "voltage",
+    0x40: "temperature",
+    0x50: "hardware",
+    0x60: "software",
+    0x70: "additional_modules",
+    0x80: "communication",
+    0x90: "external",
+    0xF0: "additional_functions",
     0xFF: "manufacturer",
 }
 

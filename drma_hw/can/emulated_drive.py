@@ -12,8 +12,7 @@ from canopen.objectdictionary import datatypes as dt
 
 from ..description import RobotDescription
 from . import objects as od
-from .cia402 import (SW_FOLLOWING_ERROR, SW_FOLLOWING_TARGET, SW_INTERNAL_LIMIT, SW_REMOTE, SW_TARGET_REACHED, State,
-                     next_state, statusword_of)
+from .cia402 import SW_FOLLOWING_ERROR, SW_FOLLOWING_TARGET, SW_INTERNAL_LIMIT, SW_REMOTE, SW_TARGET_REACHED, State, next_state, statusword_of
 from .emcy import EMCY_CODES, encode_emcy
 from .emulated_node import ABORT_RANGE, RO, RW, EmulatedNode, SdoAbort
 
@@ -116,8 +115,7 @@ class EmulatedDrive(EmulatedNode):
     def supervise_sync(self, now: float) -> None:
         """SYNC consumer supervision: the master stopped cycling while the drive is powered."""
         period = self.cycle_period()
-        if (self.state == State.OPERATION_ENABLED and period > 0 and self.sync_seen
-                and now - self.sync_seen > self.SYNC_LOSS_CYCLES * period):
+        if self.state == State.OPERATION_ENABLED and period > 0 and self.sync_seen and now - self.sync_seen > self.SYNC_LOSS_CYCLES * period:
             log.info("node %d (%s): no SYNC for %.0f ms", self.node_id, self.spec.name, (now - self.sync_seen) * 1e3)
             self.fault(0x8700)
 

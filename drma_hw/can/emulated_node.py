@@ -80,8 +80,7 @@ class EmulatedNode:
         self.reset_od()
 
     # ------------------------------------------------------------------ object dictionary
-    def add(self, index: int, sub: int, data_type: int, value: int | str, access: str = RW, *,
-            pdo: bool = False, name: str = "") -> None:
+    def add(self, index: int, sub: int, data_type: int, value: int | str, access: str = RW, *, pdo: bool = False, name: str = "") -> None:
         """An entry (``data_type``: canopen's ``datatypes`` code) with its power-on value."""
         var = ODVariable(name or f"0x{index:04X}:{sub:02X}", index, sub)
         var.data_type, var.access_type, var.pdo_mappable, var.default = data_type, access, pdo, value
@@ -102,8 +101,9 @@ class EmulatedNode:
         self.add(od.CONSUMER_HEARTBEAT, 1, dt.UNSIGNED32, 0, name="consumer heartbeat time 1")
         self.add(od.PRODUCER_HEARTBEAT, 0, dt.UNSIGNED16, 0, name="producer heartbeat time")
         self.add(od.IDENTITY, 0, dt.UNSIGNED8, 4, RO, name="identity")
-        for sub, (v, n) in enumerate(((VENDOR_ID, "vendor id"), (self.product_code, "product code"),
-                                      (0x0001_0000, "revision"), (0xE0000 + self.node_id, "serial number")), start=1):
+        for sub, (v, n) in enumerate(
+            ((VENDOR_ID, "vendor id"), (self.product_code, "product code"), (0x0001_0000, "revision"), (0xE0000 + self.node_id, "serial number")), start=1
+        ):
             self.add(od.IDENTITY, sub, dt.UNSIGNED32, v, RO, name=n)
         self.add_application_objects()  # before the PDO maps, which point at these
         for n in range(self.n_rpdo):
@@ -161,7 +161,7 @@ class EmulatedNode:
                 if not data[0] & 0x02:  # segmented download: no object here needs one
                     raise SdoAbort(ABORT_CS)
                 n = 4 - ((data[0] >> 2) & 0x03) if data[0] & 0x01 else 4
-                self.sdo_write(index, sub, bytes(data[4:4 + n]))
+                self.sdo_write(index, sub, bytes(data[4 : 4 + n]))
                 return struct.pack("<BHB4x", 0x60, index, sub)
             if ccs == 2:  # initiate upload
                 raw = self.sdo_read(index, sub)
@@ -177,7 +177,7 @@ class EmulatedNode:
                 if t != toggle:
                     self._segment = None
                     raise SdoAbort(ABORT_TOGGLE)
-                chunk = raw[off:off + 7]
+                chunk = raw[off : off + 7]
                 last = off + 7 >= len(raw)
                 cmd = (t << 4) | ((7 - len(chunk)) << 1) | (1 if last else 0)
                 self._segment = None if last else (raw, off + 7, t ^ 1)
@@ -281,7 +281,7 @@ class EmulatedNode:
             return "pdo_length"
         off = 0
         for idx, s, v in mapping:
-            value = v.decode_raw(bytes(data[off:off + len(v) // 8]))
+            value = v.decode_raw(bytes(data[off : off + len(v) // 8]))
             off += len(v) // 8
             self.values[(idx, s)] = value
             self.on_write(idx, s, value)

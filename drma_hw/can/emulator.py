@@ -42,8 +42,7 @@ from .plant import MotorPlant, Plant
 
 log = logging.getLogger(__name__)
 
-__all__ = ["DriveEmulator", "emulate_drives", "EmulatedDrive", "EmulatedIONode", "EmulatedNode",
-           "canopen_object_dictionary"]
+__all__ = ["DriveEmulator", "emulate_drives", "EmulatedDrive", "EmulatedIONode", "EmulatedNode", "canopen_object_dictionary"]
 
 
 class _DelayedFrames:
@@ -75,8 +74,9 @@ class DriveEmulator:
     every node whatever its channel. Use :func:`emulate_drives` to build and start one.
     """
 
-    def __init__(self, buses: dict[str, can.BusABC], desc: RobotDescription, *, plant: Plant | None = None,
-                 q0: np.ndarray | None = None, owns_buses: bool = False) -> None:
+    def __init__(
+        self, buses: dict[str, can.BusABC], desc: RobotDescription, *, plant: Plant | None = None, q0: np.ndarray | None = None, owns_buses: bool = False
+    ) -> None:
         self.desc = desc
         self.buses = buses
         self._owns_buses = owns_buses
@@ -294,8 +294,7 @@ class DriveEmulator:
                     n.last_heartbeat = now
                     sends.append((n, HEARTBEAT, od.HEARTBEAT + n.node_id, bytes([int(n.nmt)])))
                 ct = n.consumer_timeout()
-                if (ct > 0 and isinstance(n, EmulatedDrive) and n.state == State.OPERATION_ENABLED
-                        and n.master_seen and bus_time - n.master_seen > ct):
+                if ct > 0 and isinstance(n, EmulatedDrive) and n.state == State.OPERATION_ENABLED and n.master_seen and bus_time - n.master_seen > ct:
                     n.fault(0x8130)
                 if isinstance(n, EmulatedDrive):
                     n.supervise_sync(bus_time)
@@ -343,8 +342,9 @@ def _bus_time(msg: can.Message | None) -> float:
     return time.time()
 
 
-def emulate_drives(bus: can.BusABC | dict[str, can.BusABC], robot: RobotDescription | str | None = None, *,
-                   plant: Plant | None = None, q0: np.ndarray | None = None) -> DriveEmulator:
+def emulate_drives(
+    bus: can.BusABC | dict[str, can.BusABC], robot: RobotDescription | str | None = None, *, plant: Plant | None = None, q0: np.ndarray | None = None
+) -> DriveEmulator:
     """Start the robot's drives and suction I/O node on ``bus`` (or on a channel → bus
     mapping) and return the running emulator; call ``.stop()`` when done.
 

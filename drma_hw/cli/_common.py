@@ -64,12 +64,14 @@ def seed_list(text: str) -> list[int]:
 
 def comma_list(choices: tuple[str, ...]) -> Any:
     """argparse type of a comma-separated list of names from ``choices`` (``--tasks rope,blocks``)."""
+
     def parse(text: str) -> list[str]:
         items = [t.strip() for t in text.split(",") if t.strip()]
         bad = [t for t in items if t not in choices]
         if bad or not items:
             raise argparse.ArgumentTypeError(f"{text!r}: choose from {', '.join(choices)} (comma-separated)")
         return items
+
     return parse
 
 
@@ -112,12 +114,20 @@ def robot_description(args: Any) -> RobotDescription:
 
 def add_timing_arguments(p: argparse.ArgumentParser) -> None:
     """``--timing`` and ``--speed``: how planned paths are timed, for this run only."""
-    p.add_argument("--timing", choices=("limits", "paper"), default=None,
-                   help="limits: the planned path time-scaled to --speed × the joint limits; paper: the paper's gains and "
-                        "timing (default: [motion] of the calibration file)")
-    p.add_argument("--speed", type=float, default=None, metavar="F",
-                   help="fraction of the joint velocity/acceleration limits the tightest joint reaches, in (0, 0.85] "
-                        "(default: [motion] of the calibration file)")
+    p.add_argument(
+        "--timing",
+        choices=("limits", "paper"),
+        default=None,
+        help="limits: the planned path time-scaled to --speed × the joint limits; paper: the paper's gains and "
+        "timing (default: [motion] of the calibration file)",
+    )
+    p.add_argument(
+        "--speed",
+        type=float,
+        default=None,
+        metavar="F",
+        help="fraction of the joint velocity/acceleration limits the tightest joint reaches, in (0, 0.85] (default: [motion] of the calibration file)",
+    )
 
 
 def _jsonable(value: Any) -> Any:

@@ -34,9 +34,18 @@ FAULT_KINDS = ("drop", "delay", "drive-fault", "silence", "bus-off", "corrupt", 
 EMULATOR_OFFSET = 0.15  # rad: the emulated joints power up this far from home
 
 # BackendSpec field → the option the user typed, so a refusal names it.
-OPTION_NAMES = (("velocity_feedback", "--velocity-feedback"), ("max_load", "--max-bus-load"), ("trace", "--trace"),
-                ("plant", "--plant"), ("scene", "--scene"), ("seed", "--seed"), ("q0", "--emulator-offset"),
-                ("interface", "--can-interface"), ("simulated_time", "--realtime-off"), ("fault_injection", "--inject"))
+OPTION_NAMES = (
+    ("velocity_feedback", "--velocity-feedback"),
+    ("max_load", "--max-bus-load"),
+    ("trace", "--trace"),
+    ("plant", "--plant"),
+    ("scene", "--scene"),
+    ("seed", "--seed"),
+    ("q0", "--emulator-offset"),
+    ("interface", "--can-interface"),
+    ("simulated_time", "--realtime-off"),
+    ("fault_injection", "--inject"),
+)
 
 
 @dataclass(frozen=True)
@@ -68,29 +77,51 @@ class BackendOptions:
 
 def add_backend_arguments(p: argparse.ArgumentParser, *, mujoco: bool = True, symbolic: bool = False) -> None:
     g = p.add_argument_group("backend")
-    g.add_argument("--backend", default="vcan", metavar="NAME",
-                   help="vcan (emulated drives on a virtual bus)" + (", mujoco (the twin)" if mujoco else "")
-                   + (", symbolic (planning only, nothing moves)" if symbolic else "")
-                   + " or a CAN channel such as can0 (default: " + ("mujoco" if symbolic else "vcan") + ")")
-    g.add_argument("--can-interface", default=None, metavar="IF",
-                   help="python-can interface for a channel backend: socketcan (default), pcan, kvaser, slcan, ...; "
-                        "python-can's config file and environment variables apply when omitted")
-    g.add_argument("--period", type=millis, default=None, metavar="MS",
-                   help="control period in ms (default: the shortest the bus budget allows)")
+    g.add_argument(
+        "--backend",
+        default="vcan",
+        metavar="NAME",
+        help="vcan (emulated drives on a virtual bus)"
+        + (", mujoco (the twin)" if mujoco else "")
+        + (", symbolic (planning only, nothing moves)" if symbolic else "")
+        + " or a CAN channel such as can0 (default: "
+        + ("mujoco" if symbolic else "vcan")
+        + ")",
+    )
+    g.add_argument(
+        "--can-interface",
+        default=None,
+        metavar="IF",
+        help="python-can interface for a channel backend: socketcan (default), pcan, kvaser, slcan, ...; "
+        "python-can's config file and environment variables apply when omitted",
+    )
+    g.add_argument("--period", type=millis, default=None, metavar="MS", help="control period in ms (default: the shortest the bus budget allows)")
     g.add_argument("--velocity-feedback", action="store_true", default=None, help="map velocity actual 0x606C into a second TPDO")
     g.add_argument("--max-bus-load", type=float, default=None, metavar="FRACTION", help="bus budget (default 0.75)")
     g.add_argument("--trace", type=Path, default=None, metavar="FILE", help="record the bus to a candump .log / .asc / .blf file")
-    g.add_argument("--plant", choices=("motor", "twin"), default=None,
-                   help="vcan: what the emulated drives move (default: motor model; run and bench: the twin)")
-    g.add_argument("--scene", default=None, metavar="NAME|FILE",
-                   help="twin scene for --backend mujoco or --plant twin: a built-in name or a scene file (default: bottles-1)")
+    g.add_argument(
+        "--plant", choices=("motor", "twin"), default=None, help="vcan: what the emulated drives move (default: motor model; run and bench: the twin)"
+    )
+    g.add_argument(
+        "--scene",
+        default=None,
+        metavar="NAME|FILE",
+        help="twin scene for --backend mujoco or --plant twin: a built-in name or a scene file (default: bottles-1)",
+    )
     g.add_argument("--seed", type=seed_arg, default=None, help="twin scene seed (default 0)")
-    g.add_argument("--emulator-offset", type=float, default=None, metavar="RAD",
-                   help=f"vcan: the emulated joints power up this far from home (default {EMULATOR_OFFSET} rad)")
-    g.add_argument("--realtime-off", action="store_true", default=None,
-                   help="run the loop as fast as possible (simulated backends, tests; refused on a real bus)")
-    g.add_argument("--rt-priority", type=int, default=None, metavar="N",
-                   help="run the control loop's thread with SCHED_FIFO priority N (1-99; needs CAP_SYS_NICE)")
+    g.add_argument(
+        "--emulator-offset",
+        type=float,
+        default=None,
+        metavar="RAD",
+        help=f"vcan: the emulated joints power up this far from home (default {EMULATOR_OFFSET} rad)",
+    )
+    g.add_argument(
+        "--realtime-off", action="store_true", default=None, help="run the loop as fast as possible (simulated backends, tests; refused on a real bus)"
+    )
+    g.add_argument(
+        "--rt-priority", type=int, default=None, metavar="N", help="run the control loop's thread with SCHED_FIFO priority N (1-99; needs CAP_SYS_NICE)"
+    )
 
 
 def control_period(options: argparse.Namespace | BackendOptions, desc: RobotDescription) -> float:
@@ -107,8 +138,7 @@ def control_period(options: argparse.Namespace | BackendOptions, desc: RobotDesc
     return default_period(desc, TrafficLayout.with_velocity(opts.velocity_feedback), opts.max_bus_load or DEFAULT_MAX_LOAD)
 
 
-def control_loop(backend: Backend, desc: RobotDescription, period: float, options: argparse.Namespace | BackendOptions,
-                 **loop_options: Any) -> Any:
+def control_loop(backend: Backend, desc: RobotDescription, period: float, options: argparse.Namespace | BackendOptions, **loop_options: Any) -> Any:
     """The shared control loop on ``backend`` behind the robot's safety supervisor, timed as
     the options say (``--realtime-off``, ``--rt-priority``); ``loop_options`` go to
     :class:`~drma_hw.loop.ControlLoop` (``handle_signals``, ``settle_tolerance``, ...). Every
@@ -124,8 +154,15 @@ def emulator_start(desc: RobotDescription, offset: float) -> np.ndarray:
     return np.clip(desc.home + offset, desc.lower + 1e-3, desc.upper - 1e-3)
 
 
-def backend_spec(options: argparse.Namespace | BackendOptions, desc: RobotDescription, period: float, *, inject: bool = False,
-                 wait_for_feedback: bool | None = None, **overrides: object) -> BackendSpec:
+def backend_spec(
+    options: argparse.Namespace | BackendOptions,
+    desc: RobotDescription,
+    period: float,
+    *,
+    inject: bool = False,
+    wait_for_feedback: bool | None = None,
+    **overrides: object,
+) -> BackendSpec:
     """The arguments as a :class:`BackendSpec` — checked here, before any bus is opened:
     options that do not apply to the chosen backend, or are unsafe on a real bus
     (``--realtime-off``, ``--inject``), are refused naming the option. ``wait_for_feedback``
@@ -142,11 +179,19 @@ def backend_spec(options: argparse.Namespace | BackendOptions, desc: RobotDescri
     else:
         q0 = None if offset is None else np.asarray([offset])  # given where it does not apply: refused
     fields: dict = dict(
-        channel=opts.name if kind == "can" else None, interface=opts.can_interface,
-        velocity_feedback=opts.velocity_feedback, max_load=opts.max_bus_load, trace=opts.trace, plant=opts.plant,
-        scene=opts.scene, seed=opts.seed, q0=q0,
+        channel=opts.name if kind == "can" else None,
+        interface=opts.can_interface,
+        velocity_feedback=opts.velocity_feedback,
+        max_load=opts.max_bus_load,
+        trace=opts.trace,
+        plant=opts.plant,
+        scene=opts.scene,
+        seed=opts.seed,
+        q0=q0,
         wait_for_feedback=LOCKSTEP_PERIODS * period if wait_for_feedback and kind != "mujoco" else None,
-        simulated_time=True if opts.realtime_off else None, fault_injection=True if inject else None)
+        simulated_time=True if opts.realtime_off else None,
+        fault_injection=True if inject else None,
+    )
     fields.update(overrides)
     if isinstance(fields["scene"], (str, Path)) and is_file_ref(str(fields["scene"])):
         # a scene file is loaded here, checked by the agents' search as every command does;
@@ -157,14 +202,24 @@ def backend_spec(options: argparse.Namespace | BackendOptions, desc: RobotDescri
         # the twin behind the emulated drives is composed here: drma_hw does not import drma_sim
         from drma_sim.plant import TwinPlant
 
-        scene = spec.scene if spec.scene is not None and not isinstance(spec.scene, (str, Path)) else \
-            load_scene(str(spec.scene or "bottles-1"), desc, spec.seed or 0)
+        scene = (
+            spec.scene
+            if spec.scene is not None and not isinstance(spec.scene, (str, Path))
+            else load_scene(str(spec.scene or "bottles-1"), desc, spec.seed or 0)
+        )
         spec = dataclasses.replace(spec, plant=TwinPlant(scene))
     return spec
 
 
-def open_backend(options: argparse.Namespace | BackendOptions, desc: RobotDescription, period: float, *, inject: bool = False,
-                 wait_for_feedback: bool | None = None, **overrides: object) -> Backend:
+def open_backend(
+    options: argparse.Namespace | BackendOptions,
+    desc: RobotDescription,
+    period: float,
+    *,
+    inject: bool = False,
+    wait_for_feedback: bool | None = None,
+    **overrides: object,
+) -> Backend:
     """The backend the arguments select, not yet connected (see :func:`backend_spec`)."""
     return make_backend(backend_spec(options, desc, period, inject=inject, wait_for_feedback=wait_for_feedback, **overrides), desc)
 

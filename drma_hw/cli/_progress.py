@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, TextIO
 
+
 class Progress:
     """Line-oriented progress: round, who speaks, verdicts, motion. On a TTY the motion line
     updates in place (carriage return); elsewhere (CI logs, pipes) every update is a line."""
@@ -38,23 +39,26 @@ class Progress:
         """A transcript record as it is written."""
         kind = rec["type"]
         if kind == "run_start":
-            self.line(f"{rec['scene']}: {rec['mode']} planning, feedback {'on' if rec['feedback'] else 'off'}, "
-                      f"up to {rec['max_rounds']} rounds × {rec['max_replans']} plans")
+            self.line(
+                f"{rec['scene']}: {rec['mode']} planning, feedback {'on' if rec['feedback'] else 'off'}, "
+                f"up to {rec['max_rounds']} rounds × {rec['max_replans']} plans"
+            )
         elif kind == "llm_call":
             if rec.get("round") != self.round:
                 self.round = rec.get("round") or self.round
                 self.line(f"round {self.round}")
             reply = " ".join(str(rec.get("reply", "")).split())
-            self.line(f"  [{rec.get('attempt')}.{rec.get('turn')}] {rec['agent']} speaks ({rec.get('completion_tokens')} tokens, "
-                      f"{rec.get('latency_s', 0):.1f} s): {reply[:110]}{'…' if len(reply) > 110 else ''}")
+            self.line(
+                f"  [{rec.get('attempt')}.{rec.get('turn')}] {rec['agent']} speaks ({rec.get('completion_tokens')} tokens, "
+                f"{rec.get('latency_s', 0):.1f} s): {reply[:110]}{'…' if len(reply) > 110 else ''}"
+            )
         elif kind == "verdict":
             if rec["ok"]:
                 self.line(f"  verdict: valid — {_plan_text(rec.get('plan'))}")
             else:
                 self.line(f"  verdict: refused at {rec['stage']}: {rec['reason']}")
         elif kind == "step":
-            self.line(f"  step {'done' if rec['ok'] else 'FAILED'}: {_plan_text(rec.get('plan'))}"
-                      + (f" — {rec['reason']}" if rec.get("reason") else ""))
+            self.line(f"  step {'done' if rec['ok'] else 'FAILED'}: {_plan_text(rec.get('plan'))}" + (f" — {rec['reason']}" if rec.get("reason") else ""))
         elif kind == "run_end":
             r = rec["result"]
             self.line(f"{'SUCCESS' if r['success'] else 'not done'}: {r['steps']} steps, {r['plans']} plans, {r['rounds']} rounds")

@@ -21,8 +21,21 @@ from ..description import RobotDescription
 from ..errors import DrmaError
 
 SCENES = SCENE_NAMES
-__all__ = ["FAMILIES", "SCENES", "SCENE_HELP", "is_file_ref", "scene_ref", "check_ref", "load_scene", "load_scene_file",
-           "generate_scene", "file_solver", "family_solver", "scene_meta", "scene_label"]
+__all__ = [
+    "FAMILIES",
+    "SCENES",
+    "SCENE_HELP",
+    "is_file_ref",
+    "scene_ref",
+    "check_ref",
+    "load_scene",
+    "load_scene_file",
+    "generate_scene",
+    "file_solver",
+    "family_solver",
+    "scene_meta",
+    "scene_label",
+]
 SCENE_HELP = f"a built-in scene ({', '.join(SCENES)}) or a scene FILE (.toml, docs/scenes.md)"
 
 

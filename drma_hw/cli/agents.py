@@ -45,22 +45,30 @@ def register(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--tasks", type=comma_list(SCENES), default=None, metavar="A,B", help="built-in tasks, comma-separated (default: all four unless --family)")
     d.add_argument("--family", type=comma_list(FAMILIES), default=[], metavar="A,B", help="task families, comma-separated (generated scenes)")
     renamed(d, "--scenes", "--tasks A,B (built-in) and --family A,B (generated)", takes_value=True)
-    d.add_argument("--seeds", type=seed_list, default=seed_list("0-99"), metavar="A-B|A,B,...",
-                   help="scene seeds, e.g. 0-199 or 3,5,8 (0-999 only: seeds >= 1000 are evaluation only)")
+    d.add_argument(
+        "--seeds",
+        type=seed_list,
+        default=seed_list("0-99"),
+        metavar="A-B|A,B,...",
+        help="scene seeds, e.g. 0-199 or 3,5,8 (0-999 only: seeds >= 1000 are evaluation only)",
+    )
     d.add_argument("--seed", type=seed_arg, default=0, help="the generator's own seed (detours, feedback, wrong proposals)")
     d.add_argument("--off-path", type=float, default=0.3, help="probability of a random feasible detour per step (default 0.3)")
     d.add_argument("--feedback-rate", type=float, default=0.25, help="probability of a refusal-feedback example per state (default 0.25)")
     d.add_argument("--wrong-proposal", type=float, default=0.15, help="probability that the DRMA opener proposes a wrong step (default 0.15)")
-    d.add_argument("--modes", type=comma_list(("drma", "single")), default=["drma", "single"], metavar="drma,single",
-                   help="comma-separated (default: drma,single)")
+    d.add_argument(
+        "--modes", type=comma_list(("drma", "single")), default=["drma", "single"], metavar="drma,single", help="comma-separated (default: drma,single)"
+    )
     d.add_argument("--rollouts", type=int, default=1, help="rollouts per scene and seed")
     d.add_argument("-o", "--out", type=Path, required=True, metavar="FILE", help="JSONL file to write (its spec goes beside it as FILE.spec.json)")
     d.set_defaults(func=cmd_dataset)
     t = asub.add_parser("train", help="LoRA fine-tuning of the embedded model on a dataset (needs the [train] extra)")
-    t.add_argument("--dataset", type=Path, nargs="+", default=None, metavar="FILE",
-                   help="JSONL files from `agents dataset`, used together (not needed with --smoke)")
-    t.add_argument("-o", "--out", type=Path, default=Path("runs/train"), metavar="DIR",
-                   help="folder for adapter.gguf, manifest.json, loss.png (default runs/train)")
+    t.add_argument(
+        "--dataset", type=Path, nargs="+", default=None, metavar="FILE", help="JSONL files from `agents dataset`, used together (not needed with --smoke)"
+    )
+    t.add_argument(
+        "-o", "--out", type=Path, default=Path("runs/train"), metavar="DIR", help="folder for adapter.gguf, manifest.json, loss.png (default runs/train)"
+    )
     t.add_argument("--ckpt-dir", type=Path, default=None, help="checkpoints (default: OUT/ckpt); keep it outside git")
     t.add_argument("--resume", action="store_true", help="continue from CKPT_DIR/last.pt")
     t.add_argument("--base-model", default=None, help="base GGUF (default: the embedded provider's SmolLM2-135M-Instruct)")
@@ -72,8 +80,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--group", type=int, default=8, help="examples per optimiser step (default 8)")
     t.add_argument("--epochs", type=float, default=1.0)
     t.add_argument("--max-steps", type=int, default=None)
-    t.add_argument("--time-budget", type=float, default=None, metavar="MIN",
-                   help="stop after MIN minutes; without --max-steps the run is sized from its first steps' speed")
+    t.add_argument(
+        "--time-budget",
+        type=float,
+        default=None,
+        metavar="MIN",
+        help="stop after MIN minutes; without --max-steps the run is sized from its first steps' speed",
+    )
     t.add_argument("--seed", type=seed_arg, default=0, help="training seed: example order and LoRA initialisation (default 0)")
     t.add_argument("--threads", type=int, default=2, metavar="N", help="torch CPU threads (default 2)")
     t.add_argument("--ckpt-every", type=float, default=10.0, metavar="MIN", help="minutes between checkpoints (default 10)")
@@ -107,12 +120,14 @@ def _refusing_parser(func):
         namespace = namespace if namespace is not None else argparse.Namespace()
         namespace.func = func
         return namespace, []
+
     return parse_known_args
 
 
 def _moved(old: str, new: str):
     def refuse(args: argparse.Namespace) -> int:
         raise DrmaError(f"`drma-hw {old}` is now `{new}` (same options: --llm PROVIDER[:MODEL], --feedback on|off, --out DIR)")
+
     return refuse
 
 
@@ -136,8 +151,7 @@ def cmd_dataset(args: argparse.Namespace) -> int:
     from drma_agents.dataset import DatasetSpec, generate, write_jsonl
 
     scenes = (args.tasks if args.tasks is not None else [] if args.family else list(SCENES)) + [f"family:{f}" for f in args.family]
-    spec = DatasetSpec(scenes, list(args.seeds), args.seed, args.off_path, args.feedback_rate, args.wrong_proposal,
-                       list(args.modes), args.rollouts)
+    spec = DatasetSpec(scenes, list(args.seeds), args.seed, args.off_path, args.feedback_rate, args.wrong_proposal, list(args.modes), args.rollouts)
     n, digest = write_jsonl(generate(spec, layout_factory(args)), args.out)
     meta = {"spec": spec.as_dict(), "examples": n, "sha256": digest, "file": str(args.out)}
     Path(str(args.out) + ".spec.json").write_text(json.dumps(meta, indent=2), encoding="utf-8")
@@ -163,12 +177,24 @@ def cmd_train(args: argparse.Namespace) -> int:
     elif dataset is None:
         raise ValueError("agents train needs --dataset FILE (make one with `drma-hw agents dataset`), or --smoke")
     cfg = TrainConfig(
-        [str(p) for p in dataset], str(args.out), str(args.ckpt_dir or args.out / "ckpt"), args.base_model,
-        rank=4 if args.smoke else args.rank, alpha=8 if args.smoke else args.alpha, top_layers=2 if args.smoke else args.top_layers,
-        lr=args.lr, warmup=1 if args.smoke else args.warmup, group=2 if args.smoke else args.group, epochs=args.epochs,
+        [str(p) for p in dataset],
+        str(args.out),
+        str(args.ckpt_dir or args.out / "ckpt"),
+        args.base_model,
+        rank=4 if args.smoke else args.rank,
+        alpha=8 if args.smoke else args.alpha,
+        top_layers=2 if args.smoke else args.top_layers,
+        lr=args.lr,
+        warmup=1 if args.smoke else args.warmup,
+        group=2 if args.smoke else args.group,
+        epochs=args.epochs,
         max_steps=2 if args.smoke else args.max_steps,
-        seed=args.seed, threads=args.threads, ckpt_every_s=args.ckpt_every * 60.0, prefix_cache=not args.no_prefix_cache,
-        time_budget_s=args.time_budget * 60.0 if args.time_budget else None, log_every=1 if args.smoke else 5,
+        seed=args.seed,
+        threads=args.threads,
+        ckpt_every_s=args.ckpt_every * 60.0,
+        prefix_cache=not args.no_prefix_cache,
+        time_budget_s=args.time_budget * 60.0 if args.time_budget else None,
+        log_every=1 if args.smoke else 5,
         llama_cpp_src=args.llama_cpp_src,
     )
     try:
@@ -176,9 +202,11 @@ def cmd_train(args: argparse.Namespace) -> int:
     finally:
         if tmp is not None:
             tmp.cleanup()
-    text = (f"{'finished' if m['finished'] else 'stopped'} after {m['steps']}/{m['total_steps']} steps, {m['examples_seen']} examples, "
-            f"{m['wall_s']:.0f} s ({m['tokens_per_s']} tok/s); last reply loss {m['loss_curve'][-1][2]:.3f}\n"
-            f"adapter {args.out / m['adapter']['file']} ({m['adapter']['bytes'] / 1e6:.1f} MB, llama.cpp load {m['adapter']['llama_cpp_load_s']} s); "
-            f"manifest {args.out / 'manifest.json'}")
+    text = (
+        f"{'finished' if m['finished'] else 'stopped'} after {m['steps']}/{m['total_steps']} steps, {m['examples_seen']} examples, "
+        f"{m['wall_s']:.0f} s ({m['tokens_per_s']} tok/s); last reply loss {m['loss_curve'][-1][2]:.3f}\n"
+        f"adapter {args.out / m['adapter']['file']} ({m['adapter']['bytes'] / 1e6:.1f} MB, llama.cpp load {m['adapter']['llama_cpp_load_s']} s); "
+        f"manifest {args.out / 'manifest.json'}"
+    )
     emit(args, m, text)
     return 0

@@ -69,15 +69,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     src.add_argument("--bottles", type=int, default=None, metavar="N", help="--family bottles: bottles per scene (1-6; default: drawn)")
     src.add_argument("--kinds", type=int, default=None, metavar="N", help="--family bottles: kinds per scene (1-3; default: drawn)")
     src.add_argument("--blocks", type=int, default=None, metavar="N", help="--family blocks: blocks per scene (2-5; default: drawn)")
-    p.add_argument("--modes", type=comma_list(("drma", "single")), default=["drma", "single"], metavar="drma,single",
-                   help="comma-separated (default: drma,single)")
+    p.add_argument(
+        "--modes", type=comma_list(("drma", "single")), default=["drma", "single"], metavar="drma,single", help="comma-separated (default: drma,single)"
+    )
     p.add_argument("--feedback", type=comma_list(("on", "off")), default=["on", "off"], metavar="on,off", help="comma-separated on,off (default: both)")
     p.add_argument("--trials", type=int, default=3, metavar="N", help="--tasks: trials per group (seeds --seed .. --seed + N - 1)")
     p.add_argument("--seed", type=seed_arg, default=0, help="--tasks: first seed (scene placement and LLM)")
     p.add_argument("--llm", default=None, metavar="PROVIDER[:MODEL],...", help="comma-separated, each " + LLM_HELP)
     p.add_argument("--no-oracle", action="store_true", help="leave out the oracle row (--llm search, DRMA, feedback on)")
-    p.add_argument("--backend", choices=("symbolic", "mujoco", "vcan"), default="symbolic",
-                   help="symbolic: planning only (default); mujoco/vcan: every step executed on the twin")
+    p.add_argument(
+        "--backend",
+        choices=("symbolic", "mujoco", "vcan"),
+        default="symbolic",
+        help="symbolic: planning only (default); mujoco/vcan: every step executed on the twin",
+    )
     p.add_argument("--jobs", type=int, default=1, metavar="N", help="worker processes of the local pool (default 1)")
     p.add_argument("--threads", type=int, default=None, metavar="N", help="llama.cpp threads per trial (default: 2 with one job, else 1)")
     p.add_argument("--ray", default=None, metavar="ADDRESS", help="run the trials on a Ray cluster (ADDRESS, or 'local' to start one here)")
@@ -137,8 +142,11 @@ def scene_cases(args: argparse.Namespace, out: Path, log: Any) -> list[SceneCase
         return cases
     from drma_sim.scenes import build_scene
 
-    return [SceneCase(task, task, args.seed + k, _optimum(build_scene(task, desc, args.seed + k).layout))
-            for task in args.tasks or SCENES for k in range(args.trials)]
+    return [
+        SceneCase(task, task, args.seed + k, _optimum(build_scene(task, desc, args.seed + k).layout))
+        for task in args.tasks or SCENES
+        for k in range(args.trials)
+    ]
 
 
 def grid(args: argparse.Namespace, cases: list[SceneCase], out: Path) -> list[TrialSpec]:
@@ -157,10 +165,27 @@ def trial_config(args: argparse.Namespace, spec: TrialSpec, threads: int) -> Tri
     scored = provider in SCORING_PROVIDERS  # the providers that choose among the feasible steps
     backend = BackendOptions(name=args.backend, realtime_off=True if args.backend != "symbolic" else None)
     return TrialConfig(
-        scene=spec.scene, backend=backend, seed=spec.seed, mode=spec.mode, feedback=spec.feedback, llm=spec.llm, host=args.host,
-        threads=threads, adapter=args.adapter if embedded else None, rounds=args.rounds, replans=args.replans, turns=args.turns,
-        temperature=args.temperature, max_tokens=args.max_tokens, masked=args.masked, decoding=resolve_decoding(args.decoding, provider) if scored else "free",
-        out=Path(spec.out), overwrite=args.overwrite, video=False, robot=args.robot)
+        scene=spec.scene,
+        backend=backend,
+        seed=spec.seed,
+        mode=spec.mode,
+        feedback=spec.feedback,
+        llm=spec.llm,
+        host=args.host,
+        threads=threads,
+        adapter=args.adapter if embedded else None,
+        rounds=args.rounds,
+        replans=args.replans,
+        turns=args.turns,
+        temperature=args.temperature,
+        max_tokens=args.max_tokens,
+        masked=args.masked,
+        decoding=resolve_decoding(args.decoding, provider) if scored else "free",
+        out=Path(spec.out),
+        overwrite=args.overwrite,
+        video=False,
+        robot=args.robot,
+    )
 
 
 # --------------------------------------------------------------------------- one trial (in a worker)
@@ -344,8 +369,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
         with stop.installed():
             return _bench(args, out, stop, records, calls)
     except _Stopped as s:
-        raise Interrupted(s.signum, f"bench stopped by {signal.Signals(s.signum).name}: {len(records)} of {len(calls) or '?'} trials "
-                                    f"finished and kept in {out} (trials.jsonl, trials.csv, bench.md); the worker processes were stopped") from None
+        raise Interrupted(
+            s.signum,
+            f"bench stopped by {signal.Signals(s.signum).name}: {len(records)} of {len(calls) or '?'} trials "
+            f"finished and kept in {out} (trials.jsonl, trials.csv, bench.md); the worker processes were stopped",
+        ) from None
 
 
 def _bench(args: argparse.Namespace, out: Path, stop: _SignalStop, records: list[dict[str, Any]], calls: list[Call]) -> int:
@@ -362,8 +390,11 @@ def _bench(args: argparse.Namespace, out: Path, stop: _SignalStop, records: list
     calls += [(trial_config(args, s, threads), asdict(s)) for s in specs]
     trials_log = TrialLog(out / "trials.jsonl")
     trials_log.path.write_text("", encoding="utf-8")
-    machine = (f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
-               + (f"Ray cluster {args.ray}" if args.ray else f"{args.jobs} local job(s)") + f", load {os.getloadavg()[0]:.1f}")
+    machine = (
+        f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
+        + (f"Ray cluster {args.ray}" if args.ray else f"{args.jobs} local job(s)")
+        + f", load {os.getloadavg()[0]:.1f}"
+    )
     command = _command(args)
     errors: list[str] = []
     t0 = time.perf_counter()
@@ -375,18 +406,27 @@ def _bench(args: argparse.Namespace, out: Path, stop: _SignalStop, records: list
                 records.append(rec)
                 if rec.get("error"):
                     errors.append(f"`{rec['argv']}`: {rec['error']}")
-                log.write(f"[{n}/{len(calls)}] {rec['group']} seed {rec['seed']} {llm_label(rec['llm'])} {rec['mode']} feedback "
-                          f"{'on' if rec['feedback'] else 'off'}: " + (f"ERROR {rec['error']}" if rec.get("error") else
-                          f"{'success' if rec['success'] else 'failed'}, {rec['steps']} steps (optimum {rec['optimum']}), "
-                          f"{rec['planning_iterations']} plans, {rec['execution_time_s']:.1f} s") + "\n")
+                log.write(
+                    f"[{n}/{len(calls)}] {rec['group']} seed {rec['seed']} {llm_label(rec['llm'])} {rec['mode']} feedback "
+                    f"{'on' if rec['feedback'] else 'off'}: "
+                    + (
+                        f"ERROR {rec['error']}"
+                        if rec.get("error")
+                        else f"{'success' if rec['success'] else 'failed'}, {rec['steps']} steps (optimum {rec['optimum']}), "
+                        f"{rec['planning_iterations']} plans, {rec['execution_time_s']:.1f} s"
+                    )
+                    + "\n"
+                )
                 log.flush()
                 rows = summarise(records)
                 write_tables(out, rows, records, markdown(rows, command, machine, time.perf_counter() - t0, n, len(calls), errors))
     wall = time.perf_counter() - t0
     rows = summarise(records)
     plot(rows, out / "bench.png")
-    text = (table([row_cells(r) for r in rows], HEADER)
-            + f"\n\n{len(records)} trials in {wall:.0f} s; results in {out}/ (bench.md, bench.csv, trials.jsonl, trials.csv, bench.png)")
+    text = (
+        table([row_cells(r) for r in rows], HEADER)
+        + f"\n\n{len(records)} trials in {wall:.0f} s; results in {out}/ (bench.md, bench.csv, trials.jsonl, trials.csv, bench.png)"
+    )
     emit(args, {"groups": [r.as_dict() for r in rows], "out": str(out), "wall_s": wall, "errors": errors}, text)
     return 0 if not errors else 2
 
@@ -401,8 +441,22 @@ def _command(args: argparse.Namespace) -> str:
         parts = ["drma-hw bench", "--tasks", ",".join(args.tasks or SCENES), "--trials", str(args.trials)]
         if args.seed:
             parts += ["--seed", str(args.seed)]
-    parts += ["--modes", ",".join(args.modes), "--feedback", ",".join(args.feedback), "--llm", args.llm or "embedded",
-              "--backend", args.backend, "--replans", str(args.replans), "--turns", str(args.turns), "--max-tokens", str(args.max_tokens)]
+    parts += [
+        "--modes",
+        ",".join(args.modes),
+        "--feedback",
+        ",".join(args.feedback),
+        "--llm",
+        args.llm or "embedded",
+        "--backend",
+        args.backend,
+        "--replans",
+        str(args.replans),
+        "--turns",
+        str(args.turns),
+        "--max-tokens",
+        str(args.max_tokens),
+    ]
     parts += ["--ray", args.ray] if args.ray else ["--jobs", str(args.jobs)]
     if args.threads:
         parts += ["--threads", str(args.threads)]

@@ -32,8 +32,19 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _budget_rows(loads) -> list[list[str]]:
-    return [[ld.channel, str(ld.drives), "yes" if ld.io_node else "no", str(ld.frames_per_cycle), str(ld.bits_per_cycle),
-             f"{ld.frames_per_s:.0f}", f"{ld.load * 100:.1f}%", f"{ld.bitrate / 1e3:g}"] for ld in loads]
+    return [
+        [
+            ld.channel,
+            str(ld.drives),
+            "yes" if ld.io_node else "no",
+            str(ld.frames_per_cycle),
+            str(ld.bits_per_cycle),
+            f"{ld.frames_per_s:.0f}",
+            f"{ld.load * 100:.1f}%",
+            f"{ld.bitrate / 1e3:g}",
+        ]
+        for ld in loads
+    ]
 
 
 _BUDGET_HEADER = ["channel", "drives", "I/O", "frames/cycle", "bits/cycle", "frames/s", "load", "kbit/s"]
@@ -46,21 +57,53 @@ def cmd_check(args: argparse.Namespace) -> int:
         infos = be.node_info()
         loads = be.loads
         faults = be.read().faults
-    nodes = [{"node": n.node_id, "channel": n.channel, "role": n.role, "device_type": f"0x{n.device_type:08X}",
-              "name": n.name, "hw_version": n.hw_version, "sw_version": n.sw_version,
-              "vendor": f"0x{n.identity[0]:08X}", "product": f"0x{n.identity[1]:08X}", "revision": f"0x{n.identity[2]:08X}",
-              "serial": n.identity[3], "nmt": n.nmt_state, "state": n.drive_state, "error_code": f"0x{n.error_code:04X}"}
-             for n in infos]
-    data = {"backend": args.backend, "period_ms": period * 1e3, "nodes": nodes,
-            "budget": [{"channel": ld.channel, "drives": ld.drives, "io_node": ld.io_node, "frames_per_cycle": ld.frames_per_cycle,
-                        "bits_per_cycle": ld.bits_per_cycle, "frames_per_s": ld.frames_per_s, "load": ld.load,
-                        "bitrate": ld.bitrate} for ld in loads],
-            "faults": [{"source": f.source, "code": f.code, "message": f.message} for f in faults]}
-    rows = [[str(n["node"]), n["channel"], n["role"], n["name"], n["sw_version"], n["nmt"], n["state"] or "-", n["error_code"]]
-            for n in nodes]
-    text = [f"{len(nodes)} nodes answered on {args.backend} (period {period * 1e3:g} ms)", "",
-            table(rows, ["node", "channel", "role", "device", "firmware", "nmt", "state", "error"]), "",
-            "bus budget (worst-case bit stuffing):", table(_budget_rows(loads), _BUDGET_HEADER)]
+    nodes = [
+        {
+            "node": n.node_id,
+            "channel": n.channel,
+            "role": n.role,
+            "device_type": f"0x{n.device_type:08X}",
+            "name": n.name,
+            "hw_version": n.hw_version,
+            "sw_version": n.sw_version,
+            "vendor": f"0x{n.identity[0]:08X}",
+            "product": f"0x{n.identity[1]:08X}",
+            "revision": f"0x{n.identity[2]:08X}",
+            "serial": n.identity[3],
+            "nmt": n.nmt_state,
+            "state": n.drive_state,
+            "error_code": f"0x{n.error_code:04X}",
+        }
+        for n in infos
+    ]
+    data = {
+        "backend": args.backend,
+        "period_ms": period * 1e3,
+        "nodes": nodes,
+        "budget": [
+            {
+                "channel": ld.channel,
+                "drives": ld.drives,
+                "io_node": ld.io_node,
+                "frames_per_cycle": ld.frames_per_cycle,
+                "bits_per_cycle": ld.bits_per_cycle,
+                "frames_per_s": ld.frames_per_s,
+                "load": ld.load,
+                "bitrate": ld.bitrate,
+            }
+            for ld in loads
+        ],
+        "faults": [{"source": f.source, "code": f.code, "message": f.message} for f in faults],
+    }
+    rows = [[str(n["node"]), n["channel"], n["role"], n["name"], n["sw_version"], n["nmt"], n["state"] or "-", n["error_code"]] for n in nodes]
+    text = [
+        f"{len(nodes)} nodes answered on {args.backend} (period {period * 1e3:g} ms)",
+        "",
+        table(rows, ["node", "channel", "role", "device", "firmware", "nmt", "state", "error"]),
+        "",
+        "bus budget (worst-case bit stuffing):",
+        table(_budget_rows(loads), _BUDGET_HEADER),
+    ]
     if faults:
         text += ["", "faults:"] + [f"  {f.source}: {f.message} ({f.code})" for f in faults]
     emit(args, data, "\n".join(text))
@@ -78,11 +121,27 @@ def cmd_budget(args: argparse.Namespace) -> int:
     shortest = min_period(desc, layout, max_load)
     period = args.period / 1e3 if args.period else default_period(desc, layout, max_load)
     loads = check_budget(desc, period, layout, max_load)
-    data = {"period_ms": period * 1e3, "max_load": max_load, "shortest_period_ms": shortest * 1e3,
-            "channels": [{"channel": ld.channel, "drives": ld.drives, "io_node": ld.io_node, "frames_per_cycle": ld.frames_per_cycle,
-                          "bits_per_cycle": ld.bits_per_cycle, "frames_per_s": ld.frames_per_s, "load": ld.load} for ld in loads]}
-    text = [f"period {period * 1e3:g} ms ({1 / period:.0f} Hz) fits the {max_load:.0%} budget; shortest period "
-            f"{shortest * 1e3:.2f} ms ({1 / shortest:.0f} Hz)", table(_budget_rows(loads), _BUDGET_HEADER)]
+    data = {
+        "period_ms": period * 1e3,
+        "max_load": max_load,
+        "shortest_period_ms": shortest * 1e3,
+        "channels": [
+            {
+                "channel": ld.channel,
+                "drives": ld.drives,
+                "io_node": ld.io_node,
+                "frames_per_cycle": ld.frames_per_cycle,
+                "bits_per_cycle": ld.bits_per_cycle,
+                "frames_per_s": ld.frames_per_s,
+                "load": ld.load,
+            }
+            for ld in loads
+        ],
+    }
+    text = [
+        f"period {period * 1e3:g} ms ({1 / period:.0f} Hz) fits the {max_load:.0%} budget; shortest period {shortest * 1e3:.2f} ms ({1 / shortest:.0f} Hz)",
+        table(_budget_rows(loads), _BUDGET_HEADER),
+    ]
     emit(args, data, "\n".join(text))
     return 0
 
@@ -102,6 +161,9 @@ def cmd_emulate(args: argparse.Namespace) -> int:
         pass
     finally:
         emu.stop()
-    emit(args, {"channel": args.channel, "sync_count": emu.sync_count, "frames_out": emu.frames_out},
-         f"emulated {len(emu.drives)} drives + I/O node on {args.channel}: {emu.sync_count} SYNCs, {emu.frames_out} frames sent")
+    emit(
+        args,
+        {"channel": args.channel, "sync_count": emu.sync_count, "frames_out": emu.frames_out},
+        f"emulated {len(emu.drives)} drives + I/O node on {args.channel}: {emu.sync_count} SYNCs, {emu.frames_out} frames sent",
+    )
     return 0

@@ -28,19 +28,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     kin.add_argument("data", type=Path, metavar="DATA.csv", help="joint readings + measured tip positions (see docs/calibration.md)")
     kin.add_argument("--dh", action="store_true", help="also fit the D-H lengths a and d of the measured arms")
     kin.add_argument("--fit-frame", action="store_true", help="positions are in an unknown device frame (tracker, camera): fit it")
-    kin.add_argument("--fix", action="append", default=[], metavar="PARAM",
-                     help="hold a parameter (or glob, e.g. 'a.*') at its file value; repeatable")
+    kin.add_argument("--fix", action="append", default=[], metavar="PARAM", help="hold a parameter (or glob, e.g. 'a.*') at its file value; repeatable")
     kin.add_argument("--truth", type=Path, metavar="FILE.json", help="rehearsal: compare with the true errors of `synthesize --truth`")
     _output_args(kin)
     kin.set_defaults(func=cmd_kinematics)
 
     jnt = csub.add_parser("joints", help="fit encoder zero offsets and direction signs from readings at reference marks")
-    jnt.add_argument("--backend", required=True, metavar="vcan|CHANNEL",
-                     help="vcan: rehearse on emulated drives; otherwise the SocketCAN channel of the robot (e.g. can0)")
+    jnt.add_argument(
+        "--backend", required=True, metavar="vcan|CHANNEL", help="vcan: rehearse on emulated drives; otherwise the SocketCAN channel of the robot (e.g. can0)"
+    )
     jnt.add_argument("--references", type=Path, metavar="FILE", help="reference marks (default calibration/joint_references.toml)")
     jnt.add_argument("--joint", action="append", default=[], metavar="NAME", help="calibrate only this joint; repeatable")
-    jnt.add_argument("--emulate-errors", type=int, metavar="SEED",
-                     help="vcan only: emulated drives get random zero offsets (±0.05 rad) and three flipped signs")
+    jnt.add_argument(
+        "--emulate-errors", type=int, metavar="SEED", help="vcan only: emulated drives get random zero offsets (±0.05 rad) and three flipped signs"
+    )
     _output_args(jnt)
     jnt.set_defaults(func=cmd_joints)
 
@@ -103,27 +104,44 @@ def cmd_kinematics(args: argparse.Namespace) -> int:
     desc = robot_description(args)
     data = read_csv(args.data, desc)
     result = calibrate_kinematics(desc, data, dh=args.dh, fit_frame=args.fit_frame, fix=tuple(args.fix))
-    note = (f"{datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC drma-hw calibrate kinematics {args.data.name}: "
-            f"{result.n_samples} samples, RMS {result.rms_before * 1e3:.3f} -> {result.rms_after * 1e3:.3f} mm per coordinate")
+    note = (
+        f"{datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC drma-hw calibrate kinematics {args.data.name}: "
+        f"{result.n_samples} samples, RMS {result.rms_before * 1e3:.3f} -> {result.rms_after * 1e3:.3f} mm per coordinate"
+    )
     saved = _save(args, desc, result.update(note))
 
-    params = [{"name": fp.name, "unit": fp.parameter.unit, "file": fp.parameter.nominal, "correction": fp.correction,
-               "value": fp.value, "std": fp.std} for fp in result.parameters]
+    params = [
+        {"name": fp.name, "unit": fp.parameter.unit, "file": fp.parameter.nominal, "correction": fp.correction, "value": fp.value, "std": fp.std}
+        for fp in result.parameters
+    ]
     data_out = {
-        "data": str(args.data), "samples": result.n_samples, "poses": result.n_poses,
-        "rms_before_m": result.rms_before, "rms_after_m": result.rms_after,
-        "max_before_m": result.max_before, "max_after_m": result.max_after,
-        "noise_estimate_m": result.noise_estimate, "condition": result.condition,
-        "parameters": params, "held": result.held, "warnings": list(result.warnings),
-        "device_frame": result.frame, **saved,
+        "data": str(args.data),
+        "samples": result.n_samples,
+        "poses": result.n_poses,
+        "rms_before_m": result.rms_before,
+        "rms_after_m": result.rms_after,
+        "max_before_m": result.max_before,
+        "max_after_m": result.max_after,
+        "noise_estimate_m": result.noise_estimate,
+        "condition": result.condition,
+        "parameters": params,
+        "held": result.held,
+        "warnings": list(result.warnings),
+        "device_frame": result.frame,
+        **saved,
     }
     truth = _truth(args.truth) if args.truth else None
     rows = []
     for fp, entry in zip(result.parameters, params):
         u = fp.parameter.unit
         extra = f"{math.degrees(fp.correction):+.4f}°" if fp.parameter.kind == "offset" else ""
-        row = [fp.name, f"{fp.parameter.nominal:+.5f} {u}" if fp.parameter.kind in ("a", "d") else "",
-               _fmt(fp.correction, u), f"{fp.std * 1e3:.3f} m{u}", extra]
+        row = [
+            fp.name,
+            f"{fp.parameter.nominal:+.5f} {u}" if fp.parameter.kind in ("a", "d") else "",
+            _fmt(fp.correction, u),
+            f"{fp.std * 1e3:.3f} m{u}",
+            extra,
+        ]
         if truth is not None:
             true = truth.get(fp.name)
             entry["true"] = true
@@ -186,15 +204,22 @@ def cmd_synthesize(args: argparse.Namespace) -> int:
     if args.out.exists():
         raise CalibrationError(f"{args.out} already exists; not overwriting it")
     rng = np.random.default_rng(args.seed)
-    errors = random_errors(desc, rng, sides=sides, offset_sigma=math.radians(args.offset_deg),
-                           length_sigma=args.length_mm * 1e-3, dh=args.length_mm > 0)
+    errors = random_errors(desc, rng, sides=sides, offset_sigma=math.radians(args.offset_deg), length_sigma=args.length_mm * 1e-3, dh=args.length_mm > 0)
     data = synthesize(desc, errors, rng, n_per_side=args.samples, sides=sides, noise=args.noise_mm * 1e-3)
-    write_csv(args.out, desc, data, comment=f"synthetic: drma-hw calibrate synthesize --seed {args.seed} --noise-mm {args.noise_mm} "
-              f"--offset-deg {args.offset_deg} --length-mm {args.length_mm}\nreadings through {desc.path}")
+    write_csv(
+        args.out,
+        desc,
+        data,
+        comment=f"synthetic: drma-hw calibrate synthesize --seed {args.seed} --noise-mm {args.noise_mm} "
+        f"--offset-deg {args.offset_deg} --length-mm {args.length_mm}\nreadings through {desc.path}",
+    )
     if args.truth:
         args.truth.write_text(json.dumps(errors.as_dict(), indent=2) + "\n", encoding="utf-8")
-    emit(args, {"output": str(args.out), "samples": len(data), "truth": errors.as_dict()},
-         f"wrote {len(data)} synthetic measurements to {args.out}" + (f", true errors to {args.truth}" if args.truth else ""))
+    emit(
+        args,
+        {"output": str(args.out), "samples": len(data), "truth": errors.as_dict()},
+        f"wrote {len(data)} synthetic measurements to {args.out}" + (f", true errors to {args.truth}" if args.truth else ""),
+    )
     return 0
 
 
@@ -266,17 +291,36 @@ def cmd_joints(args: argparse.Namespace) -> int:
     fits = []
     rows = []
     for fit in result.fits.values():
-        fits.append({"joint": fit.joint, "sign": fit.sign, "zero_offset": fit.zero_offset, "old_sign": fit.old_sign,
-                     "old_zero_offset": fit.old_zero_offset, "offset_change_rad": fit.offset_change,
-                     "measured_counts_per_rad": fit.measured_counts_per_rad, "counts_per_rad": fit.counts_per_rad,
-                     "max_mark_residual_rad": max(abs(r) for r in fit.mark_residuals), "stops": fit.stops})
+        fits.append(
+            {
+                "joint": fit.joint,
+                "sign": fit.sign,
+                "zero_offset": fit.zero_offset,
+                "old_sign": fit.old_sign,
+                "old_zero_offset": fit.old_zero_offset,
+                "offset_change_rad": fit.offset_change,
+                "measured_counts_per_rad": fit.measured_counts_per_rad,
+                "counts_per_rad": fit.counts_per_rad,
+                "max_mark_residual_rad": max(abs(r) for r in fit.mark_residuals),
+                "stops": fit.stops,
+            }
+        )
         stops = f"[{fit.stops[0]:+.3f}, {fit.stops[1]:+.3f}]" if fit.stops else ""
-        rows.append([fit.joint, f"{fit.old_sign:+d} -> {fit.sign:+d}" if fit.sign != fit.old_sign else f"{fit.sign:+d}",
-                     f"{fit.old_zero_offset} -> {fit.zero_offset}" if fit.zero_offset != fit.old_zero_offset else str(fit.zero_offset),
-                     f"{math.degrees(fit.offset_change):+.3f}°" if fit.sign == fit.old_sign else "",
-                     f"{max(abs(r) for r in fit.mark_residuals) * 1e3:.3f} mrad", stops])
-    text = [f"joint calibration of {desc.path} on --backend {args.backend} (marks from {refs.path})", "",
-            table(rows, ["joint", "sign", "zero offset (counts)", "offset (true − old)", "worst mark", "hard stops (rad)"])]
+        rows.append(
+            [
+                fit.joint,
+                f"{fit.old_sign:+d} -> {fit.sign:+d}" if fit.sign != fit.old_sign else f"{fit.sign:+d}",
+                f"{fit.old_zero_offset} -> {fit.zero_offset}" if fit.zero_offset != fit.old_zero_offset else str(fit.zero_offset),
+                f"{math.degrees(fit.offset_change):+.3f}°" if fit.sign == fit.old_sign else "",
+                f"{max(abs(r) for r in fit.mark_residuals) * 1e3:.3f} mrad",
+                stops,
+            ]
+        )
+    text = [
+        f"joint calibration of {desc.path} on --backend {args.backend} (marks from {refs.path})",
+        "",
+        table(rows, ["joint", "sign", "zero offset (counts)", "offset (true − old)", "worst mark", "hard stops (rad)"]),
+    ]
     if result.warnings:
         text += ["", "warnings:"] + [f"  {w}" for w in result.warnings]
     text += _save_text(saved)

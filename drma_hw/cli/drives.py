@@ -40,18 +40,27 @@ def register(sub: argparse._SubParsersAction) -> None:
     home.set_defaults(func=cmd_home)
 
     mv = sub.add_parser("move", help="plan a motion with the motion planner and execute it")
-    mv.add_argument("--to", required=True, metavar="TARGET",
-                    help="home; q=v1,...,v15 (rad, joint order of `model show`); or left=x,y,z[,r,p,y] and/or "
-                         "right=x,y,z[,r,p,y] separated by ';' (tool tip in the world frame, m / rad; without rpy the "
-                         "cup keeps pointing the way it does now)")
+    mv.add_argument(
+        "--to",
+        required=True,
+        metavar="TARGET",
+        help="home; q=v1,...,v15 (rad, joint order of `model show`); or left=x,y,z[,r,p,y] and/or "
+        "right=x,y,z[,r,p,y] separated by ';' (tool tip in the world frame, m / rad; without rpy the "
+        "cup keeps pointing the way it does now)",
+    )
     _motion_args(mv)
     mv.set_defaults(func=cmd_move)
 
 
 def _motion_args(p: argparse.ArgumentParser) -> None:
     add_backend_arguments(p)
-    p.add_argument("--inject", action="append", default=[], metavar="KIND[:JOINT]@S",
-                   help="vcan: switch on a fault S seconds into the motion (drop, delay, drive-fault, silence, bus-off, corrupt, sync-loss)")
+    p.add_argument(
+        "--inject",
+        action="append",
+        default=[],
+        metavar="KIND[:JOINT]@S",
+        help="vcan: switch on a fault S seconds into the motion (drop, delay, drive-fault, silence, bus-off, corrupt, sync-loss)",
+    )
     p.add_argument("--tolerance", type=float, default=0.005, metavar="RAD", help="goal tolerance of the measured positions (default 0.005)")
     p.add_argument("--run-log", type=Path, default=None, metavar="FILE", help="append a JSON line with the run's statistics")
 
@@ -61,8 +70,10 @@ def _node_rows(backend, wait: bool = False) -> list[dict]:
     """Node states (CAN backends); ``wait``: let a heartbeat arrive so the NMT states are current."""
     if not hasattr(backend, "node_info"):
         return []
-    return [{"node": n.node_id, "channel": n.channel, "role": n.role, "nmt": n.nmt_state, "state": n.drive_state,
-             "statusword": n.statusword} for n in backend.node_info(wait=wait)]
+    return [
+        {"node": n.node_id, "channel": n.channel, "role": n.role, "nmt": n.nmt_state, "state": n.drive_state, "statusword": n.statusword}
+        for n in backend.node_info(wait=wait)
+    ]
 
 
 def cmd_enable(args: argparse.Namespace) -> int:
@@ -84,8 +95,10 @@ def cmd_enable(args: argparse.Namespace) -> int:
                 raise DrmaError(f"while holding: {res.fault.source}: {res.fault.message} ({res.fault.code})")
         be.disable()
     data = {"backend": args.backend, "enabled_drives": enabled, "period_ms": period * 1e3, "q": state.q, "nodes": rows}
-    text = (f"{len(enabled) if rows else desc.n_joints} drives reached Operation Enabled on {args.backend} at {period * 1e3:g} ms"
-            f"{f', held {args.hold:g} s' if args.hold > 0 else ''}, then powered down")
+    text = (
+        f"{len(enabled) if rows else desc.n_joints} drives reached Operation Enabled on {args.backend} at {period * 1e3:g} ms"
+        f"{f', held {args.hold:g} s' if args.hold > 0 else ''}, then powered down"
+    )
     emit(args, data, text)
     return 0
 
@@ -99,9 +112,13 @@ def cmd_disable(args: argparse.Namespace) -> int:
 
             be.master.drive_to(State.SWITCH_ON_DISABLED)
         rows = _node_rows(be, wait=True)
-    emit(args, {"backend": args.backend, "nodes": rows},
-         table([[str(r["node"]), r["role"], r["nmt"], r["state"]] for r in rows], ["node", "role", "nmt", "state"]) if rows
-         else f"{args.backend}: drives disabled")
+    emit(
+        args,
+        {"backend": args.backend, "nodes": rows},
+        table([[str(r["node"]), r["role"], r["nmt"], r["state"]] for r in rows], ["node", "role", "nmt", "state"])
+        if rows
+        else f"{args.backend}: drives disabled",
+    )
     return 0
 
 
@@ -121,8 +138,9 @@ def cmd_jog(args: argparse.Namespace) -> int:
         q1[j] += delta
         spec = desc.joints[j]
         if not spec.lower <= q1[j] <= spec.upper:
-            raise PlanningError(f"jogging {spec.name} by {delta:+.4f} rad from {q0[j]:+.4f} ends at {q1[j]:+.4f} rad, "
-                                f"outside its limits [{spec.lower:+.4f}, {spec.upper:+.4f}]")
+            raise PlanningError(
+                f"jogging {spec.name} by {delta:+.4f} rad from {q0[j]:+.4f} ends at {q1[j]:+.4f} rad, outside its limits [{spec.lower:+.4f}, {spec.upper:+.4f}]"
+            )
         return _joint_move(desc, q0, q1, period, f"jog {spec.name} {delta:+.4f}", around=False)
 
     return _run_motion(args, desc, goal, f"jog {args.joint}")
@@ -230,23 +248,31 @@ def _run_motion(args: argparse.Namespace, desc, make_trajectory, what: str) -> i
     goal = traj.q[-1]
     err = np.abs(final.q - goal) if final is not None else np.full(desc.n_joints, np.nan)
     summary = res.summary()
-    data = {"command": what, "backend": args.backend, "period_ms": period * 1e3, "trajectory": {"label": traj.label,
-            "samples": len(traj), "duration_s": traj.duration}, "result": summary, "goal": goal,
-            "measured": None if final is None else final.q, "max_error_rad": float(np.max(err)), "nodes": nodes,
-            "enabled_drives": enabled}
+    data = {
+        "command": what,
+        "backend": args.backend,
+        "period_ms": period * 1e3,
+        "trajectory": {"label": traj.label, "samples": len(traj), "duration_s": traj.duration},
+        "result": summary,
+        "goal": goal,
+        "measured": None if final is None else final.q,
+        "max_error_rad": float(np.max(err)),
+        "nodes": nodes,
+        "enabled_drives": enabled,
+    }
     write_run_log(args.run_log, data)
     s = summary["loop"]
-    lines = [f"{what} on {args.backend}: {len(enabled)} drives in Operation Enabled" if enabled else f"{what} on {args.backend}",
-             f"{len(traj)} setpoints over {traj.duration:.2f} s at {period * 1e3:g} ms",
-             f"result: {res.status}" + (f" — {res.fault.code} from {res.fault.source}: {res.fault.message} (tick {res.fault_tick})"
-                                        if res.fault else ""),
-             f"measured vs goal: max error {float(np.max(err)):.5f} rad (tolerance {args.tolerance})",
-             f"loop: {s['ticks']} ticks, late {s['late_ticks']}, skipped {s['skipped_ticks']}, lateness p50/p99/max "
-             f"{s['lateness_p50_ms']:.3f}/{s['lateness_p99_ms']:.3f}/{s['lateness_max_ms']:.3f} ms, CPU/tick p50 {s['cpu_per_tick_p50_ms']:.3f} ms"]
+    lines = [
+        f"{what} on {args.backend}: {len(enabled)} drives in Operation Enabled" if enabled else f"{what} on {args.backend}",
+        f"{len(traj)} setpoints over {traj.duration:.2f} s at {period * 1e3:g} ms",
+        f"result: {res.status}" + (f" — {res.fault.code} from {res.fault.source}: {res.fault.message} (tick {res.fault_tick})" if res.fault else ""),
+        f"measured vs goal: max error {float(np.max(err)):.5f} rad (tolerance {args.tolerance})",
+        f"loop: {s['ticks']} ticks, late {s['late_ticks']}, skipped {s['skipped_ticks']}, lateness p50/p99/max "
+        f"{s['lateness_p50_ms']:.3f}/{s['lateness_p99_ms']:.3f}/{s['lateness_max_ms']:.3f} ms, CPU/tick p50 {s['cpu_per_tick_p50_ms']:.3f} ms",
+    ]
     if res.clamped_ticks:
         lines.append(f"supervisor clamped {res.clamped_ticks} ticks: " + "; ".join(res.clamp_notes[:3]))
-    rows = [[desc.joint_names[j], f"{goal[j]:+.4f}", f"{final.q[j]:+.4f}" if final is not None else "-", f"{err[j]:.5f}"]
-            for j in range(desc.n_joints)]
+    rows = [[desc.joint_names[j], f"{goal[j]:+.4f}", f"{final.q[j]:+.4f}" if final is not None else "-", f"{err[j]:.5f}"] for j in range(desc.n_joints)]
     lines += ["", table(rows, ["joint", "goal", "measured", "error"])]
     emit(args, data, "\n".join(lines))
     return 0 if res.ok and float(np.max(err)) <= args.tolerance else 1

@@ -29,25 +29,55 @@ def cmd_show(args: argparse.Namespace) -> int:
     poses = tool_poses(robot, robot.create_data(), desc.home)
     joints = []
     for j, h in zip(desc.joints, desc.home):
-        joints.append({
-            "name": j.name, "lower": j.lower, "upper": j.upper, "home": float(h),
-            "velocity": j.velocity, "acceleration": j.acceleration, "jerk": j.jerk,
-            "channel": j.can.channel, "node_id": j.can.node_id, "counts_per_rad": j.can.counts_per_rad,
-            "sign": j.can.sign, "zero_offset": j.can.zero_offset,
-        })
+        joints.append(
+            {
+                "name": j.name,
+                "lower": j.lower,
+                "upper": j.upper,
+                "home": float(h),
+                "velocity": j.velocity,
+                "acceleration": j.acceleration,
+                "jerk": j.jerk,
+                "channel": j.can.channel,
+                "node_id": j.can.node_id,
+                "counts_per_rad": j.can.counts_per_rad,
+                "sign": j.can.sign,
+                "zero_offset": j.can.zero_offset,
+            }
+        )
     home_fk = {}
     for side, T in poses.items():
         home_fk[side] = {"frame": f"{side}_tool", "xyz": T[:3, 3], "rpy": pin.rpy.matrixToRpy(T[:3, :3])}
     data = {
-        "robot": desc.name, "file": str(desc.path), "joints": joints, "home_fk": home_fk,
+        "robot": desc.name,
+        "file": str(desc.path),
+        "joints": joints,
+        "home_fk": home_fk,
         "frames": [link.name for link in robot.links],
         "suction": {"channel": desc.suction.channel, "node_id": desc.suction.node_id},
     }
-    rows = [[j["name"], f"{j['lower']:+.3f}", f"{j['upper']:+.3f}", f"{j['home']:+.3f}", f"{j['velocity']:.2f}",
-             f"{j['acceleration']:.1f}", f"{j['jerk']:.0f}", f"{j['channel']}:{j['node_id']}"] for j in joints]
-    text = [f"robot {desc.name} from {desc.path}", "",
-            table(rows, ["joint", "lower", "upper", "home", "vel", "acc", "jerk", "node"]), "",
-            "frames: " + ", ".join(data["frames"]), "", "home pose FK (world frame, m / rad roll-pitch-yaw):"]
+    rows = [
+        [
+            j["name"],
+            f"{j['lower']:+.3f}",
+            f"{j['upper']:+.3f}",
+            f"{j['home']:+.3f}",
+            f"{j['velocity']:.2f}",
+            f"{j['acceleration']:.1f}",
+            f"{j['jerk']:.0f}",
+            f"{j['channel']}:{j['node_id']}",
+        ]
+        for j in joints
+    ]
+    text = [
+        f"robot {desc.name} from {desc.path}",
+        "",
+        table(rows, ["joint", "lower", "upper", "home", "vel", "acc", "jerk", "node"]),
+        "",
+        "frames: " + ", ".join(data["frames"]),
+        "",
+        "home pose FK (world frame, m / rad roll-pitch-yaw):",
+    ]
     for fk in home_fk.values():
         x, y, z = fk["xyz"]
         r, p, yw = fk["rpy"]

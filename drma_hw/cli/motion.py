@@ -31,13 +31,21 @@ def register(sub: argparse._SubParsersAction) -> None:
     cmp_.add_argument("--down", type=float, default=0.10, help="goal offset below the home tool pose [m] (default 0.10)")
     cmp_.add_argument("--arms", choices=("both", "left", "right"), default="both", help="which arms get a goal (default both)")
     cmp_.add_argument("--orientation", choices=("full", "axis", "none"), default="full", help="orientation matching (default full)")
-    cmp_.add_argument("--period", type=millis, default=DEFAULT_PERIOD, metavar="MS",
-                      help=f"control period of the limited trajectories in ms (default {DEFAULT_PERIOD * 1e3:g})")
+    cmp_.add_argument(
+        "--period",
+        type=millis,
+        default=DEFAULT_PERIOD,
+        metavar="MS",
+        help=f"control period of the limited trajectories in ms (default {DEFAULT_PERIOD * 1e3:g})",
+    )
     cmp_.add_argument("--seed", type=seed_arg, default=0, help="RRT seed (default 0)")
     add_timing_arguments(cmp_)
-    cmp_.add_argument("--bound", action="store_true",
-                      help="also the time-optimal duration of each attractor path under the velocity and acceleration limits (TOPP-RA; "
-                           "needs the optional toppra: pip install 'drma[bench]')")
+    cmp_.add_argument(
+        "--bound",
+        action="store_true",
+        help="also the time-optimal duration of each attractor path under the velocity and acceleration limits (TOPP-RA; "
+        "needs the optional toppra: pip install 'drma[bench]')",
+    )
     cmp_.add_argument("-o", "--out", type=Path, metavar="DIR", help="write the PNG figures (Fig. 10-13 style) into DIR")
     cmp_.set_defaults(func=cmd_compare)
 
@@ -53,8 +61,12 @@ def cmd_attractor_1d(args: argparse.Namespace) -> int:
     _check_positive("duration", args.duration)
     series = compare_1d(y0=args.y0, g=args.goal, alpha=args.alpha, beta=args.beta, mu=args.mu, c=args.c, duration=args.duration)
     data = {
-        name: {"peak_velocity": s.peak_velocity, "converged": s.converged,
-               "time_to_converge": s.time_to_converge if math.isfinite(s.time_to_converge) else None, "final_position": float(s.y[-1])}
+        name: {
+            "peak_velocity": s.peak_velocity,
+            "converged": s.converged,
+            "time_to_converge": s.time_to_converge if math.isfinite(s.time_to_converge) else None,
+            "final_position": float(s.y[-1]),
+        }
         for name, s in series.items()
     }
     if args.out:
@@ -64,9 +76,13 @@ def cmd_attractor_1d(args: argparse.Namespace) -> int:
             raise OSError(f"cannot write {args.out}: directory {args.out.parent} does not exist")
         plot_attractor_1d(series, args.out)
     rows = [[n, f"{d['peak_velocity']:.3f}", "yes" if d["converged"] else "no", _fmt(d["time_to_converge"], ".2f")] for n, d in data.items()]
-    text = [f"1-D attractor y0 = {args.y0:g} → g = {args.goal:g}, α = {args.alpha:g}, β = {args.beta:g}, μ = {args.mu:g}, c = {args.c:g}", "",
-            table(rows, ["model", "peak velocity [m/s]", "converged", "time to 1 mm [s]"]), "",
-            f"paper bound: {PAPER_1D_SPEED_BOUND} m/s"]
+    text = [
+        f"1-D attractor y0 = {args.y0:g} → g = {args.goal:g}, α = {args.alpha:g}, β = {args.beta:g}, μ = {args.mu:g}, c = {args.c:g}",
+        "",
+        table(rows, ["model", "peak velocity [m/s]", "converged", "time to 1 mm [s]"]),
+        "",
+        f"paper bound: {PAPER_1D_SPEED_BOUND} m/s",
+    ]
     if args.out:
         text.append(f"wrote {args.out}")
     emit(args, data, "\n".join(text))
@@ -108,8 +124,9 @@ def cmd_compare(args: argparse.Namespace) -> int:
         out.mkdir(parents=True, exist_ok=True)
         trajs = {n: r.trajectory for n, r in runs.items() if r.trajectory is not None}
         if trajs:
-            figures.append(plots.plot_joint_velocities(robot, {n: trajs[n] for n in ("rrt", "attractor", "improved") if n in trajs},
-                                                       out / "fig10_joint_velocities.png"))
+            figures.append(
+                plots.plot_joint_velocities(robot, {n: trajs[n] for n in ("rrt", "attractor", "improved") if n in trajs}, out / "fig10_joint_velocities.png")
+            )
         if "improved" in trajs:
             figures.append(plots.plot_joint_positions(robot, trajs["improved"], out / "fig11_joint_positions.png"))
             figures.append(plots.plot_tool_poses(robot, trajs["improved"], out / "fig12_tool_pose.png"))
@@ -122,25 +139,54 @@ def cmd_compare(args: argparse.Namespace) -> int:
         if not d["success"]:
             rows.append([name, "FAILED"] + ["—"] * 8)
             continue
-        rows.append([name, _fmt(d["planning_time"] * 1000, ".1f"), _fmt(d.get("real_time_factor", math.nan), ".0f"), _fmt(d["duration"], ".2f"),
-                     _fmt(d["time_to_converge"], ".2f"), _fmt(d["peak_joint_speed"], ".3f"), _fmt(d["rms_jerk"], ".3f"),
-                     _fmt(d["sparc"], ".3f"), _fmt(d["joint_path_length"], ".3f"),
-                     " / ".join(_fmt(v, ".3f") for v in d["tool_path_length"].values())])
-    header = ["model", "plan [ms]", "RTF", "duration [s]", "converge [s]", "peak q̇ [rad/s]", "RMS jerk [rad/s³]", "SPARC",
-              "joint path [rad]", "tool path L/R [m]"]
+        rows.append(
+            [
+                name,
+                _fmt(d["planning_time"] * 1000, ".1f"),
+                _fmt(d.get("real_time_factor", math.nan), ".0f"),
+                _fmt(d["duration"], ".2f"),
+                _fmt(d["time_to_converge"], ".2f"),
+                _fmt(d["peak_joint_speed"], ".3f"),
+                _fmt(d["rms_jerk"], ".3f"),
+                _fmt(d["sparc"], ".3f"),
+                _fmt(d["joint_path_length"], ".3f"),
+                " / ".join(_fmt(v, ".3f") for v in d["tool_path_length"].values()),
+            ]
+        )
+    header = [
+        "model",
+        "plan [ms]",
+        "RTF",
+        "duration [s]",
+        "converge [s]",
+        "peak q̇ [rad/s]",
+        "RMS jerk [rad/s³]",
+        "SPARC",
+        "joint path [rad]",
+        "tool path L/R [m]",
+    ]
     used = data.get("improved", {}).get("jerk_fraction")
-    timed = (f"timing: limits, speed {timing.speed:g} (jerk {timing.jerk:.3g} to {timing.speed:g}, slack {timing.jerk_slack:g}"
-             + (f"; the improved grasp's: {used:.3g})" if used is not None else ")") if timing.mode == "limits"
-             else "timing: paper (the paper's gains)")
-    text = [f"grasp from home: {args.forward:g} m forward, {args.down:g} m down, arms: {args.arms}, orientation: {args.orientation}; "
-            f"attractors' {timed}", "",
-            table(rows, header), "",
-            "duration, speeds and jerk are of the streamed trajectories (after the ruckig limit stage, "
-            f"{1 / args.period:.0f} Hz); RTF = planned motion time / planning time"]
+    timed = (
+        f"timing: limits, speed {timing.speed:g} (jerk {timing.jerk:.3g} to {timing.speed:g}, slack {timing.jerk_slack:g}"
+        + (f"; the improved grasp's: {used:.3g})" if used is not None else ")")
+        if timing.mode == "limits"
+        else "timing: paper (the paper's gains)"
+    )
+    text = [
+        f"grasp from home: {args.forward:g} m forward, {args.down:g} m down, arms: {args.arms}, orientation: {args.orientation}; attractors' {timed}",
+        "",
+        table(rows, header),
+        "",
+        "duration, speeds and jerk are of the streamed trajectories (after the ruckig limit stage, "
+        f"{1 / args.period:.0f} Hz); RTF = planned motion time / planning time",
+    ]
     if args.bound:
-        text += [f"{name}: duration / time-optimal bound (TOPP-RA, same path, velocity + acceleration limits) = "
-                 f"{d['duration']:.3f} / {d['time_optimal_bound']:.3f} s = {d['duration_over_bound']:.2f}"
-                 for name, d in data.items() if isinstance(d, dict) and "time_optimal_bound" in d]
+        text += [
+            f"{name}: duration / time-optimal bound (TOPP-RA, same path, velocity + acceleration limits) = "
+            f"{d['duration']:.3f} / {d['time_optimal_bound']:.3f} s = {d['duration_over_bound']:.2f}"
+            for name, d in data.items()
+            if isinstance(d, dict) and "time_optimal_bound" in d
+        ]
     text += [f"{name} failed: {d['reason']}" for name, d in data.items() if name != "figures" and not d["success"]]
     text += [f"wrote {f}" for f in figures]
     emit(args, data, "\n".join(text))

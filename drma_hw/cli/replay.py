@@ -22,8 +22,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
     rep = replay(args.transcript, robot_description(args), args.out)
     r = rep.result
-    text = (f"replayed {args.transcript} against the {rep.against}: identical ({rep.compared} prompts, verdicts and steps compared)\n"
-            f"{r.scene} ({r.mode}): {'SUCCESS' if r.success else 'not done'} after {r.steps} steps, {r.plans} plans"
-            + (f"\nreplay transcript: {rep.output}" if rep.output else ""))
+    text = (
+        f"replayed {args.transcript} against the {rep.against}: identical ({rep.compared} prompts, verdicts and steps compared)\n"
+        f"{r.scene} ({r.mode}): {'SUCCESS' if r.success else 'not done'} after {r.steps} steps, {r.plans} plans"
+        + (f"\nreplay transcript: {rep.output}" if rep.output else "")
+    )
     emit(args, {"identical": True, "compared": rep.compared, "result": r.as_dict(), "recorded": rep.recorded, "against": rep.against}, text)
     return 0

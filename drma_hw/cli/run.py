@@ -17,9 +17,11 @@ from ._hardware import BackendOptions, add_backend_arguments
 from ._scenes import SCENE_HELP, scene_ref
 from .trial import TrialConfig, run_trial
 
-LLM_HELP = ("PROVIDER[:MODEL]: embedded (SmolLM2 in-process, the default; embedded:FILE.gguf for another model), ollama:MODEL, "
-            "script:FILE (JSONL replies), search (the oracle: the search optimum as replies), or random (a random feasible step; "
-            "with --decoding score)")
+LLM_HELP = (
+    "PROVIDER[:MODEL]: embedded (SmolLM2 in-process, the default; embedded:FILE.gguf for another model), ollama:MODEL, "
+    "script:FILE (JSONL replies), search (the oracle: the search optimum as replies), or random (a random feasible step; "
+    "with --decoding score)"
+)
 
 
 def add_planning_arguments(p: argparse.ArgumentParser) -> None:
@@ -30,26 +32,47 @@ def add_planning_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--temperature", type=float, default=0.0, metavar="X", help="LLM sampling temperature (default 0: greedy)")
     p.add_argument("--max-tokens", type=int, default=160, metavar="N", help="completion tokens per LLM call (default 160)")
     p.add_argument("--masked", action="store_true", help="feasibility-masked decoding")
-    p.add_argument("--decoding", choices=("auto", "free", "score"), default="auto",
-                   help="free: generate the reply; score: pick the likeliest feasible step by log-probability (embedded, random); "
-                        "auto (default): score where the provider can, else free")
-    p.add_argument("--adapter", default=None, metavar="FILE|none",
-                   help="embedded: GGUF LoRA adapter (default: the one shipped for the default model; none: the bare model)")
+    p.add_argument(
+        "--decoding",
+        choices=("auto", "free", "score"),
+        default="auto",
+        help="free: generate the reply; score: pick the likeliest feasible step by log-probability (embedded, random); "
+        "auto (default): score where the provider can, else free",
+    )
+    p.add_argument(
+        "--adapter",
+        default=None,
+        metavar="FILE|none",
+        help="embedded: GGUF LoRA adapter (default: the one shipped for the default model; none: the bare model)",
+    )
     p.add_argument("--host", default=None, metavar="URL", help="Ollama server URL (default: OLLAMA_HOST or http://127.0.0.1:11434)")
     p.add_argument("--overwrite", action="store_true", help="replace what an earlier run left in --out (refused otherwise)")
-    for old, new in (("--provider", "--llm PROVIDER[:MODEL]"), ("--model", "--llm PROVIDER:MODEL"), ("--script", "--llm script:FILE"),
-                     ("--gguf", "--llm embedded:FILE"), ("--transcript", "--out DIR"), ("--output", "--out")):
+    for old, new in (
+        ("--provider", "--llm PROVIDER[:MODEL]"),
+        ("--model", "--llm PROVIDER:MODEL"),
+        ("--script", "--llm script:FILE"),
+        ("--gguf", "--llm embedded:FILE"),
+        ("--transcript", "--out DIR"),
+        ("--output", "--out"),
+    ):
         renamed(p, old, new, takes_value=True)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("run", help="plan and execute a task end to end (agents → motion → loop → backend)",
-                       description="Plan and execute one task: the agents plan each round, validated steps become motions, "
-                                   "the shared control loop executes them on the backend, the scene's own predicate decides.")
+    p = sub.add_parser(
+        "run",
+        help="plan and execute a task end to end (agents → motion → loop → backend)",
+        description="Plan and execute one task: the agents plan each round, validated steps become motions, "
+        "the shared control loop executes them on the backend, the scene's own predicate decides.",
+    )
     p.add_argument("task", nargs="?", default=None, metavar="TASK", help=f"{SCENE_HELP}; or give the file with --scene FILE")
     p.add_argument("--mode", choices=("drma", "single"), default="drma", help="two arm agents in dialogue (default) or one central planner")
-    p.add_argument("--feedback", choices=("on", "off"), default="on",
-                   help="on: validate before executing and tell the agents why a plan failed (default); off: the ablation")
+    p.add_argument(
+        "--feedback",
+        choices=("on", "off"),
+        default="on",
+        help="on: validate before executing and tell the agents why a plan failed (default); off: the ablation",
+    )
     renamed(p, "--no-feedback", "--feedback off")
     p.add_argument("--llm", default=None, metavar="PROVIDER[:MODEL]", help=LLM_HELP)
     p.add_argument("-o", "--out", type=Path, default=None, metavar="DIR", help="run folder (default: runs/<task>-<timestamp>); must be empty or new")
@@ -71,12 +94,32 @@ def trial_config(args: argparse.Namespace) -> TrialConfig:
     from drma_agents.session import ProviderChoice
 
     return TrialConfig(
-        scene=scene_ref(args, "task"), backend=BackendOptions.of(args), seed=0 if args.seed is None else args.seed, mode=args.mode,
-        feedback=args.feedback == "on", llm=args.llm, host=args.host, n_ctx=args.n_ctx, threads=args.threads, adapter=args.adapter,
-        rounds=args.rounds, replans=args.replans, turns=args.turns, temperature=args.temperature, max_tokens=args.max_tokens,
-        masked=args.masked, decoding=resolve_decoding(args.decoding, ProviderChoice.parse(args.llm).provider), out=args.out,
-        overwrite=args.overwrite, video=not args.no_video,
-        video_fps=args.video_fps, plots=not args.no_plots, robot=args.robot, timing=args.timing, speed=args.speed)
+        scene=scene_ref(args, "task"),
+        backend=BackendOptions.of(args),
+        seed=0 if args.seed is None else args.seed,
+        mode=args.mode,
+        feedback=args.feedback == "on",
+        llm=args.llm,
+        host=args.host,
+        n_ctx=args.n_ctx,
+        threads=args.threads,
+        adapter=args.adapter,
+        rounds=args.rounds,
+        replans=args.replans,
+        turns=args.turns,
+        temperature=args.temperature,
+        max_tokens=args.max_tokens,
+        masked=args.masked,
+        decoding=resolve_decoding(args.decoding, ProviderChoice.parse(args.llm).provider),
+        out=args.out,
+        overwrite=args.overwrite,
+        video=not args.no_video,
+        video_fps=args.video_fps,
+        plots=not args.no_plots,
+        robot=args.robot,
+        timing=args.timing,
+        speed=args.speed,
+    )
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -84,11 +127,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     m = run_trial(cfg, None if args.quiet else (sys.stdout if not args.json else sys.stderr))
     out = Path(m.out)
     files = [p.name for p in sorted(out.iterdir())]
-    text = (f"\n{m.task} on {m.backend}: {'SUCCESS' if m.success else 'not done'} — {m.steps} steps, "
-            f"{m.planning_iterations} planning iterations, AET {m.execution_time_s:.1f} s "
-            f"(planning {m.planning_time_s:.1f} s + motion {m.motion_time_s:.1f} s of robot time; wall {m.wall_time_s:.1f} s), "
-            f"safety violations {m.safety_violations}"
-            + (f"\nphysics: {'; '.join(m.physics_reasons)}" if m.physics_reasons else "")
-            + f"\nrun folder: {out}/  ({', '.join(files)})")
+    text = (
+        f"\n{m.task} on {m.backend}: {'SUCCESS' if m.success else 'not done'} — {m.steps} steps, "
+        f"{m.planning_iterations} planning iterations, AET {m.execution_time_s:.1f} s "
+        f"(planning {m.planning_time_s:.1f} s + motion {m.motion_time_s:.1f} s of robot time; wall {m.wall_time_s:.1f} s), "
+        f"safety violations {m.safety_violations}"
+        + (f"\nphysics: {'; '.join(m.physics_reasons)}" if m.physics_reasons else "")
+        + f"\nrun folder: {out}/  ({', '.join(files)})"
+    )
     emit(args, m.as_dict(), text)
     return 0

@@ -26,9 +26,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     exp.add_argument("--seed", type=seed_arg, default=0, help="object placement seed (default 0)")
     exp.add_argument("-o", "--out", type=Path, required=True, metavar="TOML")
     exp.set_defaults(func=cmd_export)
-    gen = ssub.add_parser("generate", help="write one generated scene of a task family",
-                          description="Draw one scene of a task family from a seed (seeds 0-999 may train, seeds >= 1000 only "
-                                      "evaluate), check it is possible and solvable, and write it with its step limit.")
+    gen = ssub.add_parser(
+        "generate",
+        help="write one generated scene of a task family",
+        description="Draw one scene of a task family from a seed (seeds 0-999 may train, seeds >= 1000 only "
+        "evaluate), check it is possible and solvable, and write it with its step limit.",
+    )
     gen.add_argument("family", choices=FAMILIES)
     gen.add_argument("--seed", type=seed_arg, default=0, help="the family's seed (default 0; >= 1000: evaluation only)")
     gen.add_argument("--bottles", type=int, default=None, metavar="N", help="bottles: number of bottles, 1-6 (default: drawn, 1-4)")
@@ -45,14 +48,34 @@ def _summary(scene, optimum: int | None) -> tuple[dict, str]:
     lay = scene.layout
     reach = lay.extra["object_reachable_by"]
     rows = [[o.name, o.kind, o.location, lay.goal.get(o.name, ""), ",".join(reach[o.name])] for o in lay.objects]
-    locs = [[loc.name, loc.kind, f"({loc.center[0]:.3f}, {loc.center[1]:+.3f})", f"{loc.size[0]:.2f}×{loc.size[1]:.2f}",
-             "" if loc.capacity is None else str(loc.capacity), ",".join(loc.reachable_by)] for loc in lay.locations]
-    data = {"name": lay.name, "seed": lay.seed, "task": lay.task, "max_steps": lay.max_steps, "optimum": optimum,
-            "step_limit": (scene.spec.extra.get("step_limit") if scene.spec else None), "objects": len(lay.objects),
-            "locations": len(lay.locations)}
-    text = "\n".join([f"{lay.name}: {lay.task}; step limit {lay.max_steps}" + (f", optimum {optimum}" if optimum is not None else ""),
-                      table(rows, ["object", "kind", "at", "goal", "reachable by"]),
-                      table(locs, ["location", "kind", "centre (m)", "size (m)", "capacity", "reachable by"])])
+    locs = [
+        [
+            loc.name,
+            loc.kind,
+            f"({loc.center[0]:.3f}, {loc.center[1]:+.3f})",
+            f"{loc.size[0]:.2f}×{loc.size[1]:.2f}",
+            "" if loc.capacity is None else str(loc.capacity),
+            ",".join(loc.reachable_by),
+        ]
+        for loc in lay.locations
+    ]
+    data = {
+        "name": lay.name,
+        "seed": lay.seed,
+        "task": lay.task,
+        "max_steps": lay.max_steps,
+        "optimum": optimum,
+        "step_limit": (scene.spec.extra.get("step_limit") if scene.spec else None),
+        "objects": len(lay.objects),
+        "locations": len(lay.locations),
+    }
+    text = "\n".join(
+        [
+            f"{lay.name}: {lay.task}; step limit {lay.max_steps}" + (f", optimum {optimum}" if optimum is not None else ""),
+            table(rows, ["object", "kind", "at", "goal", "reachable by"]),
+            table(locs, ["location", "kind", "centre (m)", "size (m)", "capacity", "reachable by"]),
+        ]
+    )
     return data, text
 
 

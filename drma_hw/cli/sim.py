@@ -65,9 +65,17 @@ def _layout_dict(scene) -> dict:
     from dataclasses import asdict
 
     lay = scene.layout
-    return {"name": lay.name, "seed": lay.seed, "task": lay.task, "goal": lay.goal, "coupled": [list(c) for c in lay.coupled],
-            "constraints": list(lay.constraints), "objects": [asdict(o) for o in lay.objects],
-            "locations": [asdict(loc) for loc in lay.locations], "object_reachable_by": lay.extra["object_reachable_by"]}
+    return {
+        "name": lay.name,
+        "seed": lay.seed,
+        "task": lay.task,
+        "goal": lay.goal,
+        "coupled": [list(c) for c in lay.coupled],
+        "constraints": list(lay.constraints),
+        "objects": [asdict(o) for o in lay.objects],
+        "locations": [asdict(loc) for loc in lay.locations],
+        "object_reachable_by": lay.extra["object_reachable_by"],
+    }
 
 
 def cmd_list(args: argparse.Namespace) -> int:
@@ -79,11 +87,22 @@ def cmd_list(args: argparse.Namespace) -> int:
     for s in scenes:
         lay = s.layout
         text.append(f"{lay.name} (seed {lay.seed}): {lay.task}")
-        rows = [[o.name, o.kind, o.location, f"({o.position[0]:.3f}, {o.position[1]:+.3f})", ",".join(lay.extra['object_reachable_by'][o.name]),
-                 lay.goal.get(o.name, "")] for o in lay.objects]
+        rows = [
+            [
+                o.name,
+                o.kind,
+                o.location,
+                f"({o.position[0]:.3f}, {o.position[1]:+.3f})",
+                ",".join(lay.extra["object_reachable_by"][o.name]),
+                lay.goal.get(o.name, ""),
+            ]
+            for o in lay.objects
+        ]
         text.append(table(rows, ["object", "kind", "at", "x, y (m)", "reachable by", "goal"]))
-        rows = [[loc.name, f"({loc.center[0]:.3f}, {loc.center[1]:+.3f})", f"{loc.size[0]:.2f}×{loc.size[1]:.2f}", ",".join(loc.reachable_by)]
-                for loc in lay.locations]
+        rows = [
+            [loc.name, f"({loc.center[0]:.3f}, {loc.center[1]:+.3f})", f"{loc.size[0]:.2f}×{loc.size[1]:.2f}", ",".join(loc.reachable_by)]
+            for loc in lay.locations
+        ]
         text.append(table(rows, ["location", "centre (m)", "size (m)", "reachable by"]))
         text.append("")
     emit(args, [_layout_dict(s) for s in scenes], "\n".join(text))
@@ -98,8 +117,11 @@ def cmd_show(args: argparse.Namespace) -> int:
     scene = _scene(args)
     tw = Twin(scene)
     snapshot(tw.model, tw.data, args.out, camera=args.camera)
-    emit(args, {"scene": scene.name, "seed": scene.seed, "output": str(args.out), "camera": args.camera},
-         f"wrote {args.out} ({scene.name}, seed {scene.seed}, camera {args.camera})")
+    emit(
+        args,
+        {"scene": scene.name, "seed": scene.seed, "output": str(args.out), "camera": args.camera},
+        f"wrote {args.out} ({scene.name}, seed {scene.seed}, camera {args.camera})",
+    )
     return 0
 
 
@@ -107,8 +129,11 @@ def cmd_export(args: argparse.Namespace) -> int:
     _check_dir(args.out)
     scene = _scene(args)
     args.out.write_text(scene.mjcf_xml, encoding="utf-8")
-    emit(args, {"scene": scene.name, "seed": scene.seed, "output": str(args.out), "bytes": len(scene.mjcf_xml)},
-         f"wrote MJCF of {scene.name} (seed {scene.seed}) to {args.out}")
+    emit(
+        args,
+        {"scene": scene.name, "seed": scene.seed, "output": str(args.out), "bytes": len(scene.mjcf_xml)},
+        f"wrote MJCF of {scene.name} (seed {scene.seed}) to {args.out}",
+    )
     return 0
 
 
@@ -121,13 +146,21 @@ def cmd_demo(args: argparse.Namespace) -> int:
     scene = _scene(args)
     r = run_demo(scene, video=None if video is None else str(video), realtime=args.realtime)
     ex = r.execution
-    data = {"scene": scene.name, "seed": scene.seed, "picks": [{"arm": p.side, "object": p.object, "location": p.location} for p in r.picks],
-            "execution": ex.summary(), "success": r.success.success, "reasons": list(r.success.reasons()),
-            "sim_time_s": r.sim_time, "video": None if video is None else str(video)}
-    lines = [f"demo {scene.name} (seed {scene.seed}): " + "; ".join(f"{p.side} arm {p.object} → {p.location}" for p in r.picks),
-             f"execution {ex.status}: {ex.stats.ticks} ticks in {ex.stats.wall_time:.2f} s wall; "
-             f"{r.sim_time:.2f} s simulated including the settle at home",
-             f"goal reached: {'yes' if r.success.success else 'no'}" + ("" if r.success.success else " — " + "; ".join(r.success.reasons()))]
+    data = {
+        "scene": scene.name,
+        "seed": scene.seed,
+        "picks": [{"arm": p.side, "object": p.object, "location": p.location} for p in r.picks],
+        "execution": ex.summary(),
+        "success": r.success.success,
+        "reasons": list(r.success.reasons()),
+        "sim_time_s": r.sim_time,
+        "video": None if video is None else str(video),
+    }
+    lines = [
+        f"demo {scene.name} (seed {scene.seed}): " + "; ".join(f"{p.side} arm {p.object} → {p.location}" for p in r.picks),
+        f"execution {ex.status}: {ex.stats.ticks} ticks in {ex.stats.wall_time:.2f} s wall; {r.sim_time:.2f} s simulated including the settle at home",
+        f"goal reached: {'yes' if r.success.success else 'no'}" + ("" if r.success.success else " — " + "; ".join(r.success.reasons())),
+    ]
     if video is not None:
         lines.append(f"video: {video}")
     emit(args, data, "\n".join(lines))

@@ -36,9 +36,16 @@ from ._progress import Progress, progress_transcript
 log = logging.getLogger("drma_hw.cli")
 
 SIMULATED = ("mujoco", "vcan", "symbolic")  # backends on which time may run faster than the wall clock
-HARDWARE_OPTIONS = (("can_interface", "--can-interface"), ("period", "--period"), ("velocity_feedback", "--velocity-feedback"),
-                    ("max_bus_load", "--max-bus-load"), ("trace", "--trace"), ("plant", "--plant"), ("emulator_offset", "--emulator-offset"),
-                    ("rt_priority", "--rt-priority"))
+HARDWARE_OPTIONS = (
+    ("can_interface", "--can-interface"),
+    ("period", "--period"),
+    ("velocity_feedback", "--velocity-feedback"),
+    ("max_bus_load", "--max-bus-load"),
+    ("trace", "--trace"),
+    ("plant", "--plant"),
+    ("emulator_offset", "--emulator-offset"),
+    ("rt_priority", "--rt-priority"),
+)
 
 
 @dataclass(frozen=True)
@@ -96,18 +103,57 @@ class TrialConfig:
     def command_line(self) -> str:
         """The ``drma-hw run`` command that runs this trial again (recorded with each bench trial)."""
         b = self.backend
-        argv = ["drma-hw"] + (["--robot", self.robot] if self.robot else []) + [
-            "run", self.scene, "--backend", b.name, "--mode", self.mode, "--feedback", "on" if self.feedback else "off",
-            "--seed", str(self.seed), "--llm", self.llm or "embedded", "--replans", str(self.replans), "--turns", str(self.turns),
-            "--max-tokens", str(self.max_tokens), "--temperature", str(self.temperature)]
-        optional = (("--out", self.out), ("--rounds", self.rounds), ("--host", self.host), ("--adapter", self.adapter),
-                    ("--timing", self.timing), ("--speed", self.speed), ("--plant", b.plant if b.name == "vcan" else None),
-                    ("--period", None if b.period is None else f"{b.period * 1e3:g}"), ("--trace", b.trace))
+        argv = (
+            ["drma-hw"]
+            + (["--robot", self.robot] if self.robot else [])
+            + [
+                "run",
+                self.scene,
+                "--backend",
+                b.name,
+                "--mode",
+                self.mode,
+                "--feedback",
+                "on" if self.feedback else "off",
+                "--seed",
+                str(self.seed),
+                "--llm",
+                self.llm or "embedded",
+                "--replans",
+                str(self.replans),
+                "--turns",
+                str(self.turns),
+                "--max-tokens",
+                str(self.max_tokens),
+                "--temperature",
+                str(self.temperature),
+            ]
+        )
+        optional = (
+            ("--out", self.out),
+            ("--rounds", self.rounds),
+            ("--host", self.host),
+            ("--adapter", self.adapter),
+            ("--timing", self.timing),
+            ("--speed", self.speed),
+            ("--plant", b.plant if b.name == "vcan" else None),
+            ("--period", None if b.period is None else f"{b.period * 1e3:g}"),
+            ("--trace", b.trace),
+        )
         argv += [x for flag, v in optional if v is not None for x in (flag, str(v))]
         argv += ["--threads", str(self.threads)] if self.threads != 2 else []
         argv += ["--decoding", self.decoding] if self.decoding != "free" else []
-        argv += [flag for flag, on in (("--masked", self.masked), ("--realtime-off", b.realtime_off), ("--no-video", not self.video),
-                                        ("--no-plots", not self.plots), ("--overwrite", self.overwrite)) if on]
+        argv += [
+            flag
+            for flag, on in (
+                ("--masked", self.masked),
+                ("--realtime-off", b.realtime_off),
+                ("--no-video", not self.video),
+                ("--no-plots", not self.plots),
+                ("--overwrite", self.overwrite),
+            )
+            if on
+        ]
         return shlex.join(argv)
 
 
@@ -161,8 +207,22 @@ class Metrics:
     arms_home: bool | None = None
     placements: dict[str, dict[str, Any]] | None = None
 
-    _OPTIONAL = ("execute_wall_s", "motion_planning_s", "safety", "period_s", "realtime", "motions", "refused_by_safety_layer",
-                 "loop_ticks", "late_ticks", "trace", "physics_success", "physics_reasons", "arms_home", "placements")
+    _OPTIONAL = (
+        "execute_wall_s",
+        "motion_planning_s",
+        "safety",
+        "period_s",
+        "realtime",
+        "motions",
+        "refused_by_safety_layer",
+        "loop_ticks",
+        "late_ticks",
+        "trace",
+        "physics_success",
+        "physics_reasons",
+        "arms_home",
+        "placements",
+    )
 
     def as_dict(self) -> dict[str, Any]:
         """The metrics as JSON-ready data, without the fields that do not apply to this backend."""
@@ -180,8 +240,10 @@ def prepare_out(out: Path, overwrite: bool, what: str = "run folder") -> Path:
     if out.exists() and not out.is_dir():
         raise DrmaError(f"the {what} {out} is a file, not a folder")
     if out.is_dir() and not overwrite and any(out.iterdir()):
-        raise DrmaError(f"the {what} {out} already holds an earlier run ({', '.join(sorted(p.name for p in out.iterdir())[:4])}, ...); "
-                        "choose another --out or add --overwrite to replace it")
+        raise DrmaError(
+            f"the {what} {out} already holds an earlier run ({', '.join(sorted(p.name for p in out.iterdir())[:4])}, ...); "
+            "choose another --out or add --overwrite to replace it"
+        )
     out.mkdir(parents=True, exist_ok=True)
     return out
 
@@ -207,18 +269,26 @@ def run_trial(cfg: TrialConfig, stream: TextIO | None = None) -> Metrics:
     if trace is not None and trace.parent == Path("."):
         trace = out / trace.name
     # The backend's twin is the task's scene (built once, shared with the agents).
-    hw = dataclasses.replace(cfg.backend, trace=trace, scene=scene if cfg.backend.name in ("mujoco", "vcan") else None,
-                             seed=cfg.seed if cfg.backend.name in ("mujoco", "vcan") else None,
-                             plant=(cfg.backend.plant or "twin") if cfg.backend.name == "vcan" else None)
+    hw = dataclasses.replace(
+        cfg.backend,
+        trace=trace,
+        scene=scene if cfg.backend.name in ("mujoco", "vcan") else None,
+        seed=cfg.seed if cfg.backend.name in ("mujoco", "vcan") else None,
+        plant=(cfg.backend.plant or "twin") if cfg.backend.name == "vcan" else None,
+    )
     layout = scene.layout
     settings = LLMSettings(cfg.seed, cfg.temperature, cfg.max_tokens, cfg.masked, cfg.decoding)
     planner = make_planner(cfg.mode, choice, settings, cfg.turns, layout)
     config = RunConfig(cfg.replans, cfg.rounds, cfg.feedback)
     progress = Progress(stream)
-    meta = {"provider": choice.as_dict(), "scene_seed": layout.seed if scene_file else cfg.seed, "backend": hw.name,
-            "command": cfg.command_line(),
-            "motion_timing": TimeScaling.of(desc).as_dict(),
-            **scene_meta(scene)}
+    meta = {
+        "provider": choice.as_dict(),
+        "scene_seed": layout.seed if scene_file else cfg.seed,
+        "backend": hw.name,
+        "command": cfg.command_line(),
+        "motion_timing": TimeScaling.of(desc).as_dict(),
+        **scene_meta(scene),
+    }
     task = scene.name if scene_file else cfg.scene
     t_start = time.perf_counter()
 
@@ -226,12 +296,30 @@ def run_trial(cfg: TrialConfig, stream: TextIO | None = None) -> Metrics:
         planning = result.elapsed_s - physical.get("execute_wall_s", 0.0) + physical.get("motion_planning_s", 0.0)
         motion = physical.pop("motion_time_s", 0.0)
         return Metrics(
-            task=task, scene_file=scene_file, backend=hw.name, mode=result.mode, feedback=result.feedback, masked=result.masked,
-            seed=cfg.seed, llm=cfg.llm or choice.provider, success=result.success, steps=result.steps,
-            planning_iterations=result.plans, rounds=result.rounds, execution_time_s=round(planning + motion, 3),
-            planning_time_s=round(planning, 3), motion_time_s=round(motion, 3), wall_time_s=round(time.perf_counter() - t_start, 3),
-            llm_calls=result.llm_calls, prompt_tokens=result.prompt_tokens, completion_tokens=result.completion_tokens,
-            llm_time_s=round(result.llm_s, 3), failures=result.failures, out=str(out), **physical)
+            task=task,
+            scene_file=scene_file,
+            backend=hw.name,
+            mode=result.mode,
+            feedback=result.feedback,
+            masked=result.masked,
+            seed=cfg.seed,
+            llm=cfg.llm or choice.provider,
+            success=result.success,
+            steps=result.steps,
+            planning_iterations=result.plans,
+            rounds=result.rounds,
+            execution_time_s=round(planning + motion, 3),
+            planning_time_s=round(planning, 3),
+            motion_time_s=round(motion, 3),
+            wall_time_s=round(time.perf_counter() - t_start, 3),
+            llm_calls=result.llm_calls,
+            prompt_tokens=result.prompt_tokens,
+            completion_tokens=result.completion_tokens,
+            llm_time_s=round(result.llm_s, 3),
+            failures=result.failures,
+            out=str(out),
+            **physical,
+        )
 
     if hw.name == "symbolic":
         validator, env = symbolic_world(desc, layout)
@@ -272,13 +360,11 @@ def run_trial(cfg: TrialConfig, stream: TextIO | None = None) -> Metrics:
             observe_scene = success_check = None
             if twin is not None:
                 observe_scene, success_check = _twin_callables(twin, backend.lock)
-            env = PhysicalEnvironment(layout, desc, backend, loop, safety, observe_scene, success_check,
-                                      ExecutionSettings(), progress.event)
+            env = PhysicalEnvironment(layout, desc, backend, loop, safety, observe_scene, success_check, ExecutionSettings(), progress.event)
             try:
                 env.go_home()
                 with progress_transcript(out / "transcript.jsonl", progress, env) as tr:
-                    result = run_task(layout, planner, validator, env, config, tr,
-                                      meta={**meta, "period_s": period, "dwell_s": DWELL})
+                    result = run_task(layout, planner, validator, env, config, tr, meta={**meta, "period_s": period, "dwell_s": DWELL})
             finally:
                 (out / "motions.json").write_text(to_json([m.summary() for m in env.motions]) + "\n", encoding="utf-8")
             # The run is over: power down (ends the hold) before looking at the twin, which the
@@ -288,12 +374,22 @@ def run_trial(cfg: TrialConfig, stream: TextIO | None = None) -> Metrics:
             if twin is not None:
                 physics = _physics_report(twin, out)
             sv = env.safety_violations()
-            m = metrics(result, execute_wall_s=round(env.execute_wall_s, 3), motion_planning_s=round(env.planning_wall_s, 3),
-                        motion_time_s=env.motion_time_s, safety_violations=sv["total"], safety=sv, period_s=period,
-                        realtime=not hw.realtime_off, motions=len(env.motions), refused_by_safety_layer=len(env.refused),
-                        loop_ticks=sum(r.result.stats.ticks for r in env.motions),
-                        late_ticks=sum(r.result.stats.late_ticks for r in env.motions),
-                        trace=str(trace) if trace else None, **physics)
+            m = metrics(
+                result,
+                execute_wall_s=round(env.execute_wall_s, 3),
+                motion_planning_s=round(env.planning_wall_s, 3),
+                motion_time_s=env.motion_time_s,
+                safety_violations=sv["total"],
+                safety=sv,
+                period_s=period,
+                realtime=not hw.realtime_off,
+                motions=len(env.motions),
+                refused_by_safety_layer=len(env.refused),
+                loop_ticks=sum(r.result.stats.ticks for r in env.motions),
+                late_ticks=sum(r.result.stats.late_ticks for r in env.motions),
+                trace=str(trace) if trace else None,
+                **physics,
+            )
     finally:
         if recorder is not None:
             recorder.close()
@@ -339,8 +435,12 @@ def _physics_report(twin: Any, out: Path) -> dict[str, Any]:
         snapshot(twin.model, twin.data, out / "final.png")
     except Exception as exc:  # noqa: BLE001 — rendering is a convenience; the run's figures stand without it
         log.warning("no final snapshot: %s", exc)
-    return {"physics_success": bool(report.success), "physics_reasons": list(report.reasons()), "arms_home": bool(report.arms_home),
-            "placements": {p.object: {"ok": bool(p.ok), "position": [round(float(c), 4) for c in p.position]} for p in report.placements}}
+    return {
+        "physics_success": bool(report.success),
+        "physics_reasons": list(report.reasons()),
+        "arms_home": bool(report.arms_home),
+        "placements": {p.object: {"ok": bool(p.ok), "position": [round(float(c), 4) for c in p.position]} for p in report.placements},
+    }
 
 
 def _plot_joints(desc: Any, env: Any, out: Path) -> None:
@@ -361,7 +461,7 @@ def _plot_joints(desc: Any, env: Any, out: Path) -> None:
     groups = [("torso", [desc.index(desc.torso_joint)]), ("left arm", list(desc.arm_indices("left"))), ("right arm", list(desc.arm_indices("right")))]
     for ax, (title, idx) in zip(axes, groups):
         for j in idx:
-            line, = ax.plot(t[::step], q[::step, j], lw=1.2, label=desc.joint_names[j])
+            (line,) = ax.plot(t[::step], q[::step, j], lw=1.2, label=desc.joint_names[j])
             ax.plot(t[::step], qs[::step, j], lw=0.6, ls="--", color=line.get_color())
         ax.set_title(title)
         ax.set_ylabel("rad")

@@ -82,14 +82,18 @@ def attractor_1d(
             raise PlanningError(f"{name} must be a positive number, got {value}")
     # Scalar math in the loop: numpy calls per sample would cost more than the model itself.
     if model == "tanh":  # f: the model's constraint function of the velocity
+
         def f(v: float) -> float:
             return mu * math.tanh(c * v)
     elif model == "arctan":
+
         def f(v: float) -> float:
             return mu * (2.0 / math.pi) * math.atan(c * v)
     else:
+
         def f(v: float) -> float:
             return 0.0
+
     n = int(round(duration / dt)) + 1
     y, dy, ddy = np.empty(n), np.empty(n), np.empty(n)
     yk, vk = float(y0), 0.0

@@ -92,8 +92,7 @@ class SweptDistance:
         return 2.0 * per_arm.max(axis=1)
 
 
-def first_collision(q: np.ndarray, collides: Callable[[np.ndarray], CollisionReport], sweep: SweptDistance,
-                    spacing: float) -> SweepCheck:
+def first_collision(q: np.ndarray, collides: Callable[[np.ndarray], CollisionReport], sweep: SweptDistance, spacing: float) -> SweepCheck:
     """Check the stream ``q`` (N×nq) densely enough that no pair closes by more than
     ``spacing`` (m) between two checked configurations (module docstring); the first and
     last samples are always checked. Returns the first colliding configuration, if any."""

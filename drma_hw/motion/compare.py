@@ -26,8 +26,7 @@ from .timescale import TimeScaling, timed_trajectory
 MODELS = ("improved", "attractor", "rrt")
 
 
-def grasp_goals(robot: RobotModel, q: np.ndarray, *, forward: float = 0.12, down: float = 0.10,
-                sides: tuple[str, ...] = SIDES) -> dict[str, np.ndarray]:
+def grasp_goals(robot: RobotModel, q: np.ndarray, *, forward: float = 0.12, down: float = 0.10, sides: tuple[str, ...] = SIDES) -> dict[str, np.ndarray]:
     """Goal poses in front of each tool: ``forward`` m along world x and ``down`` m lower than
     at ``q``, suction cup pointing straight down (tool z = −world z, tool x = −world x)."""
     poses = tool_poses(robot, robot.create_data(), q)
@@ -79,16 +78,31 @@ def _finite_or_none(value):
     return value
 
 
-def _attractor_run(name: str, robot: RobotModel, q0: np.ndarray, goals: dict[str, np.ndarray], params: AttractorParams,
-                   orientation: Orientation, period: float, timing: TimeScaling | None) -> ModelRun:
+def _attractor_run(
+    name: str,
+    robot: RobotModel,
+    q0: np.ndarray,
+    goals: dict[str, np.ndarray],
+    params: AttractorParams,
+    orientation: Orientation,
+    period: float,
+    timing: TimeScaling | None,
+) -> ModelRun:
     plan = plan_cartesian(robot, q0, goals, params, orientation=orientation)
     if not plan.success:
         return ModelRun(name, False, plan.reason, None, plan.planning_time, 0.0, None, plan)
     t = time.perf_counter()
     traj = timed_trajectory(robot.description, plan.q, plan.dt, timing, period, label=name)
     limit_time = time.perf_counter() - t
-    m = trajectory_metrics(traj, robot, goals, planning_time=plan.planning_time, position_tolerance=params.position_tolerance,
-                           rotation_tolerance=params.rotation_tolerance, orientation=orientation)
+    m = trajectory_metrics(
+        traj,
+        robot,
+        goals,
+        planning_time=plan.planning_time,
+        position_tolerance=params.position_tolerance,
+        rotation_tolerance=params.rotation_tolerance,
+        orientation=orientation,
+    )
     return ModelRun(name, True, plan.reason, traj, plan.planning_time, limit_time, m, plan)
 
 
@@ -126,8 +140,14 @@ def compare_planners(
             return runs
         m = None
         if rrt.success and rrt.trajectory is not None:
-            m = trajectory_metrics(rrt.trajectory, robot, goals, planning_time=rrt.planning_time,
-                                   position_tolerance=params.position_tolerance, rotation_tolerance=params.rotation_tolerance,
-                                   orientation=orientation)
+            m = trajectory_metrics(
+                rrt.trajectory,
+                robot,
+                goals,
+                planning_time=rrt.planning_time,
+                position_tolerance=params.position_tolerance,
+                rotation_tolerance=params.rotation_tolerance,
+                orientation=orientation,
+            )
         runs["rrt"] = ModelRun("rrt", rrt.success, rrt.reason, rrt.trajectory, rrt.planning_time, 0.0, m, rrt)
     return runs

@@ -63,8 +63,7 @@ def _check_positions(desc: RobotDescription, q: np.ndarray, what: str) -> np.nda
     if bad.size:
         i, j = bad[0]
         raise PlanningError(
-            f"{what}: joint {desc.joint_names[j]} at sample {i} is {q[i, j]:.4f} rad, outside its limits "
-            f"[{desc.lower[j]:.4f}, {desc.upper[j]:.4f}]"
+            f"{what}: joint {desc.joint_names[j]} at sample {i} is {q[i, j]:.4f} rad, outside its limits [{desc.lower[j]:.4f}, {desc.upper[j]:.4f}]"
         )
     return np.clip(q, desc.lower, desc.upper)
 
@@ -84,8 +83,7 @@ def _reference(desc: RobotDescription, q: np.ndarray, dt_in: float) -> tuple[Cub
     if np.any(xs < desc.lower) or np.any(xs > desc.upper):
         curve = PchipInterpolator(t, q, axis=0)
     v, a = np.abs(curve(dense, 1)), np.abs(curve(dense, 2))
-    s = max(1.0, float(np.max(v / (SCALE_HEADROOM * desc.velocity_limit))),
-            math.sqrt(float(np.max(a / (SCALE_HEADROOM * desc.acceleration_limit)))))
+    s = max(1.0, float(np.max(v / (SCALE_HEADROOM * desc.velocity_limit))), math.sqrt(float(np.max(a / (SCALE_HEADROOM * desc.acceleration_limit)))))
     return curve, s
 
 
@@ -335,8 +333,9 @@ def plan_joint_move(
     try:
         result = _calculate(Ruckig(1), inp, traj)
     except RuckigError:
-        raise PlanningError(f"ruckig could not plan the joint move of {np.count_nonzero(moving)} joints (largest step "
-                            f"{np.max(np.abs(d)):.4f} rad) even with 1% lower limits") from None
+        raise PlanningError(
+            f"ruckig could not plan the joint move of {np.count_nonzero(moving)} joints (largest step {np.max(np.abs(d)):.4f} rad) even with 1% lower limits"
+        ) from None
     if result not in (Result.Working, Result.Finished):
         raise PlanningError(f"ruckig could not plan the joint move: {result}")
     m = int(math.ceil(traj.duration / period - 1e-9))

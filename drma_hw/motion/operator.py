@@ -44,8 +44,15 @@ def _pairs(report: CollisionReport) -> str:
     return ", ".join(f"{a}–{b}" for a, b in report.colliding[:4]) + f" ({', '.join(report.groups)})"
 
 
-def check_motion(robot: RobotModel, traj: JointTrajectory, checker: CollisionChecker, *, what: str = "motion",
-                 spacing: float = OPERATOR_SPACING, ignore: tuple[tuple[str, str], ...] = ()) -> None:
+def check_motion(
+    robot: RobotModel,
+    traj: JointTrajectory,
+    checker: CollisionChecker,
+    *,
+    what: str = "motion",
+    spacing: float = OPERATOR_SPACING,
+    ignore: tuple[tuple[str, str], ...] = (),
+) -> None:
     """Raise :class:`CollisionError` naming the pair if ``traj`` comes within the checker's
     margin of a collision anywhere along it (start included)."""
     hit = first_collision(traj.q, lambda q: checker.check(q, ignore), SweptDistance(robot), spacing)
@@ -53,14 +60,25 @@ def check_motion(robot: RobotModel, traj: JointTrajectory, checker: CollisionChe
         return
     t = hit.index * traj.dt
     if hit.index == 0 and np.allclose(hit.q, traj.q[0]):
-        raise CollisionError(f"the {what} starts in collision: {_pairs(hit.report)} are within {checker.margin * 1000:.0f} mm; "
-                             "nothing was moved (clear the contact by hand)", hit.report)
+        raise CollisionError(
+            f"the {what} starts in collision: {_pairs(hit.report)} are within {checker.margin * 1000:.0f} mm; nothing was moved (clear the contact by hand)",
+            hit.report,
+        )
     raise CollisionError(f"the {what} would collide {t:.2f} s into it: {_pairs(hit.report)}; nothing was moved", hit.report)
 
 
-def checked_joint_move(robot: RobotModel, q_start: np.ndarray, q_goal: np.ndarray, checker: CollisionChecker | None = None,
-                       period: float = DEFAULT_PERIOD, *, label: str = "move", around: bool = True,
-                       rrt_budget: float = 5.0, ignore: tuple[tuple[str, str], ...] = ()) -> JointTrajectory:
+def checked_joint_move(
+    robot: RobotModel,
+    q_start: np.ndarray,
+    q_goal: np.ndarray,
+    checker: CollisionChecker | None = None,
+    period: float = DEFAULT_PERIOD,
+    *,
+    label: str = "move",
+    around: bool = True,
+    rrt_budget: float = 5.0,
+    ignore: tuple[tuple[str, str], ...] = (),
+) -> JointTrajectory:
     """A joint move from ``q_start`` to ``q_goal`` that keeps every pair apart: the straight
     line (:func:`plan_joint_move`) if its stream is free, else (``around``) RRT-Connect with
     the same checker, whose stream is checked again. ``checker`` None: the robot in its bare
@@ -85,12 +103,10 @@ def checked_joint_move(robot: RobotModel, q_start: np.ndarray, q_goal: np.ndarra
     from .rrt import plan_rrt
 
     log.info("%s: the straight joint move collides (%s), planning around it with RRT-Connect", label, straight)
-    plan = plan_rrt(robot, np.asarray(q_start, float), q_goal=np.asarray(q_goal, float), checker=checker, period=period,
-                    time_budget=rrt_budget)
+    plan = plan_rrt(robot, np.asarray(q_start, float), q_goal=np.asarray(q_goal, float), checker=checker, period=period, time_budget=rrt_budget)
     if not plan.success or plan.trajectory is None:
         raise CollisionError(f"{straight}; RRT-Connect found no way around it ({plan.reason})", straight.report)
-    traj = JointTrajectory(plan.trajectory.dt, plan.trajectory.q, plan.trajectory.dq, None, label,
-                           {"planner": "rrt-connect", "waypoints": len(plan.path)})
+    traj = JointTrajectory(plan.trajectory.dt, plan.trajectory.q, plan.trajectory.dq, None, label, {"planner": "rrt-connect", "waypoints": len(plan.path)})
     check_motion(robot, traj, checker, what=f"{label} (RRT-Connect)", ignore=ignore)
     return traj
 

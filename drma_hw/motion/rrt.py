@@ -72,8 +72,7 @@ def goal_configuration(
         res = solve_ik(robot, data, side, goals[side], q, orientation=orientation, lock_torso=True, rng=rng)
         if not res.success:
             raise PlanningError(
-                f"no IK solution for the {side} arm goal (best: {res.position_error * 1000:.1f} mm, "
-                f"{math.degrees(res.rotation_error):.2f}° off)"
+                f"no IK solution for the {side} arm goal (best: {res.position_error * 1000:.1f} mm, {math.degrees(res.rotation_error):.2f}° off)"
             )
         q = res.q
     return q
@@ -166,8 +165,16 @@ def plan_rrt(
         if faults:
             raise PlanningError(f"collision check failed during RRT search: {faults[0]}") from faults[0]
         if not solved or not ss.haveExactSolutionPath():
-            return RRTPlan(False, f"RRT-Connect found no path within {time_budget:g} s ({checks[0]} collision checks)",
-                           np.empty((0, nq)), None, q_goal, time.perf_counter() - t0, time.perf_counter() - t_search, checks[0])
+            return RRTPlan(
+                False,
+                f"RRT-Connect found no path within {time_budget:g} s ({checks[0]} collision checks)",
+                np.empty((0, nq)),
+                None,
+                q_goal,
+                time.perf_counter() - t0,
+                time.perf_counter() - t_search,
+                checks[0],
+            )
         if simplify:
             ss.simplifySolution()
         raw = ss.getSolutionPath()

@@ -136,8 +136,10 @@ class StepTrajectory:
         return JointTrajectory.concatenate([s.trajectory for s in self.segments], label="step")
 
     def summary(self) -> dict:
-        return {"segments": [{"phase": s.phase, "kind": s.kind, "label": s.label, "samples": len(s.trajectory)} for s in self.segments],
-                "duration_s": round(self.duration, 4)}
+        return {
+            "segments": [{"phase": s.phase, "kind": s.kind, "label": s.label, "samples": len(s.trajectory)} for s in self.segments],
+            "duration_s": round(self.duration, 4),
+        }
 
 
 def _with_suction(traj: JointTrajectory, suction: tuple[bool, bool]) -> JointTrajectory:
@@ -203,8 +205,9 @@ def phase_motion(robot: RobotModel, q0: np.ndarray, phase: PhaseSpec, timing: Mo
     return traj
 
 
-def build_step(robot: RobotModel, q_start: np.ndarray, phases: list[PhaseSpec] | tuple[PhaseSpec, ...],
-               timing: MotionTiming | None = None, *, first_phase: int = 0) -> StepTrajectory:
+def build_step(
+    robot: RobotModel, q_start: np.ndarray, phases: list[PhaseSpec] | tuple[PhaseSpec, ...], timing: MotionTiming | None = None, *, first_phase: int = 0
+) -> StepTrajectory:
     """Build the whole step from ``q_start``: each phase planned from the planned end of the
     previous one (see the module docstring). ``first_phase``: start at that phase (the
     executor re-planning the rest of a step from where the robot is); segment ``phase``

@@ -211,8 +211,7 @@ def _still(q: np.ndarray) -> bool:
     return len(q) < 2 or float(np.ptp(q, axis=0).max()) < 1e-12
 
 
-def _scale(desc: RobotDescription, q: np.ndarray, path: tuple[CubicSpline, np.ndarray, float], fractions: np.ndarray,
-           period: float) -> TimeScaled:
+def _scale(desc: RobotDescription, q: np.ndarray, path: tuple[CubicSpline, np.ndarray, float], fractions: np.ndarray, period: float) -> TimeScaled:
     """The 1-D time law along the curve ``path`` (from :func:`_path_curve`), stretched so the
     tightest joint reaches exactly ``fractions`` (velocity, acceleration, jerk) of its limits."""
     curve, grid, length = path
@@ -244,8 +243,9 @@ def _scale(desc: RobotDescription, q: np.ndarray, path: tuple[CubicSpline, np.nd
     return TimeScaled(period, x, stretch, float(fractions[2]))
 
 
-def time_scale_path(desc: RobotDescription, q_path: np.ndarray, dt_in: float, speed: float,
-                    period: float = DEFAULT_PERIOD, *, jerk: float | None = None) -> TimeScaled:
+def time_scale_path(
+    desc: RobotDescription, q_path: np.ndarray, dt_in: float, speed: float, period: float = DEFAULT_PERIOD, *, jerk: float | None = None
+) -> TimeScaled:
     """Retime the planned joint path ``q_path`` (N×nq, one sample per ``dt_in`` s) along the
     same path: rest to rest, sampled every ``period`` s, the tightest joint at exactly
     ``speed`` × its velocity or acceleration limit or ``jerk`` × its jerk limit (default
@@ -262,8 +262,9 @@ def time_scale_path(desc: RobotDescription, q_path: np.ndarray, dt_in: float, sp
     return _scale(desc, q, _path_curve(desc, q), fractions, period)
 
 
-def time_scale_path_adapted(desc: RobotDescription, q_path: np.ndarray, dt_in: float, speed: float,
-                            period: float = DEFAULT_PERIOD, *, jerk: float, slack: float) -> TimeScaled:
+def time_scale_path_adapted(
+    desc: RobotDescription, q_path: np.ndarray, dt_in: float, speed: float, period: float = DEFAULT_PERIOD, *, jerk: float, slack: float
+) -> TimeScaled:
     """:func:`time_scale_path` with the jerk fraction chosen for this path: the lowest in
     [``jerk``, ``speed``] at which the motion takes at most ``1 + slack`` times as long as at
     ``speed`` × the jerk limit (``slack`` 0: always ``jerk``).
@@ -302,8 +303,9 @@ def time_scale_path_adapted(desc: RobotDescription, q_path: np.ndarray, dt_in: f
     return best
 
 
-def timed_trajectory(desc: RobotDescription, q_path: np.ndarray, dt_in: float, timing: TimeScaling | None = None,
-                     period: float = DEFAULT_PERIOD, *, label: str = "") -> JointTrajectory:
+def timed_trajectory(
+    desc: RobotDescription, q_path: np.ndarray, dt_in: float, timing: TimeScaling | None = None, period: float = DEFAULT_PERIOD, *, label: str = ""
+) -> JointTrajectory:
     """A planned joint path as the stream the loop plays: timed by ``timing`` (None: the
     calibration file's ``[motion]``), then through the ruckig limit stage. ``meta`` records the
     timing (``timing``, ``speed``, ``jerk_fraction`` — the fraction of the jerk limit this path
@@ -315,8 +317,9 @@ def timed_trajectory(desc: RobotDescription, q_path: np.ndarray, dt_in: float, t
     else:
         # 1 % under the fractions: the limit stage's spline peaks a little between the samples,
         # and at the 0.85 headroom it would otherwise re-time or smooth the stream again.
-        scaled = time_scale_path_adapted(desc, q_path, dt_in, TRACKING_MARGIN * timing.speed, period,
-                                         jerk=TRACKING_MARGIN * timing.jerk, slack=timing.jerk_slack)
+        scaled = time_scale_path_adapted(
+            desc, q_path, dt_in, TRACKING_MARGIN * timing.speed, period, jerk=TRACKING_MARGIN * timing.jerk, slack=timing.jerk_slack
+        )
         traj = limit_trajectory(desc, scaled.q, period, period, label=label)
         traj.meta["retime_stretch"] = scaled.stretch
         jerk = scaled.jerk / TRACKING_MARGIN
