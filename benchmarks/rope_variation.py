@@ -26,6 +26,7 @@ def main() -> None:
     from drma_agents.prompts import agent_system, agent_turn
     from drma_agents.world import initial_state
     from drma_hw.description import load_description
+    from drma_agents.solvable import ValidatedSearch
     from drma_sim.families import generate_scene
     from drma_sim.scene_spec import Reach
 
@@ -35,7 +36,7 @@ def main() -> None:
     pairs: Counter = Counter()
     flipped, yaws, lengths, beside, prompts = 0, [], [], [], set()
     for seed in args.seeds:
-        scene = generate_scene("rope", seed, desc, reach=reach)
+        scene = generate_scene("rope", seed, desc, solver=ValidatedSearch(desc), reach=reach)  # as bench --family draws it
         lay, src = scene.layout, scene.spec.extra["source"]
         ends = sorted(lay.objects, key=lambda o: -o.position[1])  # left-lying first
         patterns[tuple(",".join(lay.location(o.location).reachable_by) for o in ends)] += 1

@@ -16,6 +16,8 @@ and the dialogue goes on; an unreadable or plan-less last message is a format fa
 from __future__ import annotations
 
 import dataclasses
+import functools
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -93,12 +95,29 @@ def call_llm(
     if isinstance(reply.content, str):  # anything else is refused by parse_turn ("not text")
         reply = dataclasses.replace(reply, content=writable(reply.content))
     stats.add(reply)
+    _record(transcript, client, who, messages, {"schema": schema}, reply, settings, seed, where)
+    return reply
+
+
+def _record(
+    transcript: Transcript,
+    client: LLMClient,
+    who: str,
+    messages: list[Message],
+    asked: dict[str, Any],
+    reply: Reply,
+    settings: LLMSettings,
+    seed: int,
+    where: dict[str, Any],
+) -> None:
+    """The transcript's ``llm_call`` line, for a generated and a scored call alike (``asked``:
+    the schema, or the options scored)."""
     transcript.write(
         "llm_call",
         agent=who,
         provider=client.name,
         messages=messages,
-        schema=schema,
+        **asked,
         reply=reply.content,
         prompt_tokens=reply.prompt_tokens,
         completion_tokens=reply.completion_tokens,
@@ -108,7 +127,6 @@ def call_llm(
         max_tokens=settings.max_tokens,
         **where,
     )
-    return reply
 
 
 DECODINGS = ("free", "score")
@@ -132,23 +150,28 @@ def choose_llm(
         raise ProviderError(f"{client.name} cannot score replies (it gives no token log-probabilities); use --decoding free")
     reply = choose(messages, options, seed=seed)
     stats.add(reply)
-    transcript.write(
-        "llm_call",
-        agent=who,
-        provider=client.name,
-        messages=messages,
-        schema=None,
-        options=options,
-        reply=reply.content,
-        prompt_tokens=reply.prompt_tokens,
-        completion_tokens=reply.completion_tokens,
-        latency_s=round(reply.latency_s, 4),
-        seed=seed,
-        temperature=settings.temperature,
-        max_tokens=settings.max_tokens,
-        **where,
-    )
+    _record(transcript, client, who, messages, {"schema": None, "options": options}, reply, settings, seed, where)
     return reply
+
+
+def ask_llm(
+    client: LLMClient,
+    who: str,
+    messages: list[Message],
+    settings: LLMSettings,
+    seed: int,
+    transcript: Transcript,
+    stats: CallStats,
+    *,
+    schema: dict[str, Any] | None,
+    options: Callable[[], list[str]],
+    **where: Any,
+) -> Reply:
+    """One recorded call as ``settings.decoding`` asks: scored among ``options()`` (computed
+    only then) or generated under ``schema``."""
+    if settings.decoding == "score":
+        return choose_llm(client, who, messages, options(), settings, seed, transcript, stats, **where)
+    return call_llm(client, who, messages, schema, settings, seed, transcript, stats, **where)
 
 
 def scored_options(layout: SceneLayout, state: WorldState, round_no: int, final: bool) -> list[str]:
@@ -198,25 +221,21 @@ def dialogue_round(
             {"role": "user", "content": prompts.agent_turn(layout, state, agent.side, round_no, feedback, turns, final)},
         ]
         seed = settings.seed * 100_003 + round_no * 1009 + attempt * 31 + k
-        if settings.decoding == "score":
-            reply = choose_llm(
-                agent.client,
-                agent.name,
-                messages,
-                scored_options(layout, state, round_no, final),
-                settings,
-                seed,
-                transcript,
-                stats,
-                round=round_no,
-                attempt=attempt,
-                turn=k,
-                final=final,
-            )
-        else:
-            reply = call_llm(
-                agent.client, agent.name, messages, schema, settings, seed, transcript, stats, round=round_no, attempt=attempt, turn=k, final=final
-            )
+        reply = ask_llm(
+            agent.client,
+            agent.name,
+            messages,
+            settings,
+            seed,
+            transcript,
+            stats,
+            schema=schema,
+            options=functools.partial(scored_options, layout, state, round_no, final),
+            round=round_no,
+            attempt=attempt,
+            turn=k,
+            final=final,
+        )
         spoken.add(agent.name)
         try:
             turn = parse_turn(reply.content)

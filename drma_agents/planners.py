@@ -6,13 +6,14 @@ the same validation; only how the plan is produced differs.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from typing import Protocol
 
 from drma_hw.scene import SceneLayout
 
 from . import prompts
-from .dialogue import Agent, CallStats, LLMSettings, Proposal, call_llm, choose_llm, dialogue_round, masks, scored_options
+from .dialogue import Agent, CallStats, LLMSettings, Proposal, ask_llm, dialogue_round, masks, scored_options
 from .llm import LLMClient
 from .parse import FormatError, parse_turn, plan_schema
 from .skills import Failure
@@ -61,36 +62,21 @@ class SingleAgentPlanner:
             {"role": "user", "content": prompts.single_turn(layout, state, round_no, feedback)},
         ]
         seed = self.settings.seed * 100_003 + round_no * 1009 + attempt * 31
-        if self.settings.decoding == "score":
-            reply = choose_llm(
-                self.client,
-                "central",
-                messages,
-                scored_options(layout, state, round_no, True),
-                self.settings,
-                seed,
-                transcript,
-                self.stats,
-                round=round_no,
-                attempt=attempt,
-                turn=0,
-                final=True,
-            )
-        else:
-            reply = call_llm(
-                self.client,
-                "central",
-                messages,
-                plan_schema(round_no, mask["left"], mask["right"]),
-                self.settings,
-                seed,
-                transcript,
-                self.stats,
-                round=round_no,
-                attempt=attempt,
-                turn=0,
-                final=True,
-            )
+        reply = ask_llm(
+            self.client,
+            "central",
+            messages,
+            self.settings,
+            seed,
+            transcript,
+            self.stats,
+            schema=plan_schema(round_no, mask["left"], mask["right"]),
+            options=functools.partial(scored_options, layout, state, round_no, True),
+            round=round_no,
+            attempt=attempt,
+            turn=0,
+            final=True,
+        )
         try:
             turn = parse_turn(reply.content)
         except FormatError as exc:

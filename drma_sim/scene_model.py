@@ -234,6 +234,21 @@ def rope_segment_names(spec: RopeSpec) -> tuple[str, ...]:
     return tuple(f"rope_seg_{i}" for i in range(spec.segments))
 
 
+def _end_piece_geom(body: ET.Element, spec: RopeSpec, name: str, rgba: tuple[float, ...]) -> None:
+    """The box of one rope end piece (what a cup grasps), in its marker's colour."""
+    ET.SubElement(
+        body,
+        "geom",
+        name=name,
+        type="box",
+        size=fmt(np.array(spec.end_size) / 2),
+        mass=repr(spec.end_mass),
+        rgba=fmt(rgba),
+        friction="1.0 0.005 0.0001",
+        condim="4",
+    )
+
+
 def add_rope(world: ET.Element, spec: RopeSpec) -> None:
     """A flexible rope: a chain of capsules joined by damped, springy ball joints, with a box
     at each end for the suction cups.
@@ -250,17 +265,7 @@ def add_rope(world: ET.Element, spec: RopeSpec) -> None:
     # Start end piece: its centre hx before the rope's start point.
     root = ET.SubElement(world, "body", name=spec.start_name, pos=fmt(a - hx * (b - a) / length), quat=fmt(yaw_quat(yaw)))
     ET.SubElement(root, "freejoint", name=f"{spec.start_name}_free")
-    ET.SubElement(
-        root,
-        "geom",
-        name=spec.start_name,
-        type="box",
-        size=fmt(np.array(spec.end_size) / 2),
-        mass=repr(spec.end_mass),
-        rgba=fmt(spec.start_rgba),
-        friction="1.0 0.005 0.0001",
-        condim="4",
-    )
+    _end_piece_geom(root, spec, spec.start_name, spec.start_rgba)
     parent, offset = root, hx
     seg_mass = spec.mass / spec.segments
     for name in rope_segment_names(spec):
@@ -280,17 +285,7 @@ def add_rope(world: ET.Element, spec: RopeSpec) -> None:
         parent, offset = body, seg
     end = ET.SubElement(parent, "body", name=spec.end_name, pos=fmt((seg + hx, 0.0, 0.0)))
     ET.SubElement(end, "joint", name=f"{spec.end_name}_ball", type="ball", stiffness=repr(spec.stiffness), damping=repr(spec.damping), armature="1e-5")
-    ET.SubElement(
-        end,
-        "geom",
-        name=spec.end_name,
-        type="box",
-        size=fmt(np.array(spec.end_size) / 2),
-        mass=repr(spec.end_mass),
-        rgba=fmt(spec.end_rgba),
-        friction="1.0 0.005 0.0001",
-        condim="4",
-    )
+    _end_piece_geom(end, spec, spec.end_name, spec.end_rgba)
 
 
 def add_suction_welds(root: ET.Element, desc: RobotDescription, objects: tuple[str, ...]) -> None:
