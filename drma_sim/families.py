@@ -217,6 +217,11 @@ def _tray_size(capacity: int) -> tuple[float, float]:
     return (0.08 if cols == 1 else 0.13, {1: 0.08, 2: 0.14, 3: 0.20}[rows])
 
 
+def _bottle(name: str, label: str, position: tuple[float, float, float], location: str, words: str, rgba: tuple[float, ...]) -> ObjectSpec:
+    """A generated medicine bottle standing at ``position`` (its centre) in ``location``; either arm may handle it."""
+    return ObjectSpec(name, f"{label}_bottle", "cylinder", (BOTTLE_RADIUS, BOTTLE_HEIGHT), position, location, SIDES, words, BOTTLE_MASS, rgba)
+
+
 def _draw_bottles(rng: np.random.Generator, desc: RobotDescription, reach: Reach, seed: int, bottles: int, kinds: int) -> SceneSpec | None:
     top = sm.table_top(desc)
     n, k = bottles, kinds
@@ -295,40 +300,14 @@ def _draw_bottles(rng: np.random.Generator, desc: RobotDescription, reach: Reach
             cells = [c for c in _cells(tray, 2 * BOTTLE_RADIUS) if c not in in_tray[tray.name]]
             x, y = cells[int(rng.integers(0, len(cells)))]
             in_tray[tray.name].append((x, y))
-            objects.append(
-                ObjectSpec(
-                    name,
-                    f"{label}_bottle",
-                    "cylinder",
-                    (BOTTLE_RADIUS, BOTTLE_HEIGHT),
-                    (x, y, top + BOTTLE_HEIGHT / 2),
-                    tray.name,
-                    SIDES,
-                    words + ", already in its tray",
-                    BOTTLE_MASS,
-                    rgba,
-                )
-            )
+            objects.append(_bottle(name, label, (x, y, top + BOTTLE_HEIGHT / 2), tray.name, words + ", already in its tray", rgba))
             continue
         spot = place(f"area_{i + 1}", BOTTLE_SPOT, "area", "", _side_range(rng), lambda arms: True, 2 * BOTTLE_RADIUS)
         if spot is None:
             return None
         locations[-1] = replace(spot, description=f"where {name} stands, {_side_words(spot.center[1])}")
         dx, dy = (float(v) for v in rng.uniform(-0.01, 0.01, size=2))
-        objects.append(
-            ObjectSpec(
-                name,
-                f"{label}_bottle",
-                "cylinder",
-                (BOTTLE_RADIUS, BOTTLE_HEIGHT),
-                (spot.center[0] + dx, spot.center[1] + dy, top + BOTTLE_HEIGHT / 2),
-                spot.name,
-                SIDES,
-                words,
-                BOTTLE_MASS,
-                rgba,
-            )
-        )
+        objects.append(_bottle(name, label, (spot.center[0] + dx, spot.center[1] + dy, top + BOTTLE_HEIGHT / 2), spot.name, words, rgba))
     goal = {f"bottle_{i + 1}": trays[kind_of[i]].name for i in order}
     what = "medicine" if scheme == "medicine" else "patient"
     task = (
