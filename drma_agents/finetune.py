@@ -72,10 +72,11 @@ class TrainConfig:
     log_every: int = 5
     calibrate_steps: int = 3  # with a time budget and no max_steps: size the run from the first steps' speed
     llama_cpp_src: str | None = None  # where convert_lora_to_gguf.py is (see lora_gguf.converter_dir)
+    init_from: str | None = None  # a checkpoint (last.pt) whose LoRA weights start this run (warm start)
 
     def hyper(self) -> dict[str, Any]:
         d = asdict(self)
-        for k in ("dataset", "out", "ckpt_dir", "base_model", "llama_cpp_src"):
+        for k in ("dataset", "out", "ckpt_dir", "base_model", "llama_cpp_src", "init_from"):
             d.pop(k)
         return d
 
@@ -276,6 +277,7 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=0.0)
     st = TrainState(total=cfg.max_steps if cfg.max_steps is not None else (epoch_total if sized else 0))
     ckpt = ckdir / "last.pt"
+    init = _warm_start(cfg, model) if cfg.init_from and not resume else None
     if resume:
         if not ckpt.is_file():
             raise TrainingError(f"nothing to resume: no checkpoint {ckpt}")
@@ -286,6 +288,7 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
         set_peft_model_state_dict(model, saved["lora"])
         opt.load_state_dict(saved["optimizer"])
         st = TrainState(**saved["state"])
+        init = saved.get("init")
         if cfg.max_steps is not None:  # a resumed run may be given a new length (the schedule follows it)
             st.total = cfg.max_steps
         torch.set_rng_state(saved["torch_rng"])
@@ -301,6 +304,7 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
                 "torch_rng": torch.get_rng_state(),
                 "dataset_sha256": _datasets_sha(cfg),
                 "identity": cfg.identity(),
+                "init": init,
             },
             tmp,
         )
@@ -360,6 +364,7 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
         "base_model": {"file": base.name, "sha256": sha256_file(base)},
         "dataset": {"examples": len(rows), "files": [{"file": Path(p).name, "sha256": sha256_file(p), "spec": _dataset_spec(p)} for p in cfg.dataset]},
         "hyper": cfg.hyper(),
+        "init_from": init,
         "targets": list(TARGETS),
         "trainable_parameters": sum(p.numel() for p in params),
         "loss_curve": [list(x) for x in st.losses],
@@ -378,6 +383,32 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
     _plot_loss(st.losses, out / "loss.png")
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2), encoding="utf-8")
     return manifest
+
+
+def _warm_start(cfg: TrainConfig, model: Any) -> dict[str, Any]:
+    """Load the LoRA weights of ``cfg.init_from`` into ``model`` (same rank, alpha and layers);
+    returns the lineage the manifest records: the checkpoint's hash, steps and datasets."""
+    import torch
+    from peft import set_peft_model_state_dict
+
+    path = Path(str(cfg.init_from))
+    if not path.is_file():
+        raise TrainingError(f"--init-from {path}: no such checkpoint")
+    saved = torch.load(path, weights_only=False)
+    theirs = saved.get("identity", {})
+    clash = {k: (theirs.get(k), getattr(cfg, k)) for k in ("rank", "alpha", "top_layers") if theirs.get(k) != getattr(cfg, k)}
+    if clash:
+        raise TrainingError(f"--init-from {path}: its LoRA shape differs ({', '.join(f'{k} {a} there, {b} here' for k, (a, b) in clash.items())})")
+    set_peft_model_state_dict(model, saved["lora"])
+    log.info("warm start from %s (step %d)", path, saved["state"]["step"])
+    return {
+        "file": path.name,
+        "sha256": sha256_file(path),
+        "steps": saved["state"]["step"],
+        "examples_seen": saved["state"]["examples"],
+        "dataset_sha256": saved["dataset_sha256"],
+        "init": saved.get("init"),
+    }
 
 
 def _datasets_sha(cfg: TrainConfig) -> list[str]:

@@ -94,6 +94,17 @@ def test_detours_and_refusals_are_labelled_with_the_optimum_from_that_state(desc
     assert check_step(layout, initial_state(layout), plan) == []
 
 
+def test_the_observation_names_each_objects_goal_and_the_arms_that_reach_it(desc) -> None:
+    layout = build_scene("bottles-1", desc, 0).layout
+    state = initial_state(layout)
+    text = prompts.observation_text(layout, state)
+    assert text.startswith(
+        "bottle_1 in left_area (left_arm), goes to left_tray (left_arm); bottle_2 in right_area (right_arm), goes to right_tray (right_arm)."
+    )
+    placed = state.with_object(type(state.obj("bottle_1"))("bottle_1", "left_tray", layout.location("left_tray").center))
+    assert "bottle_1 in left_tray (left_arm): done;" in prompts.observation_text(layout, placed)
+
+
 def test_write_jsonl_returns_the_file_hash(tmp_path, desc) -> None:
     import hashlib
 

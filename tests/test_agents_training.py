@@ -31,6 +31,27 @@ def test_smoke_training_writes_an_adapter_llama_cpp_loads_and_a_manifest(tmp_pat
     assert main(["--json", "agents", "train", "--smoke", "--resume", "--out", str(out), "--ckpt-dir", str(tmp_path / "ckpt")]) == 0
     again = json.loads(capsys.readouterr().out)
     assert again["steps"] == 2 and again["loss_curve"] == m["loss_curve"]
+    # A warm start takes the LoRA weights of that checkpoint and records where they came from.
+    warm = tmp_path / "warm"
+    ckpt = tmp_path / "ckpt" / "last.pt"
+    assert main(["--json", "agents", "train", "--smoke", "--init-from", str(ckpt), "--out", str(warm), "--ckpt-dir", str(tmp_path / "ckpt2")]) == 0
+    w = json.loads(capsys.readouterr().out)
+    assert w["init_from"]["steps"] == 2 and len(w["init_from"]["sha256"]) == 64
+    assert w["init_from"]["dataset_sha256"] == [saved["dataset"]["files"][0]["sha256"]]
+
+
+def test_a_warm_start_of_another_lora_shape_is_refused_naming_the_difference(tmp_path) -> None:
+    import torch
+
+    from drma_agents.finetune import TrainConfig, TrainingError, _warm_start
+
+    ckpt = tmp_path / "last.pt"
+    torch.save({"identity": {"rank": 16, "alpha": 32, "top_layers": 12}, "lora": {}, "state": {"step": 5, "examples": 40}}, ckpt)
+    cfg = TrainConfig([], str(tmp_path), str(tmp_path), rank=4, alpha=8, top_layers=12, init_from=str(ckpt))
+    with pytest.raises(TrainingError, match="rank 16 there, 4 here"):
+        _warm_start(cfg, model=None)
+    with pytest.raises(TrainingError, match="no such checkpoint"):
+        _warm_start(TrainConfig([], str(tmp_path), str(tmp_path), init_from=str(tmp_path / "none.pt")), model=None)
 
 
 def test_train_without_a_dataset_is_a_clear_error(tmp_path, capsys) -> None:

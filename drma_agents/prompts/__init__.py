@@ -34,16 +34,17 @@ def template(name: str) -> Template:
     return Template(resources.files(__package__).joinpath(f"{name}.md").read_text(encoding="utf-8"))
 
 
+def _who(sides: tuple[str, ...]) -> str:
+    return "both" if set(sides) == {"left", "right"} else (" and ".join(AGENT_OF[s] for s in sides) or "no arm")
+
+
 def scene_text(layout: SceneLayout) -> str:
     """Element 1: the locations (with the arms that reach them and room, if limited) and the objects, in words."""
-
-    def who(sides: tuple[str, ...]) -> str:
-        return "both" if set(sides) == {"left", "right"} else (" and ".join(AGENT_OF[s] for s in sides) or "no arm")
 
     def room(loc) -> str:
         return "" if loc.capacity is None else f"; holds {loc.capacity}"
 
-    locs = ", ".join(f"{loc.name} ({who(loc.reachable_by)}{room(loc)})" for loc in layout.locations)
+    locs = ", ".join(f"{loc.name} ({_who(loc.reachable_by)}{room(loc)})" for loc in layout.locations)
     objs = ", ".join(f"{o.name} ({o.kind.replace('_', ' ')})" for o in layout.objects)
     return f"{locs}. Objects: {objs}."
 
@@ -73,13 +74,28 @@ def constraints_text(layout: SceneLayout) -> str:
 
 
 def observation_text(layout: SceneLayout, state: WorldState) -> str:
-    """Element 3: where everything is now."""
-    objs = "; ".join(f"{o.name} held by {AGENT_OF[o.held_by]}" if o.held_by else f"{o.name} in {o.location}" for o in state.objects)
+    """Element 3: where everything is now and, for a goal object, where it goes and which
+    arms reach both places. The goal and the reach are element 1 restated beside each object:
+    the plan turns on them, and a small model reads them best where it reads the state."""
+
+    def reach(name: str) -> str:
+        return f"{name} ({_who(layout.location(name).reachable_by)})"
+
+    objs = []
+    for o in state.objects:
+        now = f"{o.name} held by {AGENT_OF[o.held_by]}" if o.held_by else f"{o.name} in {reach(o.location)}"
+        goal = layout.goal.get(o.name)
+        if goal is None:
+            objs.append(now)
+        elif o.held_by is None and o.location == goal:
+            objs.append(f"{now}: done")
+        else:
+            objs.append(f"{now}, goes to {reach(goal)}")
     arms = []
     for a in state.arms:
         where = "home" if a.at == HOME else f"above {a.at}"
         arms.append(f"{AGENT_OF[a.side]}: {where}, holds {a.holding or 'nothing'}.")
-    return f"{objs}. " + " ".join(arms)
+    return "; ".join(objs) + ". " + " ".join(arms)
 
 
 def feedback_text(feedback: list[str]) -> str:

@@ -41,7 +41,10 @@ from ..world import AGENT_OF, HOME, SIDE_OF, ArmState, ObjectState, WorldState, 
 EXTRA_STEPS = 10  # past the step limit, the oracle still heads for the goal (the run fails, but shows how far it was)
 
 _ROUND_RE = re.compile(r"^3\. Round (\d+) of (\d+)\. (.*)$", re.MULTILINE)
-_OBJ_RE = re.compile(r"(\S+) (?:in (\S+?)|held by (left_arm|right_arm))[;.](?: |$)")
+# "bottle_1 in area_1 (left_arm), goes to bed_2_tray (right_arm);" — the reach and the goal
+# beside an object restate the scene and are skipped.
+_REACH = r"(?: \([^)]*\))?"
+_OBJ_RE = re.compile(rf"(\S+) (?:in (\S+?){_REACH}|held by (left_arm|right_arm))(?:, goes to \S+{_REACH}|: done)?[;.](?: |$)")
 _ARM_RE = re.compile(r"(left_arm|right_arm): (?:home|above (\S+?)), holds (nothing|\S+?)\.(?: |$)")
 _ATTEMPT_RE = re.compile(r"^- attempt \d+: ", re.MULTILINE)
 

@@ -71,6 +71,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     t.add_argument("--ckpt-dir", type=Path, default=None, help="checkpoints (default: OUT/ckpt); keep it outside git")
     t.add_argument("--resume", action="store_true", help="continue from CKPT_DIR/last.pt")
+    t.add_argument("--init-from", type=Path, default=None, metavar="CKPT", help="start from the LoRA weights of another run's checkpoint (last.pt)")
     t.add_argument("--base-model", default=None, help="base GGUF (default: the embedded provider's SmolLM2-135M-Instruct)")
     t.add_argument("--rank", type=int, default=16)
     t.add_argument("--alpha", type=int, default=32)
@@ -196,6 +197,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         time_budget_s=args.time_budget * 60.0 if args.time_budget else None,
         log_every=1 if args.smoke else 5,
         llama_cpp_src=args.llama_cpp_src,
+        init_from=str(args.init_from) if args.init_from else None,
     )
     try:
         m = train(cfg, resume=args.resume)
