@@ -103,7 +103,18 @@ class EmbeddedClient:
             t0 = time.perf_counter()
             try:
                 lora = {"lora_path": str(self.adapter)} if self.adapter else {}
-                self._llm = Llama(model_path=str(self.path), n_ctx=self.n_ctx, n_threads=self.n_threads, seed=self.seed, verbose=False, **lora)
+                # n_threads_batch too: left unset, llama-cpp-python gives batches (every prompt)
+                # all the machine's cores, and with another job on the other core each batched
+                # decode then waits on a descheduled thread (measured ~0.5 s per decode, 2 cores).
+                self._llm = Llama(
+                    model_path=str(self.path),
+                    n_ctx=self.n_ctx,
+                    n_threads=self.n_threads,
+                    n_threads_batch=self.n_threads,
+                    seed=self.seed,
+                    verbose=False,
+                    **lora,
+                )
             except (ValueError, RuntimeError) as exc:
                 raise ProviderError(f"llama.cpp cannot load {self.path}: {exc}") from None
             self.load_s = time.perf_counter() - t0
@@ -210,43 +221,64 @@ def _eval_prompt(llm: Any, prompt: list[int]) -> None:
     llm.eval(prompt[k:])
 
 
+def _split_at(seqs: list[list[int]], members: list[int], depth: int) -> int:
+    """The first position from ``depth`` on where the ``members`` differ (or one ends)."""
+    q = seqs[members[0]]
+    d = depth
+    while d < len(q) and all(len(seqs[i]) > d and seqs[i][d] == q[d] for i in members):
+        d += 1
+    return d
+
+
+def _decode_run(llm: Any, tokens: list[int], pos: int) -> np.ndarray:
+    """Evaluate ``tokens`` from position ``pos`` in one decode and return the log-probabilities
+    after each of them (one row per token).
+
+    Written against llama-cpp-python's internals (``_batch``, ``_ctx``) because ``Llama.eval``
+    keeps the logits of every position only with ``logits_all``, which also copies n_ctx ×
+    n_vocab scores per call; one batch of k tokens costs about what two single-token decodes
+    do here, k single decodes k times that."""
+    llm._ctx.kv_cache_seq_rm(-1, pos, -1)
+    llm._batch.set_batch(batch=tokens, n_past=pos, logits_all=True)
+    llm._ctx.decode(llm._batch)
+    llm.input_ids[pos : pos + len(tokens)] = tokens
+    llm.n_tokens = pos + len(tokens)
+    return _log_softmax(np.ctypeslib.as_array(llm._ctx.get_logits(), shape=(len(tokens), llm.n_vocab())))
+
+
 def _choose_greedy(llm: Any, prompt: list[int], seqs: list[list[int]]) -> int:
-    """Index of the option taken part by part (see :meth:`EmbeddedClient.choose`)."""
-    _eval_prompt(llm, prompt)
-    lp, pos, depth = _next_logprobs(llm), len(prompt), 0
+    """Index of the option taken part by part (see :meth:`EmbeddedClient.choose`).
+
+    The tokens every remaining option shares are evaluated in one batch (with the prompt, at
+    the start); at a branch point each branch's run — its tokens up to where it branches again,
+    or its end — is scored in one decode."""
     members = list(range(len(seqs)))
+    depth = _split_at(seqs, members, 0)
+    _eval_prompt(llm, prompt + seqs[0][:depth])
+    lp, pos = _next_logprobs(llm), len(prompt) + depth
     while len(members) > 1:
         groups: dict[int, list[int]] = {}
         for i in members:
             groups.setdefault(seqs[i][depth], []).append(i)
-        if len(groups) == 1:  # one way on: take the token
-            (tok,) = groups
-            llm.n_tokens = pos
-            llm.eval([tok])
-            lp, pos, depth = _next_logprobs(llm), pos + 1, depth + 1
-            continue
-        best: tuple[float, int] | None = None
-        for tok, group in groups.items():  # each branch scored up to where it branches again (or ends)
-            total, d = float(lp[tok]), depth + 1
-            q = seqs[group[0]]
-            llm.n_tokens = pos
-            llm.eval([tok])
-            while d < len(q) and all(len(seqs[i]) > d and seqs[i][d] == q[d] for i in group):
-                total += float(_next_logprobs(llm)[q[d]])
-                if d + 1 < len(q):
-                    llm.eval([q[d]])
-                d += 1
+        best: tuple[float, list[int], list[int]] | None = None
+        for tok, group in groups.items():
+            run = seqs[group[0]][depth : _split_at(seqs, group, depth + 1)]
+            total = float(lp[tok])
+            if len(run) > 1:
+                rows = _decode_run(llm, run[:-1], pos)
+                total += float(sum(rows[k, run[k + 1]] for k in range(len(run) - 1)))
             # Summed, not averaged: the tokens a branch runs on alone (e.g. the format after a
             # one-word action like "Place") are near-certain and add ~0; a per-token mean
             # inflated exactly those branches, so Place/Reset/Wait won where the model wanted
             # a Move To (measured: issue 16, docs/benchmark.md).
-            score = total
-            if best is None or score > best[0]:
-                best = (score, tok)
-        members = groups[best[1]]
-        llm.n_tokens = pos
-        llm.eval([best[1]])
-        lp, pos, depth = _next_logprobs(llm), pos + 1, depth + 1
+            if best is None or total > best[0]:
+                best = (total, group, run)
+        assert best is not None
+        _, members, run = best
+        if len(members) > 1:  # on to the next branch point
+            llm.n_tokens = pos
+            llm.eval(run)
+            lp, pos, depth = _next_logprobs(llm), pos + len(run), depth + len(run)
     return members[0]
 
 
