@@ -179,7 +179,7 @@ def scored_options(layout: SceneLayout, state: WorldState, round_no: int, final:
     every joint step that breaks no symbolic rule now and has no idle action
     (:func:`skills.idle`; Wait for both if no step is left)."""
 
-    steps = [s for s in feasible_steps(layout, state) if not (idle(state, "left", s.left) or idle(state, "right", s.right))]
+    steps = [s for s in feasible_steps(layout, state) if not (idle(layout, state, "left", s.left) or idle(layout, state, "right", s.right))]
     steps = steps or [StepPlan(Action(Skill.WAIT), Action(Skill.WAIT))]
     return [plan_text(round_no, s) if final else proposal_text(s) for s in steps]
 

@@ -276,13 +276,21 @@ def feasible_steps(layout: SceneLayout, state: WorldState) -> list[StepPlan]:
     return [s for s in joint_steps(layout) if not check_step(layout, state, s)]
 
 
-def idle(state: WorldState, side: str, action: Action) -> bool:
+def idle(layout: SceneLayout, state: WorldState, side: str, action: Action) -> bool:
     """An action that changes nothing useful: Reset at home, Move To where the arm already is,
-    or Move To with an empty cup (Grasp approaches by itself). No fewest-steps plan uses one
-    (the search prunes them too); Wait is not idle in this sense, it lets the other arm act."""
+    Move To with an empty cup (Grasp approaches by itself), Place right where the held object
+    was picked up short of its goal (it lies as it lay), or Grasp of an object resting in its goal location
+    (nothing the goal needs moves it again). No fewest-steps plan uses one; Wait is not idle
+    in this sense, it lets the other arm act."""
     arm = state.arm(side)
     if action.skill is Skill.RESET:
         return arm.at == HOME
     if action.skill is Skill.MOVE_TO:
         return arm.holding is None or action.target == arm.at
+    if action.skill is Skill.PLACE and arm.holding is not None:
+        came_from = state.obj(arm.holding).location
+        return arm.at == came_from and came_from != layout.goal.get(arm.holding)
+    if action.skill is Skill.GRASP and action.target in layout.goal:
+        obj = state.obj(action.target)
+        return obj.held_by is None and obj.location == layout.goal[action.target]
     return False

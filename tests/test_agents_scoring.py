@@ -20,7 +20,7 @@ from drma_agents.replay import replay
 from drma_agents.runner import RunConfig, run_task
 from drma_agents.search import fewest_steps
 from drma_agents.session import symbolic_world
-from drma_agents.skills import check_step
+from drma_agents.skills import Skill, check_step
 from drma_agents.transcript import Transcript
 from drma_agents.world import initial_state
 
@@ -108,3 +108,33 @@ def test_a_run_scored_in_one_decode_matches_token_by_token_scoring(desc) -> None
         # Batched and single-token Q4_1 kernels round differently (≈ 0.015 nats per token
         # measured); a position off by one would be off by tens of nats.
         assert got == pytest.approx(want, rel=0.02)
+
+
+@pytest.mark.parametrize("family", ["bottles", "blocks", "rope"])
+def test_an_optimal_step_stays_among_the_options_and_no_undo_is_offered(desc, family) -> None:
+    """The idle actions left out of scored decoding (skills.idle) never cost a step: in every
+    state of the optimal rollouts of training seeds 0-5 some offered step is optimal, and
+    neither putting an object back where it was just grasped (short of its goal) nor re-grasping a placed one is
+    offered."""
+    from drma_agents.skills import apply_step
+    from drma_agents.solvable import ValidatedSearch
+    from drma_sim.families import generate_scene
+
+    for seed in range(6):
+        layout = generate_scene(family, seed, desc, solver=ValidatedSearch(desc)).layout
+        limit = max(layout.max_steps, 16)
+        state = initial_state(layout)
+        plan = fewest_steps(layout, max_steps=limit).plan
+        for r, best in enumerate(plan, 1):
+            offered = [parse_plan(parse_turn(o).plan, r) for o in scored_options(layout, state, r, True)]
+            left = len(plan) - r + 1
+            after = [fewest_steps(layout, start=apply_step(layout, state, s), max_steps=limit).plan for s in offered]
+            assert any(p is not None and len(p) == left - 1 for p in after), (family, seed, r)
+            for side in ("left", "right"):
+                arm = state.arm(side)
+                came_from = state.obj(arm.holding).location if arm.holding else None
+                if came_from is not None and arm.at == came_from and came_from != layout.goal.get(arm.holding):
+                    assert not any(getattr(s, side).skill is Skill.PLACE for s in offered), (family, seed, r)
+            done = {n for n, loc in layout.goal.items() if state.obj(n).location == loc and state.obj(n).held_by is None}
+            assert not any(a.skill is Skill.GRASP and a.target in done for s in offered for a in (s.left, s.right)), (family, seed, r)
+            state = apply_step(layout, state, best)
