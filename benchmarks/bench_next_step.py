@@ -38,11 +38,12 @@ def main() -> None:
     ap.add_argument("--seeds", default="1000-1004")
     ap.add_argument("--adapter", default=None, help="GGUF LoRA, none, or the shipped one (default)")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--part-by-part", action="store_true", help="score the options part by part (left arm, then right) instead of in full")
     ap.add_argument("--random", action="store_true", help="the random-feasible policy's expected accuracy instead of a model's")
     args = ap.parse_args()
     a, _, b = args.seeds.partition("-")
     desc = load_description(None)
-    client = None if args.random else EmbeddedClient(adapter=args.adapter, n_threads=args.threads)
+    client = None if args.random else EmbeddedClient(adapter=args.adapter, n_threads=args.threads, exhaustive=not args.part_by_part)
     hits = n = 0
     lat = []
     for seed in range(int(a), int(b or a) + 1):

@@ -85,29 +85,42 @@ def test_embedded_model_scores_the_feasible_steps(desc) -> None:
     first = client.choose(msgs, options)
     assert first.content in options and first.prompt_tokens > 100
     assert client.choose(msgs, options).content == first.content  # deterministic, and the cached prompt is reused
+    assert client.choose(msgs, options[:1]).content == options[0]  # one option: nothing to compare, no crash
+    assert EmbeddedClient(adapter="none", exhaustive=False).choose(msgs, options).content in options  # part by part
+
+
+def _token_by_token(llm, prompt: list[int], seq: list[int]) -> float:
+    """The definition: one single-token decode per token of ``seq`` after ``prompt``."""
+    from drma_agents.providers.embedded import _eval_prompt, _next_logprobs
+
+    _eval_prompt(llm, prompt)
+    total = 0.0
+    for k, tok in enumerate(seq):
+        total += float(_next_logprobs(llm)[tok])
+        llm.n_tokens = len(prompt) + k
+        llm.eval([tok])
+    return total
 
 
 @pytest.mark.slow
-def test_a_run_scored_in_one_decode_matches_token_by_token_scoring(desc) -> None:
+def test_options_scored_in_one_decode_each_match_token_by_token_scoring(desc) -> None:
     from drma_agents import prompts
     from drma_agents.providers.chat_tokens import chat_formatter, prompt_tokens
-    from drma_agents.providers.embedded import EmbeddedClient, _decode_run, _score_options
+    from drma_agents.providers.embedded import EmbeddedClient, _score_options
 
     layout = build_scene("bottles-1", desc, 0).layout
     state = initial_state(layout)
     msgs = [{"role": "system", "content": prompts.single_system(layout)}, {"role": "user", "content": prompts.single_turn(layout, state, 1, [])}]
-    client = EmbeddedClient(adapter="none", n_threads=1)
-    llm = client._load()
+    llm = EmbeddedClient(adapter="none", n_threads=1)._load()
     prompt = prompt_tokens(llm, msgs, chat_formatter(llm))
     seqs = [llm.tokenize(o.encode(), add_bos=False, special=True) for o in scored_options(layout, state, 1, True)[:3]]
-    one_by_one = _score_options(llm, prompt, seqs)  # one single-token decode per tree node
-    for seq, want in zip(seqs, one_by_one):
-        llm.n_tokens = len(prompt) - 1
-        rows = _decode_run(llm, [prompt[-1], *seq[:-1]], len(prompt) - 1)  # the whole option in one decode
-        got = sum(float(rows[k, seq[k]]) for k in range(len(seq)))
-        # Batched and single-token Q4_1 kernels round differently (≈ 0.015 nats per token
-        # measured); a position off by one would be off by tens of nats.
-        assert got == pytest.approx(want, rel=0.02)
+    batched = _score_options(llm, prompt, seqs)  # leaves out the beginning all options share
+    exact = [_token_by_token(llm, prompt, seq) for seq in seqs]
+    for i in range(1, len(seqs)):
+        # Batched and single-token Q4_1 kernels round differently (measured: up to 0.24 nats on
+        # one token, 0.5 over an option); a position off by one is off by tens of nats.
+        assert batched[i] - batched[0] == pytest.approx(exact[i] - exact[0], abs=1.0)
+    assert max(range(len(seqs)), key=batched.__getitem__) == max(range(len(seqs)), key=exact.__getitem__)
 
 
 @pytest.mark.parametrize("family", ["bottles", "blocks", "rope"])

@@ -71,7 +71,7 @@ class EmbeddedClient:
         n_ctx: int = 2048,
         n_threads: int = 2,
         seed: int = 0,
-        exhaustive: bool = False,
+        exhaustive: bool = True,
     ) -> None:
         self.path = Path(model) if model else default_model_path()
         if not self.path.is_file():
@@ -170,11 +170,13 @@ class EmbeddedClient:
     def choose(self, messages: list[Message], options: list[str], *, seed: int = 0) -> Reply:
         """The reply among ``options`` the model finds most likely after ``messages``.
 
-        Default (``exhaustive=False`` at construction): part by part — where the options
-        branch (the left arm's action, then the right arm's), the branch whose tokens up to
-        its next branch point have the highest summed log-probability is taken; a third or less
-        of the decodes of scoring every option in full (``exhaustive=True``: the option with
-        the highest summed log-probability)."""
+        Default (``exhaustive=True`` at construction): the option with the highest summed
+        log-probability, every option scored in full, one decode each. ``exhaustive=False``:
+        part by part — where the options branch (the left arm's action, then the right arm's),
+        the branch whose tokens up to its next branch point score highest is taken; fewer
+        decodes, but the left arm's action is fixed before the right arm's is weighed
+        (measured on 65 held-out states with one adapter: 53.8 % optimal part by part, 63.1 %
+        in full; docs/benchmark.md)."""
         if not options:
             raise ValueError("choose() needs at least one option")
         from .chat_tokens import chat_formatter, prompt_tokens
@@ -285,27 +287,18 @@ def _choose_greedy(llm: Any, prompt: list[int], seqs: list[list[int]]) -> int:
 def _score_options(llm: Any, prompt: list[int], seqs: list[list[int]]) -> list[float]:
     """Sum of log-probabilities of each token sequence after ``prompt``.
 
-    Written by hand: llama-cpp-python scores only generated tokens. The options are walked
-    as a token tree on the KV cache — a shared beginning is evaluated once — one token per
-    decode (a decode that returns the logits of every token of a batch costs ~70x a one-token
-    decode here), rolling the cache back to each branch point as ``Llama.generate`` does for
-    its prefix reuse; the prompt's cached prefix from the previous call is reused too."""
-    _eval_prompt(llm, prompt)
-    scores = [0.0] * len(seqs)
-
-    def walk(members: list[int], depth: int, lp: np.ndarray, pos: int) -> None:
-        groups: dict[int, list[int]] = {}
-        for i in members:
-            if depth < len(seqs[i]):
-                groups.setdefault(seqs[i][depth], []).append(i)
-        for tok, group in groups.items():
-            for i in group:
-                scores[i] += float(lp[tok])
-            deeper = [i for i in group if depth + 1 < len(seqs[i])]
-            if deeper:
-                llm.n_tokens = pos
-                llm.eval([tok])
-                walk(deeper, depth + 1, _next_logprobs(llm), pos + 1)
-
-    walk(list(range(len(seqs))), 0, _next_logprobs(llm), len(prompt))
+    Written by hand: llama-cpp-python scores only generated tokens. The beginning all options
+    share is evaluated once, with the prompt (its cached prefix from the previous call is
+    reused); then each option's rest runs in one decode from there (:func:`_decode_run`)."""
+    # At least each option's last token is scored (one option alone is shared whole).
+    depth = min(_split_at(seqs, list(range(len(seqs))), 0), min(len(q) for q in seqs) - 1)
+    _eval_prompt(llm, prompt + seqs[0][:depth])
+    lp, pos = _next_logprobs(llm), len(prompt) + depth
+    scores = []
+    for q in seqs:
+        total = float(lp[q[depth]])
+        if len(q) > depth + 1:
+            rows = _decode_run(llm, q[depth:-1], pos)
+            total += float(sum(rows[k, q[depth + 1 + k]] for k in range(len(q) - depth - 1)))
+        scores.append(total)
     return scores
