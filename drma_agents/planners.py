@@ -16,7 +16,7 @@ from . import prompts
 from .dialogue import Agent, CallStats, LLMSettings, Proposal, ask_llm, dialogue_round, masks, scored_options
 from .llm import LLMClient
 from .parse import FormatError, parse_turn, plan_schema
-from .skills import Failure
+from .skills import Failure, StepPlan
 from .transcript import Transcript
 from .world import WorldState
 
@@ -27,7 +27,19 @@ class Planner(Protocol):
     mode: str  # "drma" or "single"
     stats: CallStats
 
-    def propose(self, layout: SceneLayout, state: WorldState, round_no: int, attempt: int, feedback: list[str], transcript: Transcript) -> Proposal: ...
+    def propose(
+        self,
+        layout: SceneLayout,
+        state: WorldState,
+        round_no: int,
+        attempt: int,
+        feedback: list[str],
+        transcript: Transcript,
+        refused: tuple[StepPlan, ...] = (),
+    ) -> Proposal:
+        """One plan proposal; ``refused``: the steps the validator refused in this same state
+        (feedback mode), which scored decoding no longer offers."""
+        ...
 
 
 @dataclass
@@ -41,9 +53,18 @@ class DRMAPlanner:
     mode: str = "drma"
     stats: CallStats = field(default_factory=CallStats)
 
-    def propose(self, layout: SceneLayout, state: WorldState, round_no: int, attempt: int, feedback: list[str], transcript: Transcript) -> Proposal:
+    def propose(
+        self,
+        layout: SceneLayout,
+        state: WorldState,
+        round_no: int,
+        attempt: int,
+        feedback: list[str],
+        transcript: Transcript,
+        refused: tuple[StepPlan, ...] = (),
+    ) -> Proposal:
         agents = (Agent("left", self.left), Agent("right", self.right))
-        return dialogue_round(agents, layout, state, round_no, attempt, feedback, self.settings, transcript, self.stats, self.max_turns)
+        return dialogue_round(agents, layout, state, round_no, attempt, feedback, self.settings, transcript, self.stats, self.max_turns, refused)
 
 
 @dataclass
@@ -55,7 +76,16 @@ class SingleAgentPlanner:
     mode: str = "single"
     stats: CallStats = field(default_factory=CallStats)
 
-    def propose(self, layout: SceneLayout, state: WorldState, round_no: int, attempt: int, feedback: list[str], transcript: Transcript) -> Proposal:
+    def propose(
+        self,
+        layout: SceneLayout,
+        state: WorldState,
+        round_no: int,
+        attempt: int,
+        feedback: list[str],
+        transcript: Transcript,
+        refused: tuple[StepPlan, ...] = (),
+    ) -> Proposal:
         mask = masks(layout, state, ("left", "right")) if self.settings.masked else {"left": None, "right": None}
         messages = [
             {"role": "system", "content": prompts.single_system(layout)},
@@ -71,7 +101,7 @@ class SingleAgentPlanner:
             transcript,
             self.stats,
             schema=plan_schema(round_no, mask["left"], mask["right"]),
-            options=functools.partial(scored_options, layout, state, round_no, True),
+            options=functools.partial(scored_options, layout, state, round_no, True, refused),
             round=round_no,
             attempt=attempt,
             turn=0,

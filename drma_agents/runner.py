@@ -39,6 +39,7 @@ from drma_hw.scene import SceneLayout
 from .environment import Environment
 from .parse import FormatError, parse_plan
 from .planners import Planner
+from .skills import StepPlan
 from .transcript import Transcript, layout_to_dict
 from .validation import Validator
 from .world import WorldState, state_from_observation
@@ -112,6 +113,7 @@ def run_task(
     steps = plans = 0
     failures: dict[str, int] = {}
     carry: list[str] = []  # feedback mode: why the last executed step was refused
+    refused: list[StepPlan] = []  # feedback mode: steps the validator refused since the last executed one (same state)
     state: WorldState | None = None
     success = False
     rounds = 0
@@ -130,7 +132,7 @@ def run_task(
         executable = None
         keyframes = None
         for attempt in range(1, K + 1):
-            proposal = planner.propose(plan_layout, state, round_no, attempt, fh if cfg.feedback else [], tr)
+            proposal = planner.propose(plan_layout, state, round_no, attempt, fh if cfg.feedback else [], tr, tuple(refused))
             plans += 1
             tr.write(
                 "proposal",
@@ -160,6 +162,11 @@ def run_task(
                 break
             failures[failure.stage] = failures.get(failure.stage, 0) + 1
             fh.append(failure.reason)
+            if proposal.format_failure is None and failure.stage != "format":
+                try:
+                    refused.append(parse_plan(proposal.plan_fields, round_no))
+                except FormatError:
+                    pass  # not a step: nothing to leave out
         if not cfg.feedback:
             steps += 1  # the robot spends the step whatever it was asked to do
             if executable is None:
@@ -172,6 +179,7 @@ def run_task(
         elif executable is not None:
             outcome = env.execute(executable, keyframes)
             steps += 1
+            refused = []  # a new state: what was refused in the old one may be right now
             tr.write("step", round=round_no, plan=executable.as_dict(), ok=outcome.ok, reason=outcome.reason, duration_s=outcome.duration_s)
             if not outcome.ok:
                 failures["execution"] = failures.get("execution", 0) + 1

@@ -20,7 +20,7 @@ from drma_agents.replay import replay
 from drma_agents.runner import RunConfig, run_task
 from drma_agents.search import fewest_steps
 from drma_agents.session import symbolic_world
-from drma_agents.skills import Skill, check_step
+from drma_agents.skills import Failure, Skill, check_step
 from drma_agents.transcript import Transcript
 from drma_agents.world import initial_state
 
@@ -151,3 +151,41 @@ def test_an_optimal_step_stays_among_the_options_and_no_undo_is_offered(desc, fa
             done = {n for n, loc in layout.goal.items() if state.obj(n).location == loc and state.obj(n).held_by is None}
             assert not any(a.skill is Skill.GRASP and a.target in done for s in offered for a in (s.left, s.right)), (family, seed, r)
             state = apply_step(layout, state, best)
+
+
+class _RefusingOnce:
+    """The real validator, but the first time it sees ``step`` it refuses it as unsafe."""
+
+    def __init__(self, validator, step: str) -> None:
+        self.validator, self.step, self.refusals = validator, step, 0
+
+    def validate(self, plan_fields, round_no, state, q):
+        from drma_agents.validation import Verdict
+
+        plan = parse_plan(plan_fields, round_no)
+        if str(plan) == self.step and not self.refusals:
+            self.refusals += 1
+            return Verdict(False, plan, Failure("safety", "unsafe plan: the arms would collide (test)"))
+        return self.validator.validate(plan_fields, round_no, state, q)
+
+
+def test_a_step_refused_in_a_state_is_not_offered_again_in_that_state(desc, tmp_path) -> None:
+    layout = build_scene("bottles-1", desc, 0).layout
+    first = fewest_steps(layout).plan[0]
+    rec = [plan_text(1, first)]
+    validator, env = symbolic_world(desc, layout)
+    # The same choice again after its refusal: the script provider refuses a reply that is not
+    # among the options, so this fails exactly when the refused step is still offered.
+    planner = SingleAgentPlanner(ScriptReplies.of(rec * 2).client("central"), LLMSettings(decoding="score"))
+    with pytest.raises(ProviderError, match="not one of the"):
+        run_task(layout, planner, _RefusingOnce(validator, str(first)), env, RunConfig(max_replans=2, max_rounds=1), Transcript())
+    # Another step after the refusal is taken, and once a step ran, the refused one is back.
+    other = next(s for s in scored_options(layout, initial_state(layout), 1, True) if parse_plan(parse_turn(s).plan, 1) != first)
+    validator, env = symbolic_world(desc, layout)
+    planner = SingleAgentPlanner(ScriptReplies.of([rec[0], other]).client("central"), LLMSettings(decoding="score"))
+    path = tmp_path / "t.jsonl"
+    with Transcript(path) as tr:
+        result = run_task(layout, planner, _RefusingOnce(validator, str(first)), env, RunConfig(max_replans=2, max_rounds=1), tr)
+    assert result.steps == 1 and result.plans == 2
+    calls = [json.loads(line) for line in path.read_text().splitlines() if '"llm_call"' in line]
+    assert rec[0] in calls[0]["options"] and rec[0] not in calls[1]["options"]
