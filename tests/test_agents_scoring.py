@@ -124,11 +124,10 @@ def test_options_scored_in_one_decode_each_match_token_by_token_scoring(desc) ->
 
 
 @pytest.mark.parametrize("family", ["bottles", "blocks", "rope"])
-def test_an_optimal_step_stays_among_the_options_and_no_undo_is_offered(desc, family) -> None:
+def test_an_optimal_step_stays_among_the_options_and_no_placed_object_is_grasped_again(desc, family) -> None:
     """The idle actions left out of scored decoding (skills.idle) never cost a step: in every
     state of the optimal rollouts of training seeds 0-5 some offered step is optimal, and
-    neither putting an object back where it was just grasped (short of its goal) nor re-grasping a placed one is
-    offered."""
+    re-grasping a placed object is not offered."""
     from drma_agents.skills import apply_step
     from drma_agents.solvable import ValidatedSearch
     from drma_sim.families import generate_scene
@@ -143,11 +142,6 @@ def test_an_optimal_step_stays_among_the_options_and_no_undo_is_offered(desc, fa
             left = len(plan) - r + 1
             after = [fewest_steps(layout, start=apply_step(layout, state, s), max_steps=limit).plan for s in offered]
             assert any(p is not None and len(p) == left - 1 for p in after), (family, seed, r)
-            for side in ("left", "right"):
-                arm = state.arm(side)
-                came_from = state.obj(arm.holding).location if arm.holding else None
-                if came_from is not None and arm.at == came_from and came_from != layout.goal.get(arm.holding):
-                    assert not any(getattr(s, side).skill is Skill.PLACE for s in offered), (family, seed, r)
             done = {n for n, loc in layout.goal.items() if state.obj(n).location == loc and state.obj(n).held_by is None}
             assert not any(a.skill is Skill.GRASP and a.target in done for s in offered for a in (s.left, s.right)), (family, seed, r)
             state = apply_step(layout, state, best)
@@ -189,3 +183,15 @@ def test_a_step_refused_in_a_state_is_not_offered_again_in_that_state(desc, tmp_
     assert result.steps == 1 and result.plans == 2
     calls = [json.loads(line) for line in path.read_text().splitlines() if '"llm_call"' in line]
     assert rec[0] in calls[0]["options"] and rec[0] not in calls[1]["options"]
+
+
+def test_an_object_can_be_put_back_where_it_was_just_grasped(desc) -> None:
+    """The way out of a wrong grasp (e.g. the other arm's bottle taken from the hand-over
+    area) is to set it down again; without it the arm can only carry it to and fro."""
+    from drma_agents.skills import Action, StepPlan, apply_step
+
+    layout = build_scene("bottles-1", desc, 0).layout
+    state = apply_step(layout, initial_state(layout), StepPlan(Action(Skill.GRASP, "bottle_1"), Action(Skill.WAIT)))
+    assert state.arm("left").holding == "bottle_1" and state.arm("left").at == state.obj("bottle_1").location
+    offered = [parse_plan(parse_turn(o).plan, 2) for o in scored_options(layout, state, 2, True)]
+    assert any(s.left.skill is Skill.PLACE for s in offered)
