@@ -174,14 +174,15 @@ def ask_llm(
     return call_llm(client, who, messages, schema, settings, seed, transcript, stats, **where)
 
 
-def scored_options(layout: SceneLayout, state: WorldState, round_no: int, final: bool, refused: tuple[StepPlan, ...] = ()) -> list[str]:
+def scored_options(layout: SceneLayout, state: WorldState, round_no: int, final: bool, excluded: tuple[StepPlan, ...] = ()) -> list[str]:
     """The replies scored decoding chooses from: the plan (``final``) or the proposal of
     every joint step that breaks no symbolic rule now, has no idle action
-    (:func:`skills.idle`) and is not among ``refused`` (what the validator refused in this
-    state: feedback the model need not learn to read); Wait for both if no step is left."""
+    (:func:`skills.idle`) and is not among ``excluded`` (what the validator refused in this
+    state, or what was already taken from it: see ``runner.run_task``); Wait for both if no
+    step is left."""
 
     steps = [
-        s for s in feasible_steps(layout, state) if not (idle(layout, state, "left", s.left) or idle(layout, state, "right", s.right)) and s not in refused
+        s for s in feasible_steps(layout, state) if not (idle(layout, state, "left", s.left) or idle(layout, state, "right", s.right)) and s not in excluded
     ]
     steps = steps or [StepPlan(Action(Skill.WAIT), Action(Skill.WAIT))]
     return [plan_text(round_no, s) if final else proposal_text(s) for s in steps]
@@ -206,10 +207,10 @@ def dialogue_round(
     transcript: Transcript,
     stats: CallStats,
     max_turns: int = 4,
-    refused: tuple[StepPlan, ...] = (),
+    excluded: tuple[StepPlan, ...] = (),
 ) -> Proposal:
     """Run the dialogue of one planning attempt and return the deciding message's plan
-    (``refused``: steps scored decoding no longer offers, see :func:`scored_options`)."""
+    (``excluded``: steps scored decoding no longer offers, see :func:`scored_options`)."""
     max_turns = max(2, max_turns)
     opener = (round_no - 1) % 2  # left opens odd rounds, right opens even ones
     turns: list[tuple[str, str]] = []
@@ -235,7 +236,7 @@ def dialogue_round(
             transcript,
             stats,
             schema=schema,
-            options=functools.partial(scored_options, layout, state, round_no, final, refused),
+            options=functools.partial(scored_options, layout, state, round_no, final, excluded),
             round=round_no,
             attempt=attempt,
             turn=k,

@@ -35,10 +35,10 @@ class Planner(Protocol):
         attempt: int,
         feedback: list[str],
         transcript: Transcript,
-        refused: tuple[StepPlan, ...] = (),
+        excluded: tuple[StepPlan, ...] = (),
     ) -> Proposal:
-        """One plan proposal; ``refused``: the steps the validator refused in this same state
-        (feedback mode), which scored decoding no longer offers."""
+        """One plan proposal; ``excluded``: steps scored decoding no longer offers in this state
+        (refused by the validator here, or already taken from here: see ``runner.run_task``)."""
         ...
 
 
@@ -61,10 +61,10 @@ class DRMAPlanner:
         attempt: int,
         feedback: list[str],
         transcript: Transcript,
-        refused: tuple[StepPlan, ...] = (),
+        excluded: tuple[StepPlan, ...] = (),
     ) -> Proposal:
         agents = (Agent("left", self.left), Agent("right", self.right))
-        return dialogue_round(agents, layout, state, round_no, attempt, feedback, self.settings, transcript, self.stats, self.max_turns, refused)
+        return dialogue_round(agents, layout, state, round_no, attempt, feedback, self.settings, transcript, self.stats, self.max_turns, excluded)
 
 
 @dataclass
@@ -84,7 +84,7 @@ class SingleAgentPlanner:
         attempt: int,
         feedback: list[str],
         transcript: Transcript,
-        refused: tuple[StepPlan, ...] = (),
+        excluded: tuple[StepPlan, ...] = (),
     ) -> Proposal:
         mask = masks(layout, state, ("left", "right")) if self.settings.masked else {"left": None, "right": None}
         messages = [
@@ -101,7 +101,7 @@ class SingleAgentPlanner:
             transcript,
             self.stats,
             schema=plan_schema(round_no, mask["left"], mask["right"]),
-            options=functools.partial(scored_options, layout, state, round_no, True, refused),
+            options=functools.partial(scored_options, layout, state, round_no, True, excluded),
             round=round_no,
             attempt=attempt,
             turn=0,

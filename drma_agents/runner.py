@@ -114,6 +114,12 @@ def run_task(
     failures: dict[str, int] = {}
     carry: list[str] = []  # feedback mode: why the last executed step was refused
     refused: list[StepPlan] = []  # feedback mode: steps the validator refused since the last executed one (same state)
+    # Steps already executed from each situation. Back in a situation, the step taken from it
+    # last time led round in a circle, so scored decoding does not offer it again: the small
+    # model otherwise repeats a loop to the round limit (held-out seed 1001: the arm that put a
+    # bottle down for the hand-over took it back, four times). Decodings that generate freely
+    # are not constrained by it.
+    taken: dict[tuple, list[StepPlan]] = {}
     state: WorldState | None = None
     success = False
     rounds = 0
@@ -132,7 +138,8 @@ def run_task(
         executable = None
         keyframes = None
         for attempt in range(1, K + 1):
-            proposal = planner.propose(plan_layout, state, round_no, attempt, fh if cfg.feedback else [], tr, tuple(refused))
+            excluded = (*refused, *taken.get(state.situation(), ()))
+            proposal = planner.propose(plan_layout, state, round_no, attempt, fh if cfg.feedback else [], tr, excluded)
             plans += 1
             tr.write(
                 "proposal",
@@ -167,6 +174,8 @@ def run_task(
                     refused.append(parse_plan(proposal.plan_fields, round_no))
                 except FormatError:
                     pass  # not a step: nothing to leave out
+        if executable is not None:
+            taken.setdefault(state.situation(), []).append(executable)
         if not cfg.feedback:
             steps += 1  # the robot spends the step whatever it was asked to do
             if executable is None:

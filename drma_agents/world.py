@@ -73,6 +73,12 @@ class WorldState:
         """Identity for search: positions rounded to a millimetre (computed once per state)."""
         return self._key
 
+    def situation(self) -> tuple:
+        """What the skill rules see: where each object is and who holds it, where each arm is
+        and what it holds; no positions (on the twin they differ by millimetres from one
+        observation of the same situation to the next)."""
+        return (tuple((o.name, o.location, o.held_by) for o in self.objects), self.arms)
+
 
 @dataclass
 class Observation:

@@ -195,3 +195,22 @@ def test_an_object_can_be_put_back_where_it_was_just_grasped(desc) -> None:
     assert state.arm("left").holding == "bottle_1" and state.arm("left").at == state.obj("bottle_1").location
     offered = [parse_plan(parse_turn(o).plan, 2) for o in scored_options(layout, state, 2, True)]
     assert any(s.left.skill is Skill.PLACE for s in offered)
+
+
+def test_a_step_taken_from_a_situation_is_not_offered_again_when_the_task_comes_back_to_it(desc) -> None:
+    """Grasp, put back, grasp: the second grasp leaves the situation the first one left (the
+    arm above the bottle's area, holding it), so putting it back again would go round the same
+    circle and is no longer offered."""
+    from drma_agents.skills import Action, StepPlan
+
+    layout = build_scene("bottles-1", desc, 0).layout
+    grasp = StepPlan(Action(Skill.GRASP, "bottle_1"), Action(Skill.WAIT))
+    place = StepPlan(Action(Skill.PLACE), Action(Skill.WAIT))
+    script = [plan_text(r, s) for r, s in enumerate([grasp, place, grasp, place], 1)]
+    validator, env = symbolic_world(desc, layout)
+    planner = SingleAgentPlanner(ScriptReplies.of(script).client("central"), LLMSettings(decoding="score"))
+    with pytest.raises(ProviderError, match="reply 4 is not one of the"):
+        run_task(layout, planner, validator, env, RunConfig(max_replans=1, max_rounds=4), Transcript())
+    validator, env = symbolic_world(desc, layout)  # up to there it is allowed
+    planner = SingleAgentPlanner(ScriptReplies.of(script[:3]).client("central"), LLMSettings(decoding="score"))
+    assert run_task(layout, planner, validator, env, RunConfig(max_replans=1, max_rounds=3), Transcript()).steps == 3
