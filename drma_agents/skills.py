@@ -278,17 +278,22 @@ def feasible_steps(layout: SceneLayout, state: WorldState) -> list[StepPlan]:
 
 def idle(layout: SceneLayout, state: WorldState, side: str, action: Action) -> bool:
     """An action that changes nothing useful: Reset at home, Move To where the arm already is,
-    Move To with an empty cup (Grasp approaches by itself), or Grasp of an object resting in
-    its goal location (nothing the goal needs moves it again). No fewest-steps plan uses one;
-    Wait is not idle in this sense, it lets the other arm act. Placing an object back where
-    it was just grasped is not idle: after a wrong grasp (the other arm's bottle taken from
-    the hand-over area) it is the way out, and leaving it out trapped the arm (measured:
-    held-out seeds 1001 and 1004 carried the bottle to and fro until the round limit)."""
+    Move To with an empty cup (Grasp approaches by itself), Place right where the held object
+    was picked up by an arm that reaches the object's goal (carrying it there is never worse),
+    or Grasp of an object resting in its goal location (nothing the goal needs moves it again).
+    No fewest-steps plan uses one; Wait is not idle in this sense, it lets the other arm act.
+    An arm that does not reach the goal may put the object back: after a wrong grasp (the
+    other arm's bottle taken from the hand-over area) that is the way out, and leaving it out
+    trapped the arm (held-out seeds 1001 and 1004 carried the bottle to and fro until the
+    round limit)."""
     arm = state.arm(side)
     if action.skill is Skill.RESET:
         return arm.at == HOME
     if action.skill is Skill.MOVE_TO:
         return arm.holding is None or action.target == arm.at
+    if action.skill is Skill.PLACE and arm.holding is not None and arm.at == state.obj(arm.holding).location:
+        goal = layout.goal.get(arm.holding)
+        return goal is not None and goal != arm.at and side in layout.location(goal).reachable_by
     if action.skill is Skill.GRASP and action.target in layout.goal:
         obj = state.obj(action.target)
         return obj.held_by is None and obj.location == layout.goal[action.target]
