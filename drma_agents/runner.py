@@ -164,16 +164,13 @@ def run_task(
                 verdict_dict = verdict.as_dict()
                 if verdict.ok:
                     executable, keyframes = verdict.plan, verdict.keyframes
+                elif verdict.plan is not None:  # a well-formed step refused: not offered again in this state
+                    refused.append(verdict.plan)
             tr.write("verdict", round=round_no, attempt=attempt, **verdict_dict)
             if verdict_ok:
                 break
             failures[failure.stage] = failures.get(failure.stage, 0) + 1
             fh.append(failure.reason)
-            if proposal.format_failure is None and failure.stage != "format":
-                try:
-                    refused.append(parse_plan(proposal.plan_fields, round_no))
-                except FormatError:
-                    pass  # not a step: nothing to leave out
         if executable is not None:
             taken.setdefault(state.situation(), []).append(executable)
         if not cfg.feedback:
