@@ -10,7 +10,9 @@ period late skips the deadlines it missed (counted as skipped) instead of bursti
 up; the trajectory is *not* skipped ahead with them — a skipped sample would double the
 step, which the supervisor would clamp anyway — so the motion stretches a little instead.
 The garbage collector is kept out of the hot path: collected before the run, disabled
-during it, and given a young-generation pass only in ticks with slack to spare.
+during it, and given a young-generation pass only in ticks with slack to spare. The heap as
+it is when a loop first holds (libraries, models, the robot) is frozen out of later full
+collections, which would otherwise stop every thread for ~100 ms in the middle of a hold.
 
 ``realtime=False`` runs ticks back to back without sleeping, for backends whose ``sync()``
 advances simulated time (the twin) and for tests.
@@ -232,6 +234,7 @@ class ControlLoop:
         self._holding = hold_when_idle
         self.idle_result: ExecutionResult | None = None  # how a hold ended, if it ended on its own
         self.hold_run: _Run | None = None  # the running (or last) hold, for diagnostics and tests
+        self._heap_frozen = False
 
     @classmethod
     def for_robot(cls, backend: Backend, desc: RobotDescription, period: float, **options: Any) -> ControlLoop:
@@ -271,6 +274,15 @@ class ControlLoop:
             return
         self._hold_quit.clear()
         self.idle_result = None
+        if not self._heap_frozen:
+            # The planner runs beside the hold and triggers full collections; each one walked
+            # the whole heap with the GIL held (measured: up to 96 ms in a test process), so
+            # two SYNC answers in a row came late and the hold faulted "stale". Frozen objects
+            # are never walked again; garbage already frozen with them is never freed (a
+            # one-off: everything younger than middle-aged is collected first).
+            gc.collect(1)
+            gc.freeze()
+            self._heap_frozen = True
         t = threading.Thread(target=self._hold_worker, name="control-loop-hold", daemon=True)
         self._hold_thread = t
         be.attach_idle(self._stop_hold)
@@ -289,6 +301,7 @@ class ControlLoop:
         be, sup = self.backend, self.supervisor
         stats = LoopStats(self.period, True, late_threshold=self.late_fraction * self.period)
         run = self.hold_run = _Run(None, None, stats, 0, realtime=True)
+        old_switch = sys.getswitchinterval()
         try:
             with be.lock:
                 if be.lifecycle != Lifecycle.ACTIVE:
@@ -297,6 +310,10 @@ class ControlLoop:
                     state = be.read()
                     if sup.fault is None:
                         sup.seed(state.q)
+            # As in execute(): the planner's thread runs beside the hold; a shorter slice
+            # bounds how long the bus threads wait for the GIL (MuJoCo releases it on every
+            # physics step of the emulated plant: 5 ms each at the default interval).
+            sys.setswitchinterval(min(old_switch, self.period / 20))
             run.deadline = time.monotonic()
             while not self._hold_quit.is_set():
                 self._wait(run, realtime=True)
@@ -308,6 +325,8 @@ class ControlLoop:
         except BaseException as exc:
             log.exception("hold between motions could not start: e-stop")
             self._safe_estop(Fault("loop", "hold_failed", f"{type(exc).__name__}: {exc}", time.monotonic()))
+        finally:
+            sys.setswitchinterval(old_switch)
         if run.ending is not None:
             self.idle_result = run.ending
             log.error("hold between motions ended %s: %s", run.ending.status, run.ending.stop_reason)

@@ -254,6 +254,34 @@ def test_the_hold_between_motions_keeps_sync_and_supervision_running(rig, desc):
         loop.execute(plan_joint_move(desc, be.read().q, desc.home, PERIOD))
 
 
+def test_the_hold_keeps_its_cycles_while_the_planner_churns_the_heap(rig, desc):
+    """The planner's thread runs beside the hold: pure-Python work that makes cyclic garbage
+    (full collections) must not starve the bus threads into a stale-feedback fault. The hold
+    works with a short GIL slice and the heap it found frozen; both undone when it ends."""
+    import gc
+    import sys
+
+    be, spy = rig
+    default_switch = sys.getswitchinterval()
+    loop = _short_motion(be, desc)
+    assert gc.get_freeze_count() > 0
+    deadline = time.monotonic() + 5.0
+    while (loop.hold_run is None or loop.hold_run.stats.ticks < 2) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    ticks = loop.hold_run.stats.ticks
+    assert ticks >= 2
+    deadline = time.monotonic() + 1.0
+    while time.monotonic() < deadline:  # ~1 s of "planning": lists that point at themselves
+        junk = [[] for _ in range(2000)]
+        for a in junk:
+            a.append(a)
+        assert sys.getswitchinterval() <= PERIOD / 20
+    assert loop.idle_result is None and be.master.faults() == () and be.lifecycle.value == "active"
+    assert loop.hold_run.stats.ticks > ticks  # it kept cycling throughout
+    loop.release()
+    assert sys.getswitchinterval() == default_switch
+
+
 def test_disabling_stops_the_hold_without_a_fault(rig, desc):
     be, spy = rig
     _short_motion(be, desc)
