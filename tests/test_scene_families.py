@@ -141,7 +141,7 @@ def test_generated_scene_is_solvable_in_its_limit_and_its_optimum_passes_full_va
     lay = scene.layout
     plan = fewest_steps(lay).plan
     assert plan is not None and len(plan) == scene.spec.extra["source"]["optimum"]
-    assert lay.max_steps == (PAPER_STEP_LIMIT if len(plan) <= PAPER_STEP_LIMIT else len(plan) + STEP_MARGIN)
+    assert lay.max_steps == max(PAPER_STEP_LIMIT, len(plan) + STEP_MARGIN)  # slack in every scene, the paper's 10 the floor
     validator, env = symbolic_world(desc, lay)  # IK, collisions and the attractor motion path, as drma-hw run validates
     for step in plan:
         verdict = validator.validate_plan(step, env.state, env.q)
