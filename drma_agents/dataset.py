@@ -12,8 +12,12 @@ own mistakes lead to; the label there is the optimum *from that state*). Per sta
 - single agent: the central planner's plan;
 - with refusal feedback (element 5): the reason a wrong plan was refused, then the optimum.
 
+With a ``policy`` (DAgger proper), a rollout follows a planner's own choices instead of
+the random detours, so the states are those the planner reaches — after its own mistakes —
+and each is labelled with the optimum from there.
+
 Deterministic: everything follows from :class:`DatasetSpec` (its ``seed`` and the scene
-seeds). **Scene seeds 0–999 only**: seeds from :data:`FIRST_EVAL_SEED` on are kept for
+seeds; with a policy, also the policy, named in ``spec.policy``). **Scene seeds 0–999 only**: seeds from :data:`FIRST_EVAL_SEED` on are kept for
 evaluation, and asking for them here is an error.
 """
 
@@ -26,7 +30,7 @@ import os
 import random
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any, Callable, Iterator, Protocol
 
 from drma_hw.scene import SceneLayout
 
@@ -68,6 +72,7 @@ class DatasetSpec:
     wrong_proposal: float = 0.15  # probability that the DRMA opener's proposal is a wrong step
     modes: list[str] = field(default_factory=lambda: ["drma", "single"])
     rollouts: int = 1  # rollouts per scene and seed
+    policy: str | None = None  # the planner rollouts follow (DAgger), e.g. "embedded, adapter sha256 …"; None: optimum + detours
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -144,11 +149,21 @@ def _examples_at(
         )
 
 
-def rollout_examples(layout: SceneLayout, spec: DatasetSpec, rng: random.Random, meta: dict[str, Any]) -> Iterator[Example]:
-    """Examples along one rollout of ``layout`` (optimal steps, random feasible detours)."""
+class Policy(Protocol):
+    """A planner's next step: what DAgger rollouts follow (e.g.
+    :func:`drma_agents.planners.single_agent_step` on the tuned model)."""
+
+    def __call__(self, layout: SceneLayout, state: WorldState, round_no: int, excluded: tuple[StepPlan, ...]) -> StepPlan: ...
+
+
+def rollout_examples(layout: SceneLayout, spec: DatasetSpec, rng: random.Random, meta: dict[str, Any], policy: Policy | None = None) -> Iterator[Example]:
+    """Examples along one rollout of ``layout``: optimal steps with random feasible detours,
+    or, with ``policy``, the policy's own steps (a step it already took from the same
+    situation is not offered again, as in ``runner.run_task``)."""
     state = initial_state(layout)
     limit = max(layout.max_steps, 16)
     plan: tuple[StepPlan, ...] = ()
+    taken: dict[tuple, list[StepPlan]] = {}
     for round_no in range(1, layout.max_steps + 1):
         if goal_reached(layout, state):
             return
@@ -162,7 +177,15 @@ def rollout_examples(layout: SceneLayout, spec: DatasetSpec, rng: random.Random,
         yield from _examples_at(layout, state, round_no, best, spec, rng, meta, [])
         if rng.random() < spec.feedback:
             yield from _examples_at(layout, state, round_no, best, spec, rng, meta, [_refusal(layout, state, round_no, best, rng)])
-        if rng.random() < spec.off_path:
+        if policy is not None:
+            before = taken.setdefault(state.situation(), [])
+            step = policy(layout, state, round_no, tuple(before))
+            before.append(step)
+            if step != best:
+                state = apply_step(layout, state, step)
+                plan = ()
+                continue
+        elif rng.random() < spec.off_path:
             detours = [s for s in joint_steps(layout) if s != best and not check_step(layout, state, s)]
             if detours:
                 state = apply_step(layout, state, rng.choice(detours))
@@ -175,19 +198,23 @@ def rollout_examples(layout: SceneLayout, spec: DatasetSpec, rng: random.Random,
 LayoutFactory = Callable[[str, int], SceneLayout]
 
 
-def generate(spec: DatasetSpec, layout_of: LayoutFactory) -> Iterator[Example]:
-    """Every example of ``spec``; ``layout_of(scene, seed)`` builds a scene's layout.
-    Raises :class:`DatasetError` at once (not on first use) for evaluation seeds."""
+def generate(spec: DatasetSpec, layout_of: LayoutFactory, policy: Policy | None = None) -> Iterator[Example]:
+    """Every example of ``spec``; ``layout_of(scene, seed)`` builds a scene's layout; rollouts
+    follow ``policy`` if given (``spec.policy`` must name it, for the manifest). Raises
+    :class:`DatasetError` at once (not on first use) for evaluation seeds."""
     check_training_seeds(spec.seeds)
-    return _generate(spec, layout_of)
+    if (policy is None) != (spec.policy is None):
+        raise DatasetError("a policy and its name in the spec (spec.policy) go together" if policy is not None else f"spec names the policy {spec.policy!r} but none was given")
+    return _generate(spec, layout_of, policy)
 
 
-def _generate(spec: DatasetSpec, layout_of: LayoutFactory) -> Iterator[Example]:
+def _generate(spec: DatasetSpec, layout_of: LayoutFactory, policy: Policy | None) -> Iterator[Example]:
     for scene in spec.scenes:
         for seed in spec.seeds:
             layout = layout_of(scene, seed)
             for r in range(spec.rollouts):
-                yield from rollout_examples(layout, spec, _rng(spec, scene, seed, r), {"scene": scene, "scene_seed": seed, "rollout": r})
+                meta = {"scene": scene, "scene_seed": seed, "rollout": r, **({"policy": True} if policy is not None else {})}
+                yield from rollout_examples(layout, spec, _rng(spec, scene, seed, r), meta, policy)
 
 
 def write_jsonl(examples: Iterator[Example], path: Any) -> tuple[int, str]:

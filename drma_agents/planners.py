@@ -15,7 +15,7 @@ from drma_hw.scene import SceneLayout
 from . import prompts
 from .dialogue import Agent, CallStats, LLMSettings, Proposal, ask_llm, dialogue_round, masks, scored_options
 from .llm import LLMClient
-from .parse import FormatError, parse_turn, plan_schema
+from .parse import FormatError, parse_plan, parse_turn, plan_schema
 from .skills import Failure, StepPlan
 from .transcript import Transcript
 from .world import WorldState
@@ -112,3 +112,16 @@ class SingleAgentPlanner:
         except FormatError as exc:
             return Proposal(None, Failure("format", str(exc)), "central")
         return Proposal(turn.plan, None, "central", [("central", turn.message)])
+
+
+def single_agent_step(client: LLMClient, layout: SceneLayout, state: WorldState, round_no: int, excluded: tuple[StepPlan, ...] = ()) -> StepPlan:
+    """The step the single-agent planner's scored decoding picks in ``state`` (no feedback):
+    the central prompt, the feasible non-idle steps not in ``excluded`` as the options —
+    what :class:`SingleAgentPlanner` asks in round ``round_no``'s first attempt. ``client``
+    must score (``choose``): the policy that DAgger-style datasets follow."""
+    messages = [
+        {"role": "system", "content": prompts.single_system(layout)},
+        {"role": "user", "content": prompts.single_turn(layout, state, round_no, [])},
+    ]
+    reply = client.choose(messages, scored_options(layout, state, round_no, True, excluded))  # type: ignore[attr-defined]  # scoring clients only
+    return parse_plan(parse_turn(reply.content).plan, round_no)

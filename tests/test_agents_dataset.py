@@ -111,3 +111,32 @@ def test_write_jsonl_returns_the_file_hash(tmp_path, desc) -> None:
     spec = DatasetSpec(["rope"], [0], off_path=0.0, feedback=0.0, modes=["single"])
     n, digest = write_jsonl(generate(spec, _layout_of(desc)), tmp_path / "r.jsonl")
     assert n == 4 and digest == hashlib.sha256((tmp_path / "r.jsonl").read_bytes()).hexdigest()
+
+
+def test_dagger_rollouts_follow_the_policy_and_label_each_state_with_the_optimum(desc) -> None:
+    from drma_agents.dialogue import scored_options
+    from drma_agents.skills import apply_step
+
+    layout = build_scene("bottles-1", desc, 0).layout
+    chosen: list[tuple] = []
+
+    def last_offered(lay, state, round_no, excluded):
+        # a poor policy: the last step offered (never the optimum here), then whatever is left
+        step = parse_plan(parse_turn(scored_options(lay, state, round_no, True, excluded)[-1]).plan, round_no)
+        chosen.append((state.situation(), step))
+        return step
+
+    with pytest.raises(DatasetError, match="go together"):
+        generate(DatasetSpec(["bottles-1"], [0]), _layout_of(desc), last_offered)
+    spec = DatasetSpec(["bottles-1"], [0], feedback=0.0, modes=["single"], policy="last offered")
+    examples = list(generate(spec, _layout_of(desc), last_offered))
+    assert len(examples) == len(chosen) > 4  # one state per round the policy played
+    state, off_path = initial_state(layout), 0
+    for e, (situation, step) in zip(examples, chosen):
+        off_path += step != parse_plan(parse_turn(e.reply).plan, e.meta["round"])
+        assert e.meta["policy"] and situation == state.situation()  # the states are the policy's own
+        best = parse_plan(parse_turn(e.reply).plan, e.meta["round"])
+        left = len(fewest_steps(layout, start=state, max_steps=16).plan)
+        assert len(fewest_steps(layout, start=apply_step(layout, state, best), max_steps=16).plan or ()) == left - 1  # the label is optimal there
+        state = apply_step(layout, state, step)
+    assert off_path >= 2  # it left the optimal path, and was followed there

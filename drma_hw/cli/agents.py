@@ -60,6 +60,14 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--modes", type=comma_list(("drma", "single")), default=["drma", "single"], metavar="drma,single", help="comma-separated (default: drma,single)"
     )
     d.add_argument("--rollouts", type=int, default=1, help="rollouts per scene and seed")
+    d.add_argument(
+        "--policy",
+        default=None,
+        metavar="ADAPTER|shipped",
+        help="DAgger: rollouts follow the embedded model's single-agent scored choices (with this GGUF LoRA adapter, or the shipped one) "
+        "instead of the optimum and random detours; every state is still labelled with the optimum",
+    )
+    d.add_argument("--threads", type=int, default=1, help="--policy: llama.cpp threads (default 1)")
     d.add_argument("-o", "--out", type=Path, required=True, metavar="FILE", help="JSONL file to write (its spec goes beside it as FILE.spec.json)")
     d.set_defaults(func=cmd_dataset)
     t = asub.add_parser("train", help="LoRA fine-tuning of the embedded model on a dataset (needs the [train] extra)")
@@ -152,8 +160,22 @@ def cmd_dataset(args: argparse.Namespace) -> int:
     from drma_agents.dataset import DatasetSpec, generate, write_jsonl
 
     scenes = (args.tasks if args.tasks is not None else [] if args.family else list(SCENES)) + [f"family:{f}" for f in args.family]
-    spec = DatasetSpec(scenes, list(args.seeds), args.seed, args.off_path, args.feedback_rate, args.wrong_proposal, list(args.modes), args.rollouts)
-    n, digest = write_jsonl(generate(spec, layout_factory(args)), args.out)
+    policy = policy_name = None
+    if args.policy is not None:
+        import functools
+        import hashlib
+
+        from drma_agents.planners import single_agent_step
+        from drma_agents.providers.embedded import EmbeddedClient
+
+        client = EmbeddedClient(adapter=None if args.policy == "shipped" else args.policy, n_threads=args.threads)
+        if client.adapter is None:
+            raise ValueError("--policy: no adapter to follow (give a GGUF LoRA file, or 'shipped' where one ships)")
+        adapter = Path(client.adapter)
+        policy_name = f"embedded {client.path.name} + {adapter.name} (sha256 {hashlib.sha256(adapter.read_bytes()).hexdigest()}), single-agent scored"
+        policy = functools.partial(single_agent_step, client)
+    spec = DatasetSpec(scenes, list(args.seeds), args.seed, args.off_path, args.feedback_rate, args.wrong_proposal, list(args.modes), args.rollouts, policy_name)
+    n, digest = write_jsonl(generate(spec, layout_factory(args), policy), args.out)
     meta = {"spec": spec.as_dict(), "examples": n, "sha256": digest, "file": str(args.out)}
     Path(str(args.out) + ".spec.json").write_text(json.dumps(meta, indent=2), encoding="utf-8")
     emit(args, meta, f"{n} examples -> {args.out} (sha256 {digest[:16]}…)")
