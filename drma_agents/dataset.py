@@ -204,7 +204,9 @@ def generate(spec: DatasetSpec, layout_of: LayoutFactory, policy: Policy | None 
     :class:`DatasetError` at once (not on first use) for evaluation seeds."""
     check_training_seeds(spec.seeds)
     if (policy is None) != (spec.policy is None):
-        raise DatasetError("a policy and its name in the spec (spec.policy) go together" if policy is not None else f"spec names the policy {spec.policy!r} but none was given")
+        raise DatasetError(
+            "a policy and its name in the spec (spec.policy) go together" if policy is not None else f"spec names the policy {spec.policy!r} but none was given"
+        )
     return _generate(spec, layout_of, policy)
 
 

@@ -174,7 +174,9 @@ def cmd_dataset(args: argparse.Namespace) -> int:
         adapter = Path(client.adapter)
         policy_name = f"embedded {client.path.name} + {adapter.name} (sha256 {hashlib.sha256(adapter.read_bytes()).hexdigest()}), single-agent scored"
         policy = functools.partial(single_agent_step, client)
-    spec = DatasetSpec(scenes, list(args.seeds), args.seed, args.off_path, args.feedback_rate, args.wrong_proposal, list(args.modes), args.rollouts, policy_name)
+    spec = DatasetSpec(
+        scenes, list(args.seeds), args.seed, args.off_path, args.feedback_rate, args.wrong_proposal, list(args.modes), args.rollouts, policy=policy_name
+    )
     n, digest = write_jsonl(generate(spec, layout_factory(args), policy), args.out)
     meta = {"spec": spec.as_dict(), "examples": n, "sha256": digest, "file": str(args.out)}
     Path(str(args.out) + ".spec.json").write_text(json.dumps(meta, indent=2), encoding="utf-8")
