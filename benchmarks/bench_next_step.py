@@ -22,9 +22,9 @@ import time
 from drma_hw.description import load_description
 from drma_sim.families import generate_scene
 
-from drma_agents import prompts
 from drma_agents.dialogue import scored_options
 from drma_agents.parse import parse_plan, parse_turn
+from drma_agents.planners import single_agent_step
 from drma_agents.providers.embedded import EmbeddedClient
 from drma_agents.search import fewest_steps
 from drma_agents.solvable import ValidatedSearch
@@ -61,11 +61,9 @@ def main() -> None:
                 print(json.dumps({"seed": seed, "round": r, "options": len(options), "optimal_share": round(share, 3)}), flush=True)
                 state = apply_step(layout, state, best)
                 continue
-            msgs = [{"role": "system", "content": prompts.single_system(layout)}, {"role": "user", "content": prompts.single_turn(layout, state, r, [])}]
             t0 = time.perf_counter()
-            reply = client.choose(msgs, options)
+            step = single_agent_step(client, layout, state, r)  # the options above, scored on the single-agent prompt
             lat.append(time.perf_counter() - t0)
-            step = parse_plan(parse_turn(reply.content).plan, r)
             after = fewest_steps(layout, start=apply_step(layout, state, step), max_steps=limit).plan
             ok = after is not None and len(after) == left - 1
             hits, n = hits + ok, n + 1
