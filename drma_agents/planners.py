@@ -67,6 +67,14 @@ class DRMAPlanner:
         return dialogue_round(agents, layout, state, round_no, attempt, feedback, self.settings, transcript, self.stats, self.max_turns, excluded)
 
 
+def _single_messages(layout: SceneLayout, state: WorldState, round_no: int, feedback: list[str]) -> list[dict[str, str]]:
+    """The central planner's chat: its system prompt and this round's turn."""
+    return [
+        {"role": "system", "content": prompts.single_system(layout)},
+        {"role": "user", "content": prompts.single_turn(layout, state, round_no, feedback)},
+    ]
+
+
 @dataclass
 class SingleAgentPlanner:
     """One central LLM plans both arms."""
@@ -87,10 +95,7 @@ class SingleAgentPlanner:
         excluded: tuple[StepPlan, ...] = (),
     ) -> Proposal:
         mask = masks(layout, state, ("left", "right")) if self.settings.masked else {"left": None, "right": None}
-        messages = [
-            {"role": "system", "content": prompts.single_system(layout)},
-            {"role": "user", "content": prompts.single_turn(layout, state, round_no, feedback)},
-        ]
+        messages = _single_messages(layout, state, round_no, feedback)
         seed = self.settings.seed * 100_003 + round_no * 1009 + attempt * 31
         reply = ask_llm(
             self.client,
@@ -119,9 +124,5 @@ def single_agent_step(client: LLMClient, layout: SceneLayout, state: WorldState,
     the central prompt, the feasible non-idle steps not in ``excluded`` as the options —
     what :class:`SingleAgentPlanner` asks in round ``round_no``'s first attempt. ``client``
     must score (``choose``): the policy that DAgger-style datasets follow."""
-    messages = [
-        {"role": "system", "content": prompts.single_system(layout)},
-        {"role": "user", "content": prompts.single_turn(layout, state, round_no, [])},
-    ]
-    reply = client.choose(messages, scored_options(layout, state, round_no, True, excluded))  # type: ignore[attr-defined]  # scoring clients only
+    reply = client.choose(_single_messages(layout, state, round_no, []), scored_options(layout, state, round_no, True, excluded))  # type: ignore[attr-defined]  # scoring clients only
     return parse_plan(parse_turn(reply.content).plan, round_no)

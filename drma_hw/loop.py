@@ -41,6 +41,7 @@ end it. Only for backends whose devices run on the wall clock (``Backend.wall_cl
 
 from __future__ import annotations
 
+import contextlib
 import enum
 import gc
 import logging
@@ -50,7 +51,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -301,7 +302,6 @@ class ControlLoop:
         be, sup = self.backend, self.supervisor
         stats = LoopStats(self.period, True, late_threshold=self.late_fraction * self.period)
         run = self.hold_run = _Run(None, None, stats, 0, realtime=True)
-        old_switch = sys.getswitchinterval()
         try:
             with be.lock:
                 if be.lifecycle != Lifecycle.ACTIVE:
@@ -310,23 +310,20 @@ class ControlLoop:
                     state = be.read()
                     if sup.fault is None:
                         sup.seed(state.q)
-            # As in execute(): the planner's thread runs beside the hold; a shorter slice
-            # bounds how long the bus threads wait for the GIL (MuJoCo releases it on every
-            # physics step of the emulated plant: 5 ms each at the default interval).
-            sys.setswitchinterval(min(old_switch, self.period / 20))
-            run.deadline = time.monotonic()
-            while not self._hold_quit.is_set():
-                self._wait(run, realtime=True)
-                with be.lock:
-                    if self._hold_quit.is_set() or be.lifecycle != Lifecycle.ACTIVE:
-                        break
-                    if self._guarded_tick(run):
-                        break
+            # As in execute(): the planner's thread runs beside the hold (MuJoCo releases the
+            # GIL on every physics step of the emulated plant: 5 ms each at the default slice).
+            with self._short_gil_slice():
+                run.deadline = time.monotonic()
+                while not self._hold_quit.is_set():
+                    self._wait(run, realtime=True)
+                    with be.lock:
+                        if self._hold_quit.is_set() or be.lifecycle != Lifecycle.ACTIVE:
+                            break
+                        if self._guarded_tick(run):
+                            break
         except BaseException as exc:
             log.exception("hold between motions could not start: e-stop")
             self._safe_estop(Fault("loop", "hold_failed", f"{type(exc).__name__}: {exc}", time.monotonic()))
-        finally:
-            sys.setswitchinterval(old_switch)
         if run.ending is not None:
             self.idle_result = run.ending
             log.error("hold between motions ended %s: %s", run.ending.status, run.ending.stop_reason)
@@ -401,19 +398,27 @@ class ControlLoop:
         self._stop_reason = ""
 
         old_handlers = self._install_signals()
-        old_switch = sys.getswitchinterval()
         old_sched = self._raise_priority() if self.realtime and self.rt_priority else None
-        if self.realtime:
-            # The bus threads (Notifier, emulator) hold the GIL for up to the switch interval
-            # (5 ms by default) when the loop wakes up; a shorter slice bounds that wait.
-            sys.setswitchinterval(min(old_switch, self.period / 20))
         try:
-            return self._run(trajectory, on_tick)
+            with self._short_gil_slice(self.realtime):
+                return self._run(trajectory, on_tick)
         finally:
-            sys.setswitchinterval(old_switch)
             if old_sched is not None:
                 os.sched_setscheduler(0, old_sched[0], os.sched_param(old_sched[1]))
             self._restore_signals(old_handlers)
+
+    @contextlib.contextmanager
+    def _short_gil_slice(self, enabled: bool = True) -> Iterator[None]:
+        """While the loop runs on the wall clock: the bus threads (Notifier, emulator) hold
+        the GIL for up to the switch interval (5 ms by default) when the loop wakes up, and
+        wait as long for it back; a slice of period/20 bounds both. Restored afterwards."""
+        old = sys.getswitchinterval()
+        if enabled:
+            sys.setswitchinterval(min(old, self.period / 20))
+        try:
+            yield
+        finally:
+            sys.setswitchinterval(old)
 
     def _raise_priority(self) -> tuple[int, int] | None:
         """SCHED_FIFO for this thread; the old (policy, priority), None if not permitted."""

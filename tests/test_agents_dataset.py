@@ -121,7 +121,7 @@ def test_dagger_rollouts_follow_the_policy_and_label_each_state_with_the_optimum
     chosen: list[tuple] = []
 
     def last_offered(lay, state, round_no, excluded):
-        # a poor policy: the last step offered (never the optimum here), then whatever is left
+        # a poor policy: the last step offered, whatever the optimum
         step = parse_plan(parse_turn(scored_options(lay, state, round_no, True, excluded)[-1]).plan, round_no)
         chosen.append((state.situation(), step))
         return step
@@ -133,9 +133,9 @@ def test_dagger_rollouts_follow_the_policy_and_label_each_state_with_the_optimum
     assert len(examples) == len(chosen) > 4  # one state per round the policy played
     state, off_path = initial_state(layout), 0
     for e, (situation, step) in zip(examples, chosen):
-        off_path += step != parse_plan(parse_turn(e.reply).plan, e.meta["round"])
-        assert e.meta["policy"] and situation == state.situation()  # the states are the policy's own
         best = parse_plan(parse_turn(e.reply).plan, e.meta["round"])
+        off_path += step != best
+        assert e.meta["policy"] and situation == state.situation()  # the states are the policy's own
         left = len(fewest_steps(layout, start=state, max_steps=16).plan)
         assert len(fewest_steps(layout, start=apply_step(layout, state, best), max_steps=16).plan or ()) == left - 1  # the label is optimal there
         state = apply_step(layout, state, step)
