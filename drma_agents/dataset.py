@@ -35,6 +35,7 @@ from typing import Any, Callable, Iterator, Protocol
 from drma_hw.scene import SceneLayout
 
 from . import prompts
+from .dialogue import scored_steps
 from .errors import AgentError
 from .parse import FormatError, parse_plan, plan_text, proposal_text
 from .search import fewest_steps
@@ -80,14 +81,19 @@ class DatasetSpec:
 
 @dataclass(frozen=True)
 class Example:
-    """One LLM call: the chat messages the agent sees and the reply to learn."""
+    """One LLM call: the chat messages the agent sees, the reply to learn, the replies scored
+    decoding would choose among there (:func:`dialogue.scored_options`) and which of those
+    are optimal (often several: the trainer's choice loss wants any of them, not only the one
+    ``reply`` names)."""
 
     messages: list[dict[str, str]]
     reply: str
     meta: dict[str, Any]
+    options: list[str] = field(default_factory=list)
+    optimal: list[int] = field(default_factory=list)  # indices into options
 
     def as_dict(self) -> dict[str, Any]:
-        return {"messages": self.messages, "reply": self.reply, "meta": self.meta}
+        return {"messages": self.messages, "reply": self.reply, "meta": self.meta, "options": self.options, "optimal": self.optimal}
 
 
 def _rng(spec: DatasetSpec, *parts: Any) -> random.Random:
@@ -113,16 +119,40 @@ def _refusal(layout: SceneLayout, state: WorldState, round_no: int, best: StepPl
     return " ".join(f.reason for f in fails[:3]) or "the plan was refused"
 
 
+def optimal_options(layout: SceneLayout, state: WorldState, steps: list[StepPlan], left: int) -> list[int]:
+    """Indices of ``steps`` after which the goal is ``left - 1`` steps away (``left``: the
+    fewest steps from ``state``): every optimal next step, not only the one a search returns."""
+    good = []
+    for i, step in enumerate(steps):
+        rest = fewest_steps(layout, start=apply_step(layout, state, step), max_steps=left - 1).plan
+        if rest is not None and len(rest) == left - 1:
+            good.append(i)
+    return good
+
+
 def _examples_at(
-    layout: SceneLayout, state: WorldState, round_no: int, best: StepPlan, spec: DatasetSpec, rng: random.Random, meta: dict[str, Any], feedback: list[str]
+    layout: SceneLayout,
+    state: WorldState,
+    round_no: int,
+    best: StepPlan,
+    left: int,
+    spec: DatasetSpec,
+    rng: random.Random,
+    meta: dict[str, Any],
+    feedback: list[str],
 ) -> Iterator[Example]:
     plan = plan_text(round_no, best)
+    steps = scored_steps(layout, state)
+    plans, proposals = [plan_text(round_no, s) for s in steps], [proposal_text(s) for s in steps]
+    optimal = optimal_options(layout, state, steps, left)
     meta = {**meta, "round": round_no, "best": str(best), "feedback": bool(feedback)}
     if "single" in spec.modes:
         yield Example(
             [{"role": "system", "content": prompts.single_system(layout)}, {"role": "user", "content": prompts.single_turn(layout, state, round_no, feedback)}],
             plan,
             {**meta, "mode": "single", "turn": 0},
+            plans,
+            optimal,
         )
     if "drma" in spec.modes:
         opener = "left" if round_no % 2 == 1 else "right"
@@ -134,6 +164,8 @@ def _examples_at(
             ],
             proposal_text(best),
             {**meta, "mode": "drma", "turn": 0, "agent": AGENT_OF[opener]},
+            proposals,
+            optimal,
         )
         proposed = best
         if rng.random() < spec.wrong_proposal:
@@ -146,6 +178,8 @@ def _examples_at(
             ],
             plan,
             {**meta, "mode": "drma", "turn": 1, "agent": AGENT_OF[other], "proposal_wrong": proposed != best},
+            plans,
+            optimal,
         )
 
 
@@ -174,9 +208,9 @@ def rollout_examples(layout: SceneLayout, spec: DatasetSpec, rng: random.Random,
                 return
             plan = res.plan
         best = plan[0]
-        yield from _examples_at(layout, state, round_no, best, spec, rng, meta, [])
+        yield from _examples_at(layout, state, round_no, best, len(plan), spec, rng, meta, [])
         if rng.random() < spec.feedback:
-            yield from _examples_at(layout, state, round_no, best, spec, rng, meta, [_refusal(layout, state, round_no, best, rng)])
+            yield from _examples_at(layout, state, round_no, best, len(plan), spec, rng, meta, [_refusal(layout, state, round_no, best, rng)])
         if policy is not None:
             before = taken.setdefault(state.situation(), [])
             step = policy(layout, state, round_no, tuple(before))

@@ -181,11 +181,15 @@ def scored_options(layout: SceneLayout, state: WorldState, round_no: int, final:
     state, or what was already taken from it: see ``runner.run_task``); Wait for both if no
     step is left."""
 
+    return [plan_text(round_no, s) if final else proposal_text(s) for s in scored_steps(layout, state, excluded)]
+
+
+def scored_steps(layout: SceneLayout, state: WorldState, excluded: tuple[StepPlan, ...] = ()) -> list[StepPlan]:
+    """The joint steps behind :func:`scored_options`, in its order."""
     steps = [
         s for s in feasible_steps(layout, state) if not (idle(layout, state, "left", s.left) or idle(layout, state, "right", s.right)) and s not in excluded
     ]
-    steps = steps or [StepPlan(Action(Skill.WAIT), Action(Skill.WAIT))]
-    return [plan_text(round_no, s) if final else proposal_text(s) for s in steps]
+    return steps or [StepPlan(Action(Skill.WAIT), Action(Skill.WAIT))]
 
 
 def masks(layout: SceneLayout, state: WorldState, sides: tuple[str, ...]) -> dict[str, list[str]]:

@@ -14,6 +14,12 @@ weights, and each example then runs only its turn prompt and reply through the m
 forward pass is exact; the only approximation is that no gradient flows into the system
 prompt's positions (``prefix_cache=False`` trains on full sequences instead).
 
+Choice loss (``choice_weight`` > 0): scored decoding picks the option with the highest summed
+log-probability, and the reply loss spends most of its weight on the reply's fixed JSON (the
+decision is about a fifth of its tokens) and teaches one optimum where several are often
+right. The choice loss is minus the log-probability of the optimal options together, among
+the options recorded with each example, scored exactly as decoding scores them.
+
 Resumable: every ``ckpt_every_s`` seconds the LoRA weights, optimiser, schedule, position in
 the (seeded) example order and the loss history go to ``ckpt_dir/last.pt``; ``resume=True``
 continues from there bit for bit in the example order.
@@ -73,6 +79,7 @@ class TrainConfig:
     calibrate_steps: int = 3  # with a time budget and no max_steps: size the run from the first steps' speed
     llama_cpp_src: str | None = None  # where convert_lora_to_gguf.py is (see lora_gguf.converter_dir)
     init_from: str | None = None  # a checkpoint (last.pt) whose LoRA weights start this run (warm start)
+    choice_weight: float = 0.0  # weight of the choice loss beside the reply loss (0: reply loss only)
 
     def hyper(self) -> dict[str, Any]:
         d = asdict(self)
@@ -95,6 +102,7 @@ class TrainState:
     tokens: int = 0  # tokens run forward+backward
     wall_s: float = 0.0
     losses: list[tuple[int, int, float]] = field(default_factory=list)  # (step, examples seen, mean reply loss)
+    choice_losses: list[tuple[int, int, float]] = field(default_factory=list)  # (step, examples seen, mean choice loss), with choice_weight > 0
 
 
 def _need_train_extra() -> None:
@@ -129,13 +137,15 @@ class Tokenised:
     prefix: tuple[int, ...]  # system part (shared within a group)
     suffix: list[int]  # turn prompt + reply
     n_reply: int  # the last n_reply tokens of suffix carry the loss
+    options: list[list[int]] = field(default_factory=list)  # scored decoding's options there, as it tokenises them
+    optimal: list[int] = field(default_factory=list)  # indices of the optimal options (empty: no choice loss)
 
 
 def tokenise(rows: list[dict[str, Any]], base_model: Path) -> list[Tokenised]:
     """Examples as llama.cpp's token ids, split after the system message's end."""
     from llama_cpp import Llama
 
-    from .providers.chat_tokens import chat_formatter, prompt_tokens, reply_tokens
+    from .providers.chat_tokens import chat_formatter, option_tokens, prompt_tokens, reply_tokens
 
     vocab = Llama(model_path=str(base_model), vocab_only=True, verbose=False)
     fmt = chat_formatter(vocab)
@@ -157,7 +167,12 @@ def tokenise(rows: list[dict[str, Any]], base_model: Path) -> list[Tokenised]:
         if tuple(full[: len(pre)]) != pre:
             pre = ()
         rep = reply_tokens(vocab, r["reply"])
-        out.append(Tokenised(pre, full[len(pre) :] + rep, len(rep)))
+        options = list(r.get("options") or [])
+        # Every optimal option where the dataset lists them; else the reply, if it is an option.
+        optimal = list(r["optimal"]) if "optimal" in r else [options.index(r["reply"])] if r["reply"] in options else []
+        if not (optimal and all(isinstance(i, int) and 0 <= i < len(options) for i in optimal)) or len(optimal) == len(options):
+            options, optimal = [], []  # nothing to choose between
+        out.append(Tokenised(pre, full[len(pre) :] + rep, len(rep), option_tokens(vocab, options) if options else [], optimal))
     return out
 
 
@@ -198,44 +213,71 @@ def _lr_at(cfg: TrainConfig, step: int, total: int) -> float:
     return cfg.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * p)))
 
 
-def _step_loss(model: Any, items: list[Tokenised], prefix_cache: bool) -> tuple[float, int]:
-    """Forward+backward of one group (gradients accumulate); returns (mean reply loss, tokens)."""
+def option_scores(model: Any, cache: Any, first_logits: Any, options: list[list[int]]) -> Any:
+    """Summed log-probability of each token sequence in ``options`` after a prompt — the
+    quantity scored decoding ranks options by (:meth:`EmbeddedClient.choose`), with gradient.
+
+    ``cache`` holds the prompt's keys/values (it is repeated per option in place) and
+    ``first_logits`` the logits after the prompt. All options run in one batch; right padding
+    is safe under causal attention and its outputs are not read."""
     import torch
 
-    losses, tokens = [], 0
-    cache = None
-    pre = items[0].prefix
-    if prefix_cache and pre:
-        from transformers import DynamicCache
+    k, width = len(options), max(len(o) for o in options)
+    cache.batch_repeat_interleave(k)
+    ids = torch.tensor([o + [o[-1]] * (width - len(o)) for o in options])
+    logits = model(input_ids=ids, past_key_values=cache, use_cache=True).logits  # (k, width, vocab)
+    first = torch.log_softmax(first_logits, dim=-1)[ids[:, 0]]
+    rest = torch.log_softmax(logits[:, :-1], dim=-1).gather(-1, ids[:, 1:, None])[..., 0]
+    mask = torch.tensor([[j + 1 < len(o) for j in range(width - 1)] for o in options])
+    return first + (rest * mask).sum(dim=1)
 
+
+def choice_loss(scores: Any, optimal: list[int]) -> Any:
+    """The choice loss: minus the log of the probability that the softmax of the options'
+    scores puts on the ``optimal`` ones together — any optimal step is right (a state often
+    has several), so none of them is pushed down. It is the loss of the decision itself; the
+    reply loss mostly teaches the reply's fixed JSON."""
+    import torch
+
+    return torch.logsumexp(scores, dim=0) - torch.logsumexp(scores[torch.tensor(optimal)], dim=0)
+
+
+def _step_loss(model: Any, items: list[Tokenised], prefix_cache: bool, choice_weight: float = 0.0) -> tuple[float, float | None, int]:
+    """Forward+backward of one group (gradients accumulate); returns (mean reply loss, mean
+    choice loss or None, tokens)."""
+    import torch
+    from transformers import DynamicCache
+
+    losses, choices, tokens = [], [], 0
+    pre = items[0].prefix if prefix_cache else ()
+    cache = DynamicCache()
+    if pre:
         with torch.no_grad():
-            cache = DynamicCache()
             model(input_ids=torch.tensor([list(pre)]), past_key_values=cache, use_cache=True)
+    saved = [(layer.keys, layer.values) for layer in cache.layers] if pre else None
     for t in items:
-        if cache is not None:
-            ids = torch.tensor([t.suffix])
-            labels = ids.clone()
-            labels[0, : len(t.suffix) - t.n_reply] = -100
-            out = model(input_ids=ids, past_key_values=cache, use_cache=True)
-            tokens += len(t.suffix)
-        else:
-            seq = list(t.prefix) + t.suffix
-            ids = torch.tensor([seq])
-            labels = ids.clone()
-            labels[0, : len(seq) - t.n_reply] = -100
-            out = model(input_ids=ids)
-            tokens += len(seq)
+        seq = t.suffix if pre else list(t.prefix) + t.suffix
+        ids = torch.tensor([seq])
+        labels = ids.clone()
+        labels[0, : len(seq) - t.n_reply] = -100
+        out = model(input_ids=ids, past_key_values=cache, use_cache=True)
+        tokens += len(seq)
         # Shifted next-token loss on the reply tokens only.
-        logits = out.logits[0, :-1]
-        target = labels[0, 1:]
-        loss = torch.nn.functional.cross_entropy(logits, target, ignore_index=-100)
-        (loss / len(items)).backward()
+        loss = torch.nn.functional.cross_entropy(out.logits[0, :-1], labels[0, 1:], ignore_index=-100)
         losses.append(float(loss.detach()))
-        if cache is not None:
-            cache.crop(-len(t.suffix))  # drop this example's keys/values, keep the shared system prompt
-            for layer in cache.layers:  # the kept slices are views into this example's graph
-                layer.keys, layer.values = layer.keys.detach(), layer.values.detach()
-    return sum(losses) / len(losses), tokens
+        if choice_weight > 0 and t.options:
+            cache.crop(-t.n_reply)  # back to the end of the prompt
+            choice = choice_loss(option_scores(model, cache, out.logits[0, len(seq) - t.n_reply - 1], t.options), t.optimal)
+            choices.append(float(choice.detach()))
+            tokens += sum(len(o) for o in t.options)
+            loss = loss + choice_weight * choice
+        (loss / len(items)).backward()
+        if saved is None:
+            cache = DynamicCache()
+        else:  # keep only the shared system prompt (no graph)
+            for layer, (keys, values) in zip(cache.layers, saved):
+                layer.keys, layer.values = keys, values
+    return sum(losses) / len(losses), (sum(choices) / len(choices) if choices else None), tokens
 
 
 def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
@@ -315,6 +357,7 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
     t_start, t_ckpt = time.perf_counter(), time.perf_counter()
     wall0 = st.wall_s
     window: list[float] = []
+    choice_window: list[float] = []
     while st.total == 0 or st.step < st.total:
         if cfg.time_budget_s is not None and st.wall_s - wall0 >= cfg.time_budget_s:  # the budget of this invocation
             log.info("time budget %.0f s reached at step %d", cfg.time_budget_s, st.step)
@@ -323,13 +366,15 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
         for g in opt.param_groups:
             g["lr"] = _lr_at(cfg, st.step, st.total or epoch_total)
         opt.zero_grad(set_to_none=True)
-        loss, ntok = _step_loss(model, group, cfg.prefix_cache)
+        loss, choice, ntok = _step_loss(model, group, cfg.prefix_cache, cfg.choice_weight)
         opt.step()
         st.step += 1
         st.examples += len(group)
         st.tokens += ntok
         st.wall_s = wall0 + time.perf_counter() - t_start
         window.append(loss)
+        if choice is not None:
+            choice_window.append(choice)
         if st.total == 0 and st.step >= cfg.calibrate_steps:
             # Sized from this machine's speed now (it is shared): the steps that fit the budget.
             st.total = max(st.step + 1, min(epoch_total, int(cfg.time_budget_s * st.step / st.wall_s)))
@@ -338,8 +383,18 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
             )
         if st.step % cfg.log_every == 0 or st.step == st.total:
             st.losses.append((st.step, st.examples, sum(window) / len(window)))
-            log.info("step %d/%d  examples %d  reply loss %.3f  %.0f tok/s", st.step, st.total, st.examples, st.losses[-1][2], st.tokens / max(st.wall_s, 1e-9))
-            window = []
+            if choice_window:
+                st.choice_losses.append((st.step, st.examples, sum(choice_window) / len(choice_window)))
+            log.info(
+                "step %d/%d  examples %d  reply loss %.3f%s  %.0f tok/s",
+                st.step,
+                st.total,
+                st.examples,
+                st.losses[-1][2],
+                f"  choice loss {st.choice_losses[-1][2]:.3f}" if choice_window else "",
+                st.tokens / max(st.wall_s, 1e-9),
+            )
+            window, choice_window = [], []
         if time.perf_counter() - t_ckpt >= cfg.ckpt_every_s:
             save_checkpoint()
             t_ckpt = time.perf_counter()
@@ -368,6 +423,8 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
         "targets": list(TARGETS),
         "trainable_parameters": sum(p.numel() for p in params),
         "loss_curve": [list(x) for x in st.losses],
+        "choice_loss_curve": [list(x) for x in st.choice_losses],
+        "examples_with_options": sum(1 for t in items if t.options),
         "machine": {
             "platform": platform.platform(),
             "processor": platform.processor() or platform.machine(),
@@ -380,7 +437,7 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
         "checkpoint": str(ckpt),
         "adapter": {"file": adapter.name, "sha256": sha256_file(adapter), "bytes": adapter.stat().st_size, "llama_cpp_load_s": round(load_s, 2)},
     }
-    _plot_loss(st.losses, out / "loss.png")
+    _plot_loss(st.losses, st.choice_losses, out / "loss.png")
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2), encoding="utf-8")
     return manifest
 
@@ -420,7 +477,7 @@ def _dataset_spec(path: str) -> Any:
     return json.loads(spec.read_text(encoding="utf-8")) if spec.is_file() else None
 
 
-def _plot_loss(losses: list[tuple[int, int, float]], path: Path) -> None:
+def _plot_loss(losses: list[tuple[int, int, float]], choice_losses: list[tuple[int, int, float]], path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -428,9 +485,12 @@ def _plot_loss(losses: list[tuple[int, int, float]], path: Path) -> None:
 
     fig, ax = plt.subplots(figsize=(6, 3.5), dpi=100)
     if losses:
-        ax.plot([x[1] for x in losses], [x[2] for x in losses], lw=1.5)
+        ax.plot([x[1] for x in losses], [x[2] for x in losses], lw=1.5, label="reply loss (nats/token)")
+    if choice_losses:
+        ax.plot([x[1] for x in choice_losses], [x[2] for x in choice_losses], lw=1.5, label="choice loss (nats/example)")
+        ax.legend()
     ax.set_xlabel("training examples seen")
-    ax.set_ylabel("mean reply loss (nats/token)")
+    ax.set_ylabel("mean loss")
     ax.set_yscale("log")
     ax.grid(alpha=0.3)
     fig.tight_layout()

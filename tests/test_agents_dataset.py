@@ -140,3 +140,32 @@ def test_dagger_rollouts_follow_the_policy_and_label_each_state_with_the_optimum
         assert len(fewest_steps(layout, start=apply_step(layout, state, best), max_steps=16).plan or ()) == left - 1  # the label is optimal there
         state = apply_step(layout, state, step)
     assert off_path >= 2  # it left the optimal path, and was followed there
+
+
+def test_each_example_lists_the_options_scored_decoding_offers_and_marks_every_optimal_one(desc) -> None:
+    """The choice loss wants any optimal step: every option marked optimal is one step closer
+    to the goal, every other one is not, and the options are those decoding scores there."""
+    from drma_agents.dialogue import scored_options
+    from drma_agents.skills import apply_step
+
+    spec = DatasetSpec(["family:blocks"], [0], off_path=0.0, feedback=0.0, modes=["single"])
+    layout = _families(desc)("family:blocks", 0)
+    examples = list(generate(spec, _families(desc)))
+    state, several = initial_state(layout), 0
+    for e in examples:
+        assert e.options == scored_options(layout, state, e.meta["round"], True)
+        left = len(fewest_steps(layout, start=state, max_steps=16).plan)
+        for i, option in enumerate(e.options):
+            after = apply_step(layout, state, parse_plan(parse_turn(option).plan, e.meta["round"]))
+            rest = fewest_steps(layout, start=after, max_steps=16).plan
+            assert (rest is not None and len(rest) == left - 1) == (i in e.optimal)
+        assert e.reply not in e.options or e.options.index(e.reply) in e.optimal
+        several += len(e.optimal) > 1
+        state = apply_step(layout, state, parse_plan(parse_turn(e.reply).plan, e.meta["round"]))  # no detours: the optimum
+    assert several > 0  # blocks scenes have states with more than one optimal step
+
+
+def _families(desc):
+    from drma_hw.cli._scenes import generate_scene
+
+    return lambda scene, seed: generate_scene(scene.split(":", 1)[1], seed, desc).layout

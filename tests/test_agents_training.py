@@ -27,6 +27,8 @@ def test_smoke_training_writes_an_adapter_llama_cpp_loads_and_a_manifest(tmp_pat
     assert saved["base_model"]["sha256"] == m["base_model"]["sha256"] and len(saved["base_model"]["sha256"]) == 64
     assert saved["dataset"]["files"][0]["sha256"] and saved["hyper"]["rank"] == 4
     assert all(loss > 0 for _, _, loss in saved["loss_curve"])
+    # The smoke run also trains the choice loss: its examples carry scored decoding's options.
+    assert saved["examples_with_options"] > 0 and all(loss > 0 for _, _, loss in saved["choice_loss_curve"]) and saved["choice_loss_curve"]
     # Resuming continues from the checkpoint (a finished run takes no further step).
     assert main(["--json", "agents", "train", "--smoke", "--resume", "--out", str(out), "--ckpt-dir", str(tmp_path / "ckpt")]) == 0
     again = json.loads(capsys.readouterr().out)
@@ -57,3 +59,34 @@ def test_a_warm_start_of_another_lora_shape_is_refused_naming_the_difference(tmp
 def test_train_without_a_dataset_is_a_clear_error(tmp_path, capsys) -> None:
     assert main(["agents", "train", "--out", str(tmp_path)]) == 2
     assert "needs --dataset" in capsys.readouterr().err
+
+
+def test_the_batched_option_scores_equal_each_option_scored_alone_and_the_choice_loss_prefers_the_likeliest() -> None:
+    """The choice loss ranks options by what scored decoding sums: each option's
+    log-probability after the prompt. Batched on a repeated cache, with right padding, it must
+    equal scoring every option alone on the whole sequence (a tiny random model, seeded)."""
+    import torch
+    from transformers import DynamicCache, LlamaConfig, LlamaForCausalLM
+
+    from drma_agents.finetune import choice_loss, option_scores
+
+    torch.manual_seed(0)
+    cfg = LlamaConfig(vocab_size=50, hidden_size=32, intermediate_size=64, num_hidden_layers=2, num_attention_heads=4, num_key_value_heads=2)
+    model = LlamaForCausalLM(cfg).eval()
+    prompt = [3, 14, 15, 9, 2, 6]
+    options = [[5, 3], [5, 8, 9, 7], [11], [5, 3, 2]]  # shared beginnings, one a prefix of another, different lengths
+    with torch.no_grad():
+        cache = DynamicCache()
+        out = model(input_ids=torch.tensor([prompt]), past_key_values=cache, use_cache=True)
+        batched = option_scores(model, cache, out.logits[0, -1], options)
+        alone = []
+        for o in options:
+            lp = torch.log_softmax(model(input_ids=torch.tensor([prompt + o])).logits[0], dim=-1)
+            alone.append(sum(float(lp[len(prompt) - 1 + j, tok]) for j, tok in enumerate(o)))
+    assert batched.tolist() == pytest.approx(alone, abs=1e-4)
+    # The choice loss is low when the model's likeliest options are the optimal ones, and any
+    # optimal option counts: naming a second optimal one never raises it.
+    ranked = torch.argsort(batched, descending=True).tolist()
+    assert float(choice_loss(batched, ranked[:1])) < float(choice_loss(batched, ranked[-1:]))
+    assert float(choice_loss(batched, ranked[:2])) < float(choice_loss(batched, ranked[:1]))
+    assert float(choice_loss(batched, ranked)) == pytest.approx(0.0, abs=1e-6)

@@ -10,6 +10,7 @@ not restated here, and transformers' tokenizer built from the GGUF is not used: 
 
 from __future__ import annotations
 
+import os
 from typing import Any
 
 from ..llm import Message
@@ -41,3 +42,11 @@ def prompt_tokens(llm: Any, messages: list[Message], formatter: Any = None) -> l
 def reply_tokens(llm: Any, reply: str, end: str = "<|im_end|>") -> list[int]:
     """Token ids of an assistant reply followed by the end-of-turn token."""
     return llm.tokenize((reply + end).encode("utf-8"), add_bos=False, special=True)
+
+
+def option_tokens(llm: Any, options: list[str]) -> list[list[int]]:
+    """Token ids of each reply among ``options`` as scored decoding scores them (and training
+    ranks them): the text every option ends with scores alike and is left out — but for its
+    first character (the closing quote), so that no option is a beginning of another."""
+    tail = os.path.commonprefix([o[::-1] for o in options])[::-1][1:] if len(options) > 1 else ""
+    return [llm.tokenize(o[: len(o) - len(tail)].encode("utf-8"), add_bos=False, special=True) for o in options]

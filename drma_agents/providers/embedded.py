@@ -18,7 +18,6 @@ from __future__ import annotations
 import importlib.metadata
 import json
 import logging
-import os
 import time
 from pathlib import Path
 from typing import Any
@@ -179,7 +178,7 @@ class EmbeddedClient:
         in full; docs/benchmark.md)."""
         if not options:
             raise ValueError("choose() needs at least one option")
-        from .chat_tokens import chat_formatter, prompt_tokens
+        from .chat_tokens import chat_formatter, option_tokens, prompt_tokens
 
         llm = self._load()
         t0 = time.perf_counter()
@@ -188,10 +187,7 @@ class EmbeddedClient:
         prompt = prompt_tokens(llm, messages, self._formatter)
         if len(prompt) + 64 > self.n_ctx:
             raise ProviderError(f"the prompt has {len(prompt)} tokens; context {self.n_ctx} tokens is too small")
-        # The text every option ends with scores alike and is left out — but for its first
-        # character (the closing quote), so that no option is a beginning of another.
-        tail = os.path.commonprefix([o[::-1] for o in options])[::-1][1:] if len(options) > 1 else ""
-        seqs = [llm.tokenize(o[: len(o) - len(tail)].encode("utf-8"), add_bos=False, special=True) for o in options]
+        seqs = option_tokens(llm, options)
         if self.exhaustive:
             scores = _score_options(llm, prompt, seqs)
             best = max(range(len(options)), key=lambda i: (scores[i], -i))

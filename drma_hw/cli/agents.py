@@ -99,6 +99,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--seed", type=seed_arg, default=0, help="training seed: example order and LoRA initialisation (default 0)")
     t.add_argument("--threads", type=int, default=2, metavar="N", help="torch CPU threads (default 2)")
     t.add_argument("--ckpt-every", type=float, default=10.0, metavar="MIN", help="minutes between checkpoints (default 10)")
+    t.add_argument(
+        "--choice-weight",
+        type=float,
+        default=0.0,
+        metavar="W",
+        help="add W x the choice loss: the reply's cross-entropy among the options scored decoding weighs (default 0: reply loss only)",
+    )
     t.add_argument("--no-prefix-cache", action="store_true", help="train on whole sequences (no shared system-prompt cache)")
     t.add_argument("--llama-cpp-src", default=None, help="llama.cpp folder or llama-cpp-python sdist with convert_lora_to_gguf.py (default: see docs)")
     t.add_argument("--smoke", action="store_true", help="a few steps on a tiny generated dataset, through conversion and one llama.cpp load")
@@ -222,6 +229,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         log_every=1 if args.smoke else 5,
         llama_cpp_src=args.llama_cpp_src,
         init_from=str(args.init_from) if args.init_from else None,
+        choice_weight=1.0 if args.smoke else args.choice_weight,
     )
     try:
         m = train(cfg, resume=args.resume)
