@@ -103,7 +103,7 @@ def _token_by_token(llm, prompt: list[int], seq: list[int]) -> float:
 
 
 @pytest.mark.slow
-def test_options_scored_in_one_decode_each_match_token_by_token_scoring(desc) -> None:
+def test_options_scored_as_a_prefix_tree_match_token_by_token_scoring(desc) -> None:
     from drma_agents import prompts
     from drma_agents.providers.chat_tokens import chat_formatter, prompt_tokens
     from drma_agents.providers.embedded import EmbeddedClient, _score_options
@@ -113,8 +113,10 @@ def test_options_scored_in_one_decode_each_match_token_by_token_scoring(desc) ->
     msgs = [{"role": "system", "content": prompts.single_system(layout)}, {"role": "user", "content": prompts.single_turn(layout, state, 1, [])}]
     llm = EmbeddedClient(adapter="none", n_threads=1)._load()
     prompt = prompt_tokens(llm, msgs, chat_formatter(llm))
-    seqs = [llm.tokenize(o.encode(), add_bos=False, special=True) for o in scored_options(layout, state, 1, True)[:3]]
-    batched = _score_options(llm, prompt, seqs)  # leaves out the beginning all options share
+    seqs = [llm.tokenize(o.encode(), add_bos=False, special=True) for o in scored_options(layout, state, 1, True)]
+    shared = next(d for d in range(99) if len({q[d] for q in seqs}) > 1)
+    assert 1 < len({q[shared] for q in seqs}) < len(seqs)  # two options share the left arm's action: a real prefix tree
+    batched = _score_options(llm, prompt, seqs)  # leaves out the beginning all options share, scores shared runs once
     exact = [_token_by_token(llm, prompt, seq) for seq in seqs]
     for i in range(1, len(seqs)):
         # Batched and single-token Q4_1 kernels round differently (measured: up to 0.24 nats on

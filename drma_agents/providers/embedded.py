@@ -170,7 +170,8 @@ class EmbeddedClient:
         """The reply among ``options`` the model finds most likely after ``messages``.
 
         Default (``exhaustive=True`` at construction): the option with the highest summed
-        log-probability, every option scored in full, one decode each. ``exhaustive=False``:
+        log-probability, every option scored in full (as a prefix tree: shared runs of tokens are
+        evaluated once). ``exhaustive=False``:
         part by part — where the options branch (the left arm's action, then the right arm's),
         the branch whose tokens up to its next branch point score highest is taken; fewer
         decodes, but the left arm's action is fixed before the right arm's is weighed
@@ -283,18 +284,44 @@ def _choose_greedy(llm: Any, prompt: list[int], seqs: list[list[int]]) -> int:
 def _score_options(llm: Any, prompt: list[int], seqs: list[list[int]]) -> list[float]:
     """Sum of log-probabilities of each token sequence after ``prompt``.
 
-    Written by hand: llama-cpp-python scores only generated tokens. The beginning all options
-    share is evaluated once, with the prompt (its cached prefix from the previous call is
-    reused); then each option's rest runs in one decode from there (:func:`_decode_run`)."""
+    Written by hand: llama-cpp-python scores only generated tokens. The options are walked
+    as a prefix tree: the beginning all of them share is evaluated once, with the prompt (its
+    cached prefix from the previous call is reused); from each branch point every branch's
+    run of tokens up to its next branch point (or its end) is one decode, so tokens several
+    options share — the left arm's action and the text up to the right arm's — are evaluated
+    once, not once per option (the exact same sums; fewer tokens through the model)."""
     # At least each option's last token is scored (one option alone is shared whole).
     depth = min(_split_at(seqs, list(range(len(seqs))), 0), min(len(q) for q in seqs) - 1)
     _eval_prompt(llm, prompt + seqs[0][:depth])
-    lp, pos = _next_logprobs(llm), len(prompt) + depth
-    scores = []
-    for q in seqs:
-        total = float(lp[q[depth]])
-        if len(q) > depth + 1:
-            rows = _decode_run(llm, q[depth:-1], pos)
-            total += float(sum(rows[k, q[depth + 1 + k]] for k in range(len(q) - depth - 1)))
-        scores.append(total)
+    scores = [0.0] * len(seqs)
+    _score_branches(llm, seqs, list(range(len(seqs))), depth, len(prompt) + depth, _next_logprobs(llm), 0.0, scores)
     return scores
+
+
+def _score_branches(llm: Any, seqs: list[list[int]], members: list[int], depth: int, pos: int, lp: np.ndarray, base: float, scores: list[float]) -> None:
+    """Score the ``members`` (which agree on their first ``depth`` tokens, evaluated up to KV
+    position ``pos``; ``lp``: the log-probabilities of token ``depth``; ``base``: their summed
+    log-probability so far) into ``scores``. A branch's decode removes whatever a sibling
+    left in the cache beyond ``pos`` (:func:`_decode_run`)."""
+    groups: dict[int, list[int]] = {}
+    for i in members:
+        groups.setdefault(seqs[i][depth], []).append(i)
+    for tok, group in groups.items():
+        q = seqs[group[0]]
+        end = len(q) if len(group) == 1 else _split_at(seqs, group, depth + 1)
+        run = q[depth:end]
+        total = base + float(lp[tok])
+        if len(group) == 1:  # a leaf: its last token's successor is never needed
+            if len(run) > 1:
+                rows = _decode_run(llm, run[:-1], pos)
+                total += float(sum(rows[k, run[k + 1]] for k in range(len(run) - 1)))
+            scores[group[0]] = total
+            continue
+        rows = _decode_run(llm, run, pos)
+        total += float(sum(rows[k, run[k + 1]] for k in range(len(run) - 1)))
+        for i in group:
+            if len(seqs[i]) == end:  # ends where the others go on (not for texts none of which begins another)
+                scores[i] = total
+        rest = [i for i in group if len(seqs[i]) > end]
+        if rest:
+            _score_branches(llm, seqs, rest, end, pos + len(run), rows[-1], total, scores)
