@@ -80,6 +80,7 @@ class TrainConfig:
     llama_cpp_src: str | None = None  # where convert_lora_to_gguf.py is (see lora_gguf.converter_dir)
     init_from: str | None = None  # a checkpoint (last.pt) whose LoRA weights start this run (warm start)
     choice_weight: float = 0.0  # weight of the choice loss beside the reply loss (0: reply loss only)
+    choice_negatives: int | None = None  # choice loss over the optimal options and the N likeliest others only (None: all)
 
     def hyper(self) -> dict[str, Any]:
         d = asdict(self)
@@ -217,19 +218,41 @@ def option_scores(model: Any, cache: Any, first_logits: Any, options: list[list[
     """Summed log-probability of each token sequence in ``options`` after a prompt — the
     quantity scored decoding ranks options by (:meth:`EmbeddedClient.choose`), with gradient.
 
-    ``cache`` holds the prompt's keys/values (it is repeated per option in place) and
-    ``first_logits`` the logits after the prompt. All options run in one batch; right padding
-    is safe under causal attention and its outputs are not read."""
+    ``cache`` holds the prompt's keys/values (left as it was) and ``first_logits`` the logits
+    after the prompt. All options run in one batch on the cache repeated per option; right
+    padding is safe under causal attention and its outputs are not read."""
     import torch
 
     k, width = len(options), max(len(o) for o in options)
+    kept = [(layer.keys, layer.values) for layer in cache.layers]
     cache.batch_repeat_interleave(k)
     ids = torch.tensor([o + [o[-1]] * (width - len(o)) for o in options])
-    logits = model(input_ids=ids, past_key_values=cache, use_cache=True).logits  # (k, width, vocab)
+    logits = model(input_ids=ids, past_key_values=cache, use_cache=True, logits_to_keep=width).logits  # (k, width, vocab)
+    for layer, (keys, values) in zip(cache.layers, kept):
+        layer.keys, layer.values = keys, values
     first = torch.log_softmax(first_logits, dim=-1)[ids[:, 0]]
     rest = torch.log_softmax(logits[:, :-1], dim=-1).gather(-1, ids[:, 1:, None])[..., 0]
     mask = torch.tensor([[j + 1 < len(o) for j in range(width - 1)] for o in options])
     return first + (rest * mask).sum(dim=1)
+
+
+def hardest_options(
+    model: Any, cache: Any, first_logits: Any, options: list[list[int]], optimal: list[int], negatives: int
+) -> tuple[list[list[int]], list[int]]:
+    """The optimal options and the ``negatives`` other options the model now finds likeliest
+    (scored without gradient), with the optimal ones' new indices: the choice loss over
+    these is the full one less the options that add least to it, for a fraction of the
+    backward pass (blocks states offer up to 26 options)."""
+    import torch
+
+    others = [i for i in range(len(options)) if i not in optimal]
+    if len(others) <= negatives:
+        return options, optimal
+    with torch.no_grad():
+        scores = option_scores(model, cache, first_logits.detach(), options)
+    hardest = sorted(others, key=lambda i: -float(scores[i]))[:negatives]
+    keep = list(optimal) + hardest
+    return [options[i] for i in keep], list(range(len(optimal)))
 
 
 def choice_loss(scores: Any, optimal: list[int]) -> Any:
@@ -242,7 +265,9 @@ def choice_loss(scores: Any, optimal: list[int]) -> Any:
     return torch.logsumexp(scores, dim=0) - torch.logsumexp(scores[torch.tensor(optimal)], dim=0)
 
 
-def _step_loss(model: Any, items: list[Tokenised], prefix_cache: bool, choice_weight: float = 0.0) -> tuple[float, float | None, int]:
+def _step_loss(
+    model: Any, items: list[Tokenised], prefix_cache: bool, choice_weight: float = 0.0, choice_negatives: int | None = None
+) -> tuple[float, float | None, int]:
     """Forward+backward of one group (gradients accumulate); returns (mean reply loss, mean
     choice loss or None, tokens)."""
     import torch
@@ -258,18 +283,20 @@ def _step_loss(model: Any, items: list[Tokenised], prefix_cache: bool, choice_we
     for t in items:
         seq = t.suffix if pre else list(t.prefix) + t.suffix
         ids = torch.tensor([seq])
-        labels = ids.clone()
-        labels[0, : len(seq) - t.n_reply] = -100
-        out = model(input_ids=ids, past_key_values=cache, use_cache=True)
+        # Logits only where a loss reads them: after the prompt's last token and each reply token.
+        logits = model(input_ids=ids, past_key_values=cache, use_cache=True, logits_to_keep=t.n_reply + 1).logits[0]
         tokens += len(seq)
         # Shifted next-token loss on the reply tokens only.
-        loss = torch.nn.functional.cross_entropy(out.logits[0, :-1], labels[0, 1:], ignore_index=-100)
+        loss = torch.nn.functional.cross_entropy(logits[:-1], ids[0, -t.n_reply :])
         losses.append(float(loss.detach()))
         if choice_weight > 0 and t.options:
             cache.crop(-t.n_reply)  # back to the end of the prompt
-            choice = choice_loss(option_scores(model, cache, out.logits[0, len(seq) - t.n_reply - 1], t.options), t.optimal)
+            options, optimal = t.options, t.optimal
+            if choice_negatives is not None:
+                options, optimal = hardest_options(model, cache, logits[0], options, optimal, choice_negatives)
+            choice = choice_loss(option_scores(model, cache, logits[0], options), optimal)
             choices.append(float(choice.detach()))
-            tokens += sum(len(o) for o in t.options)
+            tokens += sum(len(o) for o in options)
             loss = loss + choice_weight * choice
         (loss / len(items)).backward()
         if saved is None:
@@ -292,6 +319,8 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
     out, ckdir = Path(cfg.out), Path(cfg.ckpt_dir)
     out.mkdir(parents=True, exist_ok=True)
     ckdir.mkdir(parents=True, exist_ok=True)
+    if cfg.choice_negatives is not None and cfg.choice_negatives < 1:
+        raise TrainingError(f"--choice-negatives {cfg.choice_negatives}: needs at least 1 (the optimal options alone leave nothing to choose between)")
     rows = [r for path in cfg.dataset for r in load_examples(path)]
     items = tokenise(rows, base)
     steps = order(items, cfg.group, cfg.seed)
@@ -366,7 +395,7 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
         for g in opt.param_groups:
             g["lr"] = _lr_at(cfg, st.step, st.total or epoch_total)
         opt.zero_grad(set_to_none=True)
-        loss, choice, ntok = _step_loss(model, group, cfg.prefix_cache, cfg.choice_weight)
+        loss, choice, ntok = _step_loss(model, group, cfg.prefix_cache, cfg.choice_weight, cfg.choice_negatives)
         opt.step()
         st.step += 1
         st.examples += len(group)

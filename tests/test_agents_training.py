@@ -90,3 +90,62 @@ def test_the_batched_option_scores_equal_each_option_scored_alone_and_the_choice
     assert float(choice_loss(batched, ranked[:1])) < float(choice_loss(batched, ranked[-1:]))
     assert float(choice_loss(batched, ranked[:2])) < float(choice_loss(batched, ranked[:1]))
     assert float(choice_loss(batched, ranked)) == pytest.approx(0.0, abs=1e-6)
+
+
+def _tiny_model():
+    import torch
+    from transformers import LlamaConfig, LlamaForCausalLM
+
+    torch.manual_seed(0)
+    cfg = LlamaConfig(vocab_size=50, hidden_size=32, intermediate_size=64, num_hidden_layers=2, num_attention_heads=4, num_key_value_heads=2)
+    return LlamaForCausalLM(cfg).eval()
+
+
+def test_a_step_on_the_shared_system_prompt_cache_gives_the_losses_of_whole_sequences() -> None:
+    """The trainer's shortcuts (the system prompt's keys/values computed once per group,
+    logits only where a loss reads them) change no loss: the reply loss and the choice loss
+    equal those computed naively, each example and each option as a whole sequence."""
+    import torch
+
+    from drma_agents.finetune import Tokenised, _step_loss
+
+    model = _tiny_model()
+    prefix = (1, 7, 7, 3, 9)
+    items = [
+        Tokenised(prefix, [4, 5, 6, 11, 12, 2], 3, [[11, 12, 2], [11, 13], [14]], [0, 2]),
+        Tokenised(prefix, [8, 6, 15, 2], 2, [[15, 2], [16, 2]], [1]),
+    ]
+
+    def logprob(seq: list[int], start: int) -> list[float]:  # log p of seq[k] for k >= start, whole sequence through the model
+        with torch.no_grad():
+            lp = torch.log_softmax(model(input_ids=torch.tensor([seq])).logits[0], dim=-1)
+        return [float(lp[k - 1, seq[k]]) for k in range(start, len(seq))]
+
+    replies, choices = [], []
+    for t in items:
+        seq = list(t.prefix) + t.suffix
+        replies.append(-sum(logprob(seq, len(seq) - t.n_reply)) / t.n_reply)
+        prompt = seq[: len(seq) - t.n_reply]
+        scores = torch.tensor([sum(logprob(prompt + o, len(prompt))) for o in t.options])
+        choices.append(float(torch.logsumexp(scores, 0) - torch.logsumexp(scores[t.optimal], 0)))
+    for shared in (True, False):
+        reply, choice, _ = _step_loss(model, items, prefix_cache=shared, choice_weight=0.5)
+        assert reply == pytest.approx(sum(replies) / 2, abs=1e-5) and choice == pytest.approx(sum(choices) / 2, abs=1e-5)
+
+
+def test_hard_negatives_are_the_likeliest_wrong_options_and_the_optimal_ones_stay() -> None:
+    import torch
+    from transformers import DynamicCache
+
+    from drma_agents.finetune import hardest_options, option_scores
+
+    model = _tiny_model()
+    options = [[5, 3], [5, 8, 9], [11], [12, 4], [13]]
+    with torch.no_grad():
+        cache = DynamicCache()
+        first = model(input_ids=torch.tensor([[3, 14, 15, 9]]), past_key_values=cache, use_cache=True).logits[0, -1]
+        scores = option_scores(model, cache, first, options).tolist()
+        kept, optimal = hardest_options(model, cache, first, options, [2], negatives=2)
+    wrong = sorted((i for i in range(5) if i != 2), key=lambda i: -scores[i])
+    assert kept == [options[2], options[wrong[0]], options[wrong[1]]] and optimal == [0]
+    assert hardest_options(model, cache, first, options, [2], negatives=4) == (options, [2])  # nothing to leave out

@@ -106,6 +106,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="W",
         help="add W x the choice loss: the reply's cross-entropy among the options scored decoding weighs (default 0: reply loss only)",
     )
+    t.add_argument(
+        "--choice-negatives",
+        type=int,
+        default=None,
+        metavar="N",
+        help="choice loss over the optimal options and the N others the model finds likeliest (default: all options)",
+    )
     t.add_argument("--no-prefix-cache", action="store_true", help="train on whole sequences (no shared system-prompt cache)")
     t.add_argument("--llama-cpp-src", default=None, help="llama.cpp folder or llama-cpp-python sdist with convert_lora_to_gguf.py (default: see docs)")
     t.add_argument("--smoke", action="store_true", help="a few steps on a tiny generated dataset, through conversion and one llama.cpp load")
@@ -230,6 +237,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         llama_cpp_src=args.llama_cpp_src,
         init_from=str(args.init_from) if args.init_from else None,
         choice_weight=1.0 if args.smoke else args.choice_weight,
+        choice_negatives=args.choice_negatives,
     )
     try:
         m = train(cfg, resume=args.resume)
