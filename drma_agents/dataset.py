@@ -82,7 +82,7 @@ class DatasetSpec:
 @dataclass(frozen=True)
 class Example:
     """One LLM call: the chat messages the agent sees, the reply to learn, the replies scored
-    decoding would choose among there (:func:`dialogue.scored_options`) and which of those
+    decoding would choose among there (:func:`dialogue.scored_steps`) and which of those
     are optimal (often several: the trainer's choice loss wants any of them, not only the one
     ``reply`` names)."""
 
@@ -135,16 +135,17 @@ def _examples_at(
     state: WorldState,
     round_no: int,
     best: StepPlan,
-    left: int,
+    choice: tuple[list[StepPlan], list[int]],
     spec: DatasetSpec,
     rng: random.Random,
     meta: dict[str, Any],
     feedback: list[str],
 ) -> Iterator[Example]:
+    """The examples of one state; ``choice``: the steps scored decoding offers there and the
+    indices of the optimal ones (computed once per state, shared by its feedback examples)."""
     plan = plan_text(round_no, best)
-    steps = scored_steps(layout, state)
+    steps, optimal = choice
     plans, proposals = [plan_text(round_no, s) for s in steps], [proposal_text(s) for s in steps]
-    optimal = optimal_options(layout, state, steps, left)
     meta = {**meta, "round": round_no, "best": str(best), "feedback": bool(feedback)}
     if "single" in spec.modes:
         yield Example(
@@ -208,9 +209,11 @@ def rollout_examples(layout: SceneLayout, spec: DatasetSpec, rng: random.Random,
                 return
             plan = res.plan
         best = plan[0]
-        yield from _examples_at(layout, state, round_no, best, len(plan), spec, rng, meta, [])
+        steps = scored_steps(layout, state)
+        choice = (steps, optimal_options(layout, state, steps, len(plan)))
+        yield from _examples_at(layout, state, round_no, best, choice, spec, rng, meta, [])
         if rng.random() < spec.feedback:
-            yield from _examples_at(layout, state, round_no, best, len(plan), spec, rng, meta, [_refusal(layout, state, round_no, best, rng)])
+            yield from _examples_at(layout, state, round_no, best, choice, spec, rng, meta, [_refusal(layout, state, round_no, best, rng)])
         if policy is not None:
             before = taken.setdefault(state.situation(), [])
             step = policy(layout, state, round_no, tuple(before))

@@ -171,7 +171,10 @@ def tokenise(rows: list[dict[str, Any]], base_model: Path) -> list[Tokenised]:
         options = list(r.get("options") or [])
         # Every optimal option where the dataset lists them; else the reply, if it is an option.
         optimal = list(r["optimal"]) if "optimal" in r else [options.index(r["reply"])] if r["reply"] in options else []
-        if not (optimal and all(isinstance(i, int) and 0 <= i < len(options) for i in optimal)) or len(optimal) == len(options):
+        bad = [i for i in optimal if not isinstance(i, int) or isinstance(i, bool) or not 0 <= i < len(options)]
+        if bad:
+            raise TrainingError(f"example {len(out) + 1}: optimal {bad} are not indices into its {len(options)} options")
+        if not optimal or len(optimal) == len(options):
             options, optimal = [], []  # nothing to choose between
         out.append(Tokenised(pre, full[len(pre) :] + rep, len(rep), option_tokens(vocab, options) if options else [], optimal))
     return out

@@ -149,3 +149,14 @@ def test_hard_negatives_are_the_likeliest_wrong_options_and_the_optimal_ones_sta
     wrong = sorted((i for i in range(5) if i != 2), key=lambda i: -scores[i])
     assert kept == [options[2], options[wrong[0]], options[wrong[1]]] and optimal == [0]
     assert hardest_options(model, cache, first, options, [2], negatives=4) == (options, [2])  # nothing to leave out
+
+
+def test_a_dataset_row_whose_optimal_indices_point_past_its_options_is_refused_naming_it() -> None:
+    from drma_agents.finetune import TrainingError, tokenise
+    from drma_agents.providers.embedded import default_model_path
+
+    msgs = [{"role": "system", "content": "s"}, {"role": "user", "content": "u"}]
+    good = {"messages": msgs, "reply": '{"a": 1}', "options": ['{"a": 1}', '{"a": 2}'], "optimal": [0]}
+    assert tokenise([good], default_model_path())[0].optimal == [0]
+    with pytest.raises(TrainingError, match=r"example 2: optimal \[5\] are not indices into its 2 options"):
+        tokenise([good, {**good, "optimal": [0, 5]}], default_model_path())

@@ -104,7 +104,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         type=float,
         default=0.0,
         metavar="W",
-        help="add W x the choice loss: the reply's cross-entropy among the options scored decoding weighs (default 0: reply loss only)",
+        help="add W x the choice loss: minus the log-probability of the optimal options among those scored decoding weighs (default 0: reply loss only)",
     )
     t.add_argument(
         "--choice-negatives",
