@@ -37,7 +37,6 @@ from drma_hw.scene import SceneLayout
 from . import prompts
 from .dialogue import scored_steps
 from .errors import AgentError
-from .history import History
 from .parse import FormatError, parse_plan, plan_text, proposal_text
 from .search import fewest_steps
 from .skills import StepPlan, apply_step, check_step, joint_steps
@@ -194,12 +193,12 @@ class Policy(Protocol):
 
 def rollout_examples(layout: SceneLayout, spec: DatasetSpec, rng: random.Random, meta: dict[str, Any], policy: Policy | None = None) -> Iterator[Example]:
     """Examples along one rollout of ``layout``: optimal steps with random feasible detours,
-    or, with ``policy``, the policy's own steps (kept out of circles as in ``runner.run_task``:
-    :class:`drma_agents.history.History`)."""
+    or, with ``policy``, the policy's own steps (a step it already took from the same
+    situation is not offered again, as in ``runner.run_task``)."""
     state = initial_state(layout)
     limit = max(layout.max_steps, 16)
     plan: tuple[StepPlan, ...] = ()
-    history = History()
+    taken: dict[tuple, list[StepPlan]] = {}
     for round_no in range(1, layout.max_steps + 1):
         if goal_reached(layout, state):
             return
@@ -216,9 +215,9 @@ def rollout_examples(layout: SceneLayout, spec: DatasetSpec, rng: random.Random,
         if rng.random() < spec.feedback:
             yield from _examples_at(layout, state, round_no, best, choice, spec, rng, meta, [_refusal(layout, state, round_no, best, rng)])
         if policy is not None:
-            history.arrive(state)
-            step = policy(layout, state, round_no, history.excluded(layout, state))
-            history.took(state, step)
+            before = taken.setdefault(state.situation(), [])
+            step = policy(layout, state, round_no, tuple(before))
+            before.append(step)
             if step != best:
                 state = apply_step(layout, state, step)
                 plan = ()

@@ -37,7 +37,6 @@ import numpy as np
 from drma_hw.scene import SceneLayout
 
 from .environment import Environment
-from .history import History
 from .parse import FormatError, parse_plan
 from .planners import Planner
 from .skills import StepPlan
@@ -115,7 +114,12 @@ def run_task(
     failures: dict[str, int] = {}
     carry: list[str] = []  # feedback mode: why the last executed step was refused
     refused: list[StepPlan] = []  # feedback mode: steps the validator refused since the last executed one (same state)
-    history = History()  # keeps scored decoding out of circles (drma_agents.history)
+    # Steps already executed from each situation. Back in a situation, the step taken from it
+    # last time led round in a circle, so scored decoding does not offer it again: the small
+    # model otherwise repeats a loop to the round limit (held-out seed 1001: the arm that put a
+    # bottle down for the hand-over took it back, four times). Decodings that generate freely
+    # are not constrained by it.
+    taken: dict[tuple, list[StepPlan]] = {}
     state: WorldState | None = None
     success = False
     rounds = 0
@@ -126,7 +130,6 @@ def run_task(
         # what the skill model predicts): see drma_agents.replay.RecordedEnvironment.
         tr.write("observation", round=round_no, objects=obs.objects, holding=obs.holding, q=obs.q, arms_at=obs.arms_at)
         state = state_from_observation(layout, obs, state)
-        history.arrive(state)
         q = obs.q if obs.q is not None else q_home
         if q is None:
             raise ValueError("the environment gives no joint configuration; pass q_home")
@@ -135,7 +138,7 @@ def run_task(
         executable = None
         keyframes = None
         for attempt in range(1, K + 1):
-            excluded = history.excluded(layout, state, tuple(refused))
+            excluded = (*refused, *taken.get(state.situation(), ()))
             proposal = planner.propose(plan_layout, state, round_no, attempt, fh if cfg.feedback else [], tr, excluded)
             plans += 1
             tr.write(
@@ -169,7 +172,7 @@ def run_task(
             failures[failure.stage] = failures.get(failure.stage, 0) + 1
             fh.append(failure.reason)
         if executable is not None:
-            history.took(state, executable)
+            taken.setdefault(state.situation(), []).append(executable)
         if not cfg.feedback:
             steps += 1  # the robot spends the step whatever it was asked to do
             if executable is None:

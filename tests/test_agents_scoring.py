@@ -218,48 +218,21 @@ def test_only_an_arm_that_cannot_reach_the_goal_may_put_an_object_back_where_it_
     assert any(s.right.skill is Skill.PLACE for s in offered)
 
 
-def test_a_step_that_leads_back_to_a_situation_the_task_has_been_in_is_not_offered(desc) -> None:
-    """Grasp, carry to the tray, carry back: back above the bottle's area holding it, the task
-    would be where it was after the grasp, so carrying it back is no longer offered."""
+def test_a_step_taken_from_a_situation_is_not_offered_again_when_the_task_comes_back_to_it(desc) -> None:
+    """Grasp, carry to the tray, carry back: the arm is again above the bottle's area holding
+    it, so carrying it to the tray from there again would go round the same circle and is no
+    longer offered."""
     from drma_agents.skills import Action, StepPlan
 
     layout = build_scene("bottles-1", desc, 0).layout
     grasp = StepPlan(Action(Skill.GRASP, "bottle_1"), Action(Skill.WAIT))
     to_tray = StepPlan(Action(Skill.MOVE_TO, "left_tray"), Action(Skill.WAIT))
     back = StepPlan(Action(Skill.MOVE_TO, "left_area"), Action(Skill.WAIT))
-    script = [plan_text(r, s) for r, s in enumerate([grasp, to_tray, back], 1)]
+    script = [plan_text(r, s) for r, s in enumerate([grasp, to_tray, back, to_tray], 1)]
     validator, env = symbolic_world(desc, layout)
     planner = SingleAgentPlanner(ScriptReplies.of(script).client("central"), LLMSettings(decoding="score"))
-    with pytest.raises(ProviderError, match="reply 3 is not one of the"):
-        run_task(layout, planner, validator, env, RunConfig(max_replans=1, max_rounds=3), Transcript())
-    # The same state reached without having been above the area with the bottle first: offered.
-    from drma_agents.history import History
-    from drma_agents.skills import apply_step
-
-    at_tray = apply_step(layout, apply_step(layout, initial_state(layout), grasp), to_tray)
-    history = History()
-    history.arrive(at_tray)
-    assert back not in history.excluded(layout, at_tray)
-    history.arrive(apply_step(layout, initial_state(layout), grasp))
-    assert back in history.excluded(layout, at_tray)
-
-
-def test_history_turns_away_steps_taken_from_a_situation_and_never_leaves_nothing_to_offer(desc) -> None:
-    from drma_agents.dialogue import scored_steps
-    from drma_agents.history import History
-    from drma_agents.skills import apply_step
-
-    layout = build_scene("bottles-1", desc, 0).layout
-    state = initial_state(layout)
-    offered = scored_steps(layout, state)
-    history = History()
-    history.arrive(state)
-    history.took(state, offered[0])
-    assert offered[0] in history.excluded(layout, state)
-    assert offered[1] not in history.excluded(layout, state)
-    # Every option would lead back to a visited situation: the rule steps aside rather than
-    # leave the agents nothing but Wait.
-    for step in offered[1:]:
-        history.arrive(apply_step(layout, state, step))
-    assert history.excluded(layout, state) == (offered[0],)
-    assert history.excluded(layout, state, (offered[1],)) == (offered[1], offered[0])
+    with pytest.raises(ProviderError, match="reply 4 is not one of the"):
+        run_task(layout, planner, validator, env, RunConfig(max_replans=1, max_rounds=4), Transcript())
+    validator, env = symbolic_world(desc, layout)  # up to there it is allowed
+    planner = SingleAgentPlanner(ScriptReplies.of(script[:3]).client("central"), LLMSettings(decoding="score"))
+    assert run_task(layout, planner, validator, env, RunConfig(max_replans=1, max_rounds=3), Transcript()).steps == 3
