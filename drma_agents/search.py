@@ -85,6 +85,14 @@ def _apart(roomy: frozenset[str], state: WorldState, step: StepPlan) -> bool:
     return a != b or a == HOME or a in roomy
 
 
+def ends_apart(layout: SceneLayout, state: WorldState, step: StepPlan) -> bool:
+    """Whether ``step`` keeps the search's rule of :func:`_apart` from ``state``: the arms do not
+    end it above one location without room for both. The oracle's steps all do; scored
+    decoding offers only such steps (:func:`drma_agents.dialogue.scored_steps`)."""
+    roomy = frozenset(loc.name for loc in layout.locations if _roomy(layout, loc.name))
+    return _apart(roomy, state, step)
+
+
 def _simple_remaining(layout: SceneLayout, reach: "_Reach", state: WorldState, require_home: bool) -> int:
     """The first, loose admissible bound (kept for comparison, ``heuristic="simple"``).
 

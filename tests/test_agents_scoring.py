@@ -236,3 +236,30 @@ def test_a_step_taken_from_a_situation_is_not_offered_again_when_the_task_comes_
     validator, env = symbolic_world(desc, layout)  # up to there it is allowed
     planner = SingleAgentPlanner(ScriptReplies.of(script[:3]).client("central"), LLMSettings(decoding="score"))
     assert run_task(layout, planner, validator, env, RunConfig(max_replans=1, max_rounds=3), Transcript()).steps == 3
+
+
+def test_scored_decoding_does_not_offer_a_step_that_leaves_both_arms_over_the_hand_over_area(desc) -> None:
+    """Held-out seed 1004: the left arm has set the bottle down in the central area for the
+    right arm. The right arm's Grasp with the left arm still there collides (the validator
+    refuses it); the Grasp with the left arm going home is the optimal step, and the only one
+    the dataset marks optimal."""
+    from drma_agents.dataset import optimal_options
+    from drma_agents.dialogue import scored_steps
+    from drma_agents.skills import Action, StepPlan, apply_step
+    from drma_agents.solvable import ValidatedSearch
+    from drma_sim.families import generate_scene
+
+    layout = generate_scene("bottles", 1004, desc, solver=ValidatedSearch(desc)).layout
+    state = initial_state(layout)
+    for step in (
+        StepPlan(Action(Skill.GRASP, "bottle_1"), Action(Skill.WAIT)),
+        StepPlan(Action(Skill.MOVE_TO, "central_area"), Action(Skill.WAIT)),
+        StepPlan(Action(Skill.PLACE), Action(Skill.WAIT)),
+    ):
+        state = apply_step(layout, state, step)
+    steps = scored_steps(layout, state)
+    together = StepPlan(Action(Skill.WAIT), Action(Skill.GRASP, "bottle_1"))
+    handed = StepPlan(Action(Skill.RESET), Action(Skill.GRASP, "bottle_1"))
+    assert not check_step(layout, state, together)  # no skill rule against it: only room
+    assert together not in steps and handed in steps
+    assert [steps[i] for i in optimal_options(layout, state, steps, len(fewest_steps(layout, start=state).plan))] == [handed]
