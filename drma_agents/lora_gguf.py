@@ -22,6 +22,7 @@ import sys
 import tarfile
 import tempfile
 from pathlib import Path
+from typing import Any
 
 from .errors import AgentError
 
@@ -121,3 +122,62 @@ def check_loads(base_model: str | Path, adapter: str | Path, threads: int = 2) -
     dt = time.perf_counter() - t0
     del llm
     return dt
+
+
+# llama.cpp's names for the projections LoRA is put on (llama architecture) -> the transformers module path.
+_MODULES = {
+    "attn_q": "self_attn.q_proj",
+    "attn_k": "self_attn.k_proj",
+    "attn_v": "self_attn.v_proj",
+    "attn_output": "self_attn.o_proj",
+    "ffn_gate": "mlp.gate_proj",
+    "ffn_up": "mlp.up_proj",
+    "ffn_down": "mlp.down_proj",
+}
+
+
+def _unpermute(rows: Any, n_head: int) -> Any:
+    """Undo the rotary row permutation llama.cpp's converter applies to the query/key
+    projections' output rows (its ``LlamaModel.permute``): there each head's rows are
+    interleaved (2, d/2) -> (d/2, 2); here they go back."""
+    out = rows.shape[0]
+    return rows.reshape(n_head, out // n_head // 2, 2, *rows.shape[1:]).swapaxes(1, 2).reshape(rows.shape)
+
+
+def read_adapter(path: str | Path, n_head: int, n_kv_head: int) -> tuple[dict[str, Any], float, list[int]]:
+    """The LoRA weights of a GGUF adapter (as :func:`convert` writes them) in PEFT's names,
+    with its alpha and the layers it covers — so a shipped adapter can start a new training
+    run when its checkpoint is gone. Inverse of the converter: names mapped back, f16 widened
+    to f32, the query/key rows un-permuted (``n_head``/``n_kv_head``: the base model's heads).
+
+    Raises :class:`ConversionError` for a file that is not a llama-architecture LoRA adapter."""
+    import numpy as np
+    from gguf import GGUFReader
+
+    try:
+        reader = GGUFReader(str(path))
+    except (OSError, ValueError) as exc:
+        raise ConversionError(f"{path}: not a readable GGUF file ({exc})") from None
+
+    def field(key: str) -> Any:
+        f = reader.fields.get(key)
+        if f is None:
+            return None
+        value = f.parts[f.data[0]]
+        return bytes(value).decode() if f.types[0].name == "STRING" else value[0]
+
+    if field("general.type") != "adapter" or field("adapter.type") != "lora" or field("general.architecture") != "llama":
+        raise ConversionError(f"{path}: not a llama LoRA adapter (general.type {field('general.type')!r}, architecture {field('general.architecture')!r})")
+    weights: dict[str, Any] = {}
+    layers: set[int] = set()
+    for t in reader.tensors:
+        parts = t.name.split(".")  # blk.<n>.<module>.weight.lora_<a|b>
+        if len(parts) != 5 or parts[0] != "blk" or parts[2] not in _MODULES or parts[4] not in ("lora_a", "lora_b"):
+            raise ConversionError(f"{path}: unexpected tensor {t.name!r} (only LoRA on {', '.join(_MODULES)} is read)")
+        layer, module, ab = int(parts[1]), parts[2], parts[4]
+        data = np.asarray(t.data, dtype=np.float32).reshape([int(n) for n in reversed(t.shape)])
+        if ab == "lora_b" and module in ("attn_q", "attn_k"):
+            data = _unpermute(data, n_head if module == "attn_q" else n_kv_head)
+        weights[f"base_model.model.model.layers.{layer}.{_MODULES[module]}.lora_{ab[-1].upper()}.weight"] = data
+        layers.add(layer)
+    return weights, float(field("adapter.lora.alpha")), sorted(layers)

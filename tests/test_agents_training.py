@@ -160,3 +160,62 @@ def test_a_dataset_row_whose_optimal_indices_point_past_its_options_is_refused_n
     assert tokenise([good], default_model_path())[0].optimal == [0]
     with pytest.raises(TrainingError, match=r"example 2: optimal \[5\] are not indices into its 2 options"):
         tokenise([good, {**good, "optimal": [0, 5]}], default_model_path())
+
+
+# SmolLM2-135M's transformers config, as far as llama.cpp's converter reads it for a LoRA.
+_SMOLLM2_CONFIG = {
+    "architectures": ["LlamaForCausalLM"],
+    "model_type": "llama",
+    "num_attention_heads": 9,
+    "num_key_value_heads": 3,
+    "hidden_size": 576,
+    "num_hidden_layers": 30,
+    "intermediate_size": 1536,
+    "vocab_size": 49152,
+    "rms_norm_eps": 1e-5,
+    "max_position_embeddings": 8192,
+    "rope_theta": 100000.0,
+}
+
+
+@pytest.mark.slow
+def test_the_shipped_adapter_read_back_converts_to_the_same_gguf(tmp_path) -> None:
+    """A warm start from a GGUF adapter (its checkpoint gone) reads it back into PEFT's names:
+    converting what was read with llama.cpp's own converter must give the same tensors, so the
+    query/key rows are un-permuted exactly and nothing is lost in the names."""
+    import numpy as np
+    import torch
+    from gguf import GGUFReader
+    from safetensors.torch import save_file
+
+    from drma_agents.lora_gguf import convert, read_adapter
+    from drma_agents.providers.embedded import default_adapter_path
+
+    shipped = default_adapter_path()
+    assert shipped is not None
+    weights, alpha, layers = read_adapter(shipped, 9, 3)
+    assert alpha == 32 and layers == list(range(18, 30)) and len(weights) == 12 * 7 * 2
+    peft = tmp_path / "peft"
+    peft.mkdir()
+    save_file({k: torch.from_numpy(w) for k, w in weights.items()}, str(peft / "adapter_model.safetensors"))
+    (peft / "adapter_config.json").write_text(
+        json.dumps({"peft_type": "LORA", "r": 16, "lora_alpha": alpha, "target_modules": ["q_proj"], "task_type": "CAUSAL_LM", "base_model_name_or_path": "x"})
+    )
+    back = convert(peft, _SMOLLM2_CONFIG, tmp_path / "back.gguf")
+    before = {t.name: np.asarray(t.data) for t in GGUFReader(str(shipped)).tensors}
+    after = {t.name: np.asarray(t.data) for t in GGUFReader(str(back)).tensors}
+    assert before.keys() == after.keys()
+    assert all(np.array_equal(before[k], after[k]) for k in before)
+
+
+def test_a_warm_start_from_a_file_that_is_not_a_lora_adapter_is_refused(tmp_path) -> None:
+    from drma_agents.finetune import TrainConfig, TrainingError, _warm_start
+    from drma_agents.providers.embedded import default_model_path
+
+    junk = tmp_path / "junk.gguf"
+    junk.write_bytes(b"not a gguf")
+    model = type("M", (), {"config": type("C", (), {"num_attention_heads": 9, "num_key_value_heads": 3, "num_hidden_layers": 30})()})()
+    with pytest.raises(TrainingError, match="junk.gguf: not a readable GGUF"):
+        _warm_start(TrainConfig([], str(tmp_path), str(tmp_path), init_from=str(junk)), model)
+    with pytest.raises(TrainingError, match="not a llama LoRA adapter"):  # the base model is a GGUF, but no adapter
+        _warm_start(TrainConfig([], str(tmp_path), str(tmp_path), init_from=str(default_model_path())), model)

@@ -79,7 +79,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     t.add_argument("--ckpt-dir", type=Path, default=None, help="checkpoints (default: OUT/ckpt); keep it outside git")
     t.add_argument("--resume", action="store_true", help="continue from CKPT_DIR/last.pt")
-    t.add_argument("--init-from", type=Path, default=None, metavar="CKPT", help="start from the LoRA weights of another run's checkpoint (last.pt)")
+    t.add_argument("--init-from", type=Path, default=None, metavar="CKPT", help="start from the LoRA weights of a checkpoint (last.pt) or a GGUF adapter")
     t.add_argument("--base-model", default=None, help="base GGUF (default: the embedded provider's SmolLM2-135M-Instruct)")
     t.add_argument("--rank", type=int, default=16)
     t.add_argument("--alpha", type=int, default=32)
