@@ -96,8 +96,11 @@ def convert(peft_dir: str | Path, config: dict, out_file: str | Path, source: st
     """Convert the PEFT adapter in ``peft_dir`` to a GGUF LoRA at ``out_file``.
 
     ``config``: the base model's transformers config (``model.config.to_dict()``)."""
-    conv = converter_dir(source)
-    out_file = Path(out_file)
+    # Absolute paths: the converter runs in a temporary folder, where relative ones would
+    # name nothing (it then looks for a .bin adapter and fails).
+    conv = converter_dir(source).resolve()
+    out_file = Path(out_file).resolve()
+    peft_dir = Path(peft_dir).resolve()
     with tempfile.TemporaryDirectory() as tmp:
         (Path(tmp) / "config.json").write_text(json.dumps(config), encoding="utf-8")
         cmd = [sys.executable, str(conv / "convert_lora_to_gguf.py"), "--base", tmp, "--outtype", outtype, "--outfile", str(out_file), str(peft_dir)]

@@ -15,9 +15,11 @@ pytest.importorskip("transformers", reason="the [train] extra is not installed")
 
 
 @pytest.mark.slow
-def test_smoke_training_writes_an_adapter_llama_cpp_loads_and_a_manifest(tmp_path, capsys) -> None:
+def test_smoke_training_writes_an_adapter_llama_cpp_loads_and_a_manifest(tmp_path, capsys, monkeypatch) -> None:
+    # Relative folders, as a user types them: the converter runs elsewhere and must still find them.
+    monkeypatch.chdir(tmp_path)
     out = tmp_path / "train"
-    assert main(["--json", "agents", "train", "--smoke", "--out", str(out), "--ckpt-dir", str(tmp_path / "ckpt")]) == 0
+    assert main(["--json", "agents", "train", "--smoke", "--out", "train", "--ckpt-dir", "ckpt"]) == 0
     m = json.loads(capsys.readouterr().out)
     assert m["finished"] and m["steps"] == 2 and m["examples_seen"] == 4
     assert (out / "adapter.gguf").stat().st_size == m["adapter"]["bytes"] > 0
