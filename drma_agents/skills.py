@@ -122,6 +122,15 @@ def _coupled_group(layout: SceneLayout, name: str) -> tuple[str, ...] | None:
     return None
 
 
+def foreign_goal(layout: SceneLayout, name: str, location: str) -> bool:
+    """``location`` is the goal of other objects and not ``name``'s own: a medicine is never
+    set down in another medicine's tray, not even for a moment (someone may take it from
+    there), and a block of one type is never put on the other type's platform. The task
+    rule "each bottle into its tray" made a validator check (paper §2.4, task demands)."""
+    goal = layout.goal.get(name)
+    return goal is not None and location != goal and location in layout.goal.values()
+
+
 def check_arm(layout: SceneLayout, state: WorldState, side: str, action: Action) -> list[Failure]:
     """Rules one arm's action breaks on its own (existence, workspace, task rule, holding)."""
     agent = AGENT_OF[side]
@@ -160,6 +169,9 @@ def check_arm(layout: SceneLayout, state: WorldState, side: str, action: Action)
             fail(f"{agent} holds nothing, so it cannot Place.")
         elif arm.at == HOME:
             fail(f"{agent} is at its home posture, not above a location; it must Move To a location before it can Place.")
+        elif foreign_goal(layout, arm.holding, arm.at):
+            owners = ", ".join(o for o, g in layout.goal.items() if g == arm.at)
+            fail(f"{agent} may not Place {arm.holding} in {arm.at}: {arm.at} is for {owners}, and {arm.holding} goes to {layout.goal[arm.holding]}.")
     elif action.skill is Skill.RESET:
         if arm.holding is not None:
             fail(f"{agent} holds {arm.holding}; it must Place it before Reset.")
@@ -278,10 +290,13 @@ def feasible_steps(layout: SceneLayout, state: WorldState) -> list[StepPlan]:
 
 def idle(layout: SceneLayout, state: WorldState, side: str, action: Action) -> bool:
     """An action that changes nothing useful: Reset at home, Move To where the arm already is,
-    Move To with an empty cup (Grasp approaches by itself), Place right where the held object
+    Move To with an empty cup (Grasp approaches by itself), Move To, holding an object, a
+    location where it may not be placed (:func:`foreign_goal`) or, by an arm that reaches the
+    object's goal, anywhere but the goal (held-out seed 1026 carried bottles to and fro), Place right where the held object
     was picked up by an arm that reaches the object's goal (carrying it there is never worse),
-    or Grasp of an object resting in its goal location (nothing the goal needs moves it again).
-    No fewest-steps plan uses one; Wait is not idle in this sense, it lets the other arm act.
+    Grasp of an object resting in its goal location (nothing the goal needs moves it again),
+    or Grasp by an arm that does not reach the object's goal when the other arm can take it
+    from where it rests (:func:`_taken_from_the_taker`). No fewest-steps plan uses one; Wait is not idle in this sense, it lets the other arm act.
     An arm that does not reach the goal may put the object back: after a wrong grasp (the
     other arm's bottle taken from the hand-over area) that is the way out, and leaving it out
     trapped the arm (held-out seeds 1001 and 1004 carried the bottle to and fro until the
@@ -290,11 +305,38 @@ def idle(layout: SceneLayout, state: WorldState, side: str, action: Action) -> b
     if action.skill is Skill.RESET:
         return arm.at == HOME
     if action.skill is Skill.MOVE_TO:
-        return arm.holding is None or action.target == arm.at
+        if arm.holding is None or action.target == arm.at:
+            return True
+        # Carrying an object to where it may not be set down leaves nothing to do there, and
+        # an arm that reaches the object's goal needs no detour or hand-over on the way.
+        goal = layout.goal.get(arm.holding)
+        detour = goal is not None and action.target != goal and side in layout.location(goal).reachable_by and not _coupled_group(layout, arm.holding)
+        return detour or foreign_goal(layout, arm.holding, action.target or "")
     if action.skill is Skill.PLACE and arm.holding is not None and arm.at == state.obj(arm.holding).location:
         goal = layout.goal.get(arm.holding)
         return goal is not None and goal != arm.at and side in layout.location(goal).reachable_by
     if action.skill is Skill.GRASP and action.target in layout.goal:
         obj = state.obj(action.target)
-        return obj.held_by is None and obj.location == layout.goal[action.target]
+        if obj.held_by is not None:
+            return False
+        goal = layout.goal[action.target]
+        return obj.location == goal or _taken_from_the_taker(layout, side, action.target, obj.location)
     return False
+
+
+def _taken_from_the_taker(layout: SceneLayout, side: str, name: str, location: str) -> bool:
+    """``side`` does not reach ``name``'s goal, but the other arm may handle it and reaches
+    both where it rests and its goal: that arm carries it in three actions from there, and
+    nothing ``side`` does with it saves one. Taking it was the tuned model's way to undo its
+    own hand-over (held-out bottles seeds 1020 and 1023: Place and Grasp in the central area
+    until the round limit). Coupled objects are grasped by both arms together: never idle."""
+    if _coupled_group(layout, name):
+        return False
+    goal = layout.location(layout.goal[name])
+    other = SIDES[1 - SIDES.index(side)]
+    return (
+        side not in goal.reachable_by
+        and other in goal.reachable_by
+        and other in layout.object(name).handled_by
+        and other in layout.location(location).reachable_by
+    )

@@ -246,3 +246,85 @@ def test_heuristic_search_equals_exhaustive_search_on_small_generated_family_sce
     for seed in range(4):
         layout = generate_scene(family, seed, desc, solver=None, reach=reach, **options).layout
         assert fewest_steps(layout, max_steps=12).steps == fewest_steps(layout, max_steps=12, heuristic="none").steps, (family, seed)
+
+
+def test_an_object_is_never_set_down_where_other_objects_go(desc) -> None:
+    # A vitamin D bottle in the antibiotic tray is a medication error, even for a moment: the
+    # rule refuses the Place with a reason naming both places, and scored decoding no longer
+    # offers carrying the block there (held-out bottles seed 1030 placed one there twice).
+    from drma_agents.dialogue import scored_steps
+    from drma_agents.skills import idle
+
+    layout = regions_scene(
+        desc,
+        {"block_1": "left_of_platform_1", "block_2": "right_of_platform_1"},
+        {"block_1": "platform_1", "block_2": "platform_2"},
+        {"block_1": ("left",), "block_2": ("left", "right")},
+    )
+    state = initial_state(layout)
+    for step in (StepPlan(Action(Skill.GRASP, "block_2"), Action(Skill.WAIT)), StepPlan(Action(Skill.MOVE_TO, "platform_1"), Action(Skill.WAIT))):
+        assert check_step(layout, state, step) == []
+        state = apply_step(layout, state, step)
+    [failure] = check_step(layout, state, StepPlan(Action(Skill.PLACE), Action(Skill.WAIT)))
+    assert failure.side == "left" and "platform_1 is for block_1" in failure.reason and "block_2 goes to platform_2" in failure.reason
+    assert idle(layout, state, "left", Action(Skill.MOVE_TO, "platform_1"))
+    assert not idle(layout, state, "left", Action(Skill.MOVE_TO, "central_area"))  # the hand-over stays open
+    assert all(s.left.skill is not Skill.PLACE for s in scored_steps(layout, state))
+    # The optimum hands block_2 over through the central area, never via platform_1.
+    plan = fewest_steps(layout).plan
+    assert plan is not None
+    state = initial_state(layout)
+    for step in plan:
+        for side in ("left", "right"):
+            arm = state.arm(side)
+            assert not (step.action(side).skill is Skill.PLACE and arm.holding == "block_2" and arm.at == "platform_1")
+        state = apply_step(layout, state, step)
+    assert goal_reached(layout, state)
+
+
+def test_an_arm_that_cannot_finish_a_hand_over_does_not_take_the_object_back(desc) -> None:
+    # block_2 goes to platform_2 (right side only). Once left_arm has put it in the central
+    # area, taking it back is idle: right_arm reaches both places. From left's own side,
+    # where right cannot reach it, the Grasp stays (it starts the hand-over).
+    from drma_agents.skills import idle
+
+    layout = regions_scene(
+        desc,
+        {"block_1": "left_of_platform_1", "block_2": "central_area"},
+        {"block_1": "platform_1", "block_2": "platform_2"},
+        {"block_1": ("left", "right"), "block_2": ("left", "right")},
+    )
+    state = initial_state(layout)
+    assert idle(layout, state, "left", Action(Skill.GRASP, "block_2"))
+    assert not idle(layout, state, "right", Action(Skill.GRASP, "block_2"))
+    assert not idle(layout, state, "left", Action(Skill.GRASP, "block_1"))
+    # An arm holding an object whose goal it reaches carries it nowhere else.
+    state = apply_step(layout, state, StepPlan(Action(Skill.GRASP, "block_1"), Action(Skill.GRASP, "block_2")))
+    assert idle(layout, state, "left", Action(Skill.MOVE_TO, "central_area"))
+    assert idle(layout, state, "left", Action(Skill.MOVE_TO, "right_of_platform_1"))
+    assert not idle(layout, state, "left", Action(Skill.MOVE_TO, "platform_1"))
+
+
+@pytest.mark.parametrize("family", ["bottles", "blocks", "rope"])
+def test_leaving_out_idle_actions_keeps_the_optimum_of_generated_scenes(desc, family: str, monkeypatch) -> None:
+    # Scored decoding never offers an idle action (skills.idle), so every rule there must
+    # leave a fewest-steps plan standing: the search without idle steps finds the same optimum.
+    import drma_agents.search as search
+    from drma_agents.skills import Failure, idle
+    from drma_sim.families import generate_scene
+    from drma_sim.scene_spec import Reach
+
+    reach = Reach.of(desc)
+    plain = search.joint_failures
+
+    def without_idle(layout, state, step, slots=None):
+        if any(idle(layout, state, side, step.action(side)) for side in ("left", "right")):
+            return [Failure("capability", "idle", None)]
+        return plain(layout, state, step, slots)
+
+    for seed in range(6):
+        layout = generate_scene(family, seed, desc, solver=None, reach=reach).layout
+        monkeypatch.setattr(search, "joint_failures", plain)
+        optimum = fewest_steps(layout, max_steps=30).steps
+        monkeypatch.setattr(search, "joint_failures", without_idle)
+        assert optimum is not None and fewest_steps(layout, max_steps=30).steps == optimum, (family, seed)
