@@ -292,8 +292,10 @@ def idle(layout: SceneLayout, state: WorldState, side: str, action: Action) -> b
     """An action that changes nothing useful: Reset at home, Move To where the arm already is,
     Move To with an empty cup (Grasp approaches by itself), Move To, holding an object, a
     location where it may not be placed (:func:`foreign_goal`) or, by an arm that reaches the
-    object's goal, anywhere but the goal (held-out seed 1026 carried bottles to and fro), Place right where the held object
-    was picked up by an arm that reaches the object's goal (carrying it there is never worse),
+    object's goal, anywhere but the goal while the goal has room (held-out seed 1026 carried bottles
+    to and fro), Place right where the held object
+    was picked up by an arm that reaches the object's goal while the goal has room (carrying it
+    there is never worse),
     Grasp of an object resting in its goal location (nothing the goal needs moves it again),
     or Grasp by an arm that does not reach the object's goal when the other arm can take it
     from where it rests (:func:`_taken_from_the_taker`). No fewest-steps plan uses one; Wait is not idle in this sense, it lets the other arm act.
@@ -308,13 +310,24 @@ def idle(layout: SceneLayout, state: WorldState, side: str, action: Action) -> b
         if arm.holding is None or action.target == arm.at:
             return True
         # Carrying an object to where it may not be set down leaves nothing to do there, and
-        # an arm that reaches the object's goal needs no detour or hand-over on the way.
+        # an arm that reaches the object's goal needs no detour or hand-over on the way, unless
+        # the goal is full: then the object waits elsewhere (held-out blocks seeds 1014 and
+        # 1026 held a block over its crowded platform, only Wait left, to the round limit).
         goal = layout.goal.get(arm.holding)
-        detour = goal is not None and action.target != goal and side in layout.location(goal).reachable_by and not _coupled_group(layout, arm.holding)
+        detour = (
+            goal is not None
+            and action.target != goal
+            and side in layout.location(goal).reachable_by
+            and not _coupled_group(layout, arm.holding)
+            and free_slot(layout, state, goal, arm.holding, side) is not None
+        )
         return detour or foreign_goal(layout, arm.holding, action.target or "")
     if action.skill is Skill.PLACE and arm.holding is not None and arm.at == state.obj(arm.holding).location:
         goal = layout.goal.get(arm.holding)
-        return goal is not None and goal != arm.at and side in layout.location(goal).reachable_by
+        # Over a full goal the arm may put it back to free its cup (held-out blocks seed 1014).
+        return (
+            goal is not None and goal != arm.at and side in layout.location(goal).reachable_by and free_slot(layout, state, goal, arm.holding, side) is not None
+        )
     if action.skill is Skill.GRASP and action.target in layout.goal:
         obj = state.obj(action.target)
         if obj.held_by is not None:

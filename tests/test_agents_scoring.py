@@ -219,16 +219,22 @@ def test_only_an_arm_that_cannot_reach_the_goal_may_put_an_object_back_where_it_
 
 
 def test_a_step_taken_from_a_situation_is_not_offered_again_when_the_task_comes_back_to_it(desc) -> None:
-    """Grasp, carry to the tray, carry back: the arm is again above the bottle's area holding
-    it, so carrying it to the tray from there again would go round the same circle and is no
-    longer offered."""
+    """Grasp, carry to the hand-over area, carry back: the arm is again above the bottle's area
+    holding it, so carrying it to the hand-over area from there again would go round the same
+    circle and is no longer offered. (Held-out seed 1001: bottle_2 goes to the left arm's
+    tray, only the right arm reaches where it starts; an arm that reaches the goal makes no
+    detour at all, see skills.idle.)"""
     from drma_agents.skills import Action, StepPlan
+    from drma_agents.solvable import ValidatedSearch
+    from drma_sim.families import generate_scene
 
-    layout = build_scene("bottles-1", desc, 0).layout
-    grasp = StepPlan(Action(Skill.GRASP, "bottle_1"), Action(Skill.WAIT))
-    to_tray = StepPlan(Action(Skill.MOVE_TO, "left_tray"), Action(Skill.WAIT))
-    back = StepPlan(Action(Skill.MOVE_TO, "left_area"), Action(Skill.WAIT))
-    script = [plan_text(r, s) for r, s in enumerate([grasp, to_tray, back, to_tray], 1)]
+    layout = generate_scene("bottles", 1001, desc, solver=ValidatedSearch(desc)).layout
+    start = layout.object("bottle_2").location
+    assert layout.location(start).reachable_by == ("right",) and "right" not in layout.location(layout.goal["bottle_2"]).reachable_by
+    grasp = StepPlan(Action(Skill.WAIT), Action(Skill.GRASP, "bottle_2"))
+    to_hub = StepPlan(Action(Skill.WAIT), Action(Skill.MOVE_TO, "central_area"))
+    back = StepPlan(Action(Skill.WAIT), Action(Skill.MOVE_TO, start))
+    script = [plan_text(r, s) for r, s in enumerate([grasp, to_hub, back, to_hub], 1)]
     validator, env = symbolic_world(desc, layout)
     planner = SingleAgentPlanner(ScriptReplies.of(script).client("central"), LLMSettings(decoding="score"))
     with pytest.raises(ProviderError, match="reply 4 is not one of the"):

@@ -328,3 +328,28 @@ def test_leaving_out_idle_actions_keeps_the_optimum_of_generated_scenes(desc, fa
         optimum = fewest_steps(layout, max_steps=30).steps
         monkeypatch.setattr(search, "joint_failures", without_idle)
         assert optimum is not None and fewest_steps(layout, max_steps=30).steps == optimum, (family, seed)
+
+
+def test_an_arm_over_a_full_goal_may_still_carry_its_object_elsewhere(desc) -> None:
+    # Held-out blocks seed 1014: block_2 (for platform_2) starts on platform_1 beside block_1,
+    # so platform_1 has no room for block_3 until block_2 is gone. Holding block_3 above it,
+    # left_arm was offered only Wait (a detour is idle while the goal has room, not now).
+    from drma_agents.dialogue import scored_steps
+    from drma_agents.skills import idle
+    from drma_agents.world import free_slot
+
+    layout = regions_scene(
+        desc,
+        {"block_1": "platform_1", "block_2": "platform_1", "block_3": "central_area"},
+        {"block_1": "platform_1", "block_2": "platform_2", "block_3": "platform_1"},
+        {"block_1": ("left", "right"), "block_2": ("left", "right"), "block_3": ("left", "right")},
+        offsets={"block_1": (0.0, 0.025), "block_2": (0.0, -0.025)},
+    )
+    state = initial_state(layout)
+    for step in (StepPlan(Action(Skill.GRASP, "block_3"), Action(Skill.WAIT)), StepPlan(Action(Skill.MOVE_TO, "platform_1"), Action(Skill.WAIT))):
+        assert check_step(layout, state, step) == []
+        state = apply_step(layout, state, step)
+    assert free_slot(layout, state, "platform_1", "block_3", "left") is None
+    assert not idle(layout, state, "left", Action(Skill.MOVE_TO, "central_area"))
+    assert any(s.left.skill is Skill.MOVE_TO for s in scored_steps(layout, state))
+    assert fewest_steps(layout, start=state).steps is not None

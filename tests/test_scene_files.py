@@ -217,8 +217,9 @@ def test_a_full_tray_refuses_another_bottle_with_the_reason(desc, reach):
     from drma_agents.skills import Action, Skill, StepPlan, apply_step, check_step
     from drma_agents.world import initial_state
 
-    # bed_2_tray made long enough for two bottles, but its capacity stays 1
-    text = _edit("center = [0.38, -0.21]\nsize = [0.08, 0.08]", "center = [0.38, -0.21]\nsize = [0.08, 0.14]")
+    # bed_2_tray made long enough for two bottles, but its capacity stays 1; it is no bottle's
+    # goal here (a bottle is never set down in another's goal tray: that is refused first)
+    text = _edit("center = [0.38, -0.21]\nsize = [0.08, 0.08]", "center = [0.38, -0.21]\nsize = [0.08, 0.14]", _edit('bottle_c = "bed_2_tray"\n', ""))
     lay = scene_from_text(text, desc, solver=None, reach=reach).layout
     wait = Action(Skill.WAIT)
     state = initial_state(lay)
