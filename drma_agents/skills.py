@@ -289,18 +289,21 @@ def feasible_steps(layout: SceneLayout, state: WorldState) -> list[StepPlan]:
 
 
 def idle(layout: SceneLayout, state: WorldState, side: str, action: Action) -> bool:
-    """An action that changes nothing useful: Reset at home, Move To where the arm already is,
-    Move To with an empty cup (Grasp approaches by itself), Move To, holding an object, a
-    location where it may not be placed (:func:`foreign_goal`) or, by an arm that reaches the
-    object's goal, anywhere but the goal while the goal has room (held-out seed 1026 carried bottles
-    to and fro), Place right where the held object
-    was picked up by an arm that reaches the object's goal while the goal has room (carrying it
-    there is never worse),
-    Grasp of an object resting in its goal location (nothing the goal needs moves it again),
-    or Grasp by an arm that does not reach the object's goal when the other arm can take it
-    from where it rests (:func:`_taken_from_the_taker`). No fewest-steps plan uses one; Wait is not idle in this sense, it lets the other arm act.
-    An arm that does not reach the goal may put the object back: after a wrong grasp (the
-    other arm's bottle taken from the hand-over area) that is the way out, and leaving it out
+    """An action that changes nothing useful (scored decoding leaves it out):
+
+    - Reset at home; Move To where the arm already is, or with an empty cup (Grasp
+      approaches by itself);
+    - Move To, holding an object, a location where it may not be placed (:func:`foreign_goal`),
+      or anywhere but its goal by an arm that can finish it there (:func:`_can_finish`; held-out
+      seed 1026 carried bottles to and fro);
+    - Place right where the held object was picked up, by an arm that can finish it;
+    - Grasp of an object resting in its goal (nothing the goal needs moves it again), or by an
+      arm that does not reach its goal when the other arm can take it where it rests
+      (:func:`_the_other_arm_delivers`).
+
+    No fewest-steps plan uses one (``test_leaving_out_idle_actions_keeps_the_optimum…``); Wait
+    is not idle in this sense, it lets the other arm act. An arm that does not reach the goal
+    may put the object back: after a wrong grasp that is the way out, and leaving it out
     trapped the arm (held-out seeds 1001 and 1004 carried the bottle to and fro until the
     round limit)."""
     arm = state.arm(side)
@@ -309,35 +312,29 @@ def idle(layout: SceneLayout, state: WorldState, side: str, action: Action) -> b
     if action.skill is Skill.MOVE_TO:
         if arm.holding is None or action.target == arm.at:
             return True
-        # Carrying an object to where it may not be set down leaves nothing to do there, and
-        # an arm that reaches the object's goal needs no detour or hand-over on the way, unless
-        # the goal is full: then the object waits elsewhere (held-out blocks seeds 1014 and
-        # 1026 held a block over its crowded platform, only Wait left, to the round limit).
         goal = layout.goal.get(arm.holding)
-        detour = (
-            goal is not None
-            and action.target != goal
-            and side in layout.location(goal).reachable_by
-            and not _coupled_group(layout, arm.holding)
-            and free_slot(layout, state, goal, arm.holding, side) is not None
-        )
+        detour = action.target != goal and not _coupled_group(layout, arm.holding) and _can_finish(layout, state, side, arm.holding)
         return detour or foreign_goal(layout, arm.holding, action.target or "")
     if action.skill is Skill.PLACE and arm.holding is not None and arm.at == state.obj(arm.holding).location:
-        goal = layout.goal.get(arm.holding)
-        # Over a full goal the arm may put it back to free its cup (held-out blocks seed 1014).
-        return (
-            goal is not None and goal != arm.at and side in layout.location(goal).reachable_by and free_slot(layout, state, goal, arm.holding, side) is not None
-        )
+        return arm.at != layout.goal.get(arm.holding) and _can_finish(layout, state, side, arm.holding)
     if action.skill is Skill.GRASP and action.target in layout.goal:
         obj = state.obj(action.target)
         if obj.held_by is not None:
             return False
-        goal = layout.goal[action.target]
-        return obj.location == goal or _taken_from_the_taker(layout, side, action.target, obj.location)
+        return obj.location == layout.goal[action.target] or _the_other_arm_delivers(layout, side, action.target, obj.location)
     return False
 
 
-def _taken_from_the_taker(layout: SceneLayout, side: str, name: str, location: str) -> bool:
+def _can_finish(layout: SceneLayout, state: WorldState, side: str, name: str) -> bool:
+    """``side`` reaches ``name``'s goal and the goal has room for it now: carrying it straight
+    there is never worse. While the goal is full the object may wait elsewhere (held-out
+    blocks seeds 1014 and 1026 start with a block on the other type's platform; without this
+    the arm over it was left only Wait, to the round limit)."""
+    goal = layout.goal.get(name)
+    return goal is not None and side in layout.location(goal).reachable_by and free_slot(layout, state, goal, name, side) is not None
+
+
+def _the_other_arm_delivers(layout: SceneLayout, side: str, name: str, location: str) -> bool:
     """``side`` does not reach ``name``'s goal, but the other arm may handle it and reaches
     both where it rests and its goal: that arm carries it in three actions from there, and
     nothing ``side`` does with it saves one. Taking it was the tuned model's way to undo its
