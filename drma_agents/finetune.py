@@ -27,7 +27,6 @@ continues from there bit for bit in the example order.
 
 from __future__ import annotations
 
-import hashlib
 import importlib
 import json
 import logging
@@ -41,6 +40,7 @@ from typing import Any
 
 from .errors import AgentError
 from .jsonl import read_objects
+from .providers.f16_weights import sha256_file
 
 log = logging.getLogger(__name__)
 
@@ -112,14 +112,6 @@ def _need_train_extra() -> None:
             importlib.import_module(name)
     except ImportError as exc:
         raise TrainingError(f"training needs the [train] extra ({exc}): {TRAIN_EXTRA}") from None
-
-
-def sha256_file(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def load_examples(path: str | Path) -> list[dict[str, Any]]:
