@@ -4,6 +4,7 @@ scenes, how often the model's choice among the feasible steps is an optimal next
     PYTHONPATH=$PWD python benchmarks/bench_next_step.py --family bottles --seeds 1000-1004 --adapter none
     PYTHONPATH=$PWD python benchmarks/bench_next_step.py --family bottles --seeds 1000-1004   # the shipped adapter
     PYTHONPATH=$PWD python benchmarks/bench_next_step.py --family bottles --seeds 1000-1004 --random   # the floor
+    PYTHONPATH=$PWD python benchmarks/bench_next_step.py --family bottles --seeds 1000-1004 --weights file   # the Q4_1 file as it is
 
 ``--random``: the random-feasible policy's expected accuracy, exactly (the share of the offered
 steps that are optimal, per state; no model is loaded).
@@ -39,11 +40,12 @@ def main() -> None:
     ap.add_argument("--adapter", default=None, help="GGUF LoRA, none, or the shipped one (default)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--part-by-part", action="store_true", help="score the options part by part (left arm, then right) instead of in full")
+    ap.add_argument("--weights", choices=("f16", "file"), default=None, help="the default model's F16 copy (default) or its Q4_1 file as it is")
     ap.add_argument("--random", action="store_true", help="the random-feasible policy's expected accuracy instead of a model's")
     args = ap.parse_args()
     a, _, b = args.seeds.partition("-")
     desc = load_description(None)
-    client = None if args.random else EmbeddedClient(adapter=args.adapter, n_threads=args.threads, exhaustive=not args.part_by_part)
+    client = None if args.random else EmbeddedClient(adapter=args.adapter, n_threads=args.threads, exhaustive=not args.part_by_part, weights=args.weights)
     hits = n = 0
     lat = []
     for seed in range(int(a), int(b or a) + 1):
@@ -74,6 +76,7 @@ def main() -> None:
         json.dumps(
             {
                 "adapter": "random" if client is None else str(client.adapter),
+                "weights": None if client is None else client.weights,
                 "states": n,
                 "optimal": round(hits, 2),
                 "accuracy": round(hits / max(n, 1), 3),

@@ -83,3 +83,56 @@ def test_the_shipped_adapter_is_loaded_by_default_and_none_gives_the_bare_model(
     assert EmbeddedClient(model=default_model_path()).adapter is None  # another --model: no adapter unless given
     with pytest.raises(ProviderError, match="no LoRA adapter file"):
         EmbeddedClient(adapter=tmp_path / "missing.gguf")
+
+
+def test_the_default_model_runs_as_an_f16_copy_made_once_with_the_same_weights(tmp_path, monkeypatch) -> None:
+    import numpy as np
+
+    from drma_agents.providers.embedded import _eval_prompt, _next_logprobs
+    from drma_agents.providers.f16_weights import f16_copy
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    fast = EmbeddedClient(adapter="none", n_ctx=256, n_threads=1)
+    assert fast.weights == "f16" and "@F16" in fast.name
+    llm = fast._load()
+    models = tmp_path / "drma" / "models"
+    copies = list(models.iterdir())
+    assert len(copies) == 1 and copies[0].name.endswith(".F16.gguf")  # and no partial file beside it
+    stamp = copies[0].stat().st_mtime_ns
+    assert f16_copy(default_model_path(), models) == copies[0] and copies[0].stat().st_mtime_ns == stamp  # made once, then reused
+    # The same model: its next-token distribution matches the Q4_1 file's (which rounds the
+    # activations to 8 bits; measured max |difference| 0.4 in log-probability).
+    plain = EmbeddedClient(model=default_model_path(), adapter="none", n_ctx=256, n_threads=1)
+    assert plain.weights == "file" and "@F16" not in plain.name  # a model given by path runs as it is
+    prompt = llm.tokenize(b"The left arm grasps the bottle and moves it to the tray.")
+    _eval_prompt(llm, prompt)
+    a = _next_logprobs(llm)
+    other = plain._load()
+    _eval_prompt(other, prompt)
+    b = _next_logprobs(other)
+    top = np.argsort(a)[-20:]
+    assert np.argmax(a) == np.argmax(b) and np.abs(a[top] - b[top]).max() < 1.0
+
+
+def test_an_unwritable_cache_runs_the_model_file_as_it_is_and_says_so(tmp_path, monkeypatch, caplog) -> None:
+    blocker = tmp_path / "a-file-not-a-folder"
+    blocker.write_text("")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(blocker))
+    client = EmbeddedClient(adapter="none", n_ctx=256, n_threads=1)
+    with caplog.at_level(logging.WARNING):
+        client._load()
+    assert client.weights == "file" and "@F16" not in client.name
+    assert "cannot write the F16 copy" in caplog.text
+
+
+def test_a_file_llama_cpp_cannot_read_is_not_converted_and_leaves_nothing(tmp_path) -> None:
+    from drma_agents.errors import ProviderError
+    from drma_agents.providers.f16_weights import f16_copy
+
+    bad = tmp_path / "broken.gguf"
+    bad.write_bytes(b"GGUF" + bytes(64))
+    with pytest.raises(ProviderError, match="could not convert .*broken.gguf"):
+        f16_copy(bad, tmp_path / "cache")
+    assert list((tmp_path / "cache").iterdir()) == []
+    with pytest.raises(ProviderError, match="unknown weights 'q2'"):
+        EmbeddedClient(weights="q2")
