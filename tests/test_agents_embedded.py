@@ -136,3 +136,10 @@ def test_a_file_llama_cpp_cannot_read_is_not_converted_and_leaves_nothing(tmp_pa
     assert list((tmp_path / "cache").iterdir()) == []
     with pytest.raises(ProviderError, match="unknown weights 'q2'"):
         EmbeddedClient(weights="q2")
+
+
+def test_a_choice_of_one_option_is_the_reply_without_running_the_model() -> None:
+    client = EmbeddedClient(n_threads=1)
+    reply = client.choose([{"role": "user", "content": "Plan round 3."}], ['{"plan": {"round": 3, "left_arm": "Wait", "right_arm": "Place"}}'])
+    assert reply.content.endswith('"right_arm": "Place"}}') and (reply.prompt_tokens, reply.completion_tokens, reply.latency_s) == (0, 0, 0.0)
+    assert client._llm is None  # the model was not even loaded

@@ -196,7 +196,8 @@ class EmbeddedClient:
         return Reply(content, int(usage.get("prompt_tokens", 0)), int(usage.get("completion_tokens", 0)), latency)
 
     def choose(self, messages: list[Message], options: list[str], *, seed: int = 0) -> Reply:
-        """The reply among ``options`` the model finds most likely after ``messages``.
+        """The reply among ``options`` the model finds most likely after ``messages`` (a single
+        option is the reply without running the model: no tokens, no time).
 
         Default (``exhaustive=True`` at construction): the option with the highest summed
         log-probability, every option scored in full (as a prefix tree: shared runs of tokens are
@@ -208,6 +209,11 @@ class EmbeddedClient:
         in full; docs/benchmark.md)."""
         if not options:
             raise ValueError("choose() needs at least one option")
+        if len(options) == 1:
+            # A choice of one cannot depend on the scores, so the model is not run: in a DRMA
+            # round half the scored calls had one option (652 of 1 506 on held-out bottles
+            # 1000–1099), 0.49 s each on two cores. Recorded as a call of no tokens and no time.
+            return Reply(options[0], 0, 0, 0.0)
         from .chat_tokens import chat_formatter, option_tokens, prompt_tokens
 
         llm = self._load()
