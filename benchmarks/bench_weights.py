@@ -16,7 +16,6 @@ Run it on a quiet machine; it prints one line per weight type and thread count.
 from __future__ import annotations
 
 import argparse
-import ctypes
 import tempfile
 import time
 from pathlib import Path
@@ -24,24 +23,17 @@ from pathlib import Path
 import numpy as np
 
 from drma_agents.providers.embedded import default_adapter_path, default_model_path
+from drma_agents.providers.f16_weights import requantize
 
 TYPES = ("Q4_1", "F16", "F32", "Q8_0", "Q4_0")  # Q4_1: the file itself
 
 
 def convert(source: Path, name: str, folder: Path) -> Path:
-    import llama_cpp
-    from llama_cpp._utils import suppress_stdout_stderr
-
+    """``source`` as weight type ``name`` in ``folder`` (Q4_1: the file itself)."""
     if name == "Q4_1":
         return source
-    params = llama_cpp.llama_model_quantize_default_params()
-    params.ftype = llama_cpp.LLAMA_FTYPE_ALL_F32 if name == "F32" else getattr(llama_cpp, f"LLAMA_FTYPE_MOSTLY_{name}")
-    params.allow_requantize = True
     out = folder / f"{name}.gguf"
-    with suppress_stdout_stderr(disable=False):
-        rc = llama_cpp.llama_model_quantize(str(source).encode(), str(out).encode(), ctypes.byref(params))
-    if rc != 0:
-        raise SystemExit(f"llama.cpp could not convert {source} to {name} (return code {rc})")
+    requantize(source, out, name)
     return out
 
 

@@ -97,11 +97,15 @@ class EmbeddedClient:
         self.n_threads = n_threads
         self.seed = seed
         self.exhaustive = exhaustive  # choose(): score every option in full, or part by part
-        self.name = f"embedded:{self.path.name}" + ("@F16" if self.weights == "f16" else "") + (f"+{self.adapter.name}" if self.adapter else "")
         self.load_s = 0.0
         self._llm: Any = None
         self._formatter: Any = None
         self._grammars: dict[str, Any] = {}  # schema as JSON -> its compiled-and-checked grammar
+
+    @property
+    def name(self) -> str:
+        """What runs, as transcripts record it: ``embedded:FILE[@F16][+ADAPTER]``."""
+        return f"embedded:{self.path.name}" + ("@F16" if self.weights == "f16" else "") + (f"+{self.adapter.name}" if self.adapter else "")
 
     def _load(self) -> Any:
         if self._llm is None:
@@ -146,7 +150,6 @@ class EmbeddedClient:
             # only slower (and its logits differ by up to ~0.4, see f16_weights).
             log.warning("cannot write the F16 copy of %s in %s (%s); running the file as it is, about half as fast", self.path.name, cache, exc)
             self.weights = "file"
-            self.name = self.name.replace("@F16", "")
             return self.path
 
     def grammar(self, schema: dict[str, Any]) -> Any:

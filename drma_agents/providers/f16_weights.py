@@ -40,6 +40,25 @@ def sha256_file(path: str | Path) -> str:
     return h.hexdigest()
 
 
+def requantize(source: Path, out: Path, weights: str, *, threads: int = 2) -> None:
+    """Write ``source`` to ``out`` with its weights as ``weights`` ("F16", "F32", "Q8_0", …: a
+    llama.cpp file type), with llama.cpp's own quantiser. Raises :class:`ProviderError` if
+    llama.cpp cannot read or convert the file."""
+    try:
+        import llama_cpp
+        from llama_cpp._utils import suppress_stdout_stderr
+    except ImportError as exc:
+        raise ProviderError(f"llama-cpp-python is not importable ({exc}); pip install llama-cpp-python") from None
+    params = llama_cpp.llama_model_quantize_default_params()
+    params.ftype = llama_cpp.LLAMA_FTYPE_ALL_F32 if weights == "F32" else getattr(llama_cpp, f"LLAMA_FTYPE_MOSTLY_{weights}")
+    params.allow_requantize = True  # the source is already quantised: dequantise, then store
+    params.nthread = threads
+    with suppress_stdout_stderr(disable=False):  # the quantiser prints every tensor on stderr
+        rc = llama_cpp.llama_model_quantize(str(source).encode(), str(out).encode(), ctypes.byref(params))
+    if rc != 0 or not out.is_file():
+        raise ProviderError(f"llama.cpp could not convert {source} to {weights} (return code {rc})")
+
+
 def f16_copy(source: Path, cache: Path, *, threads: int = 2) -> Path:
     """The F16 copy of the GGUF ``source`` in the folder ``cache``. It is made on first use.
 
@@ -48,26 +67,14 @@ def f16_copy(source: Path, cache: Path, *, threads: int = 2) -> Path:
     so a second process converting at the same time, or one that dies mid-write, never leaves
     a partial file under the final name. Raises :class:`ProviderError` if llama.cpp cannot
     convert the file, and ``OSError`` if ``cache`` cannot be written."""
-    try:
-        import llama_cpp
-        from llama_cpp._utils import suppress_stdout_stderr
-    except ImportError as exc:
-        raise ProviderError(f"llama-cpp-python is not importable ({exc}); pip install llama-cpp-python") from None
     version = importlib.metadata.version("llama-cpp-python")
     target = cache / f"{source.stem}.{sha256_file(source)[:16]}.llama-cpp-{version}.F16.gguf"
     if target.is_file():
         return target
     cache.mkdir(parents=True, exist_ok=True)
     part = target.with_name(f"{target.name}.{os.getpid()}.part")
-    params = llama_cpp.llama_model_quantize_default_params()
-    params.ftype = llama_cpp.LLAMA_FTYPE_MOSTLY_F16
-    params.allow_requantize = True  # the source is already quantised: dequantise, then store as F16
-    params.nthread = threads
     try:
-        with suppress_stdout_stderr(disable=False):  # the quantiser prints every tensor on stderr
-            rc = llama_cpp.llama_model_quantize(str(source).encode(), str(part).encode(), ctypes.byref(params))
-        if rc != 0 or not part.is_file():
-            raise ProviderError(f"llama.cpp could not convert {source} to F16 (return code {rc})")
+        requantize(source, part, "F16", threads=threads)
         os.replace(part, target)
     finally:
         part.unlink(missing_ok=True)
