@@ -1,11 +1,13 @@
-"""Scored decoding's option scoring: the prefix tree (``embedded._score_options``) against one
-decode per option (the method it replaced, restated here as the baseline), side by side on the
-same states: time, tokens through the model, and whether both pick the same option.
+"""Scored decoding's option scoring: the prompt and the options' prefix tree in one decode
+(``embedded._score_options``) against one decode per branch of the tree (the method it
+replaced, restated here as the baseline), side by side on the same states: time, decodes,
+and whether both pick the same option.
 
     PYTHONPATH=$PWD python benchmarks/bench_option_scoring.py --threads 2 --seeds 1000-1002
 
 States: the optimal rollouts of held-out bottles and blocks scenes, single-agent prompts, the
-shipped adapter. Both methods start from the same cached prompt. Prints one summary line.
+shipped adapter. Both methods start from the previous turn's prompt cached, as in a dialogue, and
+run in alternating order. Prints one summary line.
 """
 
 from __future__ import annotations
@@ -27,26 +29,38 @@ from drma_agents.skills import apply_step
 from drma_agents.world import initial_state
 
 
-def per_option(llm: Any, prompt: list[int], seqs: list[list[int]]) -> tuple[list[float], int]:
-    """The baseline: the shared beginning once, then each option's rest in a decode of its own."""
+def per_branch(llm: Any, prompt: list[int], seqs: list[list[int]]) -> tuple[list[float], int]:
+    """The baseline: the prompt and the beginning all options share in one decode, then one
+    decode per branch of the prefix tree (each branch's run of tokens up to its next branch
+    point). Returns the scores (without the shared beginning) and the number of decodes."""
     depth = min(embedded._split_at(seqs, list(range(len(seqs))), 0), min(len(q) for q in seqs) - 1)
     embedded._eval_prompt(llm, prompt + seqs[0][:depth])
-    lp, pos = embedded._next_logprobs(llm), len(prompt) + depth
-    scores, tokens = [], 0
-    for q in seqs:
-        total = float(lp[q[depth]])
-        if len(q) > depth + 1:
-            rows = embedded._decode_run(llm, q[depth:-1], pos)
-            tokens += len(q) - depth - 1
-            total += float(sum(rows[k, q[depth + 1 + k]] for k in range(len(q) - depth - 1)))
-        scores.append(total)
-    return scores, tokens
+    scores = [0.0] * len(seqs)
+    decodes = [1]
 
+    def branch(members: list[int], depth: int, pos: int, lp: Any, base: float) -> None:
+        groups: dict[int, list[int]] = {}
+        for i in members:
+            groups.setdefault(seqs[i][depth], []).append(i)
+        for tok, group in groups.items():
+            q = seqs[group[0]]
+            end = len(q) if len(group) == 1 else embedded._split_at(seqs, group, depth + 1)
+            leaf = len(group) == 1
+            run = q[depth:-1] if leaf else q[depth:end]  # a leaf's last token's successor is never needed
+            total = base + float(lp[tok])
+            if run:
+                rows = embedded._decode_run(llm, run, pos)
+                decodes[0] += 1
+                total += float(sum(rows[k, q[depth + 1 + k]] for k in range(len(run) if leaf else len(run) - 1)))
+            for i in group:
+                if len(seqs[i]) == end:
+                    scores[i] = total
+            rest = [i for i in group if len(seqs[i]) > end]
+            if rest:
+                branch(rest, end, pos + len(run), rows[-1], total)
 
-def tree_tokens(seqs: list[list[int]], depth: int) -> int:
-    """Tokens the prefix tree evaluates after the shared beginning (each trie edge once; a leaf's last token never)."""
-    distinct = {tuple(q[: k + 1]) for q in seqs for k in range(depth, len(q) - 1)}
-    return len(distinct)
+    branch(list(range(len(seqs))), depth, len(prompt) + depth, embedded._next_logprobs(llm), 0.0)
+    return scores, decodes[0]
 
 
 def main() -> None:
@@ -59,31 +73,36 @@ def main() -> None:
     client = embedded.EmbeddedClient(n_threads=args.threads)
     llm = client._load()
     fmt = chat_formatter(llm)
-    t_base, t_tree, n_base, n_tree, same, n = [], [], 0, 0, 0, 0
+    t_base, t_tree, decodes, same, n = [], [], 0, 0, 0
     for family in ("bottles", "blocks"):
         for seed in range(int(a), int(b or a) + 1):
             layout = generate_scene(family, seed, desc).layout
             state = initial_state(layout)
+            previous: list[int] = []
             for r, step in enumerate(fewest_steps(layout, start=state, max_steps=16).plan or (), 1):
                 msgs = [{"role": "system", "content": prompts.single_system(layout)}, {"role": "user", "content": prompts.single_turn(layout, state, r, [])}]
                 prompt = prompt_tokens(llm, msgs, fmt)
                 seqs = option_tokens(llm, scored_options(layout, state, r, True))
-                embedded._eval_prompt(llm, prompt)  # both start from the same cached prompt
-                t0 = time.perf_counter()
-                base, tokens = per_option(llm, prompt, seqs)
-                t1 = time.perf_counter()
-                tree = embedded._score_options(llm, prompt, seqs)
-                t2 = time.perf_counter()
-                depth = min(embedded._split_at(seqs, list(range(len(seqs))), 0), min(len(q) for q in seqs) - 1)
-                t_base.append(t1 - t0)
-                t_tree.append(t2 - t1)
-                n_base, n_tree = n_base + tokens, n_tree + tree_tokens(seqs, depth)
-                same += max(range(len(base)), key=base.__getitem__) == max(range(len(tree)), key=tree.__getitem__)
+                times, scores = {}, {}
+                for method in ("base", "tree") if n % 2 else ("tree", "base"):  # alternating order
+                    embedded._eval_prompt(llm, previous or prompt[:-1])  # as in a dialogue: the previous turn is cached
+                    t0 = time.perf_counter()
+                    if method == "base":
+                        scores[method], k = per_branch(llm, prompt, seqs)
+                        decodes += k
+                    else:
+                        scores[method] = embedded._score_options(llm, client._batch, prompt, seqs)
+                    times[method] = time.perf_counter() - t0
+                t_base.append(times["base"])
+                t_tree.append(times["tree"])
+                same += max(range(len(seqs)), key=scores["base"].__getitem__) == max(range(len(seqs)), key=scores["tree"].__getitem__)
                 n += 1
+                previous = prompt
                 state = apply_step(layout, state, step)
     print(
-        f"{n} states, {args.threads} threads: per option median {statistics.median(t_base) * 1e3:.0f} ms, prefix tree {statistics.median(t_tree) * 1e3:.0f} ms "
-        f"(median of per-state ratios {statistics.median(t / s for s, t in zip(t_base, t_tree)):.2f}); tokens {n_base} vs {n_tree}; same choice {same}/{n}"
+        f"{n} states, {args.threads} threads: one decode per branch median {statistics.median(t_base) * 1e3:.0f} ms ({decodes / n:.1f} decodes a call), "
+        f"one decode {statistics.median(t_tree) * 1e3:.0f} ms (median of per-state ratios {statistics.median(t / s for s, t in zip(t_base, t_tree)):.2f}); "
+        f"same choice {same}/{n}"
     )
 
 

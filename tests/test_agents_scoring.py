@@ -7,6 +7,8 @@ from __future__ import annotations
 import json
 
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from drma_hw.description import load_description
 from drma_sim.scenes import build_scene
@@ -102,27 +104,85 @@ def _token_by_token(llm, prompt: list[int], seq: list[int]) -> float:
     return total
 
 
-@pytest.mark.slow
-def test_options_scored_as_a_prefix_tree_match_token_by_token_scoring(desc) -> None:
+@pytest.fixture(scope="module")
+def scored_state(desc):
+    """The bare model (n_threads=1) and the first single-agent turn of bottles-1 as tokens."""
     from drma_agents import prompts
-    from drma_agents.providers.chat_tokens import chat_formatter, prompt_tokens
-    from drma_agents.providers.embedded import EmbeddedClient, _score_options
+    from drma_agents.providers.chat_tokens import chat_formatter, option_tokens, prompt_tokens
+    from drma_agents.providers.embedded import EmbeddedClient
 
     layout = build_scene("bottles-1", desc, 0).layout
     state = initial_state(layout)
     msgs = [{"role": "system", "content": prompts.single_system(layout)}, {"role": "user", "content": prompts.single_turn(layout, state, 1, [])}]
-    llm = EmbeddedClient(adapter="none", n_threads=1)._load()
-    prompt = prompt_tokens(llm, msgs, chat_formatter(llm))
-    seqs = [llm.tokenize(o.encode(), add_bos=False, special=True) for o in scored_options(layout, state, 1, True)]
+    client = EmbeddedClient(adapter="none", n_threads=1)
+    llm = client._load()
+    options = scored_options(layout, state, 1, True)
+    return client, msgs, options, prompt_tokens(llm, msgs, chat_formatter(llm)), option_tokens(llm, options)
+
+
+@pytest.mark.slow
+def test_options_scored_in_one_decode_match_token_by_token_scoring(scored_state) -> None:
+    from drma_agents.providers.embedded import _score_options
+
+    client, _, _, prompt, seqs = scored_state
+    llm = client._load()
     shared = next(d for d in range(99) if len({q[d] for q in seqs}) > 1)
     assert 1 < len({q[shared] for q in seqs}) < len(seqs)  # two options share the left arm's action: a real prefix tree
-    batched = _score_options(llm, prompt, seqs)  # leaves out the beginning all options share, scores shared runs once
-    exact = [_token_by_token(llm, prompt, seq) for seq in seqs]
-    for i in range(1, len(seqs)):
-        # Batched and single-token Q4_1 kernels round differently (measured: up to 0.24 nats on
-        # one token, 0.5 over an option); a position off by one is off by tens of nats.
-        assert batched[i] - batched[0] == pytest.approx(exact[i] - exact[0], abs=1.0)
+    batched = _score_options(llm, client._batch, prompt, seqs)  # the prompt's new tokens and the whole trie, one decode
+    exact = [_token_by_token(llm, prompt, seq) for seq in seqs]  # after the decode: the cache holds the prompt, no trie
+    for i in range(len(seqs)):
+        # Batched and single-token kernels round differently (measured: < 0.1 nats over an
+        # option); a token that saw a sibling branch, or a position off by one, is off by tens.
+        assert batched[i] == pytest.approx(exact[i], abs=0.5)
     assert max(range(len(seqs)), key=batched.__getitem__) == max(range(len(seqs)), key=exact.__getitem__)
+
+
+@pytest.mark.slow
+def test_options_beyond_one_batch_are_scored_alike_in_further_decodes(scored_state) -> None:
+    from llama_cpp import _internals
+
+    from drma_agents.providers.embedded import _score_options
+
+    client, _, _, prompt, seqs = scored_state
+    llm = client._load()
+    whole = _score_options(llm, client._batch, prompt, seqs)
+    llm.n_tokens = 0  # nothing cached: the first small batch also carries the whole prompt
+    small = _internals.LlamaBatch(n_tokens=len(prompt) + 40, embd=0, n_seq_max=3, verbose=False)  # 2 options a batch
+    try:
+        parts = _score_options(llm, small, prompt, seqs)
+    finally:
+        small.close()
+    assert parts == pytest.approx(whole, abs=0.1)
+
+
+@pytest.mark.slow
+def test_scoring_leaves_the_model_as_it_found_it_for_generation(scored_state) -> None:
+    from drma_agents.providers.embedded import EmbeddedClient
+
+    client, msgs, options, _, _ = scored_state
+    client.choose(msgs, options)
+    after = client.complete(msgs, max_tokens=12).content
+    assert after == EmbeddedClient(adapter="none", n_threads=1).complete(msgs, max_tokens=12).content
+
+
+@given(st.lists(st.lists(st.integers(0, 5), min_size=1, max_size=6), min_size=1, max_size=12), st.integers(1, 4), st.integers(6, 30))
+def test_a_scoring_batch_holds_each_option_once_its_trie_in_preorder_and_within_its_limits(seqs, max_seqs, max_tokens) -> None:
+    from drma_agents.providers.embedded import _fit_chunk
+
+    todo, seen = list(range(len(seqs))), []
+    while todo:
+        chunk, trie = _fit_chunk(seqs, todo, max_seqs, max_tokens)
+        assert chunk == todo[: len(chunk)] and 1 <= len(chunk) <= max_seqs and len(trie) <= max_tokens
+        paths = list(trie)
+        for n, path in enumerate(paths):
+            depth, members, follows = trie[path]
+            assert depth == len(path) - 1 and (depth == 0 or path[:-1] in paths[:n])  # a node after its parent
+            assert members == [i for i in chunk if tuple(seqs[i][: depth + 1]) == path]
+            assert follows == any(len(seqs[i]) > depth + 1 for i in members)
+        assert {tuple(seqs[i][: d + 1]) for i in chunk for d in range(len(seqs[i]))} == set(paths)
+        seen += chunk
+        todo = todo[len(chunk) :]
+    assert seen == list(range(len(seqs)))
 
 
 @pytest.mark.parametrize("family", ["bottles", "blocks", "rope"])
