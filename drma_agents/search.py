@@ -29,7 +29,7 @@ from itertools import combinations, product
 from drma_hw.scene import Location, SceneLayout, footprint, slot_candidates
 
 from .skills import Action, Skill, StepPlan, apply_step, candidate_actions, check_arm, joint_failures, place_slots
-from .world import HOME, ObjectState, WorldState, clear_cells, goal_reached, initial_state
+from .world import HOME, ObjectState, WorldState, clear_cells, goal_reached, initial_state, rests_in
 
 
 @dataclass(frozen=True)
@@ -106,16 +106,12 @@ def _simple_remaining(layout: SceneLayout, reach: "_Reach", state: WorldState, r
         o = state.obj(name)
         into = reach.into_goal[name]
         if o.held_by is None:
-            total += 0 if _at_goal(layout, o.location, o.position, goal) else 2 if o.location in into else 3
+            total += 0 if rests_in(layout, o, goal) else 2 if o.location in into else 3
         else:
             total += 1 if state.arm(o.held_by).at in into else 2
     if total == 0:
         return int(require_home and any(a.at != HOME or a.holding is not None for a in state.arms))
     return -(-total // 2) + int(require_home)
-
-
-def _at_goal(layout: SceneLayout, location: str, position: tuple[float, float, float], goal: str) -> bool:
-    return location == goal or layout.location(goal).contains(position[0], position[1])
 
 
 OTHER = {"left": "right", "right": "left"}
@@ -252,13 +248,11 @@ def _room(layout: SceneLayout, reach: _Reach, state: WorldState, objects: dict[s
     found = []
     staying = None
     for location, names in reach.rooms.items():
-        coming = tuple(n for n in names if not _at_goal(layout, objects[n].location, objects[n].position, location))
+        coming = tuple(n for n in names if not rests_in(layout, objects[n], location))
         if not coming:
             continue
         if staying is None:
-            staying = tuple(
-                o for o in state.objects if o.held_by is None and (o.name not in layout.goal or _at_goal(layout, o.location, o.position, layout.goal[o.name]))
-            )
+            staying = tuple(o for o in state.objects if o.held_by is None and (o.name not in layout.goal or rests_in(layout, o, layout.goal[o.name])))
         moves, culprits, movers = _room_moves(layout, reach, location, coming, staying)
         if moves:
             found.append((moves, culprits, next(iter(movers)) if len(movers) == 1 else "either"))
@@ -337,7 +331,7 @@ def _remaining(layout: SceneLayout, reach: _Reach, state: WorldState, require_ho
         into = reach.into_goal[name]
         finish = reach.finishers(name)
         if o.held_by is None:
-            if _at_goal(layout, o.location, o.position, goal):
+            if rests_in(layout, o, goal):
                 continue
             start = reach.handlers[name] & reach.at(o.location)
             if not start or not finish:

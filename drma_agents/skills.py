@@ -21,7 +21,7 @@ from enum import Enum
 from drma_hw.description import SIDES
 from drma_hw.scene import SceneLayout
 
-from .world import AGENT_OF, HOME, ArmState, ObjectState, WorldState, free_slot, workspace
+from .world import AGENT_OF, HOME, ArmState, ObjectState, WorldState, free_slot, rests_in, workspace
 
 NAME_LIMIT = 40  # characters of a model-written name echoed back in feedback
 
@@ -297,7 +297,9 @@ def idle(layout: SceneLayout, state: WorldState, side: str, action: Action) -> b
       or anywhere but its goal by an arm that can finish it there (:func:`_can_finish`; held-out
       seed 1026 carried bottles to and fro);
     - Place right where the held object was picked up, by an arm that can finish it;
-    - Grasp of an object resting in its goal (nothing the goal needs moves it again), or by an
+    - Grasp of an object resting in its goal, by name or inside its area (:func:`rests_in`;
+      nothing the goal needs moves it again: the paper's bottles-2 grasped both bottles back
+      out of the central area's slots until the round limit), or by an
       arm that does not reach its goal when the other arm can take it where it rests
       (:func:`_the_other_arm_delivers`).
 
@@ -321,7 +323,7 @@ def idle(layout: SceneLayout, state: WorldState, side: str, action: Action) -> b
         obj = state.obj(action.target)
         if obj.held_by is not None:
             return False
-        return obj.location == layout.goal[action.target] or _the_other_arm_delivers(layout, side, action.target, obj.location)
+        return rests_in(layout, obj, layout.goal[action.target]) or _the_other_arm_delivers(layout, side, action.target, obj.location)
     return False
 
 

@@ -126,15 +126,20 @@ def state_from_observation(layout: SceneLayout, obs: Observation, previous: Worl
     return WorldState(tuple(objs), tuple(arms))
 
 
+def rests_in(layout: SceneLayout, obj: ObjectState, location: str) -> bool:
+    """``obj`` lies in ``location``: located there by name, or inside its area (in one of its
+    slots, e.g.: the paper's bottles-2 goal is the central area, and Place sets each bottle in
+    a slot of it). The one test of "in its goal" for the goal, the search and the idle steps."""
+    return obj.location == location or layout.location(location).contains(obj.position[0], obj.position[1])
+
+
 def goal_reached(layout: SceneLayout, state: WorldState, require_home: bool = True) -> bool:
     """Every goal object rests (not held) inside its goal location and, if ``require_home``
     (the twin's default: "the task ends with both arms back in their initial posture"),
     both arms are back home with empty cups."""
     for name, loc in layout.goal.items():
         o = state.obj(name)
-        if o.held_by is not None:
-            return False
-        if o.location != loc and not layout.location(loc).contains(o.position[0], o.position[1]):
+        if o.held_by is not None or not rests_in(layout, o, loc):
             return False
     if require_home and any(a.at != HOME or a.holding is not None for a in state.arms):
         return False

@@ -329,3 +329,25 @@ def test_scored_decoding_does_not_offer_a_step_that_leaves_both_arms_over_the_ha
     assert not check_step(layout, state, together)  # no skill rule against it: only room
     assert together not in steps and handed in steps
     assert [steps[i] for i in optimal_options(layout, state, steps, len(fewest_steps(layout, start=state).plan))] == [handed]
+
+
+def test_a_bottle_set_down_in_a_slot_of_its_goal_is_not_grasped_again(desc) -> None:
+    """The paper's bottles-2: the goal is the central area and Place sets each bottle in one of
+    its slots. Both bottles placed, only the way home is offered (the tuned model grasped them
+    back out until the round limit while the idle test compared location names)."""
+    from dataclasses import replace
+
+    from drma_agents.skills import apply_step
+    from drma_agents.world import locate
+
+    layout = build_scene("bottles-2", desc, 0).layout
+    state = initial_state(layout)
+    plan = fewest_steps(layout).plan
+    for step in plan[:3]:  # Grasp, Move To, Place with both arms
+        state = apply_step(layout, state, step)
+    # As the run sees it: each object named by the location its position is in (state_from_observation).
+    state = replace(state, objects=tuple(replace(o, location=locate(layout, o.position[0], o.position[1]) or o.location) for o in state.objects))
+    assert {state.obj(name).location for name in layout.goal} == {"central_slot_left", "central_slot_right"}
+    offered = {str(parse_plan(parse_turn(o).plan, 4)) for o in scored_options(layout, state, 4, True)}
+    assert offered and not any("Grasp" in step for step in offered)
+    assert str(plan[3]) in offered
