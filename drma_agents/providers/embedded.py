@@ -126,7 +126,7 @@ class EmbeddedClient:
                     model_path=str(path),
                     n_ctx=self.n_ctx,
                     n_batch=self.n_ctx,  # a prompt and its options' trie are one decode
-                    # Flash attention: ~8 % less time for a 300-token turn prompt after 400
+                    # Flash attention: 8–18 % less time for a 300-token turn prompt after 400
                     # cached tokens on two cores; option scores move by < 0.05 (docs/benchmark.md).
                     flash_attn=True,
                     n_threads=self.n_threads,
